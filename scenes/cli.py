@@ -1,2 +1,173 @@
-def main(argv=None):
-    print("craternav")
+"""The ``craternav`` command: terrain, render, detect, run, report, dataset and study.
+
+Every command prints one clear line and exits with status 2 on bad input, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+
+__all__ = ["main"]
+
+
+def _number(convert, ok, expected: str):
+    """An argparse type that converts, checks and names what it expected."""
+    def parse(text: str):
+        try:
+            value = convert(text)
+        except ValueError:
+            value = None
+        if value is None or not ok(value):
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
+        return value
+    return parse
+
+
+_positive_int = _number(int, lambda v: v >= 1, "a positive integer")
+_nonneg_int = _number(int, lambda v: v >= 0, "a non-negative integer")
+_positive_float = _number(float, lambda v: 0 < v < float("inf"), "a positive number")
+_finite_float = _number(float, lambda v: abs(v) < float("inf"), "a finite number")
+
+
+def _cmd_terrain(args) -> int:
+    from craternav import terrain as T
+
+    from .config import SceneError, load_scene
+
+    scene = load_scene(args.scene)
+    overrides = {"size_px": args.size, "spacing_m": args.spacing}
+    overrides = {k: v for k, v in overrides.items() if v is not None}
+    try:
+        params = dataclasses.replace(scene.terrain, **overrides)
+    except (TypeError, ValueError) as exc:
+        raise SceneError(f"{args.scene}: {exc}") from None
+    tile = T.generate(params, seed=scene.seed if args.seed is None else args.seed)
+    T.write_terrain(tile, args.out)
+    print(f"wrote {args.out}/dem.tif, craters.csv, terrain.ply, terrain.json")
+    return 0
+
+
+def _cmd_render(args) -> int:
+    from .runner import run_scene
+
+    summary = run_scene(args.scene, args.out, frames=args.frames, navigate=False, workers=args.workers,
+                        scheduler=args.scheduler, progress=not args.quiet)
+    print(f"wrote {summary['frames']} frames to {Path(args.out) / 'frames'}"
+          + (f" ({summary['failed_frames']} failed)" if summary["failed_frames"] else ""))
+    return 1 if summary["failed_frames"] == summary["frames"] else 0
+
+
+def _cmd_run(args) -> int:
+    from .runner import run_scene
+
+    summary = run_scene(args.scene, args.out, frames=args.frames, workers=args.workers, scheduler=args.scheduler,
+                        progress=not args.quiet)
+    band = summary["sun_elevation_15_60"]
+    rate = band["pose_rate"]
+    print(f"{summary['frames']} frames, pose in {0 if rate is None else rate:.0%} of those at sun elevation 15-60 deg, "
+          f"{summary['all']['wrong_poses']} wrong poses; report: {summary.get('report')}")
+    return 0
+
+
+def _cmd_report(args) -> int:
+    from .report import write_report
+
+    print(write_report(args.dir))
+    return 0
+
+
+def _cmd_dataset(args) -> int:
+    from .dataset import build_dataset
+
+    print(build_dataset(args.scene, args.out, args.frames, workers=args.workers, scheduler=args.scheduler,
+                        progress=not args.quiet))
+    return 0
+
+
+def _cmd_detect(args) -> int:
+    from craternav.nav.detect import detect_craters, read_image, write_detections_csv
+
+    image = read_image(args.image)
+    detections = detect_craters(image, sun_azimuth_deg=args.sun_azimuth, method=args.method)
+    write_detections_csv(args.out, detections)
+    print(f"{len(detections.ellipses)} craters -> {args.out}")
+    return 0
+
+
+def _cmd_study(args) -> int:
+    from .montecarlo import run_study
+
+    summary = run_study(args.scene, args.out, trials=args.trials, seed=args.seed, progress=not args.quiet)
+    print(f"wrote {args.out}/summary.json ({len(summary.get('conditions', summary))} conditions)")
+    return 0
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="craternav", description="Rendered-terrain crater navigation simulator.")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def scene_cmd(name, help_, fn, frames=False, parallel=False):
+        sp = sub.add_parser(name, help=help_)
+        sp.add_argument("scene", type=Path, metavar="SCENE.toml")
+        sp.add_argument("--out", type=Path, required=True, metavar="DIR")
+        if frames:
+            sp.add_argument("--frames", type=_positive_int, metavar="N")
+        if parallel:
+            sp.add_argument("--workers", type=_positive_int, metavar="N", help="local worker processes")
+            sp.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="run frames on this Dask cluster")
+            sp.add_argument("--quiet", action="store_true", help="no progress bar")
+        sp.set_defaults(fn=fn)
+        return sp
+
+    t = scene_cmd("terrain", "generate the DEM, crater catalogue and mesh", _cmd_terrain)
+    t.add_argument("--seed", type=_nonneg_int)
+    t.add_argument("--size", type=_positive_int, metavar="PX")
+    t.add_argument("--spacing", type=_positive_float, metavar="M")
+    scene_cmd("render", "render a scene's frames with their ground truth", _cmd_render, frames=True, parallel=True)
+    scene_cmd("run", "terrain, render, detect, identify, pose and score", _cmd_run, frames=True, parallel=True)
+    d = scene_cmd("dataset", "a resumable training/testing dataset", _cmd_dataset, parallel=True)
+    d.add_argument("--frames", type=_positive_int, metavar="N", required=True)
+
+    r = sub.add_parser("report", help="write DIR/report.html from a run")
+    r.add_argument("dir", type=Path, metavar="DIR")
+    r.set_defaults(fn=_cmd_report)
+
+    det = sub.add_parser("detect", help="find craters in a grayscale image")
+    det.add_argument("image", type=Path, metavar="IMAGE")
+    det.add_argument("--out", type=Path, required=True, metavar="FILE.csv")
+    det.add_argument("--sun-azimuth", type=_finite_float, metavar="DEG",
+                     help="image direction towards the Sun, deg from +u towards +v; estimated when left out")
+    det.add_argument("--method", choices=["illumination", "edge_drawing"], default="illumination")
+    det.set_defaults(fn=_cmd_detect)
+
+    st = sub.add_parser("study", help="numerical studies")
+    st_sub = st.add_subparsers(dest="study", required=True, metavar="STUDY")
+    mc = st_sub.add_parser("montecarlo", help="the seed paper's Table 1 Monte Carlo")
+    mc.add_argument("scene", type=Path, metavar="SCENE.toml")
+    mc.add_argument("--out", type=Path, required=True, metavar="DIR")
+    mc.add_argument("--trials", type=_positive_int, metavar="N")
+    mc.add_argument("--seed", type=_nonneg_int)
+    mc.add_argument("--quiet", action="store_true")
+    mc.set_defaults(fn=_cmd_study)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``craternav`` console script."""
+    args = _parser().parse_args(argv)
+    try:
+        return args.fn(args)
+    except KeyboardInterrupt:
+        print("craternav: interrupted", file=sys.stderr)
+        return 130
+    except (ValueError, OSError) as exc:
+        message = str(exc).splitlines()[0] if str(exc) else exc.__class__.__name__
+        print(f"craternav: error: {message}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

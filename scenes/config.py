@@ -1,0 +1,271 @@
+"""Scene files: one TOML file declares a whole study, validated on load.
+
+A scene has the sections ``[terrain]``, ``[camera]``, ``[trajectory]``, ``[sun]``, ``[render]``, ``[sensor]``,
+``[nav]`` (with ``[nav.map]``) and ``[run]``. ``[terrain]`` and ``[sensor]`` are handed to the parameter
+dataclasses of their rooms (`craternav.terrain.TerrainParams`, `craternav.render.SensorParams`), which validate
+their own values; everything else is checked here. Every error is one line naming the file, the key and what was
+expected::
+
+    scenes/bad.toml: [sun.elevation_deg] expected a number in [-90, 90], got 'high'
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+__all__ = ["SceneError", "Scene", "load_scene", "parse_scene", "build_params"]
+
+
+class SceneError(ValueError):
+    """A scene file that cannot be used; the message names the file, the key and the expected value."""
+
+
+class _Spec(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=False)
+
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Vec3 = tuple[Finite, Finite, Finite]
+
+
+class RangeSpec(_Spec):
+    """``{start, stop, num}``: ``num`` evenly spaced values from ``start`` to ``stop`` inclusive."""
+
+    start: Finite
+    stop: Finite
+    num: Annotated[int, Field(ge=1, le=100_000)]
+
+    def values(self) -> list[float]:
+        return [float(v) for v in np.linspace(self.start, self.stop, self.num)]
+
+
+Sweep = Finite | list[Finite] | RangeSpec
+
+
+def _sweep_values(value: Sweep) -> list[float]:
+    if isinstance(value, RangeSpec):
+        return value.values()
+    if isinstance(value, list):
+        return [float(v) for v in value]
+    return [float(value)]
+
+
+class CameraSpec(_Spec):
+    """A pinhole camera; by default the seed's Table 1 camera (1024 px square, 45 deg field of view)."""
+
+    width: Annotated[int, Field(ge=8, le=16384)] = 1024
+    height: Annotated[int, Field(ge=8, le=16384)] = 1024
+    fov_deg: Annotated[float, Field(gt=0, lt=180)] = 45.0
+    fx: Annotated[float, Field(gt=0)] | None = None
+    fy: Annotated[float, Field(gt=0)] | None = None
+    cx: Finite | None = None
+    cy: Finite | None = None
+
+    def K(self) -> np.ndarray:
+        """Intrinsics: ``fx`` from the horizontal field of view unless given; principal point at the centre."""
+        fx = self.fx if self.fx is not None else (self.width / 2) / math.tan(math.radians(self.fov_deg) / 2)
+        fy = self.fy if self.fy is not None else fx
+        cx = self.cx if self.cx is not None else (self.width - 1) / 2
+        cy = self.cy if self.cy is not None else (self.height - 1) / 2
+        return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+class PoseSpec(_Spec):
+    """A camera position (world metres) and attitude (roll, pitch, yaw in degrees about the nadir view)."""
+
+    position_m: Vec3
+    attitude_deg: Vec3 = (0.0, 0.0, 0.0)
+
+
+class TrajectorySpec(_Spec):
+    """Where the camera goes.
+
+    ``kind = "poses"`` lists them; ``"descent"`` goes straight from ``start_xy_m`` at ``start_altitude_m`` to
+    ``end_xy_m`` at ``end_altitude_m`` in ``steps`` frames with attitude noise ``attitude_sigma_deg``;
+    ``"random"`` draws each frame's position within ``xy_range_m`` of the origin, altitude in
+    ``altitude_range_m`` and attitude noise ``attitude_sigma_deg``, from the scene seed and the frame index.
+    """
+
+    kind: Literal["poses", "descent", "random"] = "poses"
+    poses: list[PoseSpec] = [PoseSpec(position_m=(0.0, 0.0, 2000.0))]
+    start_altitude_m: Annotated[float, Field(gt=0)] = 8000.0
+    end_altitude_m: Annotated[float, Field(gt=0)] = 500.0
+    start_xy_m: tuple[Finite, Finite] = (0.0, 0.0)
+    end_xy_m: tuple[Finite, Finite] = (0.0, 0.0)
+    steps: Annotated[int, Field(ge=1, le=100_000)] = 16
+    altitude_range_m: tuple[Annotated[float, Field(gt=0)], Annotated[float, Field(gt=0)]] = (1500.0, 2500.0)
+    xy_range_m: Annotated[float, Field(ge=0)] = 200.0
+    attitude_deg: Vec3 = (0.0, 0.0, 0.0)
+    attitude_sigma_deg: Annotated[float, Field(ge=0, le=45)] = 0.0
+
+    @model_validator(mode="after")
+    def _ranges(self):
+        lo, hi = self.altitude_range_m
+        if lo > hi:
+            raise ValueError(f"altitude_range_m: expected [low, high] with low <= high, got {list(self.altitude_range_m)}")
+        if not self.poses:
+            raise ValueError("poses: expected at least one pose, got an empty list")
+        return self
+
+
+class SunSpec(_Spec):
+    """The Sun: one direction, or lists / ``{start, stop, num}`` ranges whose product is swept.
+
+    With ``sampling = "random"`` each frame draws its azimuth and elevation uniformly between the smallest and
+    largest listed values instead (datasets).
+    """
+
+    azimuth_deg: Sweep = 90.0
+    elevation_deg: Sweep = 30.0
+    irradiance_w_m2: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 1361.0
+    model: Literal["disk", "directional"] = "disk"
+    sampling: Literal["grid", "random"] = "grid"
+
+    @field_validator("elevation_deg")
+    @classmethod
+    def _elevations(cls, value):
+        for v in _sweep_values(value):
+            if not -90.0 <= v <= 90.0:
+                raise ValueError(f"expected elevations in [-90, 90] deg, got {v}")
+        return value
+
+    def azimuths(self) -> list[float]:
+        return _sweep_values(self.azimuth_deg)
+
+    def elevations(self) -> list[float]:
+        return _sweep_values(self.elevation_deg)
+
+
+class RenderSpec(_Spec):
+    spp: Annotated[int, Field(ge=1, le=65536)] = 16
+    bsdf: str = "lunar_lambert"
+    bsdf_params: dict[str, Any] = {}
+
+
+class MapSpec(_Spec):
+    """The catalogue navigation matches against: the true one, or one degraded as an orbital catalogue is."""
+
+    position_sigma_m: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
+    diameter_sigma_frac: Annotated[float, Field(ge=0, le=1)] = 0.0
+    missing_frac: Annotated[float, Field(ge=0, lt=1)] = 0.0
+    spurious_frac: Annotated[float, Field(ge=0, le=10)] = 0.0
+    min_diameter_m: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
+
+
+class NavSpec(_Spec):
+    """Navigation settings.
+
+    ``sun_azimuth = "known"`` hands the detector the image-plane sun direction from the frame's attitude (a lander
+    knows it from its attitude prior and ephemeris); ``"estimate"`` makes it find it in the image.
+    ``prior = "truth"`` identifies with a pose prior drawn around the true pose with the given sigmas;
+    ``"none"`` is lost in space.
+    """
+
+    detector: Literal["illumination", "edge_drawing"] = "illumination"
+    sun_azimuth: Literal["known", "estimate"] = "known"
+    prior: Literal["none", "truth"] = "none"
+    prior_position_sigma_m: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 50.0
+    prior_attitude_sigma_deg: Annotated[float, Field(gt=0, le=30)] = 1.0
+    min_truth_diameter_px: Annotated[float, Field(ge=0)] = 20.0
+    map: MapSpec = MapSpec()
+
+
+class RunSpec(_Spec):
+    frames: Annotated[int, Field(ge=1)] | None = None
+    workers: Annotated[int, Field(ge=1, le=1024)] = 1
+    sample_frames: Annotated[int, Field(ge=0, le=100)] = 4
+
+
+class SceneModel(_Spec):
+    name: str = "scene"
+    seed: Annotated[int, Field(ge=0, lt=2**63)] = 0
+    description: str = ""
+    terrain: dict[str, Any] = {}
+    camera: CameraSpec = CameraSpec()
+    trajectory: TrajectorySpec = TrajectorySpec()
+    sun: SunSpec = SunSpec()
+    render: RenderSpec = RenderSpec()
+    sensor: dict[str, Any] = {}
+    nav: NavSpec = NavSpec()
+    run: RunSpec = RunSpec()
+    study: dict[str, Any] = {}
+
+
+@dataclasses.dataclass(frozen=True)
+class Scene:
+    """A validated scene: its file, the checked model and the parameter objects of each room."""
+
+    path: Path
+    model: SceneModel
+    terrain: Any
+    sensor: Any
+
+    @property
+    def name(self) -> str:
+        return self.model.name
+
+    @property
+    def seed(self) -> int:
+        return self.model.seed
+
+
+def _format_validation_error(source: str, err: ValidationError) -> str:
+    first = err.errors()[0]
+    loc = ".".join(str(p) for p in first["loc"] if not str(p).startswith(("function-", "tagged-union")))
+    # pydantic reports a failed union once per member: the first one names the expectation well enough.
+    loc = ".".join(p for p in loc.split(".") if p not in {"float", "list[float]", "RangeSpec", "int"})
+    msg = first["msg"].removeprefix("Value error, ")
+    value = first.get("input")
+    shown = "" if isinstance(value, dict) else f", got {value!r}"
+    return f"{source}: [{loc}] {msg}{shown}" if "got" not in msg else f"{source}: [{loc}] {msg}"
+
+
+def build_params(cls: type, table: dict[str, Any], source: str, section: str) -> Any:
+    """Build a room's frozen parameter dataclass from a scene table, naming file and key on any error."""
+    names = {f.name for f in dataclasses.fields(cls) if f.init}
+    for key in table:
+        if key not in names:
+            raise SceneError(f"{source}: [{section}.{key}] unknown key; expected one of {', '.join(sorted(names))}")
+    try:
+        return cls(**table)
+    except (TypeError, ValueError) as exc:
+        raise SceneError(f"{source}: [{section}] {exc}") from None
+
+
+def parse_scene(data: dict[str, Any], source: str = "<scene>", path: Path | None = None) -> Scene:
+    """Validate a scene mapping (the parsed TOML) and build each room's parameters."""
+    from craternav.render import SensorParams
+    from craternav.terrain import TerrainParams
+
+    if not isinstance(data, dict):
+        raise SceneError(f"{source}: expected a table at the top level, got {type(data).__name__}")
+    try:
+        model = SceneModel.model_validate(data)
+    except ValidationError as exc:
+        raise SceneError(_format_validation_error(source, exc)) from None
+    terrain = build_params(TerrainParams, model.terrain, source, "terrain")
+    sensor = build_params(SensorParams, model.sensor, source, "sensor")
+    return Scene(path=path or Path(source), model=model, terrain=terrain, sensor=sensor)
+
+
+def load_scene(path: str | Path) -> Scene:
+    """Read and validate a scene file; raises `SceneError` with one line naming the file, key and expectation."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise SceneError(f"{path}: no such scene file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SceneError(f"{path}: cannot read scene file ({exc.__class__.__name__}: {exc})") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise SceneError(f"{path}: not valid TOML ({exc})") from None
+    return parse_scene(data, str(path), path)

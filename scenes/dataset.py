@@ -1,0 +1,58 @@
+"""`craternav dataset`: images, depth, normals, crater masks and per-frame truth for training detectors.
+
+Resumable: a frame is done when its JSON exists (it is written last, and every file atomically), so a run that
+is killed at any moment and started again renders exactly the missing frames; as every frame has its own seed,
+the result equals that of an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from .config import load_scene
+from .frames import frame_specs
+from .io import write_json
+from .pipeline import frame_paths, prepare_terrain, write_frame
+from .runner import frame_task, map_frames
+
+__all__ = ["build_dataset"]
+
+TERRAIN_FILES = ("dem.tif", "craters.csv", "terrain.ply", "terrain.json")
+
+
+def build_dataset(scene_path: str | Path, out_dir: str | Path, frames: int, *, workers: int | None = None,
+                  scheduler: str | None = None, progress: bool = True) -> Path:
+    """Render ``frames`` frames of a scene into ``out_dir`` (skipping finished ones); returns ``index.json``."""
+    from tqdm import tqdm
+
+    if frames < 1:
+        raise ValueError(f"--frames: expected a positive number of frames, got {frames}")
+    scene = load_scene(scene_path)
+    out_dir = Path(out_dir)
+    for stale in (out_dir / "frames").glob(".*.tmp"):
+        stale.unlink(missing_ok=True)
+    terrain_dir = out_dir / "terrain"
+    if not all((terrain_dir / f).is_file() for f in TERRAIN_FILES):
+        prepare_terrain(scene, terrain_dir)
+    specs = frame_specs(scene.model, frames)
+    todo = [s for s in specs if not frame_paths(out_dir, s.index)["json"].is_file()]
+    K = scene.model.camera.K()
+    failures = []
+    results = map_frames(frame_task, todo, (str(scene.path), str(terrain_dir), False),
+                         workers=workers or scene.model.run.workers, scheduler=scheduler)
+    for spec, rendered, _, _, error in tqdm(results, total=len(todo), desc=f"dataset {scene.name}", unit="frame",
+                                            disable=not progress):
+        if error is not None:
+            failures.append({"frame": spec.index, "error": error.splitlines()[0]})
+            continue
+        write_frame(out_dir, K, spec, rendered, extras=True)
+    entries = []
+    for spec in specs:
+        paths = frame_paths(out_dir, spec.index)
+        if paths["json"].is_file():
+            entries.append({"frame": spec.index, **{k: str(p.relative_to(out_dir)) for k, p in paths.items()},
+                            "altitude_m": float(spec.position[2]), "sun_azimuth_deg": spec.sun_azimuth_deg,
+                            "sun_elevation_deg": spec.sun_elevation_deg})
+    index = {"scene": scene.name, "seed": scene.seed, "frames_requested": frames, "frames": entries,
+             "terrain": "terrain", "failed": failures}
+    return write_json(out_dir / "index.json", index)

@@ -1,0 +1,165 @@
+"""`craternav report DIR`: one self-contained HTML page (plots and frames inlined) from a run's outputs."""
+
+from __future__ import annotations
+
+import base64
+import csv
+import html
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .io import atomic_write_bytes
+
+__all__ = ["write_report", "read_results"]
+
+_NUMERIC = {"frame", "altitude_m", "sun_azimuth_deg", "sun_elevation_deg", "n_truth", "n_detected", "recall",
+            "precision", "centre_rms_px", "n_identified", "n_correct_ids", "position_error_m",
+            "position_error_pct_alt", "attitude_error_deg", "t_render_s", "t_detect_s", "t_identify_s", "t_total_s"}
+
+
+def read_results(path: Path) -> list[dict]:
+    """``results.csv`` back as dicts of floats (empty cells to NaN) and booleans."""
+    rows = []
+    with open(path, newline="") as fh:
+        for raw in csv.DictReader(fh):
+            row = {}
+            for k, v in raw.items():
+                if k in _NUMERIC:
+                    row[k] = float(v) if v not in ("", None) else float("nan")
+                elif k in ("pose_ok", "wrong_pose"):
+                    row[k] = v == "True"
+                else:
+                    row[k] = v
+            rows.append(row)
+    return rows
+
+
+def _png(fig) -> str:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    return base64.b64encode(buf.getvalue()).decode()
+
+
+def _scatter(rows, x, ys, xlabel, ylabel, title, logy=False):
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(4.6, 3.2))
+    xs = np.array([r[x] for r in rows], float)
+    for key, label in ys:
+        vals = np.array([r.get(key, np.nan) for r in rows], float)
+        ok = np.isfinite(vals)
+        ax.plot(xs[ok], vals[ok], "o", ms=4, alpha=0.7, label=label)
+    ax.set(xlabel=xlabel, ylabel=ylabel, title=title)
+    if logy:
+        ax.set_yscale("log")
+    ax.grid(alpha=0.3)
+    if len(ys) > 1:
+        ax.legend(fontsize=8)
+    return _png(fig)
+
+
+def _stage_times(rows):
+    import matplotlib.pyplot as plt
+
+    keys = [("t_render_s", "render"), ("t_detect_s", "detect"), ("t_identify_s", "identify + pose")]
+    med = [np.nanmedian([r.get(k, np.nan) for r in rows]) if rows else 0 for k, _ in keys]
+    fig, ax = plt.subplots(figsize=(4.6, 3.2))
+    ax.bar([label for _, label in keys], np.nan_to_num(med), color=["#4c72b0", "#dd8452", "#55a868"])
+    ax.set(ylabel="median seconds per frame", title="time per stage")
+    return _png(fig)
+
+
+def _frame_overlay(out_dir: Path, frame_json: Path) -> str:
+    """A frame with the true rims (green) and the detections (red) drawn over it, as inline PNG."""
+    import cv2
+
+    meta = json.loads(frame_json.read_text())
+    img = cv2.imread(str(frame_json.parent / meta["image"]), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        return ""
+    img = img.astype(np.float32)
+    lo, hi = np.percentile(img, [0.5, 99.5])
+    rgb = cv2.cvtColor(np.clip((img - lo) / max(hi - lo, 1e-9) * 255, 0, 255).astype(np.uint8), cv2.COLOR_GRAY2BGR)
+
+    def draw(ellipse, color):
+        x, y, a, b, th = ellipse
+        cv2.ellipse(rgb, (int(round(x)), int(round(y))), (max(int(round(a)), 1), max(int(round(b)), 1)),
+                    float(np.degrees(th)), 0, 360, color, 1, cv2.LINE_AA)
+
+    for c in meta.get("craters", []):
+        draw(c["ellipse"], (60, 200, 60))
+    for e in meta.get("detections", []) or []:
+        draw(e, (40, 40, 230))
+    scale = 512 / max(rgb.shape[:2])
+    small = cv2.resize(rgb, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA) if scale < 1 else rgb
+    ok, buf = cv2.imencode(".png", small)
+    return base64.b64encode(buf.tobytes()).decode() if ok else ""
+
+
+def _table(summary: dict) -> str:
+    band = summary.get("sun_elevation_15_60", {})
+    overall = summary.get("all", {})
+    targets = summary.get("targets", {})
+
+    def fmt(v):
+        return "-" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))
+
+    keys = ["frames", "pose_rate", "wrong_poses", "median_position_error_m", "median_position_error_pct_alt",
+            "median_attitude_error_deg", "mean_recall", "mean_precision", "median_centre_rms_px"]
+    body = "".join(f"<tr><td>{k}</td><td>{fmt(overall.get(k))}</td><td>{fmt(band.get(k))}</td>"
+                   f"<td>{fmt(targets.get(k))}</td></tr>" for k in keys)
+    return ("<table><tr><th>figure</th><th>all frames</th><th>sun elevation 15-60 deg</th><th>target</th></tr>"
+            f"{body}</table>")
+
+
+def write_report(out_dir: str | Path, *, sample_frames: int = 4) -> Path:
+    """Write ``out_dir/report.html`` from ``summary.json``, ``results.csv`` and the frame files; returns its path."""
+    out_dir = Path(out_dir)
+    for name in ("summary.json", "results.csv"):
+        if not (out_dir / name).is_file():
+            raise FileNotFoundError(f"{out_dir / name}: missing; run `craternav run` into {out_dir} first")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    summary = json.loads((out_dir / "summary.json").read_text())
+    rows = read_results(out_dir / "results.csv")
+    err = [("position_error_pct_alt", "position error, % of altitude")]
+    att = [("attitude_error_deg", "attitude error, deg")]
+    plots = [
+        _scatter(rows, "sun_elevation_deg", err, "sun elevation (deg)", "% of altitude", "position error"),
+        _scatter(rows, "sun_elevation_deg", att, "sun elevation (deg)", "deg", "attitude error"),
+        _scatter(rows, "sun_azimuth_deg", err, "sun azimuth (deg)", "% of altitude", "position error"),
+        _scatter(rows, "altitude_m", err, "altitude (m)", "% of altitude", "position error"),
+        _scatter(rows, "n_truth", err, "visible craters >= min size", "% of altitude", "error against crater count"),
+        _scatter(rows, "sun_elevation_deg", [("recall", "recall"), ("precision", "precision")],
+                 "sun elevation (deg)", "fraction", "detection"),
+        _stage_times(rows),
+    ]
+    frames = sorted((out_dir / "frames").glob("[0-9]" * 6 + ".json"))
+    picks = [frames[i] for i in np.linspace(0, len(frames) - 1, min(sample_frames, len(frames))).astype(int)] \
+        if frames else []
+    overlays = [(p.stem, _frame_overlay(out_dir, p)) for p in picks]
+    failed = [r for r in rows if not r.get("pose_ok")]
+    fail_rows = "".join(f"<tr><td>{int(r['frame'])}</td><td>{html.escape(str(r.get('status')))}</td></tr>"
+                        for r in failed[:50])
+    timing = summary.get("time_per_frame_s", {})
+    page = f"""<!doctype html><html><head><meta charset="utf-8"><title>craternav: {html.escape(summary.get('scene', ''))}</title>
+<style>body{{font-family:sans-serif;max-width:1100px;margin:auto;padding:1em}} table{{border-collapse:collapse}}
+td,th{{border:1px solid #ccc;padding:3px 8px;text-align:right}} img{{margin:4px}} .g{{display:flex;flex-wrap:wrap}}</style>
+</head><body><h1>craternav report: {html.escape(summary.get('scene', ''))}</h1>
+<p>seed {summary.get('seed')}, {summary.get('frames')} frames, {summary.get('failed_frames', 0)} failed,
+wall time {summary.get('wall_s', 0):.1f} s ({(summary.get('frames_per_s') or 0):.2f} frames/s); median seconds per frame:
+{html.escape(', '.join(f'{k[2:-2]} {v:.3f}' for k, v in timing.items() if v is not None))}.</p>
+{_table(summary)}
+<h2>Errors and detection</h2><div class="g">{''.join(f'<img src="data:image/png;base64,{p}">' for p in plots)}</div>
+<h2>Sample frames</h2><p>green: true rims of visible catalogue craters; red: detections.</p>
+<div class="g">{''.join(f'<figure><img src="data:image/png;base64,{b}"><figcaption>frame {s}</figcaption></figure>' for s, b in overlays if b)}</div>
+<h2>Frames without a pose</h2><table><tr><th>frame</th><th>status</th></tr>{fail_rows}</table>
+</body></html>"""
+    return atomic_write_bytes(out_dir / "report.html", page.encode())

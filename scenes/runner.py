@@ -1,0 +1,166 @@
+"""Runs a scene's frames on local processes or a Dask cluster and writes what each one gives.
+
+Frames are independent: each carries its own seed (`frames.frame_seed`), so the files of frame k are the same
+however many workers there are, in whatever order they finish, and whether or not a run was interrupted.
+A worker loads the scene's `World` once and keeps it for every frame it is given.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import math
+import os
+import time
+import traceback
+from pathlib import Path
+from typing import Callable, Iterable, Iterator
+
+import numpy as np
+
+from .config import Scene, load_scene
+from .frames import FrameSpec, frame_specs
+from .io import write_json
+from .pipeline import load_world, navigate_frame, prepare_terrain, render_frame, score_frame, write_frame, \
+    write_results
+
+__all__ = ["run_scene", "frame_task", "map_frames", "summarise"]
+
+
+def frame_task(spec: FrameSpec, scene_path: str, terrain_dir: str, navigate: bool, threads: int | None = None):
+    """Work on one frame in whichever process runs it; never raises (a failure is returned as text)."""
+    try:
+        if threads:
+            import drjit as dr
+
+            dr.set_thread_count(threads)
+        world = load_world(scene_path, terrain_dir)
+        t0 = time.perf_counter()
+        rendered = render_frame(world, spec)
+        nav = navigate_frame(world, spec, rendered["image"], rendered["sun_direction_w"]) if navigate else None
+        return spec, rendered, nav, time.perf_counter() - t0, None
+    except Exception as exc:  # one bad frame is recorded, and the run goes on
+        return spec, None, None, 0.0, f"{exc.__class__.__name__}: {exc}\n{traceback.format_exc(limit=3)}"
+
+
+def map_frames(task: Callable, specs: list[FrameSpec], args: tuple, *, workers: int = 1,
+               scheduler: str | None = None) -> Iterator[tuple]:
+    """Yield ``task(spec, *args)`` for every spec, as the results complete.
+
+    In this process for one worker; on a `ProcessPoolExecutor` for several; on the Dask cluster at
+    ``scheduler`` (``tcp://host:port``) when given. A worker process that dies takes only its own frames: they
+    come back as failures naming the crash, and the other frames are unaffected.
+    """
+    if scheduler:
+        from dask.distributed import Client, as_completed
+
+        with Client(scheduler) as client:
+            futures = [client.submit(task, spec, *args, pure=False) for spec in specs]
+            for fut in as_completed(futures):
+                try:
+                    yield fut.result()
+                except Exception as exc:
+                    spec = specs[futures.index(fut)]
+                    yield spec, None, None, 0.0, f"worker lost: {exc.__class__.__name__}: {exc}"
+        return
+    if workers <= 1:
+        for spec in specs:
+            yield task(spec, *args)
+        return
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    with cf.ProcessPoolExecutor(max_workers=workers) as pool:
+        futures = {pool.submit(task, spec, *args, threads): spec for spec in specs}
+        for fut in cf.as_completed(futures):
+            try:
+                yield fut.result()
+            except cf.process.BrokenProcessPool as exc:
+                yield futures[fut], None, None, 0.0, f"worker crashed: {exc}"
+
+
+def _band(rows, lo=15.0, hi=60.0):
+    return [r for r in rows if lo <= r["sun_elevation_deg"] <= hi]
+
+
+def _median(rows, key):
+    vals = [r[key] for r in rows if r.get(key) is not None]
+    return float(np.median(vals)) if vals else None
+
+
+def _mean(rows, key):
+    vals = [r[key] for r in rows if r.get(key) is not None]
+    return float(np.mean(vals)) if vals else None
+
+
+def summarise(rows: list[dict], wall_s: float, scene: Scene) -> dict:
+    """The study's summary: pose rate, errors and detection quality overall and at sun elevations 15-60 deg."""
+    def block(sel):
+        n = len(sel)
+        posed = [r for r in sel if r.get("pose_ok")]
+        return {
+            "frames": n,
+            "pose_rate": len(posed) / n if n else None,
+            "wrong_poses": sum(bool(r.get("wrong_pose")) for r in sel),
+            "median_position_error_m": _median(posed, "position_error_m"),
+            "median_position_error_pct_alt": _median(posed, "position_error_pct_alt"),
+            "median_attitude_error_deg": _median(posed, "attitude_error_deg"),
+            "mean_recall": _mean(sel, "recall"),
+            "mean_precision": _mean(sel, "precision"),
+            "median_centre_rms_px": _median(sel, "centre_rms_px"),
+        }
+    failed = [r for r in rows if r.get("status", "").startswith("error")]
+    return {
+        "scene": scene.name, "seed": scene.seed, "frames": len(rows), "failed_frames": len(failed),
+        "all": block(rows), "sun_elevation_15_60": block(_band(rows)),
+        "time_per_frame_s": {k: _median(rows, k) for k in ("t_render_s", "t_detect_s", "t_identify_s",
+                                                            "t_total_s")},
+        "wall_s": wall_s, "frames_per_s": len(rows) / wall_s if wall_s > 0 else None,
+        "targets": {"median_position_error_pct_alt": 0.5, "median_attitude_error_deg": 0.1, "pose_rate": 0.95,
+                    "wrong_poses": 0},
+    }
+
+
+def run_scene(scene_path: str | Path, out_dir: str | Path, *, frames: int | None = None, navigate: bool = True,
+              workers: int | None = None, scheduler: str | None = None, progress: bool = True,
+              report: bool = True) -> dict:
+    """Run a scene end to end (``navigate=True``, `craternav run`) or only render it (`craternav render`).
+
+    Writes ``out_dir/terrain/``, ``out_dir/frames/`` and, when navigating, ``results.csv``, ``summary.json`` and
+    ``report.html``. Returns the summary (or, for rendering only, a short account of the frames written).
+    """
+    from tqdm import tqdm
+
+    scene = load_scene(scene_path)
+    out_dir = Path(out_dir)
+    specs = frame_specs(scene.model, frames)
+    terrain_dir = out_dir / "terrain"
+    t0 = time.perf_counter()
+    prepare_terrain(scene, terrain_dir)
+    workers = workers or scene.model.run.workers
+    rows, errors = [], []
+    K = scene.model.camera.K()
+    results = map_frames(frame_task, specs, (str(scene.path), str(terrain_dir), navigate), workers=workers,
+                         scheduler=scheduler)
+    for spec, rendered, nav, seconds, error in tqdm(results, total=len(specs), desc=scene.name, unit="frame",
+                                                    disable=not progress):
+        if error is not None:
+            errors.append({"frame": spec.index, "error": error})
+            rows.append({"frame": spec.index, "status": "error: " + error.splitlines()[0],
+                         "altitude_m": float(spec.position[2]), "sun_azimuth_deg": spec.sun_azimuth_deg,
+                         "sun_elevation_deg": spec.sun_elevation_deg, "pose_ok": False, "wrong_pose": False})
+            continue
+        write_frame(out_dir, K, spec, rendered, nav)
+        row = score_frame(spec, rendered["truth_ids"], rendered["truth_ellipses"], nav,
+                          scene.model.nav.min_truth_diameter_px)
+        row.update({"t_render_s": rendered["t_render_s"], "t_total_s": seconds})
+        row.setdefault("status", "rendered")
+        rows.append(row)
+    wall = time.perf_counter() - t0
+    summary = summarise(rows, wall, scene)
+    summary["errors"] = errors
+    if navigate:
+        write_results(out_dir, rows)
+        write_json(out_dir / "summary.json", summary)
+        if report:
+            from .report import write_report
+
+            summary["report"] = str(write_report(out_dir))
+    return summary

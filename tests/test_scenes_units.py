@@ -1,0 +1,99 @@
+"""The pieces of the loop that need no rendering: truth of visible rims, scoring, map degradation, atomic files."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from craternav.nav.catalogue import Catalogue
+from craternav.scenes.config import MapSpec
+from craternav.scenes.frames import attitude_to_R_cw, visible_craters
+from craternav.scenes.io import atomic_write_bytes, write_json
+from craternav.scenes.pipeline import degrade_catalogue, match_ellipses, rotation_angle_deg
+
+K = np.array([[1236.1, 0, 511.5], [0, 1236.1, 511.5], [0, 0, 1]])
+
+
+def _flat_depth(R, t, width=1024, height=1024):
+    """z-depth of the plane z = 0 seen by the camera (independent of the code under test)."""
+    u, v = np.meshgrid(np.arange(width), np.arange(height))
+    rays_c = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u, float)], -1)
+    rays_w = rays_c @ R          # R.T @ d for each ray
+    centre_w = -R.T @ t
+    s = -centre_w[2] / rays_w[..., 2]
+    return np.where(s > 0, s, np.nan).astype(np.float32)   # z-depth = s since rays_c has unit z
+
+
+def test_visible_craters_inside_frame_and_unoccluded():
+    R = attitude_to_R_cw(0, 0, 0)
+    t = -R @ np.array([0, 0, 2000.0])
+    depth = _flat_depth(R, t)
+    centers = np.array([[0, 0, 0], [800, 0, 0], [100, 100, 0], [-200, 50, 0.0]])
+    normals = np.tile([0, 0, 1.0], (4, 1))
+    radii = np.array([50.0, 50.0, 5.0, 60.0])
+    ids, ell = visible_craters(np.array([1, 2, 3, 4]), centers, normals, radii, K, R, t, 1024, 1024, depth,
+                               min_diameter_px=20)
+    # crater 2 crosses the image edge (footprint half-width 828 m), 3 is under 20 px
+    assert list(ids) == [1, 4]
+    assert ell[0, 0] == pytest.approx(511.5) and ell[0, 2] == pytest.approx(50 * 1236.1 / 2000, rel=1e-6)
+    # Raise a wall of terrain in front of crater 4's rim: it is then hidden.
+    hidden = depth.copy()
+    hidden[:, :400] = 100.0
+    ids2, _ = visible_craters(np.array([1, 2, 3, 4]), centers, normals, radii, K, R, t, 1024, 1024, hidden,
+                              min_diameter_px=20)
+    assert list(ids2) == [1]
+
+
+def test_match_ellipses_one_to_one_with_gates():
+    truth = np.array([[100, 100, 20, 18, 0], [300, 300, 40, 40, 0], [500, 500, 10, 10, 0.0]])
+    found = np.array([[101, 99, 21, 18, 0], [100, 100, 60, 60, 0], [330, 300, 40, 40, 0], [500.5, 500, 9, 9, 0.0]])
+    it, jf = match_ellipses(truth, found)
+    assert dict(zip(it.tolist(), jf.tolist())) == {0: 0, 2: 3}
+
+
+def test_rotation_angle():
+    R = attitude_to_R_cw(0, 0, 0)
+    assert rotation_angle_deg(attitude_to_R_cw(0, 0, 7.0), R) == pytest.approx(7.0)
+
+
+def _catalogue(n=200, seed=0):
+    rng = np.random.default_rng(seed)
+    return Catalogue(np.arange(n), np.column_stack([rng.uniform(-900, 900, (n, 2)), np.zeros(n)]),
+                     np.tile([0, 0, 1.0], (n, 1)), rng.uniform(5, 60, n))
+
+
+def test_true_map_is_unchanged():
+    cat = _catalogue()
+    out = degrade_catalogue(cat, MapSpec(), seed=1)
+    np.testing.assert_array_equal(out.centers, cat.centers)
+    np.testing.assert_array_equal(out.ids, cat.ids)
+
+
+def test_degraded_map_statistics_and_determinism():
+    cat = _catalogue(4000)
+    spec = MapSpec(position_sigma_m=3.0, diameter_sigma_frac=0.05, missing_frac=0.2, spurious_frac=0.1)
+    out = degrade_catalogue(cat, spec, seed=5)
+    again = degrade_catalogue(cat, spec, seed=5)
+    np.testing.assert_array_equal(out.centers, again.centers)
+    real = np.isin(out.ids, cat.ids)
+    assert 0.77 < real.sum() / len(cat) < 0.83
+    assert (~real).sum() == round(0.1 * real.sum())
+    idx = np.searchsorted(cat.ids, out.ids[real])
+    dxy = out.centers[real, :2] - cat.centers[idx, :2]
+    assert np.std(dxy) == pytest.approx(3.0, rel=0.05)
+    assert np.std(out.radii[real] / cat.radii[idx] - 1) == pytest.approx(0.05, rel=0.1)
+
+
+def test_atomic_write_leaves_nothing_on_failure(tmp_path, monkeypatch):
+    target = tmp_path / "a.json"
+    write_json(target, {"x": np.float32(1.5), "bad": float("nan"), "arr": np.arange(3)})
+    assert json.loads(target.read_text()) == {"x": 1.5, "bad": None, "arr": [0, 1, 2]}
+
+    def boom(src, dst):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(os, "replace", boom)
+    with pytest.raises(OSError):
+        atomic_write_bytes(tmp_path / "b.bin", b"123")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json"]
