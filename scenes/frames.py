@@ -43,8 +43,8 @@ def attitude_to_R_cw(roll_deg: float, pitch_deg: float, yaw_deg: float) -> np.nd
 
 
 def frame_seed(scene_seed: int, index: int) -> int:
-    """A frame's own seed: independent of how many frames run, so frame k is the same in every run."""
-    return int(np.random.SeedSequence([scene_seed, index]).generate_state(1, dtype=np.uint64)[0] >> 1)
+    """A frame's own 32-bit seed: independent of how many frames run, so frame k is the same in every run."""
+    return int(np.random.SeedSequence([scene_seed, index]).generate_state(1, dtype=np.uint32)[0])
 
 
 @dataclasses.dataclass(frozen=True)

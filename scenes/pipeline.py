@@ -263,6 +263,7 @@ def write_frame(out_dir: Path, world_K: np.ndarray, spec: FrameSpec, rendered: d
     from craternav.render import write_png16
 
     paths = frame_paths(out_dir, spec.index)
+    paths["image"].parent.mkdir(parents=True, exist_ok=True)
     write_png16(paths["image"], rendered["image"])
     write_npy(paths["depth"], rendered["depth"].astype(np.float32))
     truth = {

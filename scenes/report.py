@@ -68,9 +68,10 @@ def _stage_times(rows):
     import matplotlib.pyplot as plt
 
     keys = [("t_render_s", "render"), ("t_detect_s", "detect"), ("t_identify_s", "identify + pose")]
-    med = [np.nanmedian([r.get(k, np.nan) for r in rows]) if rows else 0 for k, _ in keys]
+    vals = [np.array([r.get(k, np.nan) for r in rows], float) for k, _ in keys]
+    med = [float(np.median(v[np.isfinite(v)])) if np.isfinite(v).any() else 0.0 for v in vals]
     fig, ax = plt.subplots(figsize=(4.6, 3.2))
-    ax.bar([label for _, label in keys], np.nan_to_num(med), color=["#4c72b0", "#dd8452", "#55a868"])
+    ax.bar([label for _, label in keys], med, color=["#4c72b0", "#dd8452", "#55a868"])
     ax.set(ylabel="median seconds per frame", title="time per stage")
     return _png(fig)
 
