@@ -157,7 +157,10 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``craternav`` console script."""
-    args = _parser().parse_args(argv)
+    try:
+        args = _parser().parse_args(argv)
+    except SystemExit as exc:  # argparse has printed its one-line usage error (or the help)
+        return int(exc.code or 0)
     try:
         return args.fn(args)
     except KeyboardInterrupt:

@@ -15,7 +15,15 @@ from craternav.scenes.frames import attitude_to_R_cw, frame_specs, image_sun_azi
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 
 
-@pytest.mark.parametrize("path", sorted(SCENES.glob("*.toml")), ids=lambda p: p.name)
+LOOP_SCENES = [p for p in sorted(SCENES.glob("*.toml")) if tomllib.loads(p.read_text()).get("kind") != "montecarlo"]
+
+
+def test_every_scene_is_a_loop_or_a_study():
+    assert {p.name for p in LOOP_SCENES} >= {"default.toml", "descent.toml", "lighting_sweep.toml", "dataset.toml"}
+    assert "table1.toml" not in {p.name for p in LOOP_SCENES}
+
+
+@pytest.mark.parametrize("path", LOOP_SCENES, ids=lambda p: p.name)
 def test_shipped_scenes_load(path):
     scene = load_scene(path)
     assert scene.name

@@ -1,0 +1,157 @@
+"""The whole loop on a tiny scene: files as CONTRACT.md fixes them, resumable datasets, Dask, failures, CLI."""
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from craternav.scenes.cli import main
+from craternav.scenes.dataset import build_dataset
+from craternav.scenes.runner import run_scene
+
+TINY = """
+name = "tiny"
+seed = 3
+[terrain]
+size_px = 160
+spacing_m = 2.0
+[camera]
+width = 128
+height = 128
+fov_deg = 45.0
+[trajectory]
+kind = "poses"
+poses = [{ position_m = [0.0, 0.0, 300.0] }, { position_m = [10.0, 5.0, 280.0], attitude_deg = [2.0, 1.0, 5.0] }]
+[sun]
+elevation_deg = [30.0]
+azimuth_deg = [90.0, 200.0]
+[render]
+spp = 2
+[nav]
+min_truth_diameter_px = 8.0
+"""
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    path = tmp_path_factory.mktemp("scene") / "tiny.toml"
+    path.write_text(TINY)
+    return path
+
+
+@pytest.fixture(scope="module")
+def ran(tiny, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    summary = run_scene(tiny, out, progress=False)
+    return out, summary
+
+
+def test_run_writes_contract_outputs(ran):
+    out, summary = ran
+    for name in ("dem.tif", "craters.csv", "terrain.ply", "terrain.json"):
+        assert (out / "terrain" / name).is_file()
+    frames = sorted((out / "frames").glob("??????.json"))
+    assert [p.stem for p in frames] == ["000000", "000001", "000002", "000003"]
+    meta = json.loads(frames[1].read_text())
+    for key in ("image", "depth", "K", "R_cw", "t_cw", "sun_direction_w", "sun_azimuth_deg", "sun_elevation_deg",
+                "craters", "estimate"):
+        assert key in meta
+    image = cv2.imread(str(frames[1].parent / meta["image"]), cv2.IMREAD_UNCHANGED)
+    assert image.dtype == np.uint16 and image.shape == (128, 128) and image.std() > 0
+    depth = np.load(frames[1].parent / meta["depth"])
+    assert depth.dtype == np.float32 and depth.shape == (128, 128)
+    # The nadir frame's centre pixel looks straight down from 300 m onto terrain near z = 0.
+    centre = json.loads(frames[0].read_text())
+    d0 = np.load(frames[0].parent / centre["depth"])
+    assert 250 < d0[64, 64] < 350
+    R = np.array(meta["R_cw"])
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
+    for crater in meta["craters"]:
+        x, y, a, b, theta = crater["ellipse"]
+        assert 0 <= x < 128 and 0 <= y < 128 and a >= b > 0 and -np.pi / 2 <= theta < np.pi / 2
+    rows = (out / "results.csv").read_text().splitlines()
+    assert len(rows) == 5 and rows[0].startswith("frame,status")
+    saved = json.loads((out / "summary.json").read_text())
+    assert saved["frames"] == 4 and saved["failed_frames"] == 0
+    assert "sun_elevation_15_60" in saved and saved["time_per_frame_s"]["t_render_s"] > 0
+    page = (out / "report.html").read_text()
+    assert "data:image/png;base64," in page and "http://" not in page and "https://" not in page
+
+
+def test_truth_ellipses_match_catalogue_projection(ran):
+    """The JSON's rims are the catalogue's circles projected through the frame's own K, R, t."""
+    from craternav.nav.catalogue import read_catalogue_csv
+
+    out, _ = ran
+    cat = read_catalogue_csv(out / "terrain" / "craters.csv")
+    meta = json.loads((out / "frames" / "000001.json").read_text())
+    ell, _ = cat.project(np.array(meta["K"]), np.array(meta["R_cw"]), np.array(meta["t_cw"]))
+    where = {int(i): k for k, i in enumerate(cat.ids)}
+    for crater in meta["craters"]:
+        np.testing.assert_allclose(crater["ellipse"], ell[where[crater["id"]]], rtol=1e-9, atol=1e-9)
+
+
+def _frame_bytes(out: Path) -> dict:
+    return {p.name: p.read_bytes() for p in sorted((out / "frames").iterdir()) if not p.name.startswith(".")}
+
+
+def test_dataset_is_resumable_and_equals_an_uninterrupted_run(tiny, tmp_path):
+    whole = tmp_path / "whole"
+    build_dataset(tiny, whole, 3, progress=False)
+    part = tmp_path / "part"
+    build_dataset(tiny, part, 3, progress=False)
+    # Simulate a kill: one frame lost its JSON (its other files half there), and a temp file lies around.
+    (part / "frames" / "000001.json").unlink()
+    (part / "frames" / "000001.png").write_bytes(b"half")
+    (part / "frames" / ".000002.png.x.tmp").write_bytes(b"partial")
+    build_dataset(tiny, part, 3, progress=False)
+    assert _frame_bytes(part) == _frame_bytes(whole)
+    assert json.loads((part / "index.json").read_text()) == json.loads((whole / "index.json").read_text())
+    index = json.loads((whole / "index.json").read_text())
+    assert [f["frame"] for f in index["frames"]] == [0, 1, 2]
+    assert (whole / index["frames"][0]["mask"]).is_file()
+
+
+def test_failed_frame_is_recorded_and_the_run_goes_on(tmp_path):
+    scene = tmp_path / "sky.toml"
+    scene.write_text(TINY.replace('{ position_m = [10.0, 5.0, 280.0], attitude_deg = [2.0, 1.0, 5.0] }',
+                                  '{ position_m = [10.0, 5.0, 280.0], attitude_deg = [180.0, 0.0, 0.0] }'))
+    summary = run_scene(scene, tmp_path / "out", progress=False, report=False)
+    assert summary["frames"] == 4 and summary["failed_frames"] == 2
+    assert sorted(p.stem for p in (tmp_path / "out" / "frames").glob("??????.json")) == ["000000", "000001"]
+    assert "error" in (tmp_path / "out" / "results.csv").read_text()
+
+
+def test_dask_local_cluster_gives_the_same_frames(tiny, ran, tmp_path):
+    distributed = pytest.importorskip("dask.distributed")
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cl:
+        run_scene(tiny, tmp_path, frames=2, scheduler=cl.scheduler_address, progress=False, report=False)
+    out, _ = ran
+    for k in ("000000.png", "000001.depth.npy"):
+        assert (tmp_path / "frames" / k).read_bytes() == (out / "frames" / k).read_bytes()
+
+
+def test_cli_errors_are_one_line(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[sun]\nelevation_deg = 200\n")
+    assert main(["run", str(bad), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("craternav: error: ") and "sun.elevation_deg" in err and "\n" not in err
+    assert main(["detect", str(tmp_path / "nothing.png"), "--out", str(tmp_path / "d.csv")]) == 2
+    assert "nothing.png" in capsys.readouterr().err
+    assert main(["report", str(tmp_path)]) == 2
+    assert not (tmp_path / "o").exists()
+
+
+def test_cli_terrain_and_detect(tiny, tmp_path, capsys):
+    assert main(["terrain", str(tiny), "--out", str(tmp_path / "t"), "--size", "96", "--seed", "4"]) == 0
+    assert (tmp_path / "t" / "dem.tif").is_file()
+    assert main(["terrain", str(tiny), "--out", str(tmp_path / "u"), "--spacing", "0"]) == 2
+    capsys.readouterr()
+    img = (np.random.default_rng(0).random((64, 64)) * 255).astype(np.uint8)
+    cv2.imwrite(str(tmp_path / "noise.png"), img)
+    assert main(["detect", str(tmp_path / "noise.png"), "--out", str(tmp_path / "d.csv")]) == 0
+    assert (tmp_path / "d.csv").read_text().splitlines()[0].startswith("x,y,a,b,theta")
