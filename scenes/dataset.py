@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from craternav.terrain.io import TERRAIN_FILES
+
 from .config import load_scene
 from .frames import frame_specs
 from .io import write_json
@@ -17,7 +19,6 @@ from .runner import frame_task, map_frames
 
 __all__ = ["build_dataset"]
 
-TERRAIN_FILES = ("dem.tif", "craters.csv", "terrain.ply", "terrain.json")
 
 
 def build_dataset(scene_path: str | Path, out_dir: str | Path, frames: int, *, workers: int | None = None,
