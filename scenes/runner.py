@@ -8,7 +8,7 @@ A worker loads the scene's `World` once and keeps it for every frame it is given
 from __future__ import annotations
 
 import concurrent.futures as cf
-import math
+import multiprocessing
 import os
 import time
 import traceback
@@ -67,7 +67,8 @@ def map_frames(task: Callable, specs: list[FrameSpec], args: tuple, *, workers: 
             yield task(spec, *args)
         return
     threads = max(1, (os.cpu_count() or 1) // workers)
-    with cf.ProcessPoolExecutor(max_workers=workers) as pool:
+    # spawn, not fork: forking a process whose Dr.Jit thread pool is running can deadlock the child.
+    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
         futures = {pool.submit(task, spec, *args, threads): spec for spec in specs}
         for fut in cf.as_completed(futures):
             try:
