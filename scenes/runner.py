@@ -47,8 +47,8 @@ def map_frames(task: Callable, specs: list[FrameSpec], args: tuple, *, workers: 
     """Yield ``task(spec, *args)`` for every spec, as the results complete.
 
     In this process for one worker; on a `ProcessPoolExecutor` for several; on the Dask cluster at
-    ``scheduler`` (``tcp://host:port``) when given. A worker process that dies takes only its own frames: they
-    come back as failures naming the crash, and the other frames are unaffected.
+    ``scheduler`` (``tcp://host:port``) when given. A worker process that dies loses only the frame it was
+    working on, which comes back as a failure naming the crash; the other frames are unaffected.
     """
     if scheduler:
         from dask.distributed import Client, as_completed
@@ -67,14 +67,29 @@ def map_frames(task: Callable, specs: list[FrameSpec], args: tuple, *, workers: 
             yield task(spec, *args)
         return
     threads = max(1, (os.cpu_count() or 1) // workers)
+    # A crash breaks the whole pool: every frame still in it comes back as a suspect and is then run alone in
+    # a fresh single-worker pool, so that only the frame that crashes its worker is lost.
+    suspects = []
+    for spec, result in _pool_map(task, specs, args + (threads,), workers):
+        if result is None:
+            suspects.append(spec)
+        else:
+            yield result
+    for spec in suspects:
+        for _, result in _pool_map(task, [spec], args + (threads,), 1):
+            yield result if result is not None else (spec, None, None, 0.0, "worker crashed (process died)")
+
+
+def _pool_map(task, specs, args, workers):
+    """``(spec, result)`` pairs from a spawn-based process pool; ``result`` is None where the pool broke."""
     # spawn, not fork: forking a process whose Dr.Jit thread pool is running can deadlock the child.
     with cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = {pool.submit(task, spec, *args, threads): spec for spec in specs}
+        futures = {pool.submit(task, spec, *args): spec for spec in specs}
         for fut in cf.as_completed(futures):
             try:
-                yield fut.result()
-            except cf.process.BrokenProcessPool as exc:
-                yield futures[fut], None, None, 0.0, f"worker crashed: {exc}"
+                yield futures[fut], fut.result()
+            except cf.process.BrokenProcessPool:
+                yield futures[fut], None
 
 
 def _band(rows, lo=15.0, hi=60.0):

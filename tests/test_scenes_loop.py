@@ -155,3 +155,28 @@ def test_cli_terrain_and_detect(tiny, tmp_path, capsys):
     cv2.imwrite(str(tmp_path / "noise.png"), img)
     assert main(["detect", str(tmp_path / "noise.png"), "--out", str(tmp_path / "d.csv")]) == 0
     assert (tmp_path / "d.csv").read_text().splitlines()[0].startswith("x,y,a,b,theta")
+
+
+def test_local_processes_give_the_same_frames(tiny, ran, tmp_path):
+    summary = run_scene(tiny, tmp_path, workers=2, progress=False, report=False)
+    assert summary["failed_frames"] == 0
+    out, _ = ran
+    assert _frame_bytes(tmp_path) == _frame_bytes(out)
+
+
+def crashing_task(spec, *args):
+    """A frame task whose worker process dies on frame 1 (module level, so spawned workers can import it)."""
+    import os
+
+    if spec == 1:
+        os._exit(3)
+    return spec, "done", None, 0.0, None
+
+
+def test_a_crashed_worker_loses_only_its_own_frame():
+    from craternav.scenes.runner import map_frames
+
+    results = sorted(map_frames(crashing_task, [0, 1, 2, 3], (), workers=2), key=lambda r: r[0])
+    assert [r[0] for r in results] == [0, 1, 2, 3]
+    assert [r[1] for r in results] == ["done", None, "done", "done"]
+    assert "crashed" in results[1][4]
