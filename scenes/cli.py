@@ -61,7 +61,12 @@ def _cmd_render(args) -> int:
 
 
 def _cmd_run(args) -> int:
+    from .config import scene_kind
     from .runner import run_scene
+
+    if scene_kind(args.scene) == "montecarlo":
+        args.trials, args.seed = None, None
+        return _cmd_study(args)
 
     summary = run_scene(args.scene, args.out, frames=args.frames, workers=args.workers, scheduler=args.scheduler,
                         progress=not args.quiet)

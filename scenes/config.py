@@ -20,7 +20,7 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-__all__ = ["SceneError", "Scene", "load_scene", "parse_scene", "build_params"]
+__all__ = ["SceneError", "Scene", "load_scene", "parse_scene", "build_params", "read_scene_toml", "scene_kind"]
 
 
 class SceneError(ValueError):
@@ -184,6 +184,7 @@ class RunSpec(_Spec):
 
 
 class SceneModel(_Spec):
+    kind: Literal["loop"] = "loop"
     name: str = "scene"
     seed: Annotated[int, Field(ge=0, lt=2**63)] = 0
     description: str = ""
@@ -255,8 +256,8 @@ def parse_scene(data: dict[str, Any], source: str = "<scene>", path: Path | None
     return Scene(path=path or Path(source), model=model, terrain=terrain, sensor=sensor)
 
 
-def load_scene(path: str | Path) -> Scene:
-    """Read and validate a scene file; raises `SceneError` with one line naming the file, key and expectation."""
+def read_scene_toml(path: str | Path) -> dict[str, Any]:
+    """The parsed TOML of a scene file; `SceneError` naming the file when it is missing or not TOML."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
@@ -265,7 +266,16 @@ def load_scene(path: str | Path) -> Scene:
     except (OSError, UnicodeDecodeError) as exc:
         raise SceneError(f"{path}: cannot read scene file ({exc.__class__.__name__}: {exc})") from None
     try:
-        data = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise SceneError(f"{path}: not valid TOML ({exc})") from None
-    return parse_scene(data, str(path), path)
+
+
+def scene_kind(path: str | Path) -> str:
+    """``"loop"`` for a navigation-in-the-loop scene, or the study a file declares (``kind = "montecarlo"``)."""
+    return str(read_scene_toml(path).get("kind", "loop"))
+
+
+def load_scene(path: str | Path) -> Scene:
+    """Read and validate a scene file; raises `SceneError` with one line naming the file, key and expectation."""
+    return parse_scene(read_scene_toml(path), str(path), Path(path))
