@@ -76,8 +76,11 @@ def _stage_times(rows):
     return _png(fig)
 
 
-def _frame_overlay(out_dir: Path, frame_json: Path) -> str:
-    """A frame with the true rims (green) and the detections (red) drawn over it, as inline PNG."""
+def _frame_overlay(out_dir: Path, frame_json: Path, min_diameter_px: float = 10.0) -> str:
+    """A frame with the true rims (green) and the detections (red) drawn over it, as inline PNG.
+
+    Rims smaller than ``min_diameter_px`` are left out: drawn, the thousands of tiny ones hide the image.
+    """
     import cv2
 
     meta = json.loads(frame_json.read_text())
@@ -91,12 +94,14 @@ def _frame_overlay(out_dir: Path, frame_json: Path) -> str:
     def draw(ellipse, color):
         x, y, a, b, th = ellipse
         cv2.ellipse(rgb, (int(round(x)), int(round(y))), (max(int(round(a)), 1), max(int(round(b)), 1)),
-                    float(np.degrees(th)), 0, 360, color, 1, cv2.LINE_AA)
+                    float(np.degrees(th)), 0, 360, color, 2, cv2.LINE_AA)
 
     for c in meta.get("craters", []):
-        draw(c["ellipse"], (60, 200, 60))
+        if 2 * c["ellipse"][2] >= min_diameter_px:
+            draw(c["ellipse"], (60, 200, 60))
     for e in meta.get("detections", []) or []:
-        draw(e, (40, 40, 230))
+        if 2 * e[2] >= min_diameter_px:
+            draw(e, (40, 40, 230))
     scale = 512 / max(rgb.shape[:2])
     small = cv2.resize(rgb, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA) if scale < 1 else rgb
     ok, buf = cv2.imencode(".png", small)
