@@ -1,0 +1,143 @@
+"""Crater detection figures beside the issue's targets (issue 5), on synthetic 1024 x 1024 frames.
+
+Frames: nav.synthetic (Lambert-shaded heightfield, cast shadows, pinhole camera, exact rim ellipses),
+sun elevations 15-60 deg, azimuths all round, nadir and tilted views. Scored for rims of diameter
+>= 20 px (tests/test_detect.py's rule). Also the seed's Edge Drawing baseline, and a real lunar image
+(skimage.data.moon(), no labels: only counts and time). Rendered frames, when a run exists
+(``CRATERNAV_FRAMES`` or ``out/default``: ``frames/*.json`` + ``terrain/craters_all.csv``), are scored
+with the scenes room's matching rule against the frame truth, and their precision also against every
+drawn rim that is not destroyed or erased (the frame truth leaves out rims flagged "obscured").
+"""
+
+from __future__ import annotations
+
+import csv
+import glob
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+from craternav.nav.conics import project_crater_ellipses  # noqa: E402
+from craternav.nav.detect import detect_craters, image_sun_azimuth_deg, read_image  # noqa: E402
+from craternav.nav.synthetic import synthetic_frame  # noqa: E402
+from test_detect import score  # noqa: E402
+
+CASES = [(15, 30, 0), (25, 120, 15), (40, 210, 0), (60, 300, 20), (20, 250, 10), (50, 80, 0), (30, 160, 25), (45, 340, 5)]
+
+
+def _timed(fn, repeats=3):
+    fn()
+    best = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        out = fn()
+        best.append(time.perf_counter() - t)
+    return out, 1000 * float(np.median(best))
+
+
+def main():
+    rows = {m: {"rec": [], "prec": [], "err": [], "ms": []} for m in ("known sun", "estimated sun", "edge_drawing")}
+    az_err = []
+    for k, (el, az, tilt) in enumerate(CASES):
+        fr = synthetic_frame(1024, n_craters=90, diameter_px=(14, 220), sun_elevation_deg=el, sun_azimuth_deg=az,
+                             tilt_deg=tilt, noise=0.015, seed=100 + k)
+        runs = {
+            "known sun": lambda: detect_craters(fr.image, fr.sun_azimuth_image_deg),
+            "estimated sun": lambda: detect_craters(fr.image),
+            "edge_drawing": lambda: detect_craters(fr.image, method="edge_drawing"),
+        }
+        for name, fn in runs.items():
+            det, ms = _timed(fn)
+            r, p, err = score(det.ellipses, fr.ellipses, 1024)
+            rows[name]["rec"].append(r)
+            rows[name]["prec"].append(p)
+            rows[name]["err"].append(err)
+            rows[name]["ms"].append(ms)
+            if name == "estimated sun":
+                az_err.append((det.sun_azimuth_deg - fr.sun_azimuth_image_deg + 180) % 360 - 180)
+        print(f"frame {k}: sun el {el:2d} az {az:3d} tilt {tilt:2d}: {len(fr.ellipses)} true rims, "
+              + ", ".join(f"{n} R {rows[n]['rec'][-1]:.2f} P {rows[n]['prec'][-1]:.2f}" for n in rows))
+    print()
+    print(f"{'method':<15} {'recall':>8} {'precision':>10} {'centre RMS px':>14} {'ms/frame':>9}")
+    for name, v in rows.items():
+        err = np.concatenate(v["err"])
+        rms = float(np.sqrt(np.mean(err**2))) if len(err) else float("nan")
+        print(f"{name:<15} {np.mean(v['rec']):8.3f} {np.mean(v['prec']):10.3f} {rms:14.3f} {np.median(v['ms']):9.1f}")
+    print("targets        recall >= 0.9, precision >= 0.95 (D >= 20 px), centre RMS <= 1 px, <= 200 ms / 1024^2 frame")
+    print(f"sun azimuth estimate: max |error| {np.max(np.abs(az_err)):.1f} deg, RMS {np.sqrt(np.mean(np.square(az_err))):.1f} deg")
+    try:
+        from skimage import data
+    except ImportError:
+        print("scikit-image not installed: no real-image figure")
+    else:
+        img = data.moon()
+        det, ms = _timed(lambda: detect_craters(img))
+        print(f"skimage.data.moon() (512 x 512, real, unlabelled): {len(det)} craters, sun azimuth estimated "
+              f"{det.sun_azimuth_deg:.0f} deg, {ms:.0f} ms; F1 cannot be measured without labels")
+    rendered(Path(os.environ.get("CRATERNAV_FRAMES", Path(__file__).resolve().parents[1] / "out" / "default")))
+
+
+def _match(truth, found, centre_frac=0.25, size_ratio=1.4):
+    """The scenes room's rule (scenes.pipeline.match_ellipses): centre within 0.25 a (>= 2 px), a within 1.4x."""
+    from scipy.optimize import linear_sum_assignment
+
+    if len(truth) == 0 or len(found) == 0:
+        return np.zeros(0, int), np.zeros(0, int)
+    d = np.hypot(truth[:, None, 0] - found[None, :, 0], truth[:, None, 1] - found[None, :, 1])
+    ratio = found[None, :, 2] / truth[:, None, 2]
+    ok = (d <= np.maximum(centre_frac * truth[:, None, 2], 2.0)) & (ratio < size_ratio) & (ratio > 1 / size_ratio)
+    i, j = linear_sum_assignment(np.where(ok, d, 1e9))
+    keep = ok[i, j]
+    return i[keep], j[keep]
+
+
+def rendered(run_dir: Path):
+    frames = sorted(glob.glob(str(run_dir / "frames" / "*.json")))
+    if not frames:
+        print(f"no rendered frames under {run_dir} (run `make run` or set CRATERNAV_FRAMES)")
+        return
+    all_rims = None
+    cat_path = run_dir / "terrain" / "craters_all.csv"
+    if cat_path.exists():
+        rows = list(csv.DictReader(open(cat_path)))
+        alive = [r for r in rows if r.get("destroyed", "0") == "0" and r.get("erased", "0") == "0"]
+        all_rims = tuple(np.array([[float(r[k]) for k in keys] for r in alive])
+                         for keys in (("x", "y", "z"), ("nx", "ny", "nz"), ("diameter",)))
+    print(f"rendered frames in {run_dir} (D >= 20 px, sun azimuth known):")
+    recs, precs, precs_all, errs, ms = [], [], [], [], []
+    for jf in frames:
+        meta = json.load(open(jf))
+        img = read_image(Path(jf).parent / meta["image"])
+        K, R, t = (np.array(meta[k]) for k in ("K", "R_cw", "t_cw"))
+        truth = np.array([c["ellipse"] for c in meta["craters"]]).reshape(-1, 5)
+        az = image_sun_azimuth_deg(meta["sun_direction_w"], K, R, t, -R.T @ t * [1, 1, 0])
+        det, dt = _timed(lambda: detect_craters(img, az), repeats=1)
+        e = det.ellipses
+        it, jf_ = _match(truth, e)
+        big_t, big_f = 2 * truth[:, 2] >= 20, 2 * e[:, 2] >= 20
+        mt, mf = np.isin(np.arange(len(truth)), it), np.isin(np.arange(len(e)), jf_)
+        recs.append(mt[big_t].mean())
+        precs.append(mf[big_f].mean())
+        errs.append(np.hypot(*(e[jf_, :2] - truth[it, :2]).T)[big_t[it]])
+        ms.append(dt)
+        line = f"  {Path(jf).stem}: sun el {meta['sun_elevation_deg']:4.1f}: recall {recs[-1]:.2f}, precision {precs[-1]:.2f}"
+        if all_rims is not None:
+            E, ok = project_crater_ellipses(all_rims[0], all_rims[1], all_rims[2][:, 0] / 2, K, R, t)
+            _, ja = _match(E[ok], e)
+            precs_all.append(np.isin(np.arange(len(e)), ja)[big_f].mean())
+            line += f" (against all drawn rims {precs_all[-1]:.2f})"
+        print(line + f", {dt:.0f} ms")
+    err = np.concatenate(errs)
+    print(f"  mean: recall {np.mean(recs):.3f}, precision {np.mean(precs):.3f}"
+          + (f" (all drawn rims {np.mean(precs_all):.3f})" if precs_all else "")
+          + f", centre RMS {np.sqrt(np.mean(err ** 2)):.2f} px, {np.median(ms):.0f} ms/frame")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,892 @@
+"""Crater detection in grayscale images: an illumination-aware detector and the seed's Edge Drawing baseline.
+
+Under oblique light a simple crater is a lit inner wall facing the Sun and a shadow on the sunward side,
+rarely a closed edge. Along the direction towards the Sun the image of a bowl therefore goes from bright to
+dark: the directional derivative ``-dI/ds`` is a positive blob of the crater's size, flanked by the
+opposite sign at the rims. The default detector
+
+1. estimates the image-plane sun azimuth from the image when it is not given (axis from the blob
+   responses, sign from which side gives lit/shadow pairs, refined in the craters found; see
+   :func:`estimate_sun_azimuth`),
+2. finds those blobs in a difference-of-Gaussian scale space of ``-dI/ds`` (lit/shadow pairs along the
+   sun azimuth), giving a centre and a radius per candidate,
+3. recovers the rim on rays from the candidate centre: at the rim crest the brightness jumps by an amount
+   proportional to ``s . u`` (``u`` the outward ray direction), with the sign of the jump fixed by the sun;
+   the lit arc on the anti-sun side and the shadow arc on the sun side both give rim points,
+4. fits an ellipse to them (direct least squares, then a robust geometric fit to sub-pixel rim points,
+   each moved from the shading edge out to the crest by the edge's intrinsic width, which a rounded,
+   degraded rim spreads), with a covariance from the fit (inflated for the correlation of neighbouring
+   rim points), and rejects candidates without rim evidence on both the lit and the shadowed side, whose
+   interior does not darken towards the Sun, or with a poor fit.
+
+``method="edge_drawing"`` is the seed's baseline (Gao et al. 2015): denoise, multi-scale Edge Drawing and
+its least-squares ellipse detector, merging (smoothing) of repeated detections.
+
+References
+----------
+.. [1] Gao, Shao, Leng, Xi, "An attitude and position determination algorithm of lander based on
+       craters", J. Deep Space Exploration 2(3):241-245, 2015 (the baseline pipeline).
+.. [2] C. Topal, C. Akinlar, "Edge Drawing: a combined real-time edge and segment detector", J. Visual
+       Communication and Image Representation 23(6):862-872, 2012.
+.. [3] A. Fitzgibbon, M. Pilu, R. Fisher, "Direct least square fitting of ellipses", IEEE TPAMI 21(5),
+       1999; R. Halir, J. Flusser, "Numerically stable direct least squares fitting of ellipses", 1998.
+.. [4] T. Lindeberg, "Feature detection with automatic scale selection", IJCV 30(2):79-116, 1998
+       (scale-normalised derivatives; the DoG approximation as in Lowe, IJCV 60(2), 2004).
+.. [5] B. Maass, H. Krueger, S. Theil, "An edge-free, scale-, pose- and illumination-invariant approach
+       to crater detection for spacecraft navigation", ISPA 2011 (pairing lit and shadowed regions
+       along the sun direction).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import tempfile
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .conics import conic_to_ellipse, is_real_ellipse
+from .imageio import as_gray_float, read_image
+from .types import wrap_angle
+
+__all__ = [
+    "Detections",
+    "DetectorParams",
+    "detect_craters",
+    "estimate_sun_azimuth",
+    "image_sun_azimuth_deg",
+    "write_detections_csv",
+    "read_detections_csv",
+    "read_image",
+    "METHODS",
+]
+
+METHODS = ("illumination", "edge_drawing")
+CSV_COLUMNS = ("x", "y", "a", "b", "theta", "sigma_x", "sigma_y", "sigma_a", "sigma_b", "sigma_theta", "score")
+
+# Scale selection of the DoG of -dI/ds: measured on synthetic bowls, the response peaks at sigma ~ 0.4 a.
+SIGMA_PER_SEMI_AXIS = 0.4
+SCALES_PER_OCTAVE = 3
+DOG_RATIO = 2.0 ** (2.0 / SCALES_PER_OCTAVE)
+# Rim points closer than this along the rim are correlated (gradient filter support, px).
+RIM_CORRELATION_PX = 4.0
+# Remaining underestimate of the fit's errors measured on synthetic frames (shading model error).
+SIGMA_MODEL_FACTOR = 1.5
+# Half-maximum half-width of a step edge's gradient after the smoothing and Scharr filters, per px of
+# smoothing sigma (measured on the synthetic frames' sharp crests).
+RIM_FILTER_HALF_WIDTH = 1.4
+# Fraction of the edge's intrinsic outer half-width by which the crest lies beyond the edge.
+CREST_SHIFT_FRACTION = 0.5
+# Blob candidates tried, and rays per candidate, under each sun sign when the azimuth is estimated.
+SUN_CANDIDATES = 80
+SUN_RAYS = 32
+# The sun azimuth is estimated on the image halved until its smaller side is at most this (px).
+SUN_ESTIMATE_MAX_PX = 400
+# Blurs run on the pyramid level where the local sigma is at least this (px): small kernels, fast.
+LOCAL_SIGMA_MIN = 1.25
+
+
+@dataclass(frozen=True, eq=False)
+class Detections:
+    """Detected crater rims in one image.
+
+    Attributes
+    ----------
+    ellipses : ndarray, shape (N, 5)
+        ``(x, y, a, b, theta)``: centre (px), semi-axes ``a >= b`` (px), major-axis angle (rad) from +u
+        towards +v in ``[-pi/2, pi/2)``.
+    sigma : ndarray, shape (N, 5)
+        1-sigma uncertainties of the same parameters (px, px, px, px, rad).
+    score : ndarray, shape (N,)
+        Confidence in [0, 1]; higher is more crater-like.
+    sun_azimuth_deg : float or None
+        Image-plane direction towards the Sun (deg from +u towards +v), as given or as estimated;
+        None where there was nothing to estimate it from (an empty or constant image).
+    """
+
+    ellipses: np.ndarray
+    sigma: np.ndarray
+    score: np.ndarray
+    sun_azimuth_deg: float | None = None
+
+    def __post_init__(self):
+        e = np.asarray(self.ellipses, dtype=float).reshape(-1, 5)
+        s = np.asarray(self.sigma, dtype=float).reshape(-1, 5)
+        c = np.asarray(self.score, dtype=float).reshape(-1)
+        if s.shape != e.shape or c.shape != (e.shape[0],):
+            raise ValueError(f"sigma, score: expected shapes {e.shape} and ({e.shape[0]},), got {s.shape} and {c.shape}")
+        if not (np.all(np.isfinite(e)) and np.all(np.isfinite(s)) and np.all(np.isfinite(c))):
+            raise ValueError("ellipses, sigma, score: expected finite values, got NaN or inf")
+        if np.any(e[:, 3] <= 0) or np.any(e[:, 2] < e[:, 3]):
+            raise ValueError("ellipses: expected semi-axes a >= b > 0")
+        if np.any(s < 0):
+            raise ValueError("sigma: expected non-negative uncertainties")
+        if self.sun_azimuth_deg is not None and not math.isfinite(self.sun_azimuth_deg):
+            raise ValueError(f"sun_azimuth_deg: expected a finite angle or None, got {self.sun_azimuth_deg!r}")
+        for name, arr in (("ellipses", e), ("sigma", s), ("score", c)):
+            arr = np.array(arr)
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
+
+    def __len__(self) -> int:
+        return int(self.ellipses.shape[0])
+
+    @classmethod
+    def empty(cls, sun_azimuth_deg: float | None = None) -> "Detections":
+        """No detections."""
+        return cls(np.zeros((0, 5)), np.zeros((0, 5)), np.zeros(0), sun_azimuth_deg)
+
+    def subset(self, index) -> "Detections":
+        """The detections at ``index`` (integer positions or a boolean mask)."""
+        index = np.asarray(index)
+        return Detections(self.ellipses[index], self.sigma[index], self.score[index], self.sun_azimuth_deg)
+
+
+@dataclass(frozen=True)
+class DetectorParams:
+    """Parameters of :func:`detect_craters`.
+
+    Parameters
+    ----------
+    min_diameter_px : float
+        Smallest rim diameter (major axis, px) searched for.
+    max_diameter_px : float or None
+        Largest; None means 0.9 x the smaller image side.
+    min_score : float
+        Detections with a lower score are rejected (0-1).
+    min_axis_ratio : float
+        Smallest accepted b / a (a crater seen at up to ~70 deg off its rim normal).
+    response_threshold : float
+        Smallest scale-normalised blob response of a candidate, in units of the image's contrast range.
+    smoothing_px : float
+        Gaussian denoising before the gradients (px).
+    n_rays : int
+        Rays per candidate along which the rim is searched.
+    max_candidates : int
+        Strongest blob candidates kept for rim fitting (bounds the time on cluttered images).
+    """
+
+    min_diameter_px: float = 12.0
+    max_diameter_px: float | None = None
+    min_score: float = 0.5
+    min_axis_ratio: float = 0.35
+    response_threshold: float = 0.03
+    smoothing_px: float = 1.0
+    n_rays: int = 64
+    max_candidates: int = 600
+
+    def __post_init__(self):
+        if not (math.isfinite(self.min_diameter_px) and self.min_diameter_px >= 4):
+            raise ValueError(f"min_diameter_px: expected a number >= 4, got {self.min_diameter_px!r}")
+        if self.max_diameter_px is not None and not self.max_diameter_px > self.min_diameter_px:
+            raise ValueError(f"max_diameter_px: expected None or a number > min_diameter_px, got {self.max_diameter_px!r}")
+        if not 0 <= self.min_score <= 1:
+            raise ValueError(f"min_score: expected a value in [0, 1], got {self.min_score!r}")
+        if not 0 < self.min_axis_ratio <= 1:
+            raise ValueError(f"min_axis_ratio: expected a value in (0, 1], got {self.min_axis_ratio!r}")
+        if not self.response_threshold > 0:
+            raise ValueError(f"response_threshold: expected a number > 0, got {self.response_threshold!r}")
+        if not 0.3 <= self.smoothing_px <= 5:
+            raise ValueError(f"smoothing_px: expected a value in [0.3, 5], got {self.smoothing_px!r}")
+        if int(self.n_rays) != self.n_rays or self.n_rays < 16:
+            raise ValueError(f"n_rays: expected an integer >= 16, got {self.n_rays!r}")
+        if int(self.max_candidates) != self.max_candidates or self.max_candidates < 1:
+            raise ValueError(f"max_candidates: expected a positive integer, got {self.max_candidates!r}")
+
+
+# --------------------------------------------------------------------------- image preparation
+
+
+def _normalise(image) -> np.ndarray | None:
+    """Float32 image scaled so its 0.5-99.5 % range is [0, 1]; None when empty or constant."""
+    img = as_gray_float(image)
+    if img.size == 0 or min(img.shape) < 8:
+        return None
+    sample = img[:: max(1, img.shape[0] // 256), :: max(1, img.shape[1] // 256)]
+    lo, hi = np.percentile(sample, [0.5, 99.5])
+    if not hi - lo > 1e-6 * max(1.0, abs(float(hi))):
+        lo, hi = float(img.min()), float(img.max())
+        if not hi - lo > 1e-6 * max(1.0, abs(hi)):
+            return None
+    return ((img - np.float32(lo)) / np.float32(hi - lo)).astype(np.float32)
+
+
+def _gradients(img: np.ndarray, smoothing_px: float) -> tuple[np.ndarray, np.ndarray]:
+    g = cv2.GaussianBlur(img, (0, 0), smoothing_px)
+    gx = cv2.Scharr(g, cv2.CV_32F, 1, 0, scale=1.0 / 32.0)
+    gy = cv2.Scharr(g, cv2.CV_32F, 0, 1, scale=1.0 / 32.0)
+    return gx, gy
+
+
+def _pyramid(img: np.ndarray, levels: int) -> list[np.ndarray]:
+    out = [img]
+    for _ in range(levels):
+        if min(out[-1].shape) < 16:
+            break
+        out.append(cv2.pyrDown(out[-1]))
+    return out
+
+
+def _scales(params: DetectorParams, shape) -> np.ndarray:
+    """Full-resolution DoG scales (px), three per octave, covering the diameter range."""
+    d_max = params.max_diameter_px or 0.9 * min(shape)
+    s0 = SIGMA_PER_SEMI_AXIS * params.min_diameter_px / 2
+    s1 = SIGMA_PER_SEMI_AXIS * d_max / 2
+    n = max(1, int(math.floor(SCALES_PER_OCTAVE * math.log2(max(s1, s0) / s0))) + 1)
+    return s0 * 2.0 ** (np.arange(n) / SCALES_PER_OCTAVE)
+
+
+def _dog_levels(pyr: list[np.ndarray], scales: np.ndarray):
+    """Scale-normalised DoG maps: yields (scale, octave, map) with the local sigma in [1.25, 2.5) px."""
+    for sigma in scales:
+        octave = int(min(len(pyr) - 1, max(0, math.floor(math.log2(sigma / LOCAL_SIGMA_MIN)))))
+        local = sigma / 2**octave
+        src = pyr[octave]
+        dog = cv2.GaussianBlur(src, (0, 0), local) - cv2.GaussianBlur(src, (0, 0), DOG_RATIO * local)
+        yield float(sigma), octave, dog * np.float32(sigma)
+
+
+def _local_maxima(resp: np.ndarray, threshold: float, border: int, radius: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    dil = cv2.dilate(resp, np.ones((2 * radius + 1, 2 * radius + 1), np.uint8))
+    mask = (resp >= dil) & (resp > threshold)
+    if border > 0:
+        mask[:border], mask[-border:], mask[:, :border], mask[:, -border:] = False, False, False, False
+    return np.nonzero(mask)
+
+
+# --------------------------------------------------------------------------- sun azimuth
+
+
+def estimate_sun_azimuth(image, *, min_diameter_px: float = 12.0, max_diameter_px: float | None = None,
+                         smoothing_px: float = 1.0) -> float | None:
+    """Estimate the image-plane sun azimuth (deg from +u towards +v, towards the Sun) from crater shading.
+
+    1. Axis: the blob response of the detector is linear in the derivative direction; with ``Rx``, ``Ry``
+       the DoG responses of ``-dI/du`` and ``-dI/dv``, shading structures respond along the sun axis. The
+       axis is the direction of the ``|R|^2``-weighted mean doubled angle of ``(Rx, Ry)`` over the local
+       maxima of ``|R|`` at all scales (a structure tensor of the blob responses).
+    2. Sign: the two opposite azimuths are tried on a reduced image; the one under which the detector
+       finds more lit/shadow pairs with rim evidence on both sides (sum of scores) wins. This is the
+       bowl-not-hill assumption of cratered terrain.
+    3. Refinement: in each crater found, the first angular harmonic of the brightness inside the rim
+       points from the lit wall towards the shadow, i.e. towards the Sun; their score-weighted mean is
+       the estimate.
+
+    Returns
+    -------
+    float or None
+        Azimuth in ``[-180, 180)`` deg; None for an empty or constant image or one without shading
+        structure.
+    """
+    img = _normalise(image)
+    if img is None:
+        return None
+    params = DetectorParams(min_diameter_px=min_diameter_px, max_diameter_px=max_diameter_px,
+                            smoothing_px=smoothing_px)
+    return _estimate_sun(img, params)
+
+
+def _sun_axis(gx, gy, params, shape) -> float | None:
+    scales = _scales(params, shape)
+    pyr_x = _pyramid(-gx, int(math.log2(scales[-1] / LOCAL_SIGMA_MIN)) + 1)
+    pyr_y = _pyramid(-gy, len(pyr_x) - 1)
+    total = 0j
+    for (sigma, octave, rx), (_, _, ry) in zip(_dog_levels(pyr_x, scales), _dog_levels(pyr_y, scales)):
+        mag2 = rx * rx + ry * ry
+        if not np.any(mag2 > 0):
+            continue
+        ii, jj = _local_maxima(mag2, float(np.percentile(mag2, 99.0)), 2)
+        z = (rx[ii, jj] + 1j * ry[ii, jj]) ** 2
+        total += np.sum(z * (4.0**octave))
+    if abs(total) == 0:
+        return None
+    return 0.5 * math.degrees(math.atan2(total.imag, total.real))
+
+
+def _dark_side_direction(img, e: np.ndarray) -> np.ndarray:
+    """Unit complex direction (u + i v) from the lit towards the shadowed side inside each rim (N,).
+
+    The first angular harmonic of the mean brightness on rays from the centre (0.2-0.85 of the rim):
+    it points to the brightest side; the shadow, and so the Sun, lies opposite.
+    """
+    phi = np.linspace(0, 2 * np.pi, 32, endpoint=False)
+    rel = np.linspace(0.2, 0.85, 8)
+    rho = _ellipse_radius(e, phi[None, :])
+    X = e[:, 0, None, None] + rho[:, :, None] * rel * np.cos(phi)[None, :, None]
+    Y = e[:, 1, None, None] + rho[:, :, None] * rel * np.sin(phi)[None, :, None]
+    ring = _sample(img, X, Y).mean(axis=2)
+    c1 = np.sum((ring - ring.mean(axis=1, keepdims=True)) * np.exp(1j * phi), axis=1)
+    return -c1 / np.maximum(np.abs(c1), 1e-12)
+
+
+def _shading_azimuth(img, det: "Detections") -> float | None:
+    """Score-weighted direction from lit to shadowed side inside detected rims, deg (None if none)."""
+    if len(det) == 0:
+        return None
+    total = np.sum(det.score * _dark_side_direction(img, det.ellipses))
+    if abs(total) == 0:
+        return None
+    return math.degrees(math.atan2(total.imag, total.real))
+
+
+def _estimate_sun(img, params) -> float | None:
+    small = img
+    while min(small.shape) > SUN_ESTIMATE_MAX_PX:
+        small = cv2.pyrDown(small)
+    f = img.shape[0] / small.shape[0]
+    # The strongest blobs carry the sign and the refinement; fewer candidates keep this cheap.
+    sp = DetectorParams(**{**params.__dict__, "min_diameter_px": max(8.0, params.min_diameter_px / f),
+                           "max_diameter_px": None if params.max_diameter_px is None
+                           else max(params.max_diameter_px / f, 9.0),
+                           "max_candidates": min(params.max_candidates, SUN_CANDIDATES),
+                           "n_rays": min(params.n_rays, SUN_RAYS)})
+    gx, gy = _gradients(small, sp.smoothing_px)
+    axis = _sun_axis(gx, gy, sp, small.shape)
+    if axis is None:
+        return None
+    best = None
+    for az in (axis, axis + 180.0):
+        det = _detect_illumination(small, az, sp, (gx, gy))
+        total = float(np.sum(det.score))
+        if best is None or total > best[0]:
+            best = (total, az, det)
+    refined = _shading_azimuth(small, best[2])
+    az = best[1] if refined is None else refined
+    return float((az + 180.0) % 360.0 - 180.0)
+
+
+def image_sun_azimuth_deg(sun_direction_w, K, R_cw, t_cw, point_w=(0.0, 0.0, 0.0)) -> float:
+    """Image-plane sun azimuth (deg, from +u towards +v) at the image of a ground point.
+
+    The direction in the image from ``point_w`` towards ``point_w + eps * sun_direction_w``.
+
+    Parameters
+    ----------
+    sun_direction_w : array_like, shape (3,)
+        Unit vector from the surface towards the Sun (world).
+    K, R_cw, t_cw : array_like
+        Intrinsics and pose (``x_cam = R_cw x_world + t_cw``).
+    point_w : array_like, shape (3,)
+        Ground point in view (the azimuth varies across a perspective image).
+    """
+    s = np.asarray(sun_direction_w, dtype=float).reshape(3)
+    p = np.asarray(point_w, dtype=float).reshape(3)
+    K, R, t = (np.asarray(v, dtype=float) for v in (K, R_cw, t_cw))
+    q0 = K @ (R @ p + t.reshape(3))
+    if not q0[2] > 0:
+        raise ValueError("point_w: expected a point in front of the camera")
+    eps = 1e-4 * float(np.linalg.norm(R @ p + t.reshape(3)))
+    q1 = K @ (R @ (p + eps * s) + t.reshape(3))
+    d = q1[:2] / q1[2] - q0[:2] / q0[2]
+    if not np.hypot(*d) > 0:
+        raise ValueError("sun_direction_w: expected a direction with a component across the image")
+    return float(math.degrees(math.atan2(d[1], d[0])))
+
+
+# --------------------------------------------------------------------------- ellipse fitting
+
+
+def _sample(field: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Bilinear samples of ``field`` at float coordinates of any 2-D shape (rows < 32767)."""
+    shape = x.shape
+    xs = x.reshape(shape[0], -1).astype(np.float32)
+    ys = y.reshape(shape[0], -1).astype(np.float32)
+    out = cv2.remap(field, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    return out.reshape(shape)
+
+
+def _fit_conics(px: np.ndarray, py: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Weighted direct least-squares ellipse fits, batched: conics (N, 3, 3) in the given coordinates.
+
+    Halir and Flusser's stable form of Fitzgibbon's constrained fit [3]_ with per-point weights.
+    """
+    D1 = np.stack([px * px, px * py, py * py], -1)
+    D2 = np.stack([px, py, np.ones_like(px)], -1)
+    D1w = np.swapaxes(D1 * w[..., None], 1, 2)
+    S1 = D1w @ D1
+    S2 = D1w @ D2
+    S3 = np.swapaxes(D2 * w[..., None], 1, 2) @ D2 + 1e-9 * np.eye(3)
+    T = -np.linalg.solve(S3, np.swapaxes(S2, 1, 2))
+    M = S1 + S2 @ T
+    # Premultiply by C1^-1 with C1 = [[0, 0, 2], [0, -1, 0], [2, 0, 0]].
+    M = np.stack([M[:, 2] / 2, -M[:, 1], M[:, 0] / 2], 1)
+    vals, vecs = np.linalg.eig(M)
+    vecs = vecs.real
+    cond = 4 * vecs[:, 0] * vecs[:, 2] - vecs[:, 1] ** 2
+    pick = np.argmax(np.where(cond > 0, cond, -np.inf), axis=1)
+    a1 = np.take_along_axis(vecs, pick[:, None, None].repeat(3, 1), axis=2)[:, :, 0]
+    a2 = (T @ a1[:, :, None])[:, :, 0]
+    A, B, C = a1[:, 0], a1[:, 1], a1[:, 2]
+    Dq, E, F = a2[:, 0], a2[:, 1], a2[:, 2]
+    return np.stack([np.stack([A, B / 2, Dq / 2], -1), np.stack([B / 2, C, E / 2], -1),
+                     np.stack([Dq / 2, E / 2, F], -1)], 1)
+
+
+def _conics_to_ellipses(conics: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    ok = np.atleast_1d(is_real_ellipse(conics)) if len(conics) else np.zeros(0, bool)
+    out = np.full((len(conics), 5), np.nan)
+    if np.any(ok):
+        out[ok] = conic_to_ellipse(conics[ok])
+    return out, ok
+
+
+def _ellipse_radius(e: np.ndarray, phi: np.ndarray) -> np.ndarray:
+    """Distance from the centre to the ellipse along image directions ``phi`` (rad); e is (N, 5)."""
+    psi = phi - e[:, 4:5]
+    a, b = e[:, 2:3], e[:, 3:4]
+    return a * b / np.sqrt((b * np.cos(psi)) ** 2 + (a * np.sin(psi)) ** 2)
+
+
+def _radial_residuals(e: np.ndarray, px: np.ndarray, py: np.ndarray) -> np.ndarray:
+    dx, dy = px - e[:, 0:1], py - e[:, 1:2]
+    return np.hypot(dx, dy) - _ellipse_radius(e, np.arctan2(dy, dx))
+
+
+def _radial_jacobian(e: np.ndarray, px, py) -> tuple[np.ndarray, np.ndarray]:
+    """Radial residuals ``|p - c| - rho(psi)`` and their derivatives in (x, y, a, b, theta), batched."""
+    dx, dy = px - e[:, 0:1], py - e[:, 1:2]
+    d2 = np.maximum(dx * dx + dy * dy, 1e-12)
+    d = np.sqrt(d2)
+    psi = np.arctan2(dy, dx) - e[:, 4:5]
+    a, b = e[:, 2:3], e[:, 3:4]
+    c, s = np.cos(psi), np.sin(psi)
+    S2 = (b * c) ** 2 + (a * s) ** 2
+    S = np.sqrt(S2)
+    S3 = S2 * S
+    rho = a * b / S
+    rho_psi = -a * b * (a * a - b * b) * s * c / S3
+    J = np.stack([-dx / d - rho_psi * dy / d2, -dy / d + rho_psi * dx / d2,
+                  -(b**3) * c * c / S3, -(a**3) * s * s / S3, rho_psi], -1)
+    return d - rho, J
+
+
+def _geometric_fit(e: np.ndarray, px, py, w, iterations: int = 6):
+    """Robust Gauss-Newton fit of (x, y, a, b, theta) to rim points by radial distance, batched.
+
+    Returns the ellipses, their 5x5 covariances (residual variance times the inverse normal matrix),
+    the final residuals and weights.
+    """
+    e = e.copy()
+    for it in range(iterations + 1):
+        r, J = _radial_jacobian(e, px, py)
+        # Cauchy weights on a scale from the median absolute residual (floor 0.3 px).
+        scale = np.maximum(1.4826 * _weighted_median(np.abs(r), w), 0.3)
+        wr = w / (1.0 + (r / (2.5 * scale[:, None])) ** 2)
+        JtW = np.swapaxes(J * wr[..., None], 1, 2)
+        N = JtW @ J + 1e-9 * np.eye(5)
+        if it == iterations:
+            break
+        g = (JtW @ r[..., None])[..., 0]
+        delta = np.linalg.solve(N, -g[..., None])[..., 0]
+        # Bound the step: the starting ellipse is already close.
+        lim = 0.25 * e[:, 3:4]
+        delta[:, :4] = np.clip(delta[:, :4], -lim, lim)
+        delta[:, 4] = np.clip(delta[:, 4], -0.3, 0.3)
+        e = e + delta
+        e[:, 2:4] = np.maximum(e[:, 2:4], 0.5)
+    # Weights are relative (edge strengths): the residual variance per unit weight sets their scale.
+    n_eff = np.sum(wr > 0.05 * np.max(wr, axis=1, keepdims=True), axis=1)
+    var_unit = np.sum(wr * r * r, axis=1) / np.maximum(n_eff - 5, 1)
+    cov = np.linalg.inv(N) * var_unit[:, None, None]
+    return e, cov, r, wr
+
+
+def _weighted_median(x: np.ndarray, w: np.ndarray) -> np.ndarray:
+    order = np.argsort(x, axis=1)
+    xs = np.take_along_axis(x, order, 1)
+    cw = np.cumsum(np.take_along_axis(w, order, 1), axis=1)
+    half = 0.5 * cw[:, -1:]
+    idx = np.minimum(np.sum(cw < half, axis=1), x.shape[1] - 1)
+    return xs[np.arange(len(x)), idx]
+
+
+def _canonical(e: np.ndarray, sig: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Swap axes so that a >= b, wrap theta; the sigmas follow their parameters."""
+    e, sig = e.copy(), sig.copy()
+    swap = e[:, 3] > e[:, 2]
+    e[swap, 2], e[swap, 3] = e[swap, 3], e[swap, 2].copy()
+    sig[swap, 2], sig[swap, 3] = sig[swap, 3], sig[swap, 2].copy()
+    e[swap, 4] += np.pi / 2
+    e[:, 4] = wrap_angle(e[:, 4])
+    return e, sig
+
+
+def _peak_offsets(q: np.ndarray, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-sample argmax along the last axis (parabola through the peak and its neighbours)."""
+    k = np.argmax(q, axis=-1)
+    k = np.clip(k, 1, q.shape[-1] - 2)
+    q0 = np.take_along_axis(q, (k - 1)[..., None], -1)[..., 0]
+    q1 = np.take_along_axis(q, k[..., None], -1)[..., 0]
+    q2 = np.take_along_axis(q, (k + 1)[..., None], -1)[..., 0]
+    den = q0 - 2 * q1 + q2
+    frac = np.where(den < 0, 0.5 * (q0 - q2) / np.where(den < 0, den, -1.0), 0.0)
+    frac = np.clip(frac, -0.5, 0.5)
+    step = positions[..., 1] - positions[..., 0]
+    return positions[..., 0] + (k + frac) * step, q1
+
+
+# --------------------------------------------------------------------------- illumination detector
+
+
+def _crest_offset(q, radii, r_peak, q_peak, smoothing_px):
+    """Outward distance from the shading edge (rim evidence peak) to the rim crest, per ray.
+
+    On a sharp crest the brightness steps at the crest and the edge's width is the filter's. A rounded
+    crest spreads the transition outwards: the slope changes sign over a width, and the shading edge
+    (steepest brightness change, or the shadow's tangency point on the sunward wall) lies inside the crest.
+    The crest is put at the edge plus the intrinsic half-width of the edge's outer flank: the half-maximum
+    half-width outside the peak with the filter's own part (Gaussian ``smoothing_px`` with the Scharr
+    kernel, RIM_FILTER_HALF_WIDTH x it) removed in quadrature.
+    """
+    step = radii[..., 1] - radii[..., 0]
+    k_pk = np.clip(np.round((r_peak - radii[..., 0]) / step).astype(int), 0, q.shape[-1] - 1)
+    j = np.arange(q.shape[-1])
+    below = (j > k_pk[..., None]) & (q < 0.5 * q_peak[..., None])
+    has = below.any(axis=-1)
+    first = np.argmax(below, axis=-1)
+    q1 = np.take_along_axis(q, np.maximum(first - 1, 0)[..., None], -1)[..., 0]
+    q2 = np.take_along_axis(q, first[..., None], -1)[..., 0]
+    frac = np.clip((q1 - 0.5 * q_peak) / np.maximum(q1 - q2, 1e-12), 0.0, 1.0)
+    r_half = radii[..., 0] + (first - 1 + frac) * step
+    h = np.where(has, np.maximum(r_half - r_peak, 0.0), 0.0)
+    h_filter = RIM_FILTER_HALF_WIDTH * smoothing_px
+    return CREST_SHIFT_FRACTION * np.sqrt(np.maximum(h * h - h_filter * h_filter, 0.0))
+
+
+def _rim_profiles(gx, gy, cx, cy, phi, radii, sun):
+    """Rim evidence q = (dI/dr) (s . u) sampled at radii (N, K, M) on rays phi (K,) from centres (N,)."""
+    ux, uy = np.cos(phi), np.sin(phi)
+    X = cx[:, None, None] + radii * ux[None, :, None]
+    Y = cy[:, None, None] + radii * uy[None, :, None]
+    g = _sample(gx, X, Y) * ux[None, :, None] + _sample(gy, X, Y) * uy[None, :, None]
+    su = ux * sun[0] + uy * sun[1]
+    return g * su[None, :, None]
+
+
+def _candidates(img, gx, gy, sun, params):
+    """Blob candidates (cx, cy, a0, response) from the DoG scale space of -dI/ds, non-max suppressed."""
+    D = -(gx * np.float32(sun[0]) + gy * np.float32(sun[1]))
+    scales = _scales(params, img.shape)
+    pyr = _pyramid(D, int(math.log2(scales[-1] / LOCAL_SIGMA_MIN)) + 1)
+    found = []
+    for sigma, octave, dog in _dog_levels(pyr, scales):
+        a0 = sigma / SIGMA_PER_SEMI_AXIS
+        f = 2.0**octave
+        ii, jj = _local_maxima(dog, params.response_threshold, 1, max(1, int(round(0.6 * sigma / f))))
+        if len(ii):
+            found.append(np.column_stack([jj * f, ii * f, np.full(len(ii), a0), dog[ii, jj]]))
+    if not found:
+        return np.zeros((0, 4))
+    cand = np.concatenate(found)
+    h, w = img.shape
+    # A rim must fit mostly inside the image to be fitted.
+    inside = (cand[:, 0] > -0.3 * cand[:, 2]) & (cand[:, 0] < w - 1 + 0.3 * cand[:, 2]) \
+        & (cand[:, 1] > -0.3 * cand[:, 2]) & (cand[:, 1] < h - 1 + 0.3 * cand[:, 2])
+    cand = cand[inside]
+    cand = cand[np.argsort(-cand[:, 3])][: 4 * params.max_candidates]
+    keep = _greedy_nms(cand[:, :2], cand[:, 2], centre_frac=0.5, size_ratio=1.6, limit=params.max_candidates)
+    return cand[keep]
+
+
+def _greedy_nms(centres, sizes, centre_frac, size_ratio, limit=None) -> np.ndarray:
+    """Indices kept by greedy suppression (inputs sorted best first): a later item is dropped when its
+    centre lies within centre_frac x the larger size of a kept one and the sizes differ by < size_ratio.
+    Stops after ``limit`` kept items."""
+    n = len(sizes)
+    if n == 0:
+        return np.zeros(0, dtype=int)
+    sizes = np.asarray(sizes, dtype=float)
+    # A conflicting pair has d < centre_frac max(s) < centre_frac size_ratio min(s): each item's ball
+    # of that radius holds all its conflicts.
+    near = cKDTree(centres).query_ball_point(centres, centre_frac * size_ratio * sizes)
+    ii = np.repeat(np.arange(n), [len(v) for v in near])
+    jj = np.fromiter((j for v in near for j in v), dtype=int, count=len(ii))
+    later = jj > ii
+    ii, jj = ii[later], jj[later]
+    d = np.hypot(*(centres[ii] - centres[jj]).T)
+    big, small = np.maximum(sizes[ii], sizes[jj]), np.minimum(sizes[ii], sizes[jj])
+    hit = (d < centre_frac * big) & (big / small < size_ratio)
+    ii, jj = ii[hit], jj[hit]
+    order = np.argsort(ii, kind="stable")
+    ii, jj = ii[order], jj[order]
+    start = np.searchsorted(ii, np.arange(n + 1))
+    alive = np.ones(n, bool)
+    keep = []
+    for i in range(n):
+        if not alive[i]:
+            continue
+        keep.append(i)
+        if limit is not None and len(keep) >= limit:
+            break
+        alive[jj[start[i]:start[i + 1]]] = False
+    return np.array(keep, dtype=int)
+
+
+def _detect_illumination(img, sun_az, params, gradients=None) -> Detections:
+    if sun_az is None:
+        sun_az = _estimate_sun(img, params)
+        if sun_az is None:
+            return Detections.empty(None)
+    gx, gy = _gradients(img, params.smoothing_px) if gradients is None else gradients
+    sun = np.array([math.cos(math.radians(sun_az)), math.sin(math.radians(sun_az))])
+    cand = _candidates(img, gx, gy, sun, params)
+    if len(cand) == 0:
+        return Detections.empty(sun_az)
+    n_rays = int(params.n_rays)
+    phi = np.arange(n_rays) * (2 * np.pi / n_rays)
+    su = np.cos(phi) * sun[0] + np.sin(phi) * sun[1]
+    usable = np.abs(su) >= 0.25
+    phi, su = phi[usable], su[usable]
+    # Edge noise level: rim evidence is compared with the typical gradient magnitude.
+    gsamp = np.hypot(gx[::4, ::4], gy[::4, ::4])
+    gnoise = max(float(np.median(gsamp)), 1e-6)
+
+    # Pass 1: coarse rim search about the blob's radius (its scale estimate is good to ~15 %), a
+    # direct fit, reweighted by the fit's residuals so that a neighbour's rim does not pull it away.
+    cx, cy, a0 = cand[:, 0], cand[:, 1], cand[:, 2]
+    rel = np.linspace(0.55, 1.6, 40)
+    radii = a0[:, None, None] * rel[None, None, :]
+    prior = np.exp(-0.5 * (np.log(rel) / 0.3) ** 2)
+    q = _rim_profiles(gx, gy, cx, cy, phi, radii, sun) * prior
+    r_peak, q_peak = _peak_offsets(q, np.broadcast_to(radii, q.shape))
+    px = cx[:, None] + r_peak * np.cos(phi)
+    py = cy[:, None] + r_peak * np.sin(phi)
+    w = np.clip(q_peak / gnoise - 1.0, 0.0, None) * np.abs(su)
+    good = np.sum(w > 0, axis=1) >= 8
+    if not np.any(good):
+        return Detections.empty(sun_az)
+    cx, cy, a0, px, py, w = cx[good], cy[good], a0[good], px[good], py[good], w[good]
+    nx, ny = (px - cx[:, None]) / a0[:, None], (py - cy[:, None]) / a0[:, None]
+    wi = w
+    for _ in range(3):
+        conics = _fit_conics(nx, ny, wi)
+        e_n, ok = _conics_to_ellipses(conics)
+        if not np.any(ok):
+            return Detections.empty(sun_az)
+        r = np.where(ok[:, None], _radial_residuals(np.where(ok[:, None], e_n, [0, 0, 1, 1, 0]), nx, ny), 0.0)
+        wi = w / (1.0 + (r / 0.08) ** 2)
+    e = np.empty_like(e_n)
+    e[:, 0] = cx + e_n[:, 0] * a0
+    e[:, 1] = cy + e_n[:, 1] * a0
+    e[:, 2:4] = e_n[:, 2:4] * a0[:, None]
+    e[:, 4] = e_n[:, 4]
+    ok &= np.all(np.isfinite(e), axis=1)
+    ok &= (e[:, 3] > 0.3 * a0) & (e[:, 2] < 2.2 * a0) & (np.hypot(e[:, 0] - cx, e[:, 1] - cy) < 0.8 * a0)
+    # Cheap rejection before the geometric fits: rim points near the direct fit on both sides.
+    r_px = np.abs(r) * a0[:, None]
+    near = (r_px < np.maximum(1.5, 0.1 * a0[:, None])) & (w > 0)
+    ok &= (near[:, su > 0].mean(axis=1) >= 0.3) & (near[:, su < 0].mean(axis=1) >= 0.3)
+    if not np.any(ok):
+        return Detections.empty(sun_az)
+    e, px, py, w = e[ok], px[ok], py[ok], wi[ok]
+    e, _, _, _ = _geometric_fit(e, px, py, w, iterations=4)
+
+    # Pass 2: sub-pixel rim points along rays from the fitted centre, within a band about the fit.
+    # The band reaches further out than in: the crest lies at or beyond the shading edge.
+    half = np.maximum(2.0, 0.15 * e[:, 3])
+    offs = np.linspace(-1.0, 2.0, 49)
+    rho = _ellipse_radius(e, phi[None, :])
+    radii = rho[:, :, None] + half[:, None, None] * offs[None, None, :]
+    q = _rim_profiles(gx, gy, e[:, 0], e[:, 1], phi, radii, sun)
+    r_peak, q_peak = _peak_offsets(q, radii)
+    r_rim = r_peak + _crest_offset(q, radii, r_peak, q_peak, params.smoothing_px)
+    px = e[:, 0:1] + r_rim * np.cos(phi)
+    py = e[:, 1:2] + r_rim * np.sin(phi)
+    contrast = q_peak / gnoise
+    w = np.clip(contrast - 1.0, 0.0, None) * np.abs(su)
+    e, cov, res, wr = _geometric_fit(e, px, py, w, iterations=5)
+    # Neighbouring rim points share the gradient filter's support (~RIM_CORRELATION_PX along the rim):
+    # count independent points, not rays, or the fit's covariance is too optimistic.
+    spacing = 2 * np.pi * np.sqrt(0.5 * (e[:, 2] ** 2 + e[:, 3] ** 2)) / n_rays
+    inflate = np.sqrt(np.maximum(1.0, RIM_CORRELATION_PX / spacing)) * SIGMA_MODEL_FACTOR
+    sig = np.sqrt(np.clip(np.diagonal(cov, axis1=1, axis2=2), 0.0, None)) * inflate[:, None]
+    e, sig = _canonical(e, sig)
+
+    # Crater evidence: rim found on both the lit (anti-sun) and the shadowed (sun) side.
+    tol = np.maximum(1.0, 0.1 * e[:, 2:3])
+    hit = (np.abs(res) < tol) & (contrast > 2.0)
+    sun_side, anti_side = su > 0, su < 0
+    cov_sun = hit[:, sun_side].mean(axis=1)
+    cov_anti = hit[:, anti_side].mean(axis=1)
+    mean_contrast = np.sum(np.where(hit, contrast, 0.0), axis=1) / np.maximum(np.sum(hit, axis=1), 1)
+    # Lit/shadow pairing inside the rim: the brightness must fall towards the Sun (a bowl, not a hill).
+    towards_dark = _dark_side_direction(img, e)
+    alignment = np.real(towards_dark * np.exp(-1j * math.radians(sun_az)))
+    score = np.minimum(cov_sun, cov_anti) * mean_contrast / (mean_contrast + 1.5) * np.clip(alignment, 0.0, 1.0)
+    d_min, d_max = params.min_diameter_px, params.max_diameter_px or 0.9 * min(img.shape)
+    h, wdt = img.shape
+    accept = (score >= params.min_score) & (e[:, 3] >= params.min_axis_ratio * e[:, 2]) \
+        & (2 * e[:, 2] >= 0.8 * d_min) & (2 * e[:, 2] <= 1.2 * d_max) \
+        & (e[:, 0] >= 0) & (e[:, 0] <= wdt - 1) & (e[:, 1] >= 0) & (e[:, 1] <= h - 1) \
+        & np.all(np.isfinite(sig), axis=1)
+    e, sig, score = e[accept], sig[accept], score[accept]
+    order = np.argsort(-score)
+    e, sig, score = e[order], sig[order], score[order]
+    # Near-concentric rims of similar size are one crater fitted twice (two scales); keep the better.
+    keep = _greedy_nms(e[:, :2], e[:, 2], centre_frac=0.35, size_ratio=1.7)
+    return Detections(e[keep], sig[keep], score[keep], float(sun_az))
+
+
+# --------------------------------------------------------------------------- Edge Drawing baseline
+
+
+def _detect_edge_drawing(img, sun_az, params) -> Detections:
+    """The seed's baseline [1]_, [2]_: denoise, Edge Drawing ellipse detection at several scales, merging.
+
+    ``EdgeDrawing.detectEllipses`` fits circles and ellipses by least squares to the edge segments; the
+    image is filtered first (bilateral, edge-preserving) and the detector is run at full, half and
+    quarter resolution. Repeated detections of one rim are merged (the best supported kept). The score
+    is the fraction of the ellipse's perimeter lying on detected edges; sigmas are 1 px on centre and
+    axes and ``sqrt(2) / (a - b)`` rad on the tilt (Edge Drawing reports no fit quality).
+    """
+    u8 = np.clip(img * 255.0, 0, 255).astype(np.uint8)
+    u8 = cv2.bilateralFilter(u8, 5, 30, 5)
+    d_max = params.max_diameter_px or 0.9 * min(img.shape)
+    found = []
+    phi = np.linspace(0, 2 * np.pi, 90, endpoint=False)
+    for scale in (1.0, 0.5, 0.25):
+        if min(img.shape) * scale < 32:
+            break
+        small = u8 if scale == 1.0 else cv2.resize(u8, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+        ed = cv2.ximgproc.createEdgeDrawing()
+        ed.detectEdges(small)
+        rows = ed.detectEllipses()
+        if rows is None or len(rows) == 0:
+            continue
+        rows = np.asarray(rows, dtype=float).reshape(-1, 6)
+        circle = rows[:, 2] > 0
+        a = np.where(circle, rows[:, 2], np.maximum(rows[:, 3], rows[:, 4]))
+        b = np.where(circle, rows[:, 2], np.minimum(rows[:, 3], rows[:, 4]))
+        theta = np.radians(rows[:, 5]) + np.where(rows[:, 4] > rows[:, 3], np.pi / 2, 0.0)
+        e = np.column_stack([rows[:, 0], rows[:, 1], a, b, wrap_angle(theta)])
+        ok = (b > 0) & (e[:, 3] >= params.min_axis_ratio * e[:, 2])
+        e = e[ok]
+        if len(e) == 0:
+            continue
+        edges = cv2.dilate(ed.getEdgeImage(), np.ones((3, 3), np.uint8)).astype(np.float32)
+        rho = _ellipse_radius(e, phi[None, :])
+        support = _sample(edges, e[:, 0:1] + rho * np.cos(phi), e[:, 1:2] + rho * np.sin(phi)) > 127
+        e = e / np.array([scale, scale, scale, scale, 1.0])
+        found.append(np.column_stack([e, support.mean(axis=1)]))
+    if not found:
+        return Detections.empty(sun_az)
+    arr = np.concatenate(found)
+    arr = arr[(2 * arr[:, 2] >= params.min_diameter_px) & (2 * arr[:, 2] <= d_max)]
+    arr = arr[np.argsort(-arr[:, 5])]
+    keep = _greedy_nms(arr[:, :2], arr[:, 2], centre_frac=0.35, size_ratio=1.35)
+    e = arr[keep, :5]
+    sig = np.ones((len(e), 5))
+    sig[:, 4] = np.minimum(np.sqrt(2.0) / np.maximum(e[:, 2] - e[:, 3], 1e-9), np.pi)
+    return Detections(e, sig, np.clip(arr[keep, 5], 0.0, 1.0), sun_az)
+
+
+# --------------------------------------------------------------------------- public entry point
+
+
+def detect_craters(image, sun_azimuth_deg: float | None = None, *, method: str = "illumination",
+                   params: DetectorParams | None = None, **overrides) -> Detections:
+    """Detect crater rims in a grayscale image.
+
+    Parameters
+    ----------
+    image : array_like, shape (H, W)
+        Grayscale image (uint8, uint16, bool or float); any intensity scale.
+    sun_azimuth_deg : float or None
+        Image-plane direction towards the Sun, deg from +u towards +v (DEVELOPING.md). None: estimated
+        from the image (:func:`estimate_sun_azimuth`).
+    method : {"illumination", "edge_drawing"}
+        The illumination-aware detector (default) or the seed's Edge Drawing baseline.
+    params : DetectorParams, optional
+    **overrides
+        Fields of :class:`DetectorParams` (e.g. ``min_diameter_px=20``), applied over ``params``.
+
+    Returns
+    -------
+    Detections
+        Empty (never an error) for an empty, tiny or constant image.
+
+    Raises
+    ------
+    ValueError
+        The image is not a 2-D numeric array with finite values, or a parameter is invalid.
+    """
+    if method not in METHODS:
+        raise ValueError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
+    if sun_azimuth_deg is not None:
+        try:
+            sun_azimuth_deg = float(sun_azimuth_deg)
+        except (TypeError, ValueError):
+            raise ValueError(f"sun_azimuth_deg: expected a finite angle in degrees or None, got {sun_azimuth_deg!r}") from None
+        if not math.isfinite(sun_azimuth_deg):
+            raise ValueError(f"sun_azimuth_deg: expected a finite angle in degrees or None, got {sun_azimuth_deg!r}")
+    if params is None:
+        params = DetectorParams(**overrides)
+    elif overrides:
+        params = DetectorParams(**{**params.__dict__, **overrides})
+    img = _normalise(image)
+    if img is None:
+        return Detections.empty(sun_azimuth_deg)
+    if method == "edge_drawing":
+        return _detect_edge_drawing(img, sun_azimuth_deg, params)
+    return _detect_illumination(img, sun_azimuth_deg, params)
+
+
+# --------------------------------------------------------------------------- files
+
+
+def write_detections_csv(path, detections: Detections) -> None:
+    """Write detections as CSV (columns x,y,a,b,theta, their sigma_*, score), atomically."""
+    if not isinstance(detections, Detections):
+        raise ValueError(f"detections: expected a Detections, got {type(detections).__name__}")
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".detections-", suffix=".csv.tmp")
+    try:
+        with os.fdopen(fd, "w", newline="") as fh:
+            wr = csv.writer(fh)
+            wr.writerow(CSV_COLUMNS)
+            for e, s, c in zip(detections.ellipses, detections.sigma, detections.score):
+                wr.writerow([repr(float(v)) for v in (*e, *s, c)])
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def read_detections_csv(path) -> Detections:
+    """Read a detections CSV; only x,y,a,b,theta are required (missing sigmas read as 1 px / 0.1 rad,
+    a missing score as 1). The sun azimuth is not stored and reads as None.
+
+    Raises
+    ------
+    ValueError
+        Naming the file and the missing column or the bad value.
+    """
+    path = os.fspath(path)
+    with open(path, newline="") as fh:
+        reader = csv.DictReader(fh)
+        header = [h.strip() for h in (reader.fieldnames or [])]
+        missing = [c for c in CSV_COLUMNS[:5] if c not in header]
+        if missing:
+            raise ValueError(f"{path}: expected columns x,y,a,b,theta, missing {','.join(missing)}")
+        reader.fieldnames = header
+        rows = list(reader)
+    defaults = dict(zip(CSV_COLUMNS[5:], (1.0, 1.0, 1.0, 1.0, 0.1, 1.0)))
+    vals = np.empty((len(rows), len(CSV_COLUMNS)))
+    for i, row in enumerate(rows):
+        for j, col in enumerate(CSV_COLUMNS):
+            raw = row.get(col)
+            try:
+                vals[i, j] = float(raw) if raw not in (None, "") or col not in defaults else defaults[col]
+            except (TypeError, ValueError):
+                raise ValueError(f"{path}: row {i + 2}, column {col}: expected a number, got {raw!r}") from None
+    e, sig = _canonical(vals[:, :5], vals[:, 5:10])
+    try:
+        return Detections(e, sig, vals[:, 10])
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None

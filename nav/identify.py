@@ -1,0 +1,878 @@
+"""Crater identification: which catalogue crater is each detection, verified by the pose it implies.
+
+Two entry points, one verification:
+
+- With a pose prior (the previous frame, an uncertain initial state): the catalogue's rims are predicted
+  in the image with the prior pose, their uncertainty propagated from the prior's 6x6 covariance; pairs
+  that pass a chi-square gate on the predicted centre and axes are scored with the Gaussian-angle
+  ellipse distance and assigned one-to-one (``scipy.optimize.linear_sum_assignment``).
+- Lost in space: projective invariants of crater triads (:mod:`craternav.nav.invariants`) in a k-d tree
+  built once per catalogue (:class:`CatalogueIndex`); image triads query it with the nearest-neighbour
+  distance ratio; hypotheses are ranked by how many other triad matches vote for the same
+  correspondences, posed from their three centres (PnP), and grown into the largest consistent set of
+  detections (RANSAC-style).
+
+Every identification is verified with :func:`craternav.nav.pose.estimate_pose` and a chi-square test of
+every matched ellipse's residual against its uncertainty, and of their sum; then three guards against a
+pose that is consistent but wrong: the pose's own covariance must be tight (a weak geometry is re-solved
+from more matches or refused), the number of matches must be far above what chance gives in this field
+(Poisson, chance level measured by shifting the predicted rims across the image), and the large rims the
+pose predicts in view must mostly be detected (negative evidence against a pose in the wrong place or a
+twin of the right one). A frame that fails gets no pose (``Identification.pose is None`` with the
+reason), never a wrong one.
+
+References
+----------
+.. [1] J. A. Christian, H. Derksen, R. Watkins, "Lunar crater identification in digital images",
+       J. Astronaut. Sci. 68:1056-1144, 2021 (triad invariants, the Gaussian-angle distance, eq. 140ff).
+.. [2] D. G. Lowe, "Distinctive image features from scale-invariant keypoints", IJCV 60(2), 2004
+       (the nearest-neighbour distance ratio).
+.. [3] M. A. Fischler, R. C. Bolles, "Random sample consensus", CACM 24(6):381-395, 1981.
+.. [4] Gao, Shao, Leng, Xi, J. Deep Space Exploration 2(3):241-245, 2015 (descriptor, k-d tree, NNDR).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial import cKDTree
+from scipy.stats import chi2, poisson
+
+from .catalogue import Catalogue
+from .conics import ellipse_to_conic, plane_conics, rim_ellipses, rim_plane_bases
+from .crlb import perturbed_poses
+from .detect import Detections
+from .invariants import cyclic_rotations, ordered_triads, triad_descriptors
+from .pose import PoseEstimate, estimate_pose, solve_pnp_centres
+from .types import wrap_angle
+
+__all__ = [
+    "PosePrior",
+    "CatalogueIndex",
+    "IdentifyParams",
+    "Identification",
+    "identify",
+    "gaussian_angle_distance",
+    "ellipse_chi2",
+]
+
+
+# ------------------------------------------------------------------------------------------ values
+
+
+@dataclass(frozen=True)
+class IdentifyParams:
+    """Parameters of :func:`identify`.
+
+    Parameters
+    ----------
+    min_matches : int
+        Fewest verified matches for a lost-in-space pose (a wrong pose must explain this many ellipses).
+    min_matches_prior : int
+        Fewest verified matches with a pose prior.
+    alpha : float
+        False-rejection rate of the chi-square test of the summed residuals (dof 5 N - 6).
+    alpha_each : float
+        False-rejection rate of each matched ellipse's chi-square test (dof 5).
+    sigma_floor_px : float
+        Added in quadrature to the detections' sigmas (px): rims are not perfect circles, catalogues
+        not perfect.
+    triad_neighbours : int
+        Per detection, triads are formed with pairs of its this-many nearest detections at least as large.
+    max_triad_detections : int
+        The largest this-many detections form triads (bounds the query time).
+    max_descriptor_distance : float
+        Largest accepted k-d tree distance between descriptors (arcsinh units, about a relative error).
+    nndr : float
+        Nearest-neighbour distance ratio: a triad match is kept when the best distance is below this
+        fraction of the second best [2]_.
+    max_hypotheses : int
+        Triad hypotheses posed and grown, best voted first.
+    max_verifications : int
+        Calls of estimate_pose per frame (each is the full maximum-likelihood fit).
+    max_pose_craters : int
+        Matches (well spread, large first) that estimate_pose is solved from; all matches are tested.
+    max_position_sigma_frac : float
+        A verified pose is still refused when its position 1-sigma (largest axis of the covariance)
+        exceeds this fraction of the range to the matched craters ...
+    max_attitude_sigma_deg : float
+        ... or its attitude 1-sigma exceeds this (deg): a consistent but weakly determined pose.
+    chance_alpha : float
+        A pose is refused when its number of matches could arise by chance with probability above this
+        (Poisson, at the chance level measured by shifting the predicted rims across the image).
+    big_rim_px, min_big_rim_fraction : float
+        A pose is refused when fewer than this fraction of the rims it predicts in view with a
+        semi-major axis >= big_rim_px (and >= twice the smallest detection) are matched (with >= 5 such rims).
+    gate_px : float
+        Centre gate (px) for growing a hypothesis from its PnP pose, together with ``gate_rel`` x a.
+    gate_rel : float
+    prior_alpha : float
+        Gate of the prior-mode assignment: pairs whose centre and axes lie outside the prior's
+        predicted uncertainty at this rate are not considered.
+    fallback_lost_in_space : bool
+        With a prior that fails verification, try lost in space before giving up.
+    image_size : (int, int) or None
+        (width, height) px; None means ``2 K[0, 2] + 1`` by ``2 K[1, 2] + 1``.
+    """
+
+    min_matches: int = 5
+    min_matches_prior: int = 4
+    alpha: float = 1e-3
+    alpha_each: float = 1e-4
+    sigma_floor_px: float = 0.5
+    triad_neighbours: int = 4
+    max_triad_detections: int = 60
+    max_descriptor_distance: float = 0.5
+    nndr: float = 0.95
+    max_hypotheses: int = 60
+    max_verifications: int = 4
+    max_pose_craters: int = 12
+    max_position_sigma_frac: float = 0.006
+    max_attitude_sigma_deg: float = 0.2
+    chance_alpha: float = 1e-6
+    big_rim_px: float = 10.0
+    min_big_rim_fraction: float = 0.1
+    gate_px: float = 4.0
+    gate_rel: float = 0.1
+    prior_alpha: float = 1e-4
+    fallback_lost_in_space: bool = True
+    image_size: tuple[int, int] | None = None
+
+    def __post_init__(self):
+        for name in ("min_matches", "min_matches_prior", "triad_neighbours", "max_triad_detections",
+                     "max_hypotheses", "max_verifications", "max_pose_craters"):
+            v = getattr(self, name)
+            if int(v) != v or v < 1:
+                raise ValueError(f"{name}: expected a positive integer, got {v!r}")
+        if self.min_matches < 4 or self.min_matches_prior < 3:
+            raise ValueError("min_matches, min_matches_prior: expected >= 4 and >= 3 (a pose needs 3 rims)")
+        for name in ("alpha", "alpha_each", "prior_alpha", "chance_alpha"):
+            v = getattr(self, name)
+            if not 0 < v < 1:
+                raise ValueError(f"{name}: expected a probability in (0, 1), got {v!r}")
+        for name in ("sigma_floor_px", "max_descriptor_distance", "gate_px", "gate_rel",
+                     "max_position_sigma_frac", "max_attitude_sigma_deg", "big_rim_px", "min_big_rim_fraction"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name}: expected a finite number >= 0, got {v!r}")
+        if not 0 < self.nndr <= 1:
+            raise ValueError(f"nndr: expected a value in (0, 1], got {self.nndr!r}")
+        if self.image_size is not None and (len(self.image_size) != 2 or min(self.image_size) < 1):
+            raise ValueError(f"image_size: expected (width, height) in pixels, got {self.image_size!r}")
+
+
+@dataclass(frozen=True, eq=False)
+class PosePrior:
+    """A pose prior: ``x_cam = R_cw x_world + t_cw`` with its uncertainty.
+
+    Give either ``covariance`` (6x6 over camera position (m) then a small rotation of the camera frame
+    (rad), as :attr:`PoseEstimate.covariance`), or isotropic ``position_sigma_m`` and
+    ``attitude_sigma_rad``.
+    """
+
+    R_cw: np.ndarray
+    t_cw: np.ndarray
+    position_sigma_m: float | None = None
+    attitude_sigma_rad: float | None = None
+    covariance: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.covariance is None:
+            for name in ("position_sigma_m", "attitude_sigma_rad"):
+                v = getattr(self, name)
+                if v is None or not (math.isfinite(v) and v >= 0):
+                    raise ValueError(f"{name}: expected a finite number >= 0 (or give covariance), got {v!r}")
+            cov = np.diag([self.position_sigma_m**2] * 3 + [self.attitude_sigma_rad**2] * 3)
+            object.__setattr__(self, "covariance", cov)
+        R, t, cov = _prior_parts((self.R_cw, self.t_cw, self.covariance))
+        object.__setattr__(self, "R_cw", R)
+        object.__setattr__(self, "t_cw", t)
+        object.__setattr__(self, "covariance", cov)
+
+
+@dataclass(frozen=True, eq=False)
+class Identification:
+    """The outcome of :func:`identify` for one frame.
+
+    Attributes
+    ----------
+    detection_index : ndarray of int, shape (M,)
+        Matched detections (rows of the Detections).
+    catalogue_index : ndarray of int, shape (M,)
+        The matched catalogue rows.
+    catalogue_ids : ndarray, shape (M,)
+        Their catalogue ids.
+    pose : PoseEstimate or None
+        The verified pose; None when verification failed (then there are no matches either).
+    status : str
+        ``"ok"``, ``"too_few_detections"``, ``"no_hypothesis"`` or ``"verification_failed"``.
+    reason : str
+        One line saying why, for a failure; how, for a success.
+    chi2_each : ndarray, shape (M,)
+        Each match's whitened ellipse residual (chi-square, dof 5) at the verified pose.
+    mode : str
+        ``"prior"`` or ``"lost_in_space"``.
+    """
+
+    detection_index: np.ndarray
+    catalogue_index: np.ndarray
+    catalogue_ids: np.ndarray
+    pose: PoseEstimate | None
+    status: str
+    reason: str
+    chi2_each: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    mode: str = ""
+
+    @property
+    def ok(self) -> bool:
+        """Whether a verified pose was found."""
+        return self.pose is not None
+
+    @property
+    def matches(self) -> dict:
+        """``{detection index: catalogue id}``."""
+        return {int(d): (i.item() if hasattr(i, "item") else i) for d, i in zip(self.detection_index, self.catalogue_ids)}
+
+
+def _failure(status: str, reason: str, mode: str) -> Identification:
+    empty = np.zeros(0, dtype=int)
+    return Identification(empty, empty, np.zeros(0), None, status, reason, np.zeros(0), mode)
+
+
+# ------------------------------------------------------------------------------------- primitives
+
+
+def _gaussian_angle(e1: np.ndarray, e2: np.ndarray) -> np.ndarray:
+    """Gaussian-angle distance of ellipses (..., 5) against (..., 5), broadcast; see gaussian_angle_distance."""
+
+    def shape(e):
+        c, s = np.cos(e[..., 4]), np.sin(e[..., 4])
+        ia, ib = 1.0 / e[..., 2] ** 2, 1.0 / e[..., 3] ** 2
+        return np.stack([np.stack([c * c * ia + s * s * ib, c * s * (ia - ib)], -1),
+                         np.stack([c * s * (ia - ib), s * s * ia + c * c * ib], -1)], -2)
+
+    Y1, Y2 = np.broadcast_arrays(shape(e1), shape(e2))
+    S = Y1 + Y2
+    det1, det2, detS = np.linalg.det(Y1), np.linalg.det(Y2), np.linalg.det(S)
+    dy = (e1[..., :2] - e2[..., :2])[..., None]
+    M = Y1 @ np.linalg.solve(S, Y2)
+    quad = (np.swapaxes(dy, -1, -2) @ M @ dy)[..., 0, 0]
+    arg = 2.0 * (det1 * det2) ** 0.25 / np.sqrt(detS) * np.exp(-0.5 * quad)
+    return np.arccos(np.clip(arg, -1.0, 1.0))
+
+
+def gaussian_angle_distance(e1, e2) -> np.ndarray:
+    """Gaussian-angle distance (rad) between ellipses, all pairs: (N, 5) x (M, 5) -> (N, M) [1]_.
+
+    With ``Y = R diag(a^-2, b^-2) R^T`` and centres ``y``,
+    ``d = arccos{ 2 (|Y_i||Y_j|)^(1/4) / sqrt|Y_i + Y_j| exp[-1/2 (y_i - y_j)^T Y_i (Y_i + Y_j)^-1 Y_j (y_i - y_j)] }``:
+    the angle between the two ellipses read as Gaussian densities; 0 for identical ellipses, pi/2 far apart.
+    """
+    e1 = np.asarray(e1, dtype=float).reshape(-1, 5)
+    e2 = np.asarray(e2, dtype=float).reshape(-1, 5)
+    return _gaussian_angle(e1[:, None, :], e2[None, :, :])
+
+
+def ellipse_chi2(measured, predicted, sigma) -> np.ndarray:
+    """Per-ellipse chi-square (dof 5) of measured against predicted ellipses, whitened by ``sigma``.
+
+    A measured ``(a, b, theta)`` is also read as ``(b, a, theta + pi/2)`` (the axes of a near-circle can
+    swap under noise); the closer reading counts, and the tilt residual is wrapped to (-pi/2, pi/2].
+    """
+    m = np.asarray(measured, dtype=float).reshape(-1, 5)
+    p = np.asarray(predicted, dtype=float).reshape(-1, 5)
+    s = np.asarray(sigma, dtype=float).reshape(-1, 5)
+    out = []
+    for perm, shift in (([0, 1, 2, 3, 4], 0.0), ([0, 1, 3, 2, 4], np.pi / 2)):
+        d = m[:, perm] - p
+        d[:, 4] = wrap_angle(d[:, 4] + shift)
+        out.append(np.sum((d / s[:, perm]) ** 2, axis=1))
+    return np.minimum(out[0], out[1])
+
+
+def _effective_sigma(det: Detections, floor_px: float) -> np.ndarray:
+    """Detection sigmas with a floor in quadrature; the tilt's floor follows from the axes' floor."""
+    e, s = det.ellipses, det.sigma
+    sig = np.sqrt(s**2 + floor_px**2)
+    tilt_floor = np.sqrt(2.0) * floor_px / np.maximum(e[:, 2] - e[:, 3], 1e-9)
+    sig[:, 4] = np.minimum(np.sqrt(s[:, 4] ** 2 + tilt_floor**2), np.pi)
+    return sig
+
+
+# ----------------------------------------------------------------------------------- catalogue index
+
+
+class CatalogueIndex:
+    """Triad invariants of a catalogue in a k-d tree, built once and reused for every frame.
+
+    Each crater forms triads with pairs of its ``neighbours`` nearest craters of at least
+    ``min_size_ratio`` times its radius: the craters that are detected whenever it is (the image forms its
+    triads the same way, from detections at least as large). Rims are taken as circles on their (x, y)
+    positions (a locally flat site).
+
+    Parameters
+    ----------
+    catalogue : Catalogue
+    neighbours : int
+    min_size_ratio : float
+
+    Attributes
+    ----------
+    catalogue, triads (T, 3), descriptors (T, 7), tree (cKDTree over descriptors), xy_tree (over centres).
+    """
+
+    def __init__(self, catalogue: Catalogue, *, neighbours: int = 12, min_size_ratio: float = 0.7):
+        if not isinstance(catalogue, Catalogue):
+            raise ValueError(f"catalogue: expected a Catalogue, got {type(catalogue).__name__}")
+        if len(catalogue) < 3:
+            raise ValueError(f"catalogue: expected at least 3 craters, got {len(catalogue)}")
+        if int(neighbours) != neighbours or neighbours < 2:
+            raise ValueError(f"neighbours: expected an integer >= 2, got {neighbours!r}")
+        if not 0 < min_size_ratio <= 1:
+            raise ValueError(f"min_size_ratio: expected a value in (0, 1], got {min_size_ratio!r}")
+        self.catalogue = catalogue
+        xy = np.asarray(catalogue.centers[:, :2], dtype=float)
+        r = np.asarray(catalogue.radii, dtype=float)
+        self.conics = plane_conics(xy, r)
+        self.xy_tree = cKDTree(xy)
+        self.max_radius = float(r.max())
+        nbr = _larger_neighbours(xy, r, int(neighbours), float(min_size_ratio))
+        triads = _triads_from_neighbours(nbr)
+        self.triads = ordered_triads(xy, triads, +1.0)
+        self.descriptors = triad_descriptors(self.conics, self.triads)
+        finite = np.all(np.isfinite(self.descriptors), axis=1)
+        self.triads, self.descriptors = self.triads[finite], self.descriptors[finite]
+        self.tree = cKDTree(self.descriptors)
+
+    def __len__(self) -> int:
+        return int(len(self.triads))
+
+
+def _larger_neighbours(xy: np.ndarray, r: np.ndarray, k: int, ratio: float) -> np.ndarray:
+    """For each point, its k nearest points with radius >= ratio x its own (-1 where fewer exist), (N, k).
+
+    Candidates are searched in size bands (octaves of radius) so that a small crater's large neighbours
+    are found without scanning all its small ones.
+    """
+    n = len(r)
+    out = np.full((n, k), -1, dtype=int)
+    band = np.floor(np.log2(r / r.min())).astype(int)
+    for b in np.unique(band):
+        members = np.flatnonzero(band == b)
+        # Radii >= ratio * r_i >= ratio * 2^b r_min: every candidate lies in bands >= b + floor(log2 ratio).
+        cand = np.flatnonzero(band >= b + int(math.floor(math.log2(ratio))))
+        tree = cKDTree(xy[cand])
+        want = min(len(cand), 4 * k + 8)
+        while True:
+            d, j = tree.query(xy[members], k=want)
+            j = np.atleast_2d(j).reshape(len(members), -1)
+            idx = cand[np.minimum(j, len(cand) - 1)]
+            ok = (j < len(cand)) & (idx != members[:, None]) & (r[idx] >= ratio * r[members, None])
+            enough = ok.sum(axis=1) >= k
+            if np.all(enough) or want >= len(cand):
+                break
+            want = min(len(cand), want * 2)
+        rank = np.cumsum(ok, axis=1)
+        for m in range(k):
+            col = np.argmax(ok & (rank == m + 1), axis=1)
+            has = (ok & (rank == m + 1)).any(axis=1)
+            out[members[has], m] = idx[has, col[has]]
+    return out
+
+
+def _triads_from_neighbours(nbr: np.ndarray) -> np.ndarray:
+    """Triads (i, j, k) for each row i and pairs j < k of its neighbours (-1 = none), deduplicated."""
+    n, k = nbr.shape
+    a, b = np.triu_indices(k, 1)
+    base = np.repeat(np.arange(n), len(a))
+    j = nbr[:, a].ravel()
+    kk = nbr[:, b].ravel()
+    ok = (j >= 0) & (kk >= 0)
+    t = np.column_stack([base[ok], j[ok], kk[ok]])
+    return np.unique(np.sort(t, axis=1), axis=0)
+
+
+# ------------------------------------------------------------------------------------ verification
+
+
+def _image_size(K, params: IdentifyParams) -> tuple[float, float]:
+    if params.image_size is not None:
+        return float(params.image_size[0]), float(params.image_size[1])
+    return 2.0 * K[0, 2] + 1.0, 2.0 * K[1, 2] + 1.0
+
+
+def _predict(catalogue: Catalogue, rows: np.ndarray, K, R, t):
+    """Predicted image ellipses (n, 5) and validity of catalogue rows under pose (R, t)."""
+    u, v = rim_plane_bases(catalogue.normals[rows])
+    E, ok = rim_ellipses(K, R, t, catalogue.centers[rows], u, v, catalogue.radii[rows])
+    return E, ok & np.all(np.isfinite(E), axis=-1)
+
+
+def _in_view(index: CatalogueIndex, K, R, t, size) -> np.ndarray:
+    """Catalogue rows whose rim centre may project into the image under pose (R, t)."""
+    cam = -R.T @ t
+    Kinv = np.linalg.inv(K)
+    w, h = size
+    corners = np.array([[0, 0, 1], [w - 1, 0, 1], [0, h - 1, 1], [w - 1, h - 1, 1], [(w - 1) / 2, (h - 1) / 2, 1]], float)
+    rays = (R.T @ (Kinv @ corners.T)).T
+    z0 = float(np.median(index.catalogue.centers[:, 2]))
+    # The footprint on the site's mean plane; rays above the horizon are cut at a long range.
+    lam = np.where(rays[:, 2] < -1e-6, (z0 - cam[2]) / np.minimum(rays[:, 2], -1e-6), np.nan)
+    far = 50.0 * abs(cam[2] - z0) + 1.0
+    lam = np.where(np.isfinite(lam) & (lam > 0), np.minimum(lam, far), far)
+    pts = cam[:2] + lam[:, None] * rays[:, :2]
+    centre = pts[4]
+    radius = float(np.max(np.hypot(*(pts[:4] - centre).T))) + index.max_radius
+    rows = np.asarray(index.xy_tree.query_ball_point(centre, radius), dtype=int)
+    return np.sort(rows)
+
+
+def _predict_with_cov(catalogue: Catalogue, rows: np.ndarray, K, R, t, P):
+    """Predicted ellipses (n, 5), their covariance from the pose covariance P (n, 5, 5), and validity.
+
+    The Jacobian in the pose parameters (camera position m, then a rotation rad, as
+    :attr:`PoseEstimate.covariance`) is taken by central differences, all poses in one batch.
+    """
+    p = -R.T @ t
+    rng = float(np.median(np.linalg.norm(catalogue.centers[rows] - p, axis=1))) if len(rows) else 1.0
+    steps = np.array([1e-4 * rng] * 3 + [1e-6] * 3)
+    deltas = np.concatenate([np.zeros((1, 6)), np.diag(steps), -np.diag(steps)])
+    Rs, ps = perturbed_poses(np.repeat(R[None], 13, 0), np.repeat(p[None], 13, 0), deltas)
+    ts = -np.einsum("sij,sj->si", Rs, ps)
+    u, v = rim_plane_bases(catalogue.normals[rows])
+    E, ok = rim_ellipses(K, Rs, ts, catalogue.centers[rows], u, v, catalogue.radii[rows])
+    ok = np.all(ok, axis=0) & np.all(np.isfinite(E), axis=(0, 2))
+    J = (E[1:7] - E[7:13]) / (2 * steps[:, None, None])  # (6, n, 5)
+    J[..., 4] = wrap_angle(E[1:7, :, 4] - E[7:13, :, 4]) / (2 * steps[:, None])
+    S = np.einsum("kni,kl,lnj->nij", J, P, J)
+    return E[0], S, ok
+
+
+def _spread_subset(e: np.ndarray, m: int) -> np.ndarray:
+    """Up to m well-spread, large ellipses: farthest-point sampling from the largest."""
+    n = len(e)
+    if n <= m:
+        return np.arange(n)
+    chosen = [int(np.argmax(e[:, 2]))]
+    d = np.hypot(e[:, 0] - e[chosen[0], 0], e[:, 1] - e[chosen[0], 1])
+    for _ in range(m - 1):
+        # Prefer far and large: distance weighted by the square root of the size.
+        k = int(np.argmax(d * np.sqrt(e[:, 2])))
+        chosen.append(k)
+        d = np.minimum(d, np.hypot(e[:, 0] - e[k, 0], e[:, 1] - e[k, 1]))
+    return np.array(chosen)
+
+
+def _verify(det: Detections, sig: np.ndarray, index: CatalogueIndex, K, d_idx, c_idx, params,
+            initial=None, min_matches=None):
+    """Verify matches: estimate_pose, then a chi-square test of every matched ellipse and of their sum.
+
+    The pose is solved from at most ``params.max_pose_craters`` well-spread matches (the maximum-likelihood
+    fit's cost grows with their number); every match, used in the fit or not, is then tested against its
+    prediction, whose uncertainty includes the solved pose's covariance. Failing matches that took no
+    part in the fit are dropped without solving again (the pose does not depend on them); otherwise the
+    failing matches are dropped and the pose solved again, up to ``params.max_verifications`` solves.
+
+    Returns (pose or None, d_idx, c_idx, chi2_each or None, reason).
+    """
+    min_matches = params.min_matches if min_matches is None else min_matches
+    cat = index.catalogue
+    gate_each = chi2.ppf(1.0 - params.alpha_each, 5)
+    reason = "no verification run"
+    m_fit = params.max_pose_craters
+    for _ in range(params.max_verifications):
+        if len(d_idx) < min_matches:
+            break
+        sub = _spread_subset(det.ellipses[d_idx], m_fit)
+        try:
+            pose = estimate_pose(det.ellipses[d_idx[sub]], cat.subset(c_idx[sub]), K, sig[d_idx[sub]], initial=initial)
+        except ValueError as exc:
+            return None, d_idx, c_idx, None, f"pose solver refused the matches ({exc})"
+        P = pose.covariance if pose.covariance is not None else np.zeros((6, 6))
+        E, S, ok = _predict_with_cov(cat, c_idx, K, pose.R, pose.t, P)
+        if not np.all(ok):
+            c2 = np.where(ok, 0.0, np.inf)
+        else:
+            # Whitened by detection variance plus prediction variance (diagonal: conservative enough at
+            # the small pose uncertainty of a verified fit, and keeps the a/b reading rule of ellipse_chi2).
+            total_sig = np.sqrt(sig[d_idx] ** 2 + np.clip(np.diagonal(S, axis1=1, axis2=2), 0.0, None))
+            c2 = ellipse_chi2(det.ellipses[d_idx], E, total_sig)
+        bad = c2 > gate_each
+        in_fit = np.zeros(len(d_idx), bool)
+        in_fit[sub] = True
+        if np.any(bad) and not np.any(bad & in_fit) and np.sum(~bad) >= min_matches:
+            # The failing matches took no part in the fit, so the pose stands without them: test the rest.
+            d_idx, c_idx, c2 = d_idx[~bad], c_idx[~bad], c2[~bad]
+        total = float(np.sum(c2))
+        gate_total = chi2.ppf(1.0 - params.alpha, 5 * len(d_idx) - 6)
+        if np.all(c2 <= gate_each) and total <= gate_total:
+            # Consistent is not enough: a weak geometry fits the ellipses with a loose pose; the pose's own
+            # covariance must bound its error (the gates sit 5 sigma inside a 1 deg / 3 % wrong pose).
+            rng = float(np.linalg.norm(pose.position - cat.centers[c_idx].mean(axis=0)))
+            sig_p = float(np.sqrt(max(np.linalg.eigvalsh(P[:3, :3]).max(), 0.0)))
+            sig_a = math.degrees(math.sqrt(max(np.linalg.eigvalsh(P[3:, 3:]).max(), 0.0)))
+            if pose.covariance is None or sig_p > params.max_position_sigma_frac * rng \
+                    or sig_a > params.max_attitude_sigma_deg:
+                if len(d_idx) > len(sub) and m_fit < 5 * params.max_pose_craters:
+                    # More consistent matches than the fit used: solve from more of them and test again.
+                    m_fit = 5 * params.max_pose_craters
+                    initial = (pose.R, pose.t)
+                    reason = f"pose too uncertain from {len(sub)} of {len(d_idx)} matches"
+                    continue
+                return None, d_idx, c_idx, None, (
+                    f"pose too uncertain from {len(d_idx)} consistent matches: position sigma {sig_p:.0f} m "
+                    f"({100 * sig_p / rng:.2f} % of range, limit {100 * params.max_position_sigma_frac:.2f} %), "
+                    f"attitude sigma {sig_a:.2f} deg (limit {params.max_attitude_sigma_deg:.2f})")
+            return pose, d_idx, c_idx, c2, f"verified {len(d_idx)} matches, chi2 {total:.1f} <= {gate_total:.1f}"
+        reason = (f"chi-square test failed: worst ellipse {float(np.max(c2)):.1f} (gate {gate_each:.1f}), "
+                  f"sum {total:.1f} (gate {gate_total:.1f}) over {len(d_idx)} matches")
+        # Drop every failing match (or the worst, if the sum alone failed) and solve again.
+        drop = c2 > gate_each if np.any(c2 > gate_each) else c2 == np.max(c2)
+        d_idx, c_idx = d_idx[~drop], c_idx[~drop]
+        initial = (pose.R, pose.t)
+    if len(d_idx) < min_matches:
+        reason += f"; fewer than {min_matches} matches left"
+    return None, d_idx, c_idx, None, reason
+
+
+def _gated_pairs(det: Detections, sig, E: np.ndarray, gate: float, shift=(0.0, 0.0)):
+    """Detection/prediction pairs (di, cj, chi2) within the per-ellipse chi-square gate; predictions
+    optionally shifted in the image (for the chance-match test)."""
+    pred = E.copy()
+    pred[:, :2] += shift
+    reach = math.sqrt(gate) * np.max(sig[:, :2], axis=1)
+    near = cKDTree(pred[:, :2]).query_ball_point(det.ellipses[:, :2], reach)
+    di = np.repeat(np.arange(len(det)), [len(v) for v in near])
+    cj = np.fromiter((j for v in near for j in v), dtype=int, count=len(di))
+    if len(di) == 0:
+        return di, cj, np.zeros(0)
+    c2 = ellipse_chi2(det.ellipses[di], pred[cj], sig[di])
+    ok = c2 <= gate
+    return di[ok], cj[ok], c2[ok]
+
+
+def _predicted_in_image(det: Detections, index: CatalogueIndex, K, R, t, params):
+    """Catalogue rows and predicted ellipses of the rims that a detector could report in this image."""
+    size = _image_size(K, params)
+    rows = _in_view(index, K, R, t, size)
+    E, ok = _predict(index.catalogue, rows, K, R, t)
+    w, h = size
+    E0 = np.nan_to_num(E)
+    ok &= (E0[:, 2] >= 0.5 * float(det.ellipses[:, 2].min())) & (E0[:, 0] >= 0) & (E0[:, 0] <= w - 1) \
+        & (E0[:, 1] >= 0) & (E0[:, 1] <= h - 1)
+    return rows[ok], E[ok]
+
+
+def _chance_level(det: Detections, sig, E: np.ndarray, gate: float, seed: int, n_shifts: int = 8) -> float:
+    """Expected number of detections that some predicted rim explains by chance (a null test).
+
+    The predictions are shifted across the image by offsets far beyond any gate and the gated
+    detections counted; in a dense field (many rims, many detections) a wrong pose explains several
+    detections by coincidence, which the number of matches must clearly exceed.
+    """
+    rng = np.random.default_rng(seed)
+    scale = 4.0 * float(np.median(det.ellipses[:, 2])) + 20.0
+    counts = []
+    for _ in range(n_shifts):
+        ang = rng.uniform(0, 2 * np.pi)
+        shift = rng.uniform(1.0, 3.0) * scale * np.array([math.cos(ang), math.sin(ang)])
+        di, _, _ = _gated_pairs(det, sig, E, gate, shift)
+        counts.append(len(np.unique(di)))
+    return float(np.mean(counts))
+
+
+def _final_matches(det: Detections, sig, rows: np.ndarray, E: np.ndarray, params, d_idx, c_idx):
+    """Re-assign all detections at the verified pose (its predicted rims ``rows``, ``E``): one-to-one by
+    ellipse chi-square within the per-ellipse gate. Resolves near-coincident catalogue rims by their full
+    ellipses and adds matches that the centre gates missed; keeps the verified set if it were to shrink."""
+    if len(rows) == 0:
+        return d_idx, c_idx, None
+    gate = chi2.ppf(1.0 - params.alpha_each, 5)
+    di, cj, c2 = _gated_pairs(det, sig, E, gate)
+    if len(di) == 0:
+        return d_idx, c_idx, None
+    cost = np.full((len(det), len(rows)), 1e9)
+    cost[di, cj] = c2
+    di, ci = linear_sum_assignment(cost)
+    keep = cost[di, ci] < 1e9
+    if keep.sum() < len(d_idx):
+        return d_idx, c_idx, None
+    return di[keep], rows[ci[keep]], cost[di[keep], ci[keep]]
+
+
+def _success(det, sig, index, K, pose, params, d_idx, c_idx, c2, reason, mode, seed=0) -> Identification:
+    """Final matches at the verified pose, then the chance and negative-evidence guards."""
+    rows, E = _predicted_in_image(det, index, K, pose.R, pose.t, params)
+    d2, c2_idx, x2 = _final_matches(det, sig, rows, E, params, d_idx, c_idx)
+    if x2 is not None:
+        d_idx, c_idx, c2 = d2, c2_idx, x2
+    lam = _chance_level(det, sig, E, chi2.ppf(1.0 - params.alpha_each, 5), seed) if len(rows) else 0.0
+    p_chance = float(poisson.sf(len(d_idx) - 1, max(lam, 1e-12)))
+    if p_chance > params.chance_alpha:
+        return _failure("verification_failed", f"{len(d_idx)} matches are not significant: {lam:.1f} expected by "
+                        f"chance in this field (p = {p_chance:.1e} > {params.chance_alpha:.0e})", mode)
+    # Negative evidence: a pose in the wrong place (or a mirror-like twin of the right one) predicts
+    # large rims where the detector found none; the right pose has most large rims detected.
+    big = E[:, 2] >= max(params.big_rim_px, 2.0 * float(det.ellipses[:, 2].min())) if len(rows) else np.zeros(0, bool)
+    if big.sum() >= 5:
+        found = np.isin(rows[big], c_idx).mean()
+        if found < params.min_big_rim_fraction:
+            return _failure("verification_failed", f"only {100 * found:.0f} % of the {int(big.sum())} large rims predicted "
+                            f"in view are detected (need {100 * params.min_big_rim_fraction:.0f} %)", mode)
+    reason += f"; {lam:.1f} matches expected by chance"
+    order = np.argsort(d_idx)
+    d_idx, c_idx, c2 = d_idx[order], c_idx[order], c2[order]
+    return Identification(d_idx, c_idx, index.catalogue.ids[c_idx], pose, "ok", reason, c2, mode)
+
+
+# --------------------------------------------------------------------------------------- prior mode
+
+
+def _prior_parts(prior):
+    if isinstance(prior, PosePrior):
+        return prior.R_cw, prior.t_cw, prior.covariance
+    if isinstance(prior, PoseEstimate) or (hasattr(prior, "R") and hasattr(prior, "t")):
+        R, t, cov = prior.R, prior.t, getattr(prior, "covariance", None)
+    else:
+        try:
+            R, t, cov = prior
+        except (TypeError, ValueError):
+            raise ValueError("prior: expected a PosePrior, a PoseEstimate or a tuple (R_cw, t_cw, covariance 6x6)") from None
+    R = np.asarray(R, dtype=float)
+    t = np.asarray(t, dtype=float).reshape(-1)
+    if R.shape != (3, 3) or t.shape != (3,) or not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+        raise ValueError("prior: expected a finite 3x3 R_cw and 3-vector t_cw")
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-6):
+        raise ValueError("prior: expected R_cw to be a rotation matrix")
+    if cov is None:
+        raise ValueError("prior: expected a 6x6 covariance (position m, rotation rad), got None")
+    cov = np.asarray(cov, dtype=float)
+    if cov.shape != (6, 6) or not np.all(np.isfinite(cov)) or np.any(np.linalg.eigvalsh(0.5 * (cov + cov.T)) < -1e-9):
+        raise ValueError("prior: expected a finite, positive semi-definite 6x6 covariance")
+    return R, t, 0.5 * (cov + cov.T)
+
+
+def _identify_prior(det, sig, index, K, prior, params):
+    R, t, P = _prior_parts(prior)
+    cat = index.catalogue
+    size = _image_size(K, params)
+    rows = _in_view(index, K, R, t, size)
+    if len(rows) == 0:
+        return _failure("no_hypothesis", "no catalogue crater lies in view of the prior pose", "prior")
+    E0, S_all, ok = _predict_with_cov(cat, rows, K, R, t, P)
+    w, h = size
+    ok &= (E0[:, 0] >= -E0[:, 2]) & (E0[:, 0] <= w - 1 + E0[:, 2]) & (E0[:, 1] >= -E0[:, 2]) & (E0[:, 1] <= h - 1 + E0[:, 2])
+    if not np.any(ok):
+        return _failure("no_hypothesis", "no catalogue rim projects into the image at the prior pose", "prior")
+    # Drop rims below half the smallest detection: no detector reports them, and they are most rims.
+    ok &= E0[:, 2] >= 0.5 * float(det.ellipses[:, 2].min())
+    rows, E0, S_pred = rows[ok], E0[ok], S_all[ok][:, :4, :4]
+    if len(rows) == 0:
+        return _failure("no_hypothesis", "no detectable catalogue rim projects into the image at the prior pose", "prior")
+    m = det.ellipses
+    gate = chi2.ppf(1.0 - params.prior_alpha, 4)
+    # Candidate pairs by centre distance first (the gate's centre extent), then the full 4-D test.
+    reach = np.sqrt(gate * (S_pred[:, 0, 0] + S_pred[:, 1, 1] + float(np.max(sig[:, :2] ** 2)) * 2))
+    near = cKDTree(m[:, :2]).query_ball_point(E0[:, :2], reach)
+    cj = np.repeat(np.arange(len(rows)), [len(v) for v in near])
+    di = np.fromiter((j for v in near for j in v), dtype=int, count=len(cj))
+    if len(di) == 0:
+        return _failure("no_hypothesis", "no detection falls within the prior's predicted rims", "prior")
+    S = S_pred[cj] + np.eye(4) * (sig[di, :4] ** 2)[:, None, :]
+    Sinv = np.linalg.inv(S)
+    # Both axis readings of a detection; the gate uses the closer one.
+    dlt = m[di, :4] - E0[cj, :4]
+    dlt_sw = m[di][:, [0, 1, 3, 2]] - E0[cj, :4]
+    q = np.minimum(np.einsum("ni,nij,nj->n", dlt, Sinv, dlt), np.einsum("ni,nij,nj->n", dlt_sw, Sinv, dlt_sw))
+    keep = q <= gate
+    if not np.any(keep):
+        return _failure("no_hypothesis", "no detection falls within the prior's predicted rims", "prior")
+    di, cj = di[keep], cj[keep]
+    cost = np.full((len(m), len(rows)), 1e6)
+    cost[di, cj] = _gaussian_angle(m[di], E0[cj])
+    di, ci = linear_sum_assignment(cost)
+    keep = cost[di, ci] < 1e6
+    d_idx, c_idx = di[keep], rows[ci[keep]]
+    if len(d_idx) < params.min_matches_prior:
+        return _failure("too_few_detections", f"{len(d_idx)} detections pass the prior gate, fewer than "
+                        f"{params.min_matches_prior}", "prior")
+    pose, d_idx, c_idx, c2, reason = _verify(det, sig, index, K, d_idx, c_idx, params, initial=(R, t),
+                                              min_matches=params.min_matches_prior)
+    if pose is None:
+        return _failure("verification_failed", reason, "prior")
+    return _success(det, sig, index, K, pose, params, d_idx, c_idx, c2, reason, "prior")
+
+
+# ---------------------------------------------------------------------------------- lost in space
+
+
+def _image_triads(e: np.ndarray, k: int) -> np.ndarray:
+    """Triads of detections: each with pairs of its k nearest detections at least as large."""
+    n = len(e)
+    if n < 3:
+        return np.zeros((0, 3), dtype=int)
+    d = np.hypot(e[:, None, 0] - e[None, :, 0], e[:, None, 1] - e[None, :, 1])
+    larger = (e[None, :, 2] >= e[:, None, 2]) & ~np.eye(n, dtype=bool)
+    d = np.where(larger, d, np.inf)
+    order = np.argsort(d, axis=1)[:, :k]
+    valid = np.take_along_axis(d, order, 1) < np.inf
+    nbr = np.where(valid, order, -1)
+    return _triads_from_neighbours(nbr)
+
+
+def _grow(det: Detections, index: CatalogueIndex, K, R, t, size, params, det_tree: cKDTree):
+    """Detections explained by pose (R, t): one-to-one nearest predicted centres within the gate."""
+    cat = index.catalogue
+    rows = _in_view(index, K, R, t, size)
+    if len(rows) == 0:
+        return np.zeros(0, int), np.zeros(0, int)
+    c = cat.centers[rows] @ R.T + t
+    front = c[:, 2] > 0
+    rows, c = rows[front], c[front]
+    uv = (c @ K.T)[:, :2] / c[:, 2:3]
+    a_pred = 0.5 * (K[0, 0] + K[1, 1]) * cat.radii[rows] / c[:, 2]
+    w, h = size
+    vis = (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= h - 1) \
+        & (a_pred >= 0.4 * float(det.ellipses[:, 2].min()))
+    rows, uv, a_pred = rows[vis], uv[vis], a_pred[vis]
+    if len(rows) == 0:
+        return np.zeros(0, int), np.zeros(0, int)
+    gate = params.gate_px + params.gate_rel * a_pred
+    dist, j = det_tree.query(uv, k=1, distance_upper_bound=float(gate.max()))
+    ok = np.isfinite(dist) & (dist <= gate)
+    ok[ok] &= np.abs(np.log(det.ellipses[j[ok], 2] / a_pred[ok])) < math.log(1.35)
+    d_idx, c_idx, dist = j[ok], rows[ok], dist[ok]
+    # One-to-one: a detection claimed by several predictions keeps the nearest.
+    order = np.argsort(dist)
+    _, first = np.unique(d_idx[order], return_index=True)
+    sel = order[first]
+    return d_idx[sel], c_idx[sel]
+
+
+def _identify_lost(det, sig, index, K, params, seed):
+    cat = index.catalogue
+    n = len(det)
+    if n < params.min_matches:
+        return _failure("too_few_detections", f"{n} detections, fewer than {params.min_matches}", "lost_in_space")
+    rng = np.random.default_rng(seed)
+    use = np.argsort(-det.ellipses[:, 2], kind="stable")[: params.max_triad_detections]
+    e = det.ellipses[use]
+    triads = ordered_triads(e[:, :2], _image_triads(e, params.triad_neighbours), -1.0)
+    if len(triads) == 0:
+        return _failure("no_hypothesis", "no non-collinear detection triads", "lost_in_space")
+    conics = ellipse_to_conic(e)
+    rot = cyclic_rotations(triads).reshape(-1, 3)
+    desc = triad_descriptors(conics, rot)
+    finite = np.all(np.isfinite(desc), axis=1)
+    rot, desc = rot[finite], desc[finite]
+    dist, j = index.tree.query(desc, k=2)
+    good = (dist[:, 0] <= params.max_descriptor_distance) & (dist[:, 0] < params.nndr * dist[:, 1])
+    if not np.any(good):
+        return _failure("no_hypothesis", "no triad matched the catalogue index (distance and ratio tests)",
+                        "lost_in_space")
+    hyp_img = use[rot[good]]
+    hyp_cat = index.triads[j[good, 0]]
+    hyp_dist = dist[good, 0]
+    # Votes: a correspondence (detection, crater) supported by several triad matches is likelier right.
+    pairs = np.stack([hyp_img.ravel(), hyp_cat.ravel()], 1)
+    uniq, inv, counts = np.unique(pairs, axis=0, return_inverse=True, return_counts=True)
+    votes = counts[inv.reshape(-1)].reshape(-1, 3).sum(axis=1)
+    tie = rng.random(len(votes))
+    order = np.lexsort((tie, hyp_dist, -votes))[: params.max_hypotheses]
+
+    size = _image_size(K, params)
+    det_tree = cKDTree(det.ellipses[:, :2])
+    best = None
+    tried = set()
+    for h in order:
+        key = (tuple(hyp_img[h]), tuple(hyp_cat[h]))
+        if key in tried:
+            continue
+        tried.add(key)
+        try:
+            pnp = solve_pnp_centres(det.ellipses[hyp_img[h]], cat.subset(hyp_cat[h]), K)
+        except ValueError:
+            continue
+        d_idx, c_idx = _grow(det, index, K, pnp.R, pnp.t, size, params, det_tree)
+        if len(d_idx) >= 4:
+            # Re-pose from every explained detection, then grow again: the triad alone is a weak baseline.
+            try:
+                pnp = solve_pnp_centres(det.ellipses[d_idx], cat.subset(c_idx), K)
+                d_idx, c_idx = _grow(det, index, K, pnp.R, pnp.t, size, params, det_tree)
+            except ValueError:
+                pass
+        if best is None or len(d_idx) > len(best[0]):
+            best = (d_idx, c_idx, pnp)
+        if len(best[0]) >= max(params.min_matches, 0.6 * n):
+            break
+    if best is None or len(best[0]) < params.min_matches:
+        got = 0 if best is None else len(best[0])
+        return _failure("no_hypothesis", f"best hypothesis explains {got} detections, fewer than "
+                        f"{params.min_matches}", "lost_in_space")
+    d_idx, c_idx, pnp = best
+    pose, d_idx, c_idx, c2, reason = _verify(det, sig, index, K, d_idx, c_idx, params, initial=(pnp.R, pnp.t))
+    if pose is None:
+        return _failure("verification_failed", reason, "lost_in_space")
+    return _success(det, sig, index, K, pose, params, d_idx, c_idx, c2, reason, "lost_in_space", seed)
+
+
+# ------------------------------------------------------------------------------------- entry point
+
+
+def identify(detections: Detections, catalogue, K, prior=None, seed: int = 0, *,
+             index: CatalogueIndex | None = None, params: IdentifyParams | None = None,
+             **overrides) -> Identification:
+    """Match detections to catalogue craters and verify the match by the pose it implies.
+
+    Parameters
+    ----------
+    detections : Detections
+        Image ellipses with their 1-sigma uncertainties.
+    catalogue : Catalogue or CatalogueIndex
+        The craters; pass a :class:`CatalogueIndex` (or ``index=``) to reuse its k-d trees across frames:
+        building one for 10,000 craters takes seconds, a query milliseconds.
+    K : array_like, shape (3, 3)
+    prior : PosePrior, PoseEstimate or (R_cw, t_cw, covariance), optional
+        A pose prior with its 6x6 covariance (position m, then rotation rad, as
+        :attr:`PoseEstimate.covariance`). None: lost in space.
+    seed : int
+        Breaks ties between equally ranked hypotheses.
+    index : CatalogueIndex, optional
+    params : IdentifyParams, optional
+    **overrides
+        Fields of :class:`IdentifyParams`, applied over ``params``.
+
+    Returns
+    -------
+    Identification
+        ``pose`` None (and no matches) when verification fails.
+    """
+    if not isinstance(detections, Detections):
+        raise ValueError(f"detections: expected a Detections, got {type(detections).__name__}")
+    if isinstance(catalogue, CatalogueIndex):
+        index = catalogue
+    if index is None:
+        index = CatalogueIndex(catalogue)
+    elif not isinstance(index, CatalogueIndex):
+        raise ValueError(f"index: expected a CatalogueIndex, got {type(index).__name__}")
+    K = np.asarray(K, dtype=float)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or abs(np.linalg.det(K)) < 1e-12:
+        raise ValueError("K: expected a finite, non-singular 3x3 matrix")
+    K = K / K[2, 2]
+    if params is None:
+        params = IdentifyParams(**overrides)
+    elif overrides:
+        params = IdentifyParams(**{**params.__dict__, **overrides})
+    sig = _effective_sigma(detections, params.sigma_floor_px)
+    if prior is not None:
+        result = _identify_prior(detections, sig, index, K, prior, params)
+        if result.ok or not params.fallback_lost_in_space:
+            return result
+        lost = _identify_lost(detections, sig, index, K, params, seed)
+        if lost.ok:
+            return lost
+        return _failure(result.status, f"prior: {result.reason}; lost in space: {lost.reason}", "prior")
+    return _identify_lost(detections, sig, index, K, params, seed)

@@ -1,0 +1,81 @@
+"""Reading sensor images (files or arrays) into the detector's grayscale float form.
+
+The detector takes any 2-D grayscale image: a rendered frame, a real orbiter frame, an 8- or 16-bit
+file, or a float array. Everything that is not such an image is refused here with a one-line
+``ValueError`` naming what is wrong, so that nothing downstream has to handle it.
+"""
+
+from __future__ import annotations
+
+import os
+
+import cv2
+import numpy as np
+
+__all__ = ["read_image", "as_gray_float"]
+
+
+def as_gray_float(image, name: str = "image") -> np.ndarray:
+    """Validate a 2-D grayscale array and return it as float32 (values not rescaled).
+
+    Parameters
+    ----------
+    image : array_like, shape (H, W)
+        Boolean, integer or floating-point values; floats must be finite.
+    name : str
+        Parameter name used in error messages.
+
+    Returns
+    -------
+    ndarray, shape (H, W), float32
+        May have zero size (an empty image): callers treat that as "nothing to detect".
+
+    Raises
+    ------
+    ValueError
+        Not an array of numbers, not 2-D, or non-finite values.
+    """
+    if image is None:
+        raise ValueError(f"{name}: expected a 2-D grayscale array, got None")
+    arr = np.asarray(image)
+    if arr.dtype.kind not in "biuf":
+        raise ValueError(f"{name}: expected a numeric (bool, integer or float) array, got dtype {arr.dtype}")
+    if arr.ndim != 2:
+        raise ValueError(f"{name}: expected a 2-D grayscale array, got shape {arr.shape}")
+    out = arr.astype(np.float32)
+    if not np.all(np.isfinite(out)):
+        raise ValueError(f"{name}: expected finite pixel values, got NaN or inf")
+    return out
+
+
+def read_image(path) -> np.ndarray:
+    """Read an image file (PNG, TIFF, JPEG, ... or ``.npy``) as a 2-D float32 grayscale array.
+
+    Colour images are converted to gray (ITU-R BT.601 weights, OpenCV's ``COLOR_BGR2GRAY``); an alpha
+    channel is dropped. Integer values keep their scale (0-255 or 0-65535).
+
+    Raises
+    ------
+    ValueError
+        The file is missing, empty, not a decodable image, or not grayscale/colour.
+    """
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise ValueError(f"image: expected an existing image file, got {path!r}")
+    if os.path.getsize(path) == 0:
+        raise ValueError(f"image: expected an image file, got an empty file {path!r}")
+    if path.lower().endswith(".npy"):
+        try:
+            arr = np.load(path, allow_pickle=False)
+        except (ValueError, OSError) as exc:
+            raise ValueError(f"image: expected a readable .npy array in {path!r} ({exc})") from None
+    else:
+        data = np.fromfile(path, dtype=np.uint8)
+        arr = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+        if arr is None:
+            raise ValueError(f"image: expected a decodable image file, could not decode {path!r}")
+        if arr.ndim == 3 and arr.shape[2] in (3, 4):
+            arr = cv2.cvtColor(arr[:, :, :3], cv2.COLOR_BGR2GRAY)
+        elif arr.ndim == 3 and arr.shape[2] == 1:
+            arr = arr[:, :, 0]
+    return as_gray_float(arr, name=f"image {path!r}")

@@ -1,0 +1,242 @@
+"""Crater detection on synthetic frames with exact rims, on a real lunar image, and on bad input."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.optimize import linear_sum_assignment
+
+from craternav.nav.detect import (
+    Detections,
+    DetectorParams,
+    detect_craters,
+    estimate_sun_azimuth,
+    image_sun_azimuth_deg,
+    read_detections_csv,
+    write_detections_csv,
+)
+from craternav.nav.imageio import read_image
+from craternav.nav.synthetic import nadir_pose, sun_direction, synthetic_frame
+
+
+def score(det: np.ndarray, gt: np.ndarray, size: int, d_min: float = 20.0):
+    """Recall and precision for rims of diameter >= d_min px, and the matched centre errors.
+
+    A detection matches a true rim when its centre is within 0.25 a_true + 1 px and its semi-major axis
+    within 25 %. Recall counts true rims wholly inside the image; precision counts detections with a
+    diameter >= 0.8 d_min, where a detection of any true rim (also one cut by the border or smaller than
+    d_min) is not a false one.
+    """
+    full = (gt[:, 0] - gt[:, 2] >= 0) & (gt[:, 0] + gt[:, 2] <= size - 1) & (gt[:, 1] - gt[:, 2] >= 0) \
+        & (gt[:, 1] + gt[:, 2] <= size - 1)
+    big_gt = (2 * gt[:, 2] >= d_min) & full
+    big_det = 2 * det[:, 2] >= 0.8 * d_min
+    if len(det) == 0:
+        return 0.0, 1.0, np.zeros(0)
+    d = np.hypot(det[:, None, 0] - gt[None, :, 0], det[:, None, 1] - gt[None, :, 1])
+    ok = (d < 0.25 * gt[None, :, 2] + 1) & (np.abs(det[:, None, 2] / gt[None, :, 2] - 1) < 0.25)
+    cost = np.where(ok, d, 1e6)
+    r, c = linear_sum_assignment(cost)
+    m = cost[r, c] < 1e6
+    r, c = r[m], c[m]
+    recall = np.isin(np.flatnonzero(big_gt), c).mean() if big_gt.any() else 1.0
+    fp = big_det & ~np.isin(np.arange(len(det)), r)
+    precision = 1.0 - fp.sum() / max(big_det.sum(), 1)
+    sel = big_gt[c]
+    return recall, precision, d[r[sel], c[sel]]
+
+
+CASES = [  # (sun elevation, world sun azimuth, tilt, seed): elevations 15-60, azimuths all round
+    (15, 20, 0, 1), (25, 110, 15, 2), (40, 200, 0, 3), (60, 290, 20, 4), (30, 340, 10, 5), (50, 160, 0, 6),
+]
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return [synthetic_frame(384, n_craters=26, diameter_px=(14, 90), sun_elevation_deg=el, sun_azimuth_deg=az,
+                            tilt_deg=tilt, noise=0.015, seed=seed) for el, az, tilt, seed in CASES]
+
+
+@pytest.mark.parametrize("k", range(len(CASES)))
+def test_detection_with_known_sun_meets_targets(frames, k):
+    fr = frames[k]
+    det = detect_craters(fr.image, fr.sun_azimuth_image_deg)
+    recall, precision, err = score(det.ellipses, fr.ellipses, fr.image.shape[0])
+    assert recall >= 0.9
+    assert precision >= 0.95
+    assert np.sqrt(np.mean(err**2)) <= 1.0
+    assert det.sun_azimuth_deg == pytest.approx(fr.sun_azimuth_image_deg)
+
+
+def test_sun_azimuth_is_estimated_and_detection_still_works(frames):
+    for fr in frames:
+        est = estimate_sun_azimuth(fr.image)
+        diff = (est - fr.sun_azimuth_image_deg + 180) % 360 - 180
+        assert abs(diff) < 10, (est, fr.sun_azimuth_image_deg)
+    fr = frames[1]
+    det = detect_craters(fr.image)
+    recall, precision, _ = score(det.ellipses, fr.ellipses, fr.image.shape[0])
+    assert recall >= 0.9 and precision >= 0.95
+
+
+def test_wrong_sun_side_finds_almost_nothing(frames):
+    # Hills, not bowls, under the opposite sun: the lit/shadow pairing is what makes a crater.
+    fr = frames[0]
+    right = detect_craters(fr.image, fr.sun_azimuth_image_deg)
+    wrong = detect_craters(fr.image, fr.sun_azimuth_image_deg + 180)
+    assert len(wrong) < 0.4 * len(right)
+    recall_wrong, _, _ = score(wrong.ellipses, fr.ellipses, fr.image.shape[0])
+    assert recall_wrong < 0.2
+
+
+def test_uncertainties_are_calibrated(frames):
+    z = []
+    for fr in frames[:4]:
+        det = detect_craters(fr.image, fr.sun_azimuth_image_deg)
+        gt = fr.ellipses
+        d = np.hypot(det.ellipses[:, None, 0] - gt[None, :, 0], det.ellipses[:, None, 1] - gt[None, :, 1])
+        j = np.argmin(d, axis=1)
+        ok = d[np.arange(len(det)), j] < 0.25 * gt[j, 2]
+        z.append((det.ellipses[ok, :2] - gt[j[ok], :2]) / det.sigma[ok, :2])
+    zrms = np.sqrt(np.mean(np.concatenate(z) ** 2))
+    assert 0.3 < zrms < 2.0
+
+
+def test_image_dtypes_and_scales_give_the_same_detections(frames):
+    fr = frames[2]
+    f = detect_craters(fr.image, fr.sun_azimuth_image_deg)
+    u16 = detect_craters((fr.image * 65535).astype(np.uint16), fr.sun_azimuth_image_deg)
+    u8 = detect_craters((fr.image * 255).round().astype(np.uint8), fr.sun_azimuth_image_deg)
+    assert abs(len(u16) - len(f)) <= 1 and abs(len(u8) - len(f)) <= 2
+    for other in (u16, u8):
+        recall, precision, _ = score(other.ellipses, fr.ellipses, fr.image.shape[0])
+        assert recall >= 0.9 and precision >= 0.95
+
+
+def test_min_diameter_is_respected(frames):
+    det = detect_craters(frames[0].image, frames[0].sun_azimuth_image_deg, min_diameter_px=30)
+    assert len(det) > 0 and np.all(2 * det.ellipses[:, 2] >= 0.8 * 30)
+
+
+def test_edge_drawing_baseline_runs_and_finds_closed_rims(frames):
+    fr = frames[5]  # high sun: rims are closed edges, what Edge Drawing can see
+    det = detect_craters(fr.image, method="edge_drawing")
+    assert isinstance(det, Detections) and len(det) > 0
+    recall, _, _ = score(det.ellipses, fr.ellipses, fr.image.shape[0])
+    assert recall > 0.2
+    assert np.all(det.ellipses[:, 2] >= det.ellipses[:, 3])
+
+
+def test_image_sun_azimuth_of_a_nadir_camera():
+    R, t = nadir_pose(1000.0)
+    K = np.array([[500.0, 0, 255.5], [0, 500.0, 255.5], [0, 0, 1]])
+    # Image +u is east and +v is south at zero yaw: a sun in the east is at 0 deg, in the north at -90.
+    assert image_sun_azimuth_deg(sun_direction(90, 30), K, R, t) == pytest.approx(0.0, abs=1e-6)
+    assert image_sun_azimuth_deg(sun_direction(0, 30), K, R, t) == pytest.approx(-90.0, abs=1e-6)
+
+
+def test_real_lunar_image_runs_and_finds_plausible_craters():
+    data = pytest.importorskip("skimage.data")
+    img = data.moon()
+    det = detect_craters(img)
+    # No labels: the big fresh crater (upper left, ~50 px across) must be found, lit from the left.
+    assert len(det) >= 5
+    assert abs((det.sun_azimuth_deg - 180 + 180) % 360 - 180) < 30
+    big = np.hypot(det.ellipses[:, 0] - 120, det.ellipses[:, 1] - 88) < 8
+    assert np.any(big & (det.ellipses[:, 2] > 20))
+    assert np.all(np.isfinite(det.sigma)) and np.all(det.score > 0)
+
+
+# ------------------------------------------------------------------------------- bad input, files
+
+
+@pytest.mark.parametrize("image", [np.zeros((0, 0)), np.zeros((0, 10)), np.full((64, 64), 7.0),
+                                   np.zeros((64, 64), np.uint8), np.ones((5, 5))])
+def test_empty_constant_or_tiny_images_give_no_detections(image):
+    det = detect_craters(image)
+    assert len(det) == 0 and det.ellipses.shape == (0, 5)
+
+
+@pytest.mark.parametrize("image", [np.zeros((8, 8, 3)), np.array(["a", "b"]), np.zeros((8, 8), complex),
+                                   np.full((16, 16), np.nan), None, [[object()]]])
+def test_wrong_arrays_raise_a_clear_error(image):
+    with pytest.raises(ValueError, match="image"):
+        detect_craters(image)
+
+
+def test_bad_parameters_raise():
+    img = np.zeros((32, 32))
+    with pytest.raises(ValueError, match="method"):
+        detect_craters(img, method="hough")
+    with pytest.raises(ValueError, match="sun_azimuth_deg"):
+        detect_craters(img, sun_azimuth_deg=float("nan"))
+    with pytest.raises(ValueError, match="min_diameter_px"):
+        DetectorParams(min_diameter_px=1)
+    with pytest.raises(TypeError):
+        detect_craters(img, no_such_parameter=3)
+
+
+def test_unreadable_files_raise_a_clear_error(tmp_path):
+    with pytest.raises(ValueError, match="existing"):
+        read_image(tmp_path / "missing.png")
+    empty = tmp_path / "empty.png"
+    empty.write_bytes(b"")
+    with pytest.raises(ValueError, match="empty"):
+        read_image(empty)
+    junk = tmp_path / "junk.png"
+    junk.write_bytes(b"this is not an image")
+    with pytest.raises(ValueError, match="decod"):
+        read_image(junk)
+    bad_npy = tmp_path / "a.npy"
+    np.save(bad_npy, np.zeros((4, 4, 4)))
+    with pytest.raises(ValueError, match="2-D"):
+        read_image(bad_npy)
+
+
+def test_read_image_converts_colour_files(tmp_path):
+    import cv2
+
+    rgb = np.zeros((20, 30, 3), np.uint8)
+    rgb[..., 1] = 200
+    cv2.imwrite(str(tmp_path / "c.png"), rgb)
+    gray = read_image(tmp_path / "c.png")
+    assert gray.shape == (20, 30) and gray.dtype == np.float32 and np.all(gray > 100)
+
+
+def test_detections_csv_round_trip(tmp_path, frames):
+    det = detect_craters(frames[0].image, frames[0].sun_azimuth_image_deg)
+    path = tmp_path / "det.csv"
+    write_detections_csv(path, det)
+    back = read_detections_csv(path)
+    np.testing.assert_allclose(back.ellipses, det.ellipses)
+    np.testing.assert_allclose(back.sigma, det.sigma)
+    np.testing.assert_allclose(back.score, det.score)
+    assert not list(tmp_path.glob(".detections-*"))
+
+
+def test_detections_csv_errors(tmp_path):
+    p = tmp_path / "bad.csv"
+    p.write_text("x,y,a,b\n1,2,3,4\n")
+    with pytest.raises(ValueError, match="theta"):
+        read_detections_csv(p)
+    p.write_text("x,y,a,b,theta\n1,2,three,4,0\n")
+    with pytest.raises(ValueError, match="row 2, column a"):
+        read_detections_csv(p)
+    p.write_text("x,y,a,b,theta\n1,2,3,4,0.5\n")
+    d = read_detections_csv(p)
+    assert len(d) == 1 and d.ellipses[0, 2] == 4 and d.ellipses[0, 3] == 3
+    assert d.ellipses[0, 4] == pytest.approx(0.5 + math.pi / 2 - math.pi)
+
+
+def test_detections_validate_their_arrays():
+    with pytest.raises(ValueError, match="sigma"):
+        Detections(np.zeros((2, 5)) + [1, 1, 2, 1, 0], np.zeros((3, 5)), np.zeros(2))
+    with pytest.raises(ValueError, match="a >= b"):
+        Detections(np.array([[1.0, 1, 1, 2, 0]]), np.zeros((1, 5)), np.zeros(1))
+
+
+def test_read_image_is_exported_where_the_cli_imports_it():
+    import craternav.nav.detect as detect
+    import craternav.nav.imageio as imageio
+
+    assert detect.read_image is imageio.read_image

@@ -1,0 +1,178 @@
+"""Crater identification: lost in space, with a prior, under noise and false detections; never a wrong pose."""
+
+import numpy as np
+import pytest
+
+from craternav.nav.catalogue import Catalogue
+from craternav.nav.crlb import rotation_angle
+from craternav.nav.detect import Detections
+from craternav.nav.identify import (
+    CatalogueIndex,
+    IdentifyParams,
+    ellipse_chi2,
+    gaussian_angle_distance,
+    identify,
+)
+from craternav.nav.pose import PoseEstimate
+from craternav.nav.synthetic import nadir_pose, synthetic_catalogue, synthetic_detections
+
+K = np.array([[1236.1, 0, 511.5], [0, 1236.1, 511.5], [0, 0, 1]])
+
+
+@pytest.fixture(scope="module")
+def index():
+    return CatalogueIndex(synthetic_catalogue(3000, half_extent_m=16_000.0, seed=11))
+
+
+def _views(n, seed, alt=(4000.0, 12000.0)):
+    rng = np.random.default_rng(seed)
+    for k in range(n):
+        a = rng.uniform(*alt)
+        R, _ = nadir_pose(a, rng.uniform(0, 25), rng.uniform(-180, 180))
+        pos = np.r_[rng.uniform(-11_000, 11_000, 2), a]
+        yield k, R, -R @ pos, pos
+
+
+def _is_wrong(res, R, pos):
+    err = np.linalg.norm(res.pose.position - pos)
+    return err > 0.02 * pos[2] or np.degrees(rotation_angle(res.pose.R, R)) > 1.0
+
+
+def test_lost_in_space_identifies_noisy_frames(index):
+    eligible = correct = 0
+    for k, R, t, pos in _views(20, seed=1):
+        det, truth = synthetic_detections(index.catalogue, K, R, t, sigma_px=0.5, seed=k)
+        if len(det) < 6:
+            continue
+        eligible += 1
+        res = identify(det, index, K, seed=k)
+        if res.ok:
+            assert not _is_wrong(res, R, pos)
+            right = np.mean(truth[res.detection_index] == res.catalogue_index)
+            correct += right >= 0.95 and len(res.detection_index) >= 0.8 * len(det)
+    assert eligible >= 15
+    assert correct >= 0.95 * eligible
+
+
+def test_no_wrong_pose_with_thirty_percent_false_detections(index):
+    accepted = 0
+    for k, R, t, pos in _views(30, seed=2):
+        det, truth = synthetic_detections(index.catalogue, K, R, t, sigma_px=0.5, false_fraction=0.3, seed=100 + k)
+        res = identify(det, index, K, seed=k)
+        if res.ok:
+            accepted += 1
+            assert not _is_wrong(res, R, pos)
+            # Every false detection that was matched sits on a real rim within its gate (indistinguishable).
+            assert np.mean(truth[res.detection_index] == res.catalogue_index) >= 0.9
+    assert accepted >= 0.8 * 30
+
+
+def test_random_ellipses_never_give_a_pose(index):
+    rng = np.random.default_rng(5)
+    for k in range(15):
+        n = int(rng.integers(6, 40))
+        a = rng.uniform(10, 60, n)
+        e = np.c_[rng.uniform(0, 1023, (n, 2)), a, a * rng.uniform(0.7, 1.0, n), rng.uniform(-1.5, 1.5, n)]
+        det = Detections(e, np.full((n, 5), 0.5), np.ones(n))
+        res = identify(det, index, K, seed=k)
+        assert res.pose is None and res.status in ("no_hypothesis", "verification_failed")
+        assert len(res.detection_index) == 0 and res.reason
+
+
+def test_prior_mode_assigns_with_an_uncertain_prior(index):
+    rng = np.random.default_rng(7)
+    for k, R, t, pos in _views(6, seed=3):
+        det, truth = synthetic_detections(index.catalogue, K, R, t, sigma_px=0.5, false_fraction=0.2, seed=k)
+        cov = np.diag([40.0**2] * 3 + [np.radians(0.3) ** 2] * 3)
+        dp = rng.multivariate_normal(np.zeros(6), cov)
+        w = dp[3:]
+        th = np.linalg.norm(w)
+        Wx = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]]) / max(th, 1e-12)
+        R0 = (np.eye(3) + np.sin(th) * Wx + (1 - np.cos(th)) * Wx @ Wx) @ R
+        p0 = pos + dp[:3]
+        prior = PoseEstimate(R=R0, t=-R0 @ p0, covariance=cov)
+        res = identify(det, index, K, prior=prior, fallback_lost_in_space=False)
+        assert res.ok and res.mode == "prior", res.reason
+        assert not _is_wrong(res, R, pos)
+        assert np.mean(truth[res.detection_index] == res.catalogue_index) >= 0.95
+
+
+def test_a_wrong_prior_fails_cleanly_or_falls_back(index):
+    _, R, t, pos = next(_views(1, seed=4))
+    det, _ = synthetic_detections(index.catalogue, K, R, t, sigma_px=0.5, seed=0)
+    far = pos + [3000.0, -2500.0, 0.0]
+    prior = (R, -R @ far, np.diag([20.0**2] * 3 + [np.radians(0.1) ** 2] * 3))
+    res = identify(det, index, K, prior=prior, fallback_lost_in_space=False)
+    assert res.pose is None and res.mode == "prior" and res.status != "ok"
+    res = identify(det, index, K, prior=prior)
+    assert res.ok and res.mode == "lost_in_space" and not _is_wrong(res, R, pos)
+
+
+def test_too_few_detections(index):
+    det = Detections(np.array([[100.0, 100, 20, 18, 0], [300, 300, 25, 24, 0], [500, 200, 30, 29, 0]]),
+                     np.full((3, 5), 0.5), np.ones(3))
+    res = identify(det, index, K)
+    assert res.status == "too_few_detections" and res.pose is None
+    res = identify(Detections.empty(), index, K)
+    assert res.status == "too_few_detections"
+
+
+def test_catalogue_or_index_give_the_same_answer():
+    cat = synthetic_catalogue(400, half_extent_m=5000.0, seed=3)
+    R, _ = nadir_pose(6000.0, 10.0, 30.0)
+    pos = np.array([200.0, -300.0, 6000.0])
+    det, _ = synthetic_detections(cat, K, R, -R @ pos, sigma_px=0.5, min_diameter_px=12, seed=1)
+    a = identify(det, cat, K)
+    b = identify(det, CatalogueIndex(cat), K)
+    assert a.status == b.status
+    np.testing.assert_array_equal(a.detection_index, b.detection_index)
+    np.testing.assert_array_equal(a.catalogue_ids, b.catalogue_ids)
+
+
+def test_gaussian_angle_distance_properties():
+    e = np.array([[100.0, 100, 20, 15, 0.3], [130, 90, 25, 20, -0.4], [600, 600, 20, 15, 0.3]])
+    D = gaussian_angle_distance(e, e)
+    np.testing.assert_allclose(np.diag(D), 0.0, atol=1e-6)
+    np.testing.assert_allclose(D, D.T, atol=1e-12)
+    assert D[0, 2] == pytest.approx(np.pi / 2, abs=1e-6)
+    shifted = e[:1] + [[2.0, 0, 0, 0, 0]]
+    more = e[:1] + [[6.0, 0, 0, 0, 0]]
+    assert 0 < gaussian_angle_distance(e[:1], shifted)[0, 0] < gaussian_angle_distance(e[:1], more)[0, 0]
+
+
+def test_ellipse_chi2_reads_swapped_axes_of_near_circles():
+    pred = np.array([[10.0, 10, 20.0, 19.9, 0.0]])
+    meas = np.array([[10.0, 10, 20.0, 19.9, np.pi / 2 - 1e-3]])  # axes swapped by noise: same ellipse
+    sig = np.array([[0.5, 0.5, 0.5, 0.5, 0.01]])
+    assert ellipse_chi2(meas, pred, sig)[0] < 1.0
+    assert ellipse_chi2(pred + [[1.0, 0, 0, 0, 0]], pred, sig)[0] == pytest.approx(4.0)
+
+
+def test_bad_input_raises(index):
+    det = Detections(np.array([[100.0, 100, 20, 18, 0]] * 6), np.full((6, 5), 0.5), np.ones(6))
+    with pytest.raises(ValueError, match="detections"):
+        identify(np.zeros((6, 5)), index, K)
+    with pytest.raises(ValueError, match="K"):
+        identify(det, index, np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="prior"):
+        identify(det, index, K, prior=(np.eye(3), np.zeros(3), None))
+    with pytest.raises(ValueError, match="prior"):
+        identify(det, index, K, prior="nadir")
+    with pytest.raises(ValueError, match="min_matches"):
+        IdentifyParams(min_matches=2)
+    with pytest.raises(ValueError, match="catalogue"):
+        CatalogueIndex(Catalogue(np.arange(2), np.zeros((2, 3)), np.tile([0, 0, 1.0], (2, 1)), np.ones(2)))
+
+
+def test_pose_prior_from_sigmas(index):
+    from craternav.nav.identify import PosePrior
+
+    _, R, t, pos = next(_views(1, seed=8))
+    det, truth = synthetic_detections(index.catalogue, K, R, t, sigma_px=0.5, seed=3)
+    prior = PosePrior(R_cw=R, t_cw=-R @ (pos + [15.0, -10.0, 5.0]), position_sigma_m=30.0,
+                      attitude_sigma_rad=np.radians(0.2))
+    assert prior.covariance.shape == (6, 6)
+    res = identify(det, index, K, prior=prior, fallback_lost_in_space=False)
+    assert res.ok and res.mode == "prior" and not _is_wrong(res, R, pos)
+    with pytest.raises(ValueError, match="position_sigma_m"):
+        PosePrior(R_cw=R, t_cw=t)

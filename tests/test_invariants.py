@@ -1,0 +1,88 @@
+"""Projective invariants of coplanar crater rims: unchanged by homographies and by the camera."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from craternav.nav.conics import ellipse_to_conic, plane_conics, project_crater_ellipses
+from craternav.nav.invariants import (
+    adjugate,
+    cyclic_rotations,
+    ordered_triads,
+    pair_invariant,
+    triad_descriptors,
+    triad_invariants,
+)
+from craternav.nav.synthetic import nadir_pose
+
+
+def _random_homography(rng):
+    H = np.eye(3) + rng.normal(0, 0.3, (3, 3))
+    H[2, :2] = rng.normal(0, 1e-3, 2)  # a real projective part, kept small enough not to cut the conics
+    return H
+
+
+def _map_conic(A, H):
+    Hinv = np.linalg.inv(H)
+    return Hinv.T @ A @ Hinv
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 10_000))
+def test_triad_invariants_are_unchanged_by_random_homographies(seed):
+    rng = np.random.default_rng(seed)
+    A = plane_conics(np.c_[rng.uniform(-300, 300, (3, 2))], rng.uniform(10, 60, 3))
+    H = _random_homography(rng)
+    # Any overall scale and sign of a conic is irrelevant, too.
+    B = np.array([s * _map_conic(a, H) for a, s in zip(A, rng.uniform(-5, 5, 3))])
+    np.testing.assert_allclose(triad_invariants(*B), triad_invariants(*A), rtol=1e-7, atol=1e-9)
+    np.testing.assert_allclose(pair_invariant(B[0], B[1]), pair_invariant(A[0], A[1]), rtol=1e-8)
+
+
+def test_invariants_of_projected_rims_match_the_plane_under_tilted_views():
+    rng = np.random.default_rng(3)
+    K = np.array([[1236.1, 0, 511.5], [0, 1236.1, 511.5], [0, 0, 1]])
+    c = np.c_[rng.uniform(-500, 500, (5, 2)), np.zeros(5)]
+    r = rng.uniform(30, 90, 5)
+    triads = np.array([[0, 1, 2], [1, 3, 4], [0, 2, 4]])
+    world = ordered_triads(c[:, :2], triads, +1.0)
+    d_world = triad_descriptors(plane_conics(c, r), world)
+    for tilt, yaw in [(0, 0), (25, 40), (40, -130)]:
+        R, t = nadir_pose(3000.0, tilt, yaw)
+        e, ok = project_crater_ellipses(c, np.tile([0, 0, 1.0], (5, 1)), r, K, R, t)
+        assert ok.all()
+        img = ordered_triads(e[:, :2], triads, -1.0)
+        # Counter-clockwise in the world seen from above is clockwise in the image: same order.
+        np.testing.assert_array_equal(img, world)
+        np.testing.assert_allclose(triad_descriptors(ellipse_to_conic(e), img), d_world, atol=1e-8)
+
+
+def test_cyclic_rotation_shifts_the_pairs_and_keeps_the_triad_term():
+    rng = np.random.default_rng(0)
+    A = plane_conics(rng.uniform(-200, 200, (3, 2)), rng.uniform(10, 40, 3))
+    rot = cyclic_rotations(np.array([[0, 1, 2]]))
+    d = [triad_descriptors(A, r)[0] for r in rot]
+    np.testing.assert_allclose(d[1][:6], np.roll(d[0][:6], -2), rtol=1e-10)
+    # I_ijk is the mixed discriminant of the three conics: symmetric in them.
+    assert d[1][6] == pytest.approx(d[0][6], rel=1e-10) == d[2][6]
+    assert not np.allclose(d[1][:6], d[0][:6])
+
+
+def test_ordering_drops_collinear_triads_and_flips_to_one_handedness():
+    p = np.array([[0.0, 0], [10, 0], [20, 0.1], [0, 10]])
+    out = ordered_triads(p, np.array([[0, 1, 2], [0, 3, 1], [0, 1, 3]]), +1.0)
+    np.testing.assert_array_equal(out, [[0, 1, 3], [0, 1, 3]])
+
+
+def test_adjugate_matches_det_times_inverse_and_handles_singular():
+    rng = np.random.default_rng(1)
+    M = rng.normal(size=(10, 3, 3))
+    np.testing.assert_allclose(adjugate(M), np.linalg.det(M)[:, None, None] * np.linalg.inv(M), atol=1e-10)
+    S = np.outer([1.0, 2, 3], [4.0, 5, 6])
+    assert np.all(np.isfinite(adjugate(S)))
+
+
+def test_degenerate_conic_is_refused():
+    with pytest.raises(ValueError, match="conic"):
+        pair_invariant(np.zeros((3, 3)), np.eye(3))
