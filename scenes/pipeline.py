@@ -33,6 +33,7 @@ class World:
     scene: Scene
     K: np.ndarray
     truth: object          # nav Catalogue of the surviving craters (ground truth)
+    on_dem: object         # every crater whose rim is on the DEM, surviving or not (scores precision)
     nav_map: object        # the catalogue navigation matches against (true or degraded)
     renderer: object
     index: object = None   # identification index over nav_map, built on first use
@@ -100,7 +101,7 @@ def load_world(scene_path: str | Path, terrain_dir: str | Path) -> World:
     if key in _WORLDS:
         return _WORLDS[key]
     from craternav import terrain as T
-    from craternav.nav.catalogue import read_catalogue_csv
+    from craternav.nav.catalogue import Catalogue, read_catalogue_csv
     from craternav.render import Renderer
 
     scene = load_scene(scene_path)
@@ -110,9 +111,11 @@ def load_world(scene_path: str | Path, terrain_dir: str | Path) -> World:
     renderer = Renderer(vertices, faces, width=m.camera.width, height=m.camera.height, spp=m.render.spp,
                         bsdf=m.render.bsdf, bsdf_params=dict(m.render.bsdf_params), sun_model=m.sun.model)
     truth = read_catalogue_csv(Path(terrain_dir) / "craters.csv")
+    drawn = tile.catalogue.subset(tile.catalogue.in_tile & ~tile.catalogue.destroyed & ~tile.catalogue.erased)
+    on_dem = Catalogue(drawn.id, drawn.centers, drawn.normals, drawn.radius)
     extent = float(tile.dem.shape[1] * tile.spacing_m)
     nav_map = degrade_catalogue(truth, m.nav.map, scene.seed, extent)
-    world = World(scene, m.camera.K(), truth, nav_map, renderer)
+    world = World(scene, m.camera.K(), truth, on_dem, nav_map, renderer)
     _WORLDS.clear()  # one terrain per worker at a time: a long sweep of scenes must not pile up scenes
     _WORLDS[key] = world
     return world
@@ -133,9 +136,12 @@ def render_frame(world: World, spec: FrameSpec) -> dict:
     ids, ellipses = visible_craters(cat.ids, cat.centers, cat.normals, cat.radii, world.K, spec.R_cw, spec.t_cw,
                                     width, height, result.depth)
     mask = crater_id_mask(result.depth, world.K, spec.R_cw, spec.t_cw, cat.ids, cat.centers, cat.normals, cat.radii)
+    real = world.on_dem
+    _, real_ellipses = visible_craters(real.ids, real.centers, real.normals, real.radii, world.K, spec.R_cw,
+                                       spec.t_cw, width, height, result.depth)
     return {
         "image": image, "depth": result.depth, "normals": result.normals, "mask": mask,
-        "sun_direction_w": sun_w, "truth_ids": ids, "truth_ellipses": ellipses,
+        "sun_direction_w": sun_w, "truth_ids": ids, "truth_ellipses": ellipses, "real_ellipses": real_ellipses,
         "t_render_s": time.perf_counter() - t0,
     }
 
@@ -205,8 +211,14 @@ def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
     return math.degrees(math.acos(float(np.clip(c, -1.0, 1.0))))
 
 
-def score_frame(spec: FrameSpec, truth_ids, truth_ellipses, nav: dict | None, min_diameter_px: float) -> dict:
-    """One row of ``results.csv``: detection recall and precision, identification and pose errors."""
+def score_frame(spec: FrameSpec, truth_ids, truth_ellipses, nav: dict | None, min_diameter_px: float,
+                real_ellipses=None) -> dict:
+    """One row of ``results.csv``: detection recall and precision, identification and pose errors.
+
+    Recall counts the visible catalogue rims of at least ``min_diameter_px`` that a detection matches;
+    precision counts the detections of at least that size that match a visible rim of ``real_ellipses`` (every
+    crater on the DEM, also those the catalogue leaves out as obscured; the catalogue's own when not given).
+    """
     altitude = float(spec.position[2])
     row = {"frame": spec.index, "altitude_m": altitude, "sun_azimuth_deg": spec.sun_azimuth_deg,
            "sun_elevation_deg": spec.sun_elevation_deg,
@@ -220,7 +232,7 @@ def score_frame(spec: FrameSpec, truth_ids, truth_ellipses, nav: dict | None, mi
     matched_t = np.zeros(len(truth_ellipses), bool)
     matched_t[it] = True
     matched_f = np.zeros(len(det), bool)
-    matched_f[jf] = True
+    matched_f[match_ellipses(truth_ellipses if real_ellipses is None else real_ellipses, det)[1]] = True
     err = det[jf, :2] - truth_ellipses[it, :2]
     big_pairs = big_t[it]
     row.update({

@@ -97,3 +97,23 @@ def test_atomic_write_leaves_nothing_on_failure(tmp_path, monkeypatch):
     with pytest.raises(OSError):
         atomic_write_bytes(tmp_path / "b.bin", b"123")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json"]
+
+
+def test_score_counts_real_but_uncatalogued_craters_as_true_detections():
+    from types import SimpleNamespace
+
+    from craternav.scenes.frames import FrameSpec
+    from craternav.scenes.pipeline import score_frame
+
+    R = attitude_to_R_cw(0, 0, 0)
+    spec = FrameSpec(0, R, -R @ np.array([0, 0, 2000.0]), 45.0, 30.0, 1)
+    truth = np.array([[100, 100, 20, 18, 0.0]])
+    real = np.array([[100, 100, 20, 18, 0.0], [400, 400, 15, 15, 0.0]])     # the second is 'obscured'
+    det = np.array([[100.5, 100, 20, 18, 0.0], [400, 400.5, 15, 14, 0.0], [700, 700, 30, 30, 0.0]])
+    nav = {"detections": SimpleNamespace(ellipses=det),
+           "identification": SimpleNamespace(matches={0: 7}, pose=None, reason="test"),
+           "t_detect_s": 0.0, "t_identify_s": 0.0}
+    row = score_frame(spec, np.array([7]), truth, nav, 20.0, real)
+    assert row["recall"] == 1.0 and row["precision"] == pytest.approx(2 / 3)
+    assert row["n_correct_ids"] == 1 and row["pose_ok"] is False and row["status"] == "test"
+    assert score_frame(spec, np.array([7]), truth, nav, 20.0)["precision"] == pytest.approx(1 / 3)

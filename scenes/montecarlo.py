@@ -1,0 +1,423 @@
+"""The seed's Monte Carlo study (Gao et al. 2015, Table 1, figures 5-8), for every pose solver.
+
+``run_study(scene, out_dir)`` reads a scene file such as ``scenes/table1.toml`` and runs, for each
+condition of its two sweeps, ``trials`` random crater layouts with the paper's noise on the image
+ellipses, solving each with the seed's linear method, OpenCV PnP on the centres and the project's
+maximum-likelihood estimator; the Cramer-Rao bound of each trial's geometry is computed alongside.
+It writes ``trials.csv`` (one row per trial and solver), ``summary.json`` and four PNG figures:
+position and attitude error against crater size (figures 5-6) and against altitude (figures 7-8).
+
+References
+----------
+.. [1] Gao, Shao, Leng, Xi, "An attitude and position determination algorithm of lander based on
+       craters", J. Deep Space Exploration 2(3):241-245, 2015, Table 1, eq. 19, figures 5-8.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import time
+import tomllib
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from craternav.nav.conics import ellipse_to_conic, plane_conics, project_crater_ellipses
+from craternav.nav.crlb import crlb_covariance, rotation_angle
+from craternav.nav.pose import estimate_pose, solve_linear, solve_pnp_centres
+from craternav.nav.types import Camera, wrap_angle
+
+__all__ = ["StudyConfig", "load_study", "run_study", "simulate", "summarise", "write_figures", "SOLVERS"]
+
+SOLVERS = ("linear", "pnp", "mle")
+# A trial counts as a catastrophic outlier when its position error exceeds this many CRLB RMS.
+OUTLIER_FACTOR = 5.0
+# Nadir camera: x east, y south, z down (CONTRACT.md's camera axes looking at the ground).
+_R_NADIR = np.diag([1.0, -1.0, -1.0])
+
+
+@dataclass(frozen=True)
+class StudyConfig:
+    """The parameters of the Monte Carlo study (see ``scenes/table1.toml`` for their meaning)."""
+
+    width_px: int
+    height_px: int
+    fov_deg: float
+    attitude_deg: tuple
+    position_m: tuple
+    center_px: float
+    axis_px: float
+    tilt_deg: float
+    count: int
+    spread_fraction: float
+    trials: int
+    seed: int
+    workers: int
+    size_radius_m: tuple
+    alt_altitude_m: tuple
+    alt_radius_m: float
+    tilt_arc_px: float
+    tilt_arc_noise_px: float
+
+    def __post_init__(self):
+        positive = ("width_px", "height_px", "fov_deg", "center_px", "axis_px", "tilt_deg", "spread_fraction",
+                    "trials", "workers", "alt_radius_m", "tilt_arc_noise_px")
+        for name in positive:
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v <= 0:
+                raise ValueError(f"{name}: expected a number > 0, got {v!r}")
+        if not isinstance(self.count, int) or self.count < 3:
+            raise ValueError(f"count: expected an integer >= 3, got {self.count!r}")
+        if not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed: expected a non-negative integer, got {self.seed!r}")
+        if not 0 <= self.tilt_arc_px:
+            raise ValueError(f"tilt_arc_px: expected a number >= 0, got {self.tilt_arc_px!r}")
+        for name, n in (("attitude_deg", 3), ("position_m", 3)):
+            v = getattr(self, name)
+            if len(v) != n or not all(isinstance(x, (int, float)) and math.isfinite(x) for x in v):
+                raise ValueError(f"{name}: expected {n} finite numbers, got {v!r}")
+        if self.position_m[2] <= 0:
+            raise ValueError(f"position_m: expected a positive altitude (z), got {self.position_m[2]!r}")
+        for name in ("size_radius_m", "alt_altitude_m"):
+            v = getattr(self, name)
+            if not v or not all(isinstance(x, (int, float)) and math.isfinite(x) and x > 0 for x in v):
+                raise ValueError(f"{name}: expected a non-empty list of numbers > 0, got {v!r}")
+
+    def camera(self) -> Camera:
+        return Camera.from_fov(self.width_px, self.height_px, self.fov_deg)
+
+    def attitude(self) -> np.ndarray:
+        """``R_cw``: the nadir camera turned about its own x, y, z axes by ``attitude_deg``."""
+        turn = Rotation.from_euler("XYZ", self.attitude_deg, degrees=True).as_matrix()
+        return (_R_NADIR.T @ turn).T
+
+    def conditions(self) -> list[tuple[str, float]]:
+        return [("size", float(r)) for r in self.size_radius_m] + [("altitude", float(h)) for h in self.alt_altitude_m]
+
+
+_KEYS = {
+    "camera": {"width_px": "width_px", "height_px": "height_px", "fov_deg": "fov_deg"},
+    "pose": {"attitude_deg": "attitude_deg", "position_m": "position_m"},
+    "noise": {"center_px": "center_px", "axis_px": "axis_px", "tilt_deg": "tilt_deg"},
+    "craters": {"count": "count", "spread_fraction": "spread_fraction"},
+    "study": {"trials": "trials", "seed": "seed", "workers": "workers"},
+    "size_sweep": {"radius_m": "size_radius_m"},
+    "altitude_sweep": {"altitude_m": "alt_altitude_m", "radius_m": "alt_radius_m", "tilt_arc_px": "tilt_arc_px",
+                       "tilt_arc_noise_px": "tilt_arc_noise_px"},
+}
+
+_FIELD_KEYS = {field: (table, key) for table, keys in _KEYS.items() for key, field in keys.items()}
+
+
+def load_study(scene_path) -> StudyConfig:
+    """Read and validate a Monte Carlo scene file; errors name the file and the key."""
+    path = os.fspath(scene_path)
+    try:
+        with open(path, "rb") as fh:
+            doc = tomllib.load(fh)
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: expected a TOML file, got a parse error: {exc}") from None
+    kwargs = {}
+    for table, keys in _KEYS.items():
+        section = doc.get(table)
+        if not isinstance(section, dict):
+            raise ValueError(f"{path}: expected a [{table}] table")
+        for key, field in keys.items():
+            if key not in section:
+                raise ValueError(f"{path}: [{table}] {key}: expected a value, got none")
+            value = section[key]
+            kwargs[field] = tuple(value) if isinstance(value, list) else value
+    try:
+        return StudyConfig(**kwargs)
+    except ValueError as exc:
+        field, _, what = str(exc).partition(": ")
+        table, key = _FIELD_KEYS[field]
+        raise ValueError(f"{path}: [{table}] {key}: {what}") from None
+
+
+# ------------------------------------------------------------------------------------------- one trial
+
+
+def _layout(cfg: StudyConfig, R, p, radius, K, rng):
+    """Rim centres on z = 0 around the optical axis' ground point: every rim inside the image,
+    no overlaps, centres not near-collinear (redrawn until so)."""
+    axis_w = R[2]  # optical axis in the world
+    ground = p - axis_w * (p[2] / axis_w[2])
+    half = cfg.spread_fraction * p[2]
+    n = np.tile([0.0, 0.0, 1.0], (cfg.count, 1))
+    r = np.full(cfg.count, radius)
+    t = -R @ p
+    for _ in range(10000):
+        c = np.c_[ground[:2] + rng.uniform(-half, half, (cfg.count, 2)), np.zeros(cfg.count)]
+        d = np.linalg.norm(c[:, None, :2] - c[None, :, :2], axis=-1) + np.eye(cfg.count) * 1e18
+        if d.min() <= 2.2 * radius:
+            continue
+        s = np.linalg.svd(c[:, :2] - c[:, :2].mean(axis=0), compute_uv=False)
+        if s[1] < 0.2 * s[0]:
+            continue
+        e, ok = project_crater_ellipses(c, n, r, K, R, t)
+        if ok.all() and np.all(e[:, :2] - e[:, 2:3] >= 0) and np.all(e[:, 0] + e[:, 2] <= cfg.width_px - 1) \
+                and np.all(e[:, 1] + e[:, 2] <= cfg.height_px - 1):
+            return c, n, r, e
+    raise ValueError(f"radius_m: expected craters that fit in the image, got {radius} m at altitude {p[2]} m")
+
+
+def _tilt_sigma_eq19(b, cfg: StudyConfig):
+    """Standard deviation of eq. 19's tilt noise, linearised: sigma_dl / sqrt(b^2 - l^2), capped at pi/2."""
+    return np.minimum(np.pi / 2, cfg.tilt_arc_noise_px / np.sqrt(np.maximum(b**2 - cfg.tilt_arc_px**2, 1e-12)))
+
+
+def _measure(true_e, sweep: str, cfg: StudyConfig, rng):
+    """Noisy ellipses in canonical form (a >= b, theta wrapped) and the sigma the MLE is given."""
+    m = true_e.copy()
+    m[:, :2] += rng.normal(0.0, cfg.center_px, (len(m), 2))
+    m[:, 2:4] += rng.normal(0.0, cfg.axis_px, (len(m), 2))
+    if sweep == "size":
+        m[:, 4] += rng.normal(0.0, math.radians(cfg.tilt_deg), len(m))
+    else:
+        b, l = true_e[:, 3], cfg.tilt_arc_px
+        dl = rng.normal(0.0, cfg.tilt_arc_noise_px, len(m))
+        m[:, 4] += np.arcsin(np.clip((l + dl) / b, -1, 1)) - np.arcsin(np.clip(l / b, -1, 1))
+    # A detector reports a >= b > 0: swap the axes where noise reversed them; keep b at least 0.5 px.
+    m[:, 2:4] = np.maximum(m[:, 2:4], 0.5)
+    swap = m[:, 3] > m[:, 2]
+    m[swap] = m[swap][:, [0, 1, 3, 2, 4]]
+    m[swap, 4] += np.pi / 2
+    m[:, 4] = wrap_angle(m[:, 4])
+    return m
+
+
+def _sigma(e, sweep: str, cfg: StudyConfig) -> np.ndarray:
+    sig = np.empty((len(e), 5))
+    sig[:, :2] = cfg.center_px
+    sig[:, 2:4] = cfg.axis_px
+    sig[:, 4] = math.radians(cfg.tilt_deg) if sweep == "size" else _tilt_sigma_eq19(e[:, 3], cfg)
+    return sig
+
+
+def _trial(cfg: StudyConfig, index: int, sweep: str, value: float, trial: int) -> list[dict]:
+    rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, index, trial]))
+    K = cfg.camera().K
+    R = cfg.attitude()
+    p = np.array(cfg.position_m, dtype=float)
+    if sweep == "altitude":
+        p[2] = value
+    radius = value if sweep == "size" else cfg.alt_radius_m
+    c, n, r, e = _layout(cfg, R, p, radius, K, rng)
+    meas = _measure(e, sweep, cfg, rng)
+    crlb = crlb_covariance(c, n, r, K, R, -R @ p, _sigma(e, sweep, cfg))
+    crlb_pos = float(np.sqrt(np.trace(crlb[:3, :3])))
+    crlb_att = float(np.degrees(np.sqrt(np.trace(crlb[3:, 3:]))))
+    conics, planes = ellipse_to_conic(meas), plane_conics(c, r)
+    solvers = {
+        "linear": lambda: solve_linear(conics, planes, K),
+        "pnp": lambda: solve_pnp_centres(conics, planes, K),
+        "mle": lambda: estimate_pose(conics, planes, K, sigma=_sigma(meas, sweep, cfg)),
+    }
+    rows = []
+    for name in SOLVERS:
+        row = {"sweep": sweep, "condition": index, "value": value, "trial": trial, "solver": name,
+               "crlb_pos_m": crlb_pos, "crlb_att_deg": crlb_att}
+        t0 = time.perf_counter()
+        try:
+            est = solvers[name]()
+        except ValueError as exc:  # a degenerate geometry is reported, and scored as a failure
+            row.update(ok=False, error=str(exc), solve_ms=1e3 * (time.perf_counter() - t0))
+            row.update({k: float("nan") for k in ("pos_err_m", "att_err_deg", "ex_m", "ey_m", "ez_m", "chi2")})
+            rows.append(row)
+            continue
+        dt = 1e3 * (time.perf_counter() - t0)
+        dp = est.position - p
+        row.update(ok=True, error="", solve_ms=dt, pos_err_m=float(np.linalg.norm(dp)),
+                   att_err_deg=float(np.degrees(rotation_angle(est.R, R))),
+                   ex_m=float(dp[0]), ey_m=float(dp[1]), ez_m=float(dp[2]), chi2=float(est.cost))
+        rows.append(row)
+    return rows
+
+
+def _chunk(args) -> list[dict]:
+    cfg, index, sweep, value, trials = args
+    return [row for trial in trials for row in _trial(cfg, index, sweep, value, trial)]
+
+
+# --------------------------------------------------------------------------------------------- outputs
+
+_COLUMNS = ("sweep", "condition", "value", "trial", "solver", "ok", "pos_err_m", "att_err_deg", "ex_m", "ey_m",
+            "ez_m", "chi2", "crlb_pos_m", "crlb_att_deg", "solve_ms", "error")
+
+
+def _write_atomic(path: str, data: bytes):
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+    os.replace(tmp, path)
+
+
+def _rms(x) -> float:
+    x = np.asarray(x, dtype=float)
+    return float(np.sqrt(np.mean(x**2))) if x.size else float("nan")
+
+
+def summarise(rows: list[dict], cfg: StudyConfig) -> list[dict]:
+    """Per condition and solver: RMSEs, their ratio to the CRLB RMS, failures, outliers, solve time."""
+    out = []
+    for index, (sweep, value) in enumerate(cfg.conditions()):
+        sub = [r for r in rows if r["condition"] == index]
+        first = [r for r in sub if r["solver"] == SOLVERS[0]]
+        crlb_pos = _rms([r["crlb_pos_m"] for r in first])
+        crlb_att = _rms([r["crlb_att_deg"] for r in first])
+        entry = {"sweep": sweep, "value": value, "trials": len(first), "crlb_pos_rms_m": crlb_pos,
+                 "crlb_att_rms_deg": crlb_att, "solvers": {}}
+        for name in SOLVERS:
+            s = [r for r in sub if r["solver"] == name]
+            good = [r for r in s if r["ok"]]
+            pos = np.array([r["pos_err_m"] for r in good])
+            att = np.array([r["att_err_deg"] for r in good])
+            outliers = sum(1 for r in s if not r["ok"] or r["pos_err_m"] > OUTLIER_FACTOR * r["crlb_pos_m"])
+            entry["solvers"][name] = {
+                "failures": len(s) - len(good),
+                "pos_rmse_m": _rms(pos), "att_rmse_deg": _rms(att),
+                "pos_median_m": float(np.median(pos)) if pos.size else float("nan"),
+                "pos_max_m": float(pos.max()) if pos.size else float("nan"),
+                "pos_rmse_over_crlb": _rms(pos) / crlb_pos, "att_rmse_over_crlb": _rms(att) / crlb_att,
+                "outliers": outliers,
+                "mean_solve_ms": float(np.mean([r["solve_ms"] for r in s])),
+            }
+        out.append(entry)
+    return out
+
+
+_STYLE = {"linear": ("tab:red", "o", "linear (seed)"), "pnp": ("tab:orange", "s", "cv2.solvePnP, centres"),
+          "mle": ("tab:blue", "^", "estimate_pose (MLE)")}
+
+
+def _plot(conditions: list[dict], sweep: str, key: str, crlb_key: str, claim: float, ylabel: str, xlabel: str,
+          title: str, path: str):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sub = [c for c in conditions if c["sweep"] == sweep]
+    x = [c["value"] for c in sub]
+    fig, ax = plt.subplots(figsize=(6.0, 4.2), dpi=120)
+    for name in SOLVERS:
+        colour, marker, label = _STYLE[name]
+        ax.plot(x, [c["solvers"][name][key] for c in sub], marker=marker, color=colour, label=label)
+    ax.plot(x, [c[crlb_key] for c in sub], "k--", label="Cramer-Rao bound")
+    unit = "m" if key.startswith("pos") else "deg"
+    ax.axhline(claim, color="0.5", linestyle=":", label=f"paper's claim ({claim:g} {unit})")
+    ax.set_yscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=10)
+    if sweep == "altitude":
+        ax.invert_xaxis()  # descending, as in the paper
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    _write_atomic(path, buf.getvalue())
+
+
+_FIGURES = (
+    ("size", "pos_rmse_m", "crlb_pos_rms_m", 100.0, "position RMSE (m)", "crater radius (m)",
+     "Position error against crater size (cf. Gao et al. fig. 5)", "size_position.png"),
+    ("size", "att_rmse_deg", "crlb_att_rms_deg", 1.0, "attitude RMSE (deg)", "crater radius (m)",
+     "Attitude error against crater size (cf. fig. 6)", "size_attitude.png"),
+    ("altitude", "pos_rmse_m", "crlb_pos_rms_m", 100.0, "position RMSE (m)", "altitude (m)",
+     "Position error while descending, eq. 19 tilt noise (cf. fig. 7)", "altitude_position.png"),
+    ("altitude", "att_rmse_deg", "crlb_att_rms_deg", 1.0, "attitude RMSE (deg)", "altitude (m)",
+     "Attitude error while descending, eq. 19 tilt noise (cf. fig. 8)", "altitude_attitude.png"),
+)
+
+
+def write_figures(conditions: list[dict], out_dir):
+    """The four PNG figures (errors against size and altitude, per solver, with the CRLB and the
+    paper's claim of 100 m and 1 deg) from :func:`summarise`'s conditions."""
+    for sweep, key, crlb_key, claim, ylabel, xlabel, title, name in _FIGURES:
+        _plot(conditions, sweep, key, crlb_key, claim, ylabel, xlabel, title, os.path.join(os.fspath(out_dir), name))
+
+
+def simulate(cfg: StudyConfig, *, progress: bool = True) -> tuple[list[dict], float]:
+    """Every trial of every condition of ``cfg``: rows (one per trial and solver) and the wall time (s).
+
+    Trials are seeded by ``(seed, condition, trial)``, so the rows do not depend on ``cfg.workers``.
+    """
+    from tqdm import tqdm
+
+    chunk = max(1, min(50, cfg.trials // 4))
+    jobs = [(cfg, i, sweep, value, list(range(s, min(s + chunk, cfg.trials))))
+            for i, (sweep, value) in enumerate(cfg.conditions()) for s in range(0, cfg.trials, chunk)]
+    t0 = time.perf_counter()
+    rows = []
+    with tqdm(total=len(cfg.conditions()) * cfg.trials, disable=not progress, desc="montecarlo", unit="trial") as bar:
+        if cfg.workers > 1:
+            with ProcessPoolExecutor(max_workers=cfg.workers) as pool:
+                for job, result in zip(jobs, pool.map(_chunk, jobs)):
+                    rows.extend(result)
+                    bar.update(len(job[4]))
+        else:
+            for job in jobs:
+                rows.extend(_chunk(job))
+                bar.update(len(job[4]))
+    return rows, time.perf_counter() - t0
+
+
+def run_study(scene_path, out_dir, *, trials=None, seed=None, progress=True, workers=None) -> dict:
+    """Run the Monte Carlo study of a scene file and write its outputs.
+
+    Parameters
+    ----------
+    scene_path : path
+        A scene file with the tables of ``scenes/table1.toml``.
+    out_dir : path
+        Created if missing; receives ``trials.csv``, ``summary.json``, ``size_position.png``,
+        ``size_attitude.png``, ``altitude_position.png``, ``altitude_attitude.png``.
+    trials, seed, workers : int, optional
+        Override the scene's ``[study]`` values. Results depend on ``seed`` and ``trials`` only.
+    progress : bool
+        Show a tqdm progress bar.
+
+    Returns
+    -------
+    dict
+        The summary written to ``summary.json``.
+    """
+    cfg = load_study(scene_path)
+    overrides = {k: v for k, v in (("trials", trials), ("seed", seed), ("workers", workers)) if v is not None}
+    if overrides:
+        cfg = StudyConfig(**{**asdict(cfg), **overrides})
+    out_dir = os.fspath(out_dir)
+    os.makedirs(out_dir, exist_ok=True)
+    rows, wall = simulate(cfg, progress=progress)
+
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=_COLUMNS, lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    _write_atomic(os.path.join(out_dir, "trials.csv"), buf.getvalue().encode())
+
+    conditions = summarise(rows, cfg)
+    import cv2
+    import scipy
+
+    summary = {
+        "scene": os.fspath(scene_path),
+        "config": asdict(cfg),
+        "wall_time_s": wall,
+        "outlier_definition": f"failure, or position error > {OUTLIER_FACTOR} x the trial's CRLB position RMS",
+        "conditions": conditions,
+        "versions": {"numpy": np.__version__, "scipy": scipy.__version__, "opencv": cv2.__version__},
+    }
+    _write_atomic(os.path.join(out_dir, "summary.json"), json.dumps(summary, indent=2).encode())
+    write_figures(conditions, out_dir)
+    return summary
