@@ -24,7 +24,7 @@ run: install
 	$(BIN)/craternav run scenes/default.toml --out out/default
 
 test: install
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -q
 
 bench: install
 	@set -e; for f in benchmarks/bench_*.py; do echo "== $$f"; $(BIN)/python $$f; done
