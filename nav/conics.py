@@ -1,0 +1,441 @@
+"""Conic algebra: ellipse parameters <-> conic matrices, and the projection of crater rims into images.
+
+A conic is a symmetric 3x3 matrix ``A`` with ``[u v 1] A [u v 1]^T = 0`` (CONTRACT.md), defined up to
+scale. Every function here accepts a single 3x3 conic or a stack ``(..., 3, 3)`` and is vectorised.
+
+References
+----------
+.. [1] R. Hartley, A. Zisserman, *Multiple View Geometry in Computer Vision*, 2nd ed., 2004,
+       sec. 2.2.3 (conics) and 8.3 (a conic under a homography, ``C' = H^-T C H^-1``).
+.. [2] J. A. Christian, H. Derksen, R. Watkins, "Lunar crater identification in digital images",
+       J. Astronaut. Sci. 68:1056-1144, 2021, sec. 3 (crater rims as plane conics, the homography
+       ``H = K [R u, R v, R c + t]`` of a rim plane).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .types import wrap_angle
+
+__all__ = [
+    "ellipse_to_conic",
+    "conic_to_ellipse",
+    "normalize_conic",
+    "is_real_ellipse",
+    "plane_conics",
+    "rim_plane_bases",
+    "project_circle",
+    "project_craters",
+    "project_crater_ellipses",
+    "rim_homography_columns",
+    "dual_entries",
+    "dual_to_ellipses",
+    "rim_ellipses",
+]
+
+
+def _as_ellipse_array(x, y, a, b, theta) -> np.ndarray:
+    if y is None and a is None and b is None and theta is None:
+        arr = np.asarray(x, dtype=float)
+    else:
+        arr = np.stack(np.broadcast_arrays(*(np.asarray(v, dtype=float) for v in (x, y, a, b, theta))), axis=-1)
+    if arr.ndim == 0 or arr.shape[-1] != 5:
+        raise ValueError(f"ellipse: expected (..., 5) parameters (x, y, a, b, theta), got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError("ellipse: expected finite parameters, got NaN or inf")
+    if np.any(arr[..., 2] <= 0) or np.any(arr[..., 3] <= 0):
+        raise ValueError("ellipse: expected semi-axes a > 0 and b > 0")
+    return arr
+
+
+def ellipse_to_conic(x, y=None, a=None, b=None, theta=None) -> np.ndarray:
+    """Conic matrix of ellipse(s) ``(x, y, a, b, theta)``.
+
+    Parameters
+    ----------
+    x, y, a, b, theta : float or array_like
+        Ellipse parameters; or pass a single ``(..., 5)`` array as ``x``.
+
+    Returns
+    -------
+    ndarray, shape (..., 3, 3)
+        ``[[M, -M c], [-c^T M, c^T M c - 1]]`` with ``M = R(theta) diag(a^-2, b^-2) R(theta)^T`` and
+        ``c = (x, y)``: the quadratic form equals -1 at the centre and 0 on the ellipse.
+    """
+    e = _as_ellipse_array(x, y, a, b, theta)
+    c, s = np.cos(e[..., 4]), np.sin(e[..., 4])
+    ia, ib = 1.0 / e[..., 2] ** 2, 1.0 / e[..., 3] ** 2
+    p = c * c * ia + s * s * ib
+    q = c * s * (ia - ib)
+    r = s * s * ia + c * c * ib
+    x0, y0 = e[..., 0], e[..., 1]
+    mx = -(p * x0 + q * y0)
+    my = -(q * x0 + r * y0)
+    k = p * x0 * x0 + 2 * q * x0 * y0 + r * y0 * y0 - 1.0
+    out = np.empty(e.shape[:-1] + (3, 3))
+    out[..., 0, 0], out[..., 0, 1], out[..., 0, 2] = p, q, mx
+    out[..., 1, 0], out[..., 1, 1], out[..., 1, 2] = q, r, my
+    out[..., 2, 0], out[..., 2, 1], out[..., 2, 2] = mx, my, k
+    return out
+
+
+def _as_conics(A, name: str = "conic") -> np.ndarray:
+    A = np.asarray(A, dtype=float)
+    if A.ndim < 2 or A.shape[-2:] != (3, 3):
+        raise ValueError(f"{name}: expected a 3x3 matrix or a (..., 3, 3) stack, got shape {A.shape}")
+    if not np.all(np.isfinite(A)):
+        raise ValueError(f"{name}: expected finite entries, got NaN or inf")
+    return 0.5 * (A + np.swapaxes(A, -1, -2))
+
+
+def _ellipse_parts(A: np.ndarray):
+    """Sign-normalised 2x2 block, centre and the form's value at the centre, for real-ellipse tests."""
+    scale = np.max(np.abs(A), axis=(-2, -1), keepdims=True)
+    scale = np.where(scale > 0, scale, 1.0)
+    A = A / scale
+    tr = A[..., 0, 0] + A[..., 1, 1]
+    A = A * np.where(tr < 0, -1.0, 1.0)[..., None, None]
+    p, q, r = A[..., 0, 0], A[..., 0, 1], A[..., 1, 1]
+    mx, my, k = A[..., 0, 2], A[..., 1, 2], A[..., 2, 2]
+    detm = p * r - q * q
+    safe = np.where(np.abs(detm) > 0, detm, 1.0)
+    cx = (-r * mx + q * my) / safe
+    cy = (q * mx - p * my) / safe
+    fc = k + mx * cx + my * cy
+    return p, q, r, detm, cx, cy, fc
+
+
+def is_real_ellipse(A, tol: float = 1e-12):
+    """Whether conic(s) ``A`` are real, non-degenerate ellipses.
+
+    Parameters
+    ----------
+    A : array_like, shape (3, 3) or (..., 3, 3)
+    tol : float
+        Smallest accepted ``det(M) / tr(M)^2`` of the 2x2 block M (about ``(b/a)^2`` for thin ellipses).
+
+    Returns
+    -------
+    bool or ndarray of bool
+        True where the 2x2 block is definite and the form at the centre has the opposite sign
+        (an imaginary ellipse, a hyperbola, a parabola or a degenerate conic give False).
+        Non-finite entries give False.
+    """
+    A = np.asarray(A, dtype=float)
+    if A.ndim < 2 or A.shape[-2:] != (3, 3):
+        raise ValueError(f"conic: expected a 3x3 matrix or a (..., 3, 3) stack, got shape {A.shape}")
+    finite = np.all(np.isfinite(A), axis=(-2, -1))
+    A = np.where(finite[..., None, None], 0.5 * (A + np.swapaxes(A, -1, -2)), np.eye(3))
+    p, q, r, detm, cx, cy, fc = _ellipse_parts(A)
+    # detm / tr^2 is scale-free and ~ (b/a)^2 for thin ellipses: it separates ellipses from parabolas.
+    ok = finite & (detm > tol * (p + r) ** 2) & (p > 0) & (fc < 0)
+    return bool(ok) if ok.ndim == 0 else ok
+
+
+def conic_to_ellipse(A) -> np.ndarray:
+    """Ellipse parameters ``(x, y, a, b, theta)`` of real-ellipse conic(s).
+
+    Parameters
+    ----------
+    A : array_like, shape (3, 3) or (..., 3, 3)
+        Conic(s), any scale and sign.
+
+    Returns
+    -------
+    ndarray, shape (5,) or (..., 5)
+        Centre, semi-axes with ``a >= b`` and the major-axis angle in ``[-pi/2, pi/2)``.
+
+    Raises
+    ------
+    ValueError
+        If any conic is not a real ellipse.
+    """
+    A = _as_conics(A)
+    p, q, r, detm, cx, cy, fc = _ellipse_parts(A)
+    if not np.all((detm > 1e-300) & (p > 0) & (fc < 0)):
+        raise ValueError("conic: expected a real ellipse, got a conic that is not one")
+    # (u - c)^T (M / -f(c)) (u - c) = 1: the eigenvalues of M / -f(c) are a^-2 <= b^-2.
+    half_tr = 0.5 * (p + r)
+    rad = np.hypot(0.5 * (p - r), q)
+    lam_small = (half_tr - rad) / -fc
+    lam_large = (half_tr + rad) / -fc
+    a = 1.0 / np.sqrt(lam_small)
+    b = 1.0 / np.sqrt(lam_large)
+    # 0.5 atan2(2q, p - r) is the direction of the larger eigenvalue, i.e. of the minor axis.
+    theta = wrap_angle(0.5 * np.arctan2(2 * q, p - r) + np.pi / 2)
+    return np.stack([cx, cy, a, b, theta], axis=-1)
+
+
+def normalize_conic(A) -> np.ndarray:
+    """Scale conic(s) to ``det(A) = 1``, the normalisation of Wu and Hu used by the seed's pose method.
+
+    Raises
+    ------
+    ValueError
+        If a conic is singular (degenerate) or not finite.
+    """
+    A = _as_conics(A)
+    p, q, r, detm, cx, cy, fc = _ellipse_parts(A)
+    # det(A) = det(M) f(c): test each factor against its own scale, since det(A) of a small ellipse far
+    # from the origin is tiny without being degenerate.
+    k = A[..., 2, 2] / np.max(np.abs(A), axis=(-2, -1))
+    if np.any(np.abs(detm) <= 1e-14 * (p + r) ** 2) or np.any(np.abs(fc) <= 1e-12 * np.maximum(np.abs(k), np.abs(fc - k))):
+        raise ValueError("conic: expected a non-degenerate conic (det != 0), got a singular one")
+    d = np.linalg.det(A)
+    return A / np.cbrt(d)[..., None, None]
+
+
+def plane_conics(centers_xy, radii) -> np.ndarray:
+    """Conics of circular rims on the plane z = 0 in world (x, y) metres, shape (N, 3, 3).
+
+    Parameters
+    ----------
+    centers_xy : array_like, shape (N, 2) or (N, 3)
+        Rim centres (a third column, if any, is ignored).
+    radii : array_like, shape (N,)
+    """
+    c = np.asarray(centers_xy, dtype=float)
+    rr = np.asarray(radii, dtype=float)
+    if c.ndim != 2 or c.shape[1] not in (2, 3) or rr.shape != (c.shape[0],):
+        raise ValueError(f"centers_xy, radii: expected shapes (N, 2|3) and (N,), got {c.shape} and {rr.shape}")
+    return ellipse_to_conic(c[:, 0], c[:, 1], rr, rr, np.zeros_like(rr))
+
+
+def rim_plane_bases(normals) -> tuple[np.ndarray, np.ndarray]:
+    """Orthonormal in-plane axes ``(u, v)`` of rim planes with unit normals ``n`` (u x v = n).
+
+    For n = +z this gives u = +x, v = +y, so a rim on z = 0 has plane coordinates equal to world (x, y).
+    """
+    n = np.asarray(normals, dtype=float)
+    n = n / np.linalg.norm(n, axis=-1, keepdims=True)
+    # Project +x (or +y where n is close to x) onto the plane: continuous around the common n ~ +z.
+    ref = np.where((np.abs(n[..., 0]) < 0.9)[..., None], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
+    u = ref - np.sum(ref * n, axis=-1, keepdims=True) * n
+    u /= np.linalg.norm(u, axis=-1, keepdims=True)
+    v = np.cross(n, u)
+    return u, v
+
+
+def _check_pose_inputs(K, R_cw, t_cw):
+    K = np.asarray(K, dtype=float)
+    R = np.asarray(R_cw, dtype=float)
+    t = np.asarray(t_cw, dtype=float)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or abs(np.linalg.det(K)) < 1e-12:
+        raise ValueError(f"K: expected a finite, non-singular 3x3 matrix, got {K.tolist()}")
+    if R.shape != (3, 3) or not np.all(np.isfinite(R)) or not np.allclose(R @ R.T, np.eye(3), atol=1e-6):
+        raise ValueError("R_cw: expected a 3x3 rotation matrix")
+    if t.size != 3 or not np.all(np.isfinite(t)):
+        raise ValueError(f"t_cw: expected 3 finite numbers, got {t.tolist()}")
+    return K, R, t.reshape(3)
+
+
+def _check_craters(centers, normals, radii):
+    c = np.asarray(centers, dtype=float)
+    n = np.asarray(normals, dtype=float)
+    r = np.asarray(radii, dtype=float)
+    if c.ndim != 2 or c.shape[1] != 3 or n.shape != c.shape or r.shape != (c.shape[0],):
+        raise ValueError(f"centers, normals, radii: expected shapes (N, 3), (N, 3), (N,), got {c.shape}, {n.shape}, {r.shape}")
+    if not (np.all(np.isfinite(c)) and np.all(np.isfinite(n)) and np.all(np.isfinite(r))):
+        raise ValueError("centers, normals, radii: expected finite values, got NaN or inf")
+    if np.any(r <= 0):
+        raise ValueError("radii: expected values > 0")
+    nn = np.linalg.norm(n, axis=1)
+    if np.any(nn < 1e-12):
+        raise ValueError("normals: expected non-zero vectors")
+    return c, n / nn[:, None], r
+
+
+def _project(c, n, r, K, R, t):
+    # The conic is the adjugate of the dual D = H diag(r^2, r^2, -1) H^T: proportional to
+    # H^-T diag(r^-2, r^-2, -1) H^-1, and still defined (degenerate) when H is singular, i.e. when
+    # the rim plane passes through the camera centre.
+    u, v = rim_plane_bases(n)
+    H = rim_homography_columns(K, R, t, c, u, v)
+    D = np.empty(H.shape)
+    D6 = dual_entries(H, r)
+    D[..., _ROW, _COL] = D6
+    D[..., _COL, _ROW] = D6
+    A = np.stack([np.cross(D[..., 1], D[..., 2]), np.cross(D[..., 2], D[..., 0]), np.cross(D[..., 0], D[..., 1])], axis=-1)
+    return 0.5 * (A + np.swapaxes(A, -1, -2))
+
+
+def project_craters(centers, normals, radii, K, R_cw, t_cw) -> np.ndarray:
+    """Image conics of crater rims (3D circles), vectorised.
+
+    Parameters
+    ----------
+    centers : array_like, shape (N, 3)
+        Rim centres, world metres.
+    normals : array_like, shape (N, 3)
+        Rim-plane normals (normalised here).
+    radii : array_like, shape (N,)
+        Rim radii (m).
+    K : array_like, shape (3, 3)
+    R_cw, t_cw : array_like
+        Pose, ``x_cam = R_cw @ x_world + t_cw``.
+
+    Returns
+    -------
+    ndarray, shape (N, 3, 3)
+        ``A_i ~ H_i^-T diag(r_i^-2, r_i^-2, -1) H_i^-1`` with ``H_i = K [R u_i, R v_i, R c_i + t]``
+        [1]_, [2]_, computed as the adjugate of the dual conic (defined up to scale and sign; degenerate
+        where the rim plane contains the camera centre). Whether each is a visible real ellipse is
+        reported by :func:`project_crater_ellipses`.
+    """
+    K, R, t = _check_pose_inputs(K, R_cw, t_cw)
+    c, n, r = _check_craters(centers, normals, radii)
+    return _project(c, n, r, K, R, t)
+
+
+def project_circle(center_w, normal_w, radius, K, R_cw, t_cw) -> np.ndarray:
+    """Image conic (3x3) of one rim circle; see :func:`project_craters`."""
+    return project_craters(
+        np.reshape(center_w, (1, 3)), np.reshape(normal_w, (1, 3)), np.reshape(radius, (1,)), K, R_cw, t_cw
+    )[0]
+
+
+def project_crater_ellipses(centers, normals, radii, K, R_cw, t_cw) -> tuple[np.ndarray, np.ndarray]:
+    """Projected rims as ellipse parameters, with a validity mask.
+
+    Returns
+    -------
+    ellipses : ndarray, shape (N, 5)
+        ``(x, y, a, b, theta)`` in pixels; NaN rows where not valid.
+    valid : ndarray of bool, shape (N,)
+        The whole rim lies in front of the camera (depth > 0 at every rim point) and its image is a
+        real ellipse. Whether the ellipse falls inside the image is left to the caller.
+    """
+    K, R, t = _check_pose_inputs(K, R_cw, t_cw)
+    c, n, r = _check_craters(centers, normals, radii)
+    u, v = rim_plane_bases(n)
+    zc = c @ R[2] + t[2]
+    # Minimum depth over the rim: z_c - r * |(R u)_z, (R v)_z|.
+    zmin = zc - r * np.hypot(u @ R[2], v @ R[2])
+    A = _project(c, n, r, K, R, t)
+    valid = (zmin > 0) & is_real_ellipse(A)
+    out = np.full((len(r), 5), np.nan)
+    if np.any(valid):
+        out[valid] = conic_to_ellipse(A[valid])
+    return out, np.atleast_1d(valid)
+
+
+# The six distinct entries of a symmetric 3x3 dual conic, in the order 00, 01, 11, 02, 12, 22.
+_ROW = np.array([0, 0, 1, 0, 1, 2])
+_COL = np.array([0, 1, 1, 2, 2, 2])
+
+
+def rim_homography_columns(K, R_cw, t_cw, centers, u, v) -> np.ndarray:
+    """``H = K [R u, R v, R c + t]`` of each rim under a batch of poses, shape (..., N, 3, 3)."""
+    B = np.stack([u, v, centers], axis=-1)  # (N, 3, 3), columns u, v, c
+    H = (K @ R_cw)[..., None, :, :] @ B
+    H[..., :, 2] += (t_cw @ K.T)[..., None, :]
+    return H
+
+
+def dual_entries(H, radii, dH=None):
+    """The six entries of the rims' dual image conics ``D = H diag(r^2, r^2, -1) H^T`` [1]_ (sec. 8.3).
+
+    Parameters
+    ----------
+    H : ndarray, shape (..., N, 3, 3)
+    radii : ndarray, shape (N,)
+    dH : ndarray, shape (..., N, 3, 3, P), optional
+        Derivatives of H with respect to P parameters.
+
+    Returns
+    -------
+    D6 : ndarray, shape (..., N, 6)
+        Entries 00, 01, 11, 02, 12, 22.
+    dD6 : ndarray, shape (..., N, 6, P)
+        Only when ``dH`` is given.
+    """
+    w = np.empty((len(radii), 1, 3))
+    w[:, 0, 0] = w[:, 0, 1] = radii**2
+    w[:, 0, 2] = -1.0
+    hi, hj = H[..., _ROW, :], H[..., _COL, :]
+    D6 = np.sum(hi * hj * w, axis=-1)
+    if dH is None:
+        return D6
+    dD6 = np.sum((dH[..., _ROW, :, :] * hj[..., None] + hi[..., None] * dH[..., _COL, :, :]) * w[..., None], axis=-2)
+    return D6, dD6
+
+
+def dual_to_ellipses(D6, dD6=None):
+    """Ellipse parameters of dual conics given by their six entries, and optionally their derivatives.
+
+    Scaled to ``D[2, 2] = -1`` a dual ellipse is ``[[S - c c^T, -c], [-c^T, -1]]`` with ``c`` the centre
+    and ``S = Rot diag(a^2, b^2) Rot^T`` [1]_, so the semi-axes come from a closed-form 2x2
+    eigen-decomposition and no matrix is inverted.
+
+    Parameters
+    ----------
+    D6 : ndarray, shape (..., 6)
+        Entries 00, 01, 11, 02, 12, 22 (see :func:`dual_entries`).
+    dD6 : ndarray, shape (..., 6, P), optional
+
+    Returns
+    -------
+    ellipses : ndarray, shape (..., 5)
+    ok : ndarray of bool, shape (...)
+        ``-D[2, 2] > 0``: for a rim, no rim point at zero depth.
+    d_ellipses : ndarray, shape (..., 5, P)
+        Only when ``dD6`` is given. The tilt's derivative is unbounded for a circle (a = b).
+    """
+    s = -D6[..., 5]
+    ok = s > 0
+    Dn = D6 / np.where(ok, s, 1.0)[..., None]
+    cx, cy = -Dn[..., 3], -Dn[..., 4]
+    P = Dn[..., 0] + cx * cx
+    Q = Dn[..., 1] + cx * cy
+    S = Dn[..., 2] + cy * cy
+    X, Y = P - S, 2 * Q
+    hyp = np.hypot(X, Y)
+    half_tr = 0.5 * (P + S)
+    a = np.sqrt(np.maximum(half_tr + 0.5 * hyp, 1e-300))
+    b = np.sqrt(np.maximum(half_tr - 0.5 * hyp, 1e-300))
+    # S's larger eigenvalue a^2 has its eigenvector along the major axis.
+    theta = wrap_angle(0.5 * np.arctan2(Y, X))
+    E = np.stack([cx, cy, a, b, theta], axis=-1)
+    if dD6 is None:
+        return E, ok
+    # d(D / s) = (dD + (D / s) dD22) / s, since s = -D22.
+    dDn = (dD6 + Dn[..., None] * dD6[..., 5:6, :]) / np.where(ok, s, 1.0)[..., None, None]
+    dcx, dcy = -dDn[..., 3, :], -dDn[..., 4, :]
+    cx_, cy_ = cx[..., None], cy[..., None]
+    dP = dDn[..., 0, :] + 2 * cx_ * dcx
+    dQ = dDn[..., 1, :] + dcx * cy_ + cx_ * dcy
+    dS = dDn[..., 2, :] + 2 * cy_ * dcy
+    dX, dY = dP - dS, 2 * dQ
+    X_, Y_ = X[..., None], Y[..., None]
+    hyp_ = np.maximum(hyp, 1e-300)[..., None]
+    dht = 0.5 * (dP + dS)
+    dhalf_hyp = 0.5 * (X_ * dX + Y_ * dY) / hyp_
+    da = (dht + dhalf_hyp) / (2 * a[..., None])
+    db = (dht - dhalf_hyp) / (2 * b[..., None])
+    dth = 0.5 * (X_ * dY - Y_ * dX) / np.maximum(X_ * X_ + Y_ * Y_, 1e-300)
+    return E, ok, np.stack([dcx, dcy, da, db, dth], axis=-2)
+
+
+def rim_ellipses(K, R_cw, t_cw, centers, u, v, radii) -> tuple[np.ndarray, np.ndarray]:
+    """Ellipse parameters of rims under a batch of poses, through their dual conics (no inverse).
+
+    Parameters
+    ----------
+    K : ndarray, shape (3, 3)
+    R_cw : ndarray, shape (..., 3, 3)
+    t_cw : ndarray, shape (..., 3)
+    centers, u, v : ndarray, shape (N, 3)
+        Rim centres and in-plane unit axes (see :func:`rim_plane_bases`).
+    radii : ndarray, shape (N,)
+
+    Returns
+    -------
+    ellipses : ndarray, shape (..., N, 5)
+    ok : ndarray of bool, shape (..., N)
+        The whole rim lies in front of the camera: ``-D[2, 2] = z_c^2 - r^2 |((R u)_z, (R v)_z)|^2 > 0``
+        exactly when no rim point has zero depth, and the centre's depth ``z_c`` is positive.
+    """
+    H = rim_homography_columns(K, R_cw, t_cw, centers, u, v)
+    E, ok = dual_to_ellipses(dual_entries(H, radii))
+    return E, ok & (H[..., 2, 2] > 0)

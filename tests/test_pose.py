@@ -1,0 +1,223 @@
+"""Pose solvers (nav.pose) and the Cramer-Rao bound (nav.crlb)."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from craternav.nav.catalogue import Catalogue
+from craternav.nav.conics import ellipse_to_conic, project_crater_ellipses
+from craternav.nav.crlb import PARAMETER_ORDER, crlb_covariance, rms_bounds, rotation_angle
+from craternav.nav.pose import (
+    TABLE1_SIGMA,
+    DegenerateGeometryError,
+    PoseEstimate,
+    estimate_pose,
+    solve_linear,
+    solve_pnp_centres,
+)
+from craternav.nav.types import Camera, wrap_angle
+
+K = Camera.table1().K
+R_TABLE1 = (np.diag([1.0, -1.0, -1.0]).T @ Rotation.from_euler("XYZ", [5.73, 5.73, 11.46], degrees=True).as_matrix()).T
+P_TABLE1 = np.array([1500.0, 1500.0, 2000.0])
+
+
+def scene(n=4, seed=0, flat=True, radius=(60.0, 120.0), R=R_TABLE1, p=P_TABLE1, spread=600.0):
+    """Rims around the optical axis' ground point, all wholly visible; returns (Catalogue, ellipses)."""
+    rng = np.random.default_rng(seed)
+    ground = p - R[2] * (p[2] / R[2][2])
+    t = -R @ p
+    while True:
+        c = np.c_[ground[:2] + rng.uniform(-spread, spread, (n, 2)), np.zeros(n) if flat else rng.uniform(-60, 60, n)]
+        nrm = np.tile([0.0, 0.0, 1.0], (n, 1)) if flat else np.c_[rng.normal(0, 0.15, (n, 2)), np.ones(n)]
+        r = rng.uniform(*radius, n)
+        e, ok = project_crater_ellipses(c, nrm, r, K, R, t)
+        if ok.all() and np.all(e[:, :2] > e[:, 2:3]) and np.all(e[:, :2] + e[:, 2:3] < 1023):
+            return Catalogue(np.arange(n), c, nrm, r), e
+
+
+def noisy(e, sigma, rng):
+    m = e + rng.normal(size=e.shape) * np.where(np.isinf(sigma), 0.0, sigma)
+    swap = m[:, 3] > m[:, 2]
+    m[swap] = m[swap][:, [0, 1, 3, 2, 4]]
+    m[swap, 4] += np.pi / 2
+    m[:, 4] = wrap_angle(m[:, 4])
+    return m
+
+
+def errors(est, R=R_TABLE1, p=P_TABLE1):
+    return np.linalg.norm(est.position - p), np.degrees(rotation_angle(est.R, R))
+
+
+# ------------------------------------------------------------------------------------- noiseless exactness
+
+
+@pytest.mark.parametrize("n", [3, 4, 10])
+def test_solve_linear_is_exact_without_noise(n):
+    cat, e = scene(n, seed=n)
+    est = solve_linear(ellipse_to_conic(e), cat.plane_conics(), K)
+    dp, da = errors(est)
+    assert dp < 1e-6 * 2000 and da < 1e-6
+    assert np.allclose(est.R @ est.R.T, np.eye(3)) and np.linalg.det(est.R) == pytest.approx(1.0)
+    assert isinstance(est, PoseEstimate) and est.covariance is None
+
+
+def test_solve_pnp_centres_is_exact_for_point_like_rims():
+    # The ellipse centre is not the projected rim centre; for tiny rims the bias vanishes.
+    for flat in (True, False):
+        cat, e = scene(8, seed=3, flat=flat, radius=(0.05, 0.1))
+        dp, da = errors(solve_pnp_centres(e, cat, K))
+        assert dp < 1e-3 and da < 1e-4
+
+
+@pytest.mark.parametrize("n, flat", [(3, True), (4, True), (4, False), (3, False), (50, False)])
+def test_estimate_pose_is_exact_without_noise(n, flat):
+    cat, e = scene(n, seed=10 + n, flat=flat)
+    for craters in (cat, cat.craters()) + ((cat.plane_conics(),) if flat else ()):
+        for meas in (e, ellipse_to_conic(e)):
+            est = estimate_pose(meas, craters, K)
+            dp, da = errors(est)
+            assert dp < 1e-5 and da < 1e-5, est.method  # metres, degrees
+            assert est.cost < 1e-8 and est.dof == 5 * n - 6
+
+
+def test_estimate_pose_covariance_and_chi2():
+    cat, e = scene(6, seed=4, flat=False)
+    est = estimate_pose(noisy(e, np.full(5, 0.5), np.random.default_rng(0)), cat, K, sigma=[0.5, 0.5, 0.5, 0.5, np.inf])
+    C = est.covariance
+    assert C.shape == (6, 6) and np.allclose(C, C.T) and np.all(np.linalg.eigvalsh(C) > 0)
+    assert PARAMETER_ORDER[:3] == ("px_m", "py_m", "pz_m")
+    assert 0 <= est.cost < 60 and est.chi2 == est.cost
+
+
+# ------------------------------------------------------------------------------------ statistics and CRLB
+
+
+R_OBLIQUE = (np.diag([1.0, -1.0, -1.0]).T @ Rotation.from_euler("XYZ", [35.0, 10.0, 20.0], degrees=True).as_matrix()).T
+
+
+@pytest.mark.parametrize(
+    "R, p, seed, sigma",
+    [
+        # Near nadir, small noise, tilts unused: the smooth regime.
+        (R_TABLE1, P_TABLE1, 7, np.array([0.3, 0.3, 0.3, 0.3, np.inf])),
+        # Oblique view: clearly elliptical rims (a - b of 3-13 px), so the tilts are informative and smooth.
+        (R_OBLIQUE, np.array([0.0, 0.0, 2000.0]), 11, np.array([0.3, 0.3, 0.3, 0.3, np.radians(0.5)])),
+    ],
+)
+def test_mle_covariance_matches_the_crlb_on_easy_cases(R, p, seed, sigma):
+    cat, e = scene(6 if seed == 7 else 5, seed=seed, flat=False, R=R, p=p, spread=600.0 if seed == 7 else 500.0)
+    bound = crlb_covariance(cat.centers, cat.normals, cat.radii, K, R, -R @ p, sigma)
+    rng = np.random.default_rng(1)
+    err = []
+    for _ in range(150):
+        est = estimate_pose(noisy(e, sigma, rng), cat, K, sigma=sigma)
+        w = Rotation.from_matrix(est.R @ R.T).as_rotvec()  # est = exp([w]_x) true, as p_est = p + dp
+        err.append(np.r_[est.position - p, w])
+    err = np.array(err)
+    emp = err.T @ err / len(err)
+    for block in (slice(0, 3), slice(3, 6)):
+        ratio = np.trace(emp[block, block]) / np.trace(bound[block, block])
+        assert 0.75 < ratio < 1.33
+    maha = np.einsum("ni,ij,nj->n", err, np.linalg.inv(bound), err)
+    assert 4.8 < maha.mean() < 7.4  # chi-square with 6 dof
+
+
+def test_estimate_pose_beats_the_linear_method_on_table1_noise():
+    rng = np.random.default_rng(5)
+    lin, mle, bound = [], [], []
+    for trial in range(12):
+        cat, e = scene(4, seed=100 + trial, radius=(100.0, 100.0))
+        m = noisy(e, TABLE1_SIGMA, rng)
+        lin.append(errors(solve_linear(ellipse_to_conic(m), cat.plane_conics(), K))[0])
+        mle.append(errors(estimate_pose(m, cat.plane_conics(), K, sigma=TABLE1_SIGMA))[0])
+        bound.append(rms_bounds(crlb_covariance(cat.centers, cat.normals, cat.radii, K, R_TABLE1,
+                                                -R_TABLE1 @ P_TABLE1, TABLE1_SIGMA))[0])
+    rms = lambda x: np.sqrt(np.mean(np.square(x)))  # noqa: E731
+    assert rms(mle) * 5 < rms(lin)
+    assert rms(mle) < 2.0 * rms(bound)
+
+
+def test_estimate_pose_is_deterministic():
+    cat, e = scene(4, seed=2)
+    m = noisy(e, TABLE1_SIGMA, np.random.default_rng(3))
+    a = estimate_pose(m, cat, K, sigma=TABLE1_SIGMA)
+    b = estimate_pose(m, cat, K, sigma=TABLE1_SIGMA)
+    assert np.array_equal(a.R, b.R) and np.array_equal(a.t, b.t) and a.cost == b.cost
+
+
+def test_initial_pose_is_used_as_a_start():
+    cat, e = scene(5, seed=8, flat=False)
+    est = estimate_pose(e, cat, K, initial=(R_TABLE1, -R_TABLE1 @ P_TABLE1))
+    assert errors(est)[0] < 1e-5
+
+
+# ---------------------------------------------------------------------------------------------- bad input
+
+
+@pytest.mark.parametrize("solver", ["linear", "pnp", "mle"])
+def test_bad_inputs_raise_value_errors(solver):
+    cat, e = scene(4, seed=1)
+    A, C = ellipse_to_conic(e), cat.plane_conics()
+    call = {"linear": solve_linear, "pnp": solve_pnp_centres, "mle": estimate_pose}[solver]
+    with pytest.raises(ValueError, match="at least 3"):
+        call(A[:2], C[:2], K)
+    with pytest.raises(ValueError, match="craters|plane_conics"):
+        call(A, C[:3], K)
+    bad = A.copy()
+    bad[1, 0, 0] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        call(bad, C, K)
+    hyper = A.copy()
+    hyper[2] = np.diag([1.0, -1.0, -1.0])
+    with pytest.raises(ValueError, match=r"\[2\].*real ellipse"):
+        call(hyper, C, K)
+    with pytest.raises(ValueError, match="K"):
+        call(A, C, np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="K"):
+        call(A, C, np.eye(2))
+
+
+def test_estimate_pose_rejects_bad_sigma_and_craters():
+    cat, e = scene(4, seed=1)
+    with pytest.raises(ValueError, match="sigma"):
+        estimate_pose(e, cat, K, sigma=np.ones(3))
+    with pytest.raises(ValueError, match="sigma"):
+        estimate_pose(e, cat, K, sigma=-np.ones(5))
+    with pytest.raises(ValueError, match="craters"):
+        estimate_pose(e, "not craters", K)
+    ellipse_rim = ellipse_to_conic(np.c_[cat.centers[:, :2], cat.radii * 1.5, cat.radii, np.zeros(4)])
+    with pytest.raises(ValueError, match="circular"):
+        estimate_pose(e, ellipse_rim, K)
+
+
+@pytest.mark.parametrize("solver", [solve_linear, solve_pnp_centres, estimate_pose])
+def test_degenerate_geometry_is_reported(solver):
+    # Collinear rim centres.
+    c = np.c_[np.linspace(1200, 1800, 4), np.linspace(1200, 1800, 4), np.zeros(4)]
+    cat = Catalogue(np.arange(4), c, np.tile([0.0, 0.0, 1.0], (4, 1)), np.full(4, 50.0))
+    e, _ = cat.project(K, R_TABLE1, -R_TABLE1 @ P_TABLE1)
+    with pytest.raises(DegenerateGeometryError, match="collinear"):
+        solver(ellipse_to_conic(e), cat.plane_conics(), K)
+    # Concentric rims.
+    c = np.tile([1300.0, 1300.0, 0.0], (3, 1))
+    cat = Catalogue(np.arange(3), c, np.tile([0.0, 0.0, 1.0], (3, 1)), np.array([50.0, 80.0, 120.0]))
+    e, _ = cat.project(K, R_TABLE1, -R_TABLE1 @ P_TABLE1)
+    with pytest.raises(DegenerateGeometryError, match="concentric"):
+        solver(ellipse_to_conic(e), cat.plane_conics(), K)
+    assert issubclass(DegenerateGeometryError, ValueError)
+
+
+def test_edge_on_ellipse_is_reported():
+    cat, e = scene(4, seed=1)
+    e = e.copy()
+    e[0, 3] = e[0, 2] * 0.005
+    with pytest.raises(DegenerateGeometryError, match="edge-on"):
+        estimate_pose(e, cat, K)
+
+
+def test_crlb_rejects_unobservable_geometry():
+    c = np.tile([1300.0, 1300.0, 0.0], (3, 1)) + np.array([[0.0, 0, 0], [1e-9, 0, 0], [0, 1e-9, 0]])
+    with pytest.raises(DegenerateGeometryError, match="Fisher"):
+        crlb_covariance(c, np.tile([0.0, 0, 1], (3, 1)), np.full(3, 50.0), K, R_TABLE1, -R_TABLE1 @ P_TABLE1,
+                        [1.0, 1.0, 1.0, 1.0, np.inf])
