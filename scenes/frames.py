@@ -1,10 +1,11 @@
 """The frames of a scene: each frame's camera pose, Sun and seed, and the truth that goes beside it.
 
-Attitude convention (stated once): the reference attitude is nadir-looking with the image's up pointing north,
-i.e. camera x = east, camera y = south, camera z = down. ``attitude_deg = (roll, pitch, yaw)`` rotates the camera
-away from it about its own x, y and z axes::
+Attitude convention (stated once, and used by every study): the reference attitude is nadir-looking with the
+image's up pointing north, i.e. camera x = east, camera y = south, camera z = down. ``attitude_deg = (roll,
+pitch, yaw)`` turns the camera away from it about its own x, then (new) y, then (new) z axis, so that the
+camera's axes in the nadir frame are the columns of ``Rx(roll) @ Ry(pitch) @ Rz(yaw)``::
 
-    R_cw = Rx(roll) @ Ry(pitch) @ Rz(yaw) @ R_NADIR
+    R_cw = (Rx(roll) @ Ry(pitch) @ Rz(yaw)).T @ R_NADIR
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ def _rz(a):
 def attitude_to_R_cw(roll_deg: float, pitch_deg: float, yaw_deg: float) -> np.ndarray:
     """World-to-camera rotation for an attitude about the nadir view (see the module docstring)."""
     r, p, y = (math.radians(v) for v in (roll_deg, pitch_deg, yaw_deg))
-    return _rx(r) @ _ry(p) @ _rz(y) @ R_NADIR
+    return (_rx(r) @ _ry(p) @ _rz(y)).T @ R_NADIR
 
 
 def frame_seed(scene_seed: int, index: int) -> int:

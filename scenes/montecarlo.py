@@ -26,20 +26,20 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from craternav.nav.conics import ellipse_to_conic, plane_conics, project_crater_ellipses
 from craternav.nav.crlb import crlb_covariance, rotation_angle
 from craternav.nav.pose import estimate_pose, solve_linear, solve_pnp_centres
 from craternav.nav.types import Camera, wrap_angle
 
+from .frames import attitude_to_R_cw
+from .io import atomic_write_bytes
+
 __all__ = ["StudyConfig", "load_study", "run_study", "simulate", "summarise", "write_figures", "SOLVERS"]
 
 SOLVERS = ("linear", "pnp", "mle")
 # A trial counts as a catastrophic outlier when its position error exceeds this many CRLB RMS.
 OUTLIER_FACTOR = 5.0
-# Nadir camera: x east, y south, z down (CONTRACT.md's camera axes looking at the ground).
-_R_NADIR = np.diag([1.0, -1.0, -1.0])
 
 
 @dataclass(frozen=True)
@@ -94,8 +94,7 @@ class StudyConfig:
 
     def attitude(self) -> np.ndarray:
         """``R_cw``: the nadir camera turned about its own x, y, z axes by ``attitude_deg``."""
-        turn = Rotation.from_euler("XYZ", self.attitude_deg, degrees=True).as_matrix()
-        return (_R_NADIR.T @ turn).T
+        return attitude_to_R_cw(*self.attitude_deg)
 
     def conditions(self) -> list[tuple[str, float]]:
         return [("size", float(r)) for r in self.size_radius_m] + [("altitude", float(h)) for h in self.alt_altitude_m]
@@ -252,13 +251,6 @@ _COLUMNS = ("sweep", "condition", "value", "trial", "solver", "ok", "pos_err_m",
             "ez_m", "chi2", "crlb_pos_m", "crlb_att_deg", "solve_ms", "error")
 
 
-def _write_atomic(path: str, data: bytes):
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-    os.replace(tmp, path)
-
-
 def _rms(x) -> float:
     x = np.asarray(x, dtype=float)
     return float(np.sqrt(np.mean(x**2))) if x.size else float("nan")
@@ -325,7 +317,7 @@ def _plot(conditions: list[dict], sweep: str, key: str, crlb_key: str, claim: fl
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
     plt.close(fig)
-    _write_atomic(path, buf.getvalue())
+    atomic_write_bytes(path, buf.getvalue())
 
 
 _FIGURES = (
@@ -404,7 +396,7 @@ def run_study(scene_path, out_dir, *, trials=None, seed=None, progress=True, wor
     writer = csv.DictWriter(buf, fieldnames=_COLUMNS, lineterminator="\n")
     writer.writeheader()
     writer.writerows(rows)
-    _write_atomic(os.path.join(out_dir, "trials.csv"), buf.getvalue().encode())
+    atomic_write_bytes(os.path.join(out_dir, "trials.csv"), buf.getvalue().encode())
 
     conditions = summarise(rows, cfg)
     import cv2
@@ -418,6 +410,6 @@ def run_study(scene_path, out_dir, *, trials=None, seed=None, progress=True, wor
         "conditions": conditions,
         "versions": {"numpy": np.__version__, "scipy": scipy.__version__, "opencv": cv2.__version__},
     }
-    _write_atomic(os.path.join(out_dir, "summary.json"), json.dumps(summary, indent=2).encode())
+    atomic_write_bytes(os.path.join(out_dir, "summary.json"), json.dumps(summary, indent=2).encode())
     write_figures(conditions, out_dir)
     return summary

@@ -148,17 +148,13 @@ def render_frame(world: World, spec: FrameSpec) -> dict:
 
 def _pose_prior(spec: FrameSpec, nav_spec, seed: int):
     """A prior around the true pose, as an upstream filter would hand it over (for ``prior = "truth"``)."""
+    from craternav.nav.crlb import perturbed_poses
     from craternav.nav.identify import PosePrior
 
     rng = np.random.default_rng([seed, 3])
     sig_a = math.radians(nav_spec.prior_attitude_sigma_deg)
-    w = rng.normal(0, sig_a, 3)
-    theta = np.linalg.norm(w)
-    k = w / theta if theta > 0 else np.zeros(3)
-    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    dR = np.eye(3) + math.sin(theta) * Kx + (1 - math.cos(theta)) * Kx @ Kx
-    R = dR @ spec.R_cw
-    position = spec.position + rng.normal(0, nav_spec.prior_position_sigma_m, 3)
+    delta = np.concatenate([rng.normal(0, nav_spec.prior_position_sigma_m, 3), rng.normal(0, sig_a, 3)])
+    R, position = perturbed_poses(spec.R_cw, spec.position, delta)
     return PosePrior(R_cw=R, t_cw=-R @ position, position_sigma_m=nav_spec.prior_position_sigma_m,
                      attitude_sigma_rad=sig_a)
 
@@ -205,12 +201,6 @@ def match_ellipses(truth: np.ndarray, found: np.ndarray, *, centre_frac: float =
     return i[keep], j[keep]
 
 
-def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
-    """Angle of the rotation that takes ``R_b`` to ``R_a`` (degrees)."""
-    c = (np.trace(R_a @ R_b.T) - 1) / 2
-    return math.degrees(math.acos(float(np.clip(c, -1.0, 1.0))))
-
-
 def score_frame(spec: FrameSpec, truth_ids, truth_ellipses, nav: dict | None, min_diameter_px: float,
                 real_ellipses=None) -> dict:
     """One row of ``results.csv``: detection recall and precision, identification and pose errors.
@@ -219,6 +209,8 @@ def score_frame(spec: FrameSpec, truth_ids, truth_ellipses, nav: dict | None, mi
     precision counts the detections of at least that size that match a visible rim of ``real_ellipses`` (every
     crater on the DEM, also those the catalogue leaves out as obscured; the catalogue's own when not given).
     """
+    from craternav.nav.crlb import rotation_angle
+
     altitude = float(spec.position[2])
     row = {"frame": spec.index, "altitude_m": altitude, "sun_azimuth_deg": spec.sun_azimuth_deg,
            "sun_elevation_deg": spec.sun_elevation_deg,
@@ -251,7 +243,7 @@ def score_frame(spec: FrameSpec, truth_ids, truth_ellipses, nav: dict | None, mi
     row["status"] = "ok" if pose is not None else (ident.reason or "no pose")
     if pose is not None:
         pos_err = float(np.linalg.norm(pose.position - spec.position))
-        att_err = rotation_angle_deg(pose.R, spec.R_cw)
+        att_err = math.degrees(float(rotation_angle(pose.R, spec.R_cw)))
         row.update({"position_error_m": pos_err, "position_error_pct_alt": 100 * pos_err / altitude,
                     "attitude_error_deg": att_err,
                     "wrong_pose": bool(pos_err > WRONG_POSITION_FRAC * altitude or att_err > WRONG_ATTITUDE_DEG)})

@@ -335,6 +335,8 @@ def test_frames_reuse_compiled_kernels(bumpy):
     try:
         dr.kernel_history_clear()
         second = renderer.render(K2, R2, t2, sun_direction(200, 60), irradiance_w_m2=900.0, seed=9)
+        with pytest.warns(UserWarning, match="below the horizon"):
+            dark = renderer.render(K1, R2, t2, sun_direction(200, -10), seed=2)  # the depth-only kernel
         history = dr.kernel_history()
     finally:
         dr.set_flag(dr.JitFlag.KernelHistory, False)
@@ -342,6 +344,46 @@ def test_frames_reuse_compiled_kernels(bumpy):
     assert [k for k in history if "cache_hit" in k], "no kernels ran"
     assert compiled == []
     assert not np.allclose(first.radiance, second.radiance)
+    lit = renderer.render(K1, R2, t2, sun_direction(0, 45))
+    np.testing.assert_allclose(dark.depth, lit.depth, rtol=1e-6)  # the depth-only and the frame kernel agree
+    assert np.all(dark.radiance == 0)
+
+
+def test_surface_hit_matches_mitsuba_surface_interaction(bumpy):
+    # The renderer's reduced hit record against Mitsuba's own compute_surface_interaction.
+    import mitsuba as mi
+
+    from craternav.render.renderer import surface_hit
+
+    vertices, faces = bumpy
+    rng = np.random.default_rng(4)
+    targets = np.column_stack([rng.uniform(-190, 190, (2000, 2)), np.zeros(2000)])
+    origin = np.array([-120.0, 60.0, 250.0])
+    dirs = (targets - origin) / np.linalg.norm(targets - origin, axis=1)[:, None]
+    for smooth in (True, False):
+        scene = Renderer(vertices, faces, width=8, height=8, spp=1, smooth_normals=smooth).scene
+        ray = mi.Ray3f(mi.Point3f(*[float(x) for x in origin]), mi.Vector3f(*[mi.Float(dirs[:, k]) for k in range(3)]))
+        valid, t, n = surface_hit(scene, ray)
+        si = scene.ray_intersect(ray, mi.RayFlags.Minimal | mi.RayFlags.ShadingFrame, True)
+        ok = np.asarray(si.is_valid())
+        assert ok.mean() > 0.99
+        np.testing.assert_array_equal(np.asarray(valid), ok)
+        np.testing.assert_allclose(np.asarray(t)[ok], np.asarray(si.t)[ok], rtol=1e-6)
+        np.testing.assert_allclose(np.stack([np.asarray(c) for c in n], 1)[ok],
+                                   np.stack([np.asarray(c) for c in si.sh_frame.n], 1)[ok], atol=2e-6)
+
+
+def test_depth_and_normals_do_not_depend_on_the_seed(bumpy):
+    # Depth and normals come from the pixel-centre sample of the radiance kernel, not a jittered one.
+    vertices, faces = bumpy
+    renderer = Renderer(vertices, faces, width=24, height=20, spp=4)
+    K = np.array([[30.0, 0, 11.5], [0, 30.0, 9.5], [0, 0, 1]])
+    R, t = look_at([-150.0, -200.0, 250.0], [0.0, 0.0, 0.0])
+    a, b = (renderer.render(K, R, t, sun_direction(100, 20), seed=s) for s in (1, 2))
+    assert np.isfinite(a.depth).mean() > 0.5
+    np.testing.assert_array_equal(a.depth, b.depth)
+    np.testing.assert_array_equal(a.normals, b.normals)
+    assert np.any(a.radiance != b.radiance)
 
 
 # -- Bad values --------------------------------------------------------------------------------------------------

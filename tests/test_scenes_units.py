@@ -10,7 +10,7 @@ from craternav.nav.catalogue import Catalogue
 from craternav.scenes.config import MapSpec
 from craternav.scenes.frames import attitude_to_R_cw, visible_craters
 from craternav.scenes.io import atomic_write_bytes, write_json
-from craternav.scenes.pipeline import degrade_catalogue, match_ellipses, rotation_angle_deg
+from craternav.scenes.pipeline import degrade_catalogue, match_ellipses
 
 K = np.array([[1236.1, 0, 511.5], [0, 1236.1, 511.5], [0, 0, 1]])
 
@@ -52,9 +52,14 @@ def test_match_ellipses_one_to_one_with_gates():
     assert dict(zip(it.tolist(), jf.tolist())) == {0: 0, 2: 3}
 
 
-def test_rotation_angle():
-    R = attitude_to_R_cw(0, 0, 0)
-    assert rotation_angle_deg(attitude_to_R_cw(0, 0, 7.0), R) == pytest.approx(7.0)
+def test_attitude_turns_the_camera_about_its_own_axes():
+    """A roll turns the view about the camera's x axis: the optical axis leaves nadir towards world +/-y."""
+    R = attitude_to_R_cw(10.0, 0, 0)
+    axis_w = R.T @ [0, 0, 1.0]
+    assert np.degrees(np.arccos(-axis_w[2])) == pytest.approx(10.0)
+    assert abs(axis_w[0]) < 1e-12
+    yaw = attitude_to_R_cw(0, 0, 30.0)
+    np.testing.assert_allclose(yaw.T @ [0, 0, 1.0], [0, 0, -1.0], atol=1e-12)   # yaw keeps nadir
 
 
 def _catalogue(n=200, seed=0):
@@ -117,3 +122,20 @@ def test_score_counts_real_but_uncatalogued_craters_as_true_detections():
     assert row["recall"] == 1.0 and row["precision"] == pytest.approx(2 / 3)
     assert row["n_correct_ids"] == 1 and row["pose_ok"] is False and row["status"] == "test"
     assert score_frame(spec, np.array([7]), truth, nav, 20.0)["precision"] == pytest.approx(1 / 3)
+
+
+def test_pose_prior_is_drawn_around_the_truth_with_its_sigmas():
+    from craternav.nav.crlb import rotation_angle
+    from craternav.scenes.config import NavSpec
+    from craternav.scenes.frames import FrameSpec
+    from craternav.scenes.pipeline import _pose_prior
+
+    R = attitude_to_R_cw(2.0, -1.0, 30.0)
+    spec = FrameSpec(0, R, -R @ np.array([100.0, -50.0, 2000.0]), 45.0, 30.0, 1)
+    nav = NavSpec(prior="truth", prior_position_sigma_m=20.0, prior_attitude_sigma_deg=0.5)
+    priors = [_pose_prior(spec, nav, seed) for seed in range(400)]
+    offsets = np.array([-p.R_cw.T @ p.t_cw - spec.position for p in priors])
+    angles = np.degrees([rotation_angle(p.R_cw, R) for p in priors])
+    assert np.std(offsets) == pytest.approx(20.0, rel=0.1) and np.abs(offsets.mean(0)).max() < 3.0
+    assert np.sqrt(np.mean(angles ** 2)) == pytest.approx(0.5 * np.sqrt(3), rel=0.1)
+    assert priors[0].position_sigma_m == 20.0
