@@ -237,6 +237,8 @@ def score_frame(spec: FrameSpec, truth_ids, truth_ellipses, nav: dict | None, mi
     truth_of = {int(j): truth_ids[i] for i, j in zip(it, jf)}
     pairs = list(ident.matches.items())
     row["n_identified"] = len(pairs)
+    used = det[[d for d, _ in pairs], 2] if pairs else np.zeros(0)
+    row["median_crater_px"] = float(np.median(2 * used)) if len(used) else None
     row["n_correct_ids"] = sum(1 for d, cid in pairs if d in truth_of and truth_of[d] == cid)
     pose = ident.pose
     row["pose_ok"] = pose is not None
@@ -296,7 +298,8 @@ def _id(value):
 
 def write_results(out_dir: Path, rows: list[dict]) -> Path:
     columns = ["frame", "status", "altitude_m", "sun_azimuth_deg", "sun_elevation_deg", "n_truth", "n_detected",
-               "recall", "precision", "centre_rms_px", "n_identified", "n_correct_ids", "pose_ok",
+               "recall", "precision", "centre_rms_px", "n_identified", "n_correct_ids", "median_crater_px",
+               "pose_ok",
                "position_error_m", "position_error_pct_alt", "attitude_error_deg", "wrong_pose",
                "t_render_s", "t_detect_s", "t_identify_s", "t_total_s"]
     return write_csv(Path(out_dir) / "results.csv", sorted(rows, key=lambda r: r["frame"]), columns)

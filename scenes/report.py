@@ -16,7 +16,7 @@ from .io import atomic_write_bytes
 __all__ = ["write_report", "read_results"]
 
 _NUMERIC = {"frame", "altitude_m", "sun_azimuth_deg", "sun_elevation_deg", "n_truth", "n_detected", "recall",
-            "precision", "centre_rms_px", "n_identified", "n_correct_ids", "position_error_m",
+            "precision", "centre_rms_px", "n_identified", "median_crater_px", "n_correct_ids", "position_error_m",
             "position_error_pct_alt", "attitude_error_deg", "t_render_s", "t_detect_s", "t_identify_s", "t_total_s"}
 
 
@@ -142,7 +142,8 @@ def write_report(out_dir: str | Path, *, sample_frames: int = 4) -> Path:
         _scatter(rows, "sun_elevation_deg", att, "sun elevation (deg)", "deg", "attitude error"),
         _scatter(rows, "sun_azimuth_deg", err, "sun azimuth (deg)", "% of altitude", "position error"),
         _scatter(rows, "altitude_m", err, "altitude (m)", "% of altitude", "position error"),
-        _scatter(rows, "n_truth", err, "visible craters >= min size", "% of altitude", "error against crater count"),
+        _scatter(rows, "median_crater_px", err, "median diameter of the identified craters (px)", "% of altitude",
+                 "error against crater size"),
         _scatter(rows, "sun_elevation_deg", [("recall", "recall"), ("precision", "precision")],
                  "sun elevation (deg)", "fraction", "detection"),
         _stage_times(rows),
