@@ -109,7 +109,8 @@ class TrajectorySpec(_Spec):
     def _ranges(self):
         lo, hi = self.altitude_range_m
         if lo > hi:
-            raise ValueError(f"altitude_range_m: expected [low, high] with low <= high, got {list(self.altitude_range_m)}")
+            raise ValueError(f"altitude_range_m: expected [low, high] with low <= high, "
+                             f"got {list(self.altitude_range_m)}")
         if not self.poses:
             raise ValueError("poses: expected at least one pose, got an empty list")
         return self

@@ -16,12 +16,14 @@ from pathlib import Path
 import numpy as np
 
 from .config import Scene, load_scene
-from .frames import FrameSpec, frame_specs, image_sun_azimuth_deg, visible_craters
+from .frames import FrameSpec, image_sun_azimuth_deg, visible_craters
 from .io import write_csv, write_json, write_npy
 
 __all__ = ["World", "prepare_terrain", "load_world", "render_frame", "navigate_frame", "score_frame",
            "degrade_catalogue", "write_frame", "frame_paths"]
 
+# An accepted pose this far from the truth counts as a wrong pose: far outside what any verified pose's own
+# covariance allows at these altitudes, yet small enough to catch a twin solution or a mismatched crater set.
 WRONG_POSITION_FRAC = 0.03
 WRONG_ATTITUDE_DEG = 1.0
 

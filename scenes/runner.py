@@ -13,7 +13,7 @@ import os
 import time
 import traceback
 from pathlib import Path
-from typing import Callable, Iterable, Iterator
+from typing import Callable, Iterator
 
 import numpy as np
 

@@ -1,7 +1,6 @@
 """The whole loop on a tiny scene: files as CONTRACT.md fixes them, resumable datasets, Dask, failures, CLI."""
 
 import json
-import shutil
 from pathlib import Path
 
 import cv2
