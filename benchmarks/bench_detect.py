@@ -4,16 +4,15 @@ Frames: nav.synthetic (Lambert-shaded heightfield, cast shadows, pinhole camera,
 sun elevations 15-60 deg, azimuths all round, nadir and tilted views. Scored for rims of diameter
 >= 20 px (tests/test_detect.py's rule). Also the seed's Edge Drawing baseline, and a real lunar image
 (skimage.data.moon(), no labels: only counts and time). Rendered frames, when a run exists
-(``CRATERNAV_FRAMES`` or ``out/default``: ``frames/*.json`` + ``terrain/craters_all.csv``), are scored
-with the scenes room's matching rule against the frame truth, and their precision also against every
-drawn rim that is not destroyed or erased (the frame truth leaves out rims flagged "obscured").
+(``CRATERNAV_FRAMES``, folders joined by ``os.pathsep``, or ``out/default``: ``frames/*.json`` +
+``terrain/craters_all.csv``), are scored with the scenes room's matching rule against the frame truth,
+and their precision also against every drawn rim that is not destroyed or erased (the frame truth leaves
+out rims flagged "obscured"). With ``CRATERNAV_TRAIN_FRAMES`` (rendered runs, never the scored ones) the
+shipped verifier nav/detect_verifier.npz is retrained first (benchmarks/train_detect.py).
 """
 
 from __future__ import annotations
 
-import csv
-import glob
-import json
 import os
 import sys
 import time
@@ -23,10 +22,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-from craternav.nav.conics import project_crater_ellipses  # noqa: E402
-from craternav.nav.detect import detect_craters, image_sun_azimuth_deg, read_image  # noqa: E402
+from craternav.nav.detect import detect_craters  # noqa: E402
 from craternav.nav.synthetic import synthetic_frame  # noqa: E402
+from craternav.nav.verifier import MODEL_PATH, default_verifier  # noqa: E402
 from test_detect import score  # noqa: E402
+from train_detect import main as train_main, match_gate, rendered_frames  # noqa: E402
 
 CASES = [(15, 30, 0), (25, 120, 15), (40, 210, 0), (60, 300, 20), (20, 250, 10), (50, 80, 0), (30, 160, 25), (45, 340, 5)]
 
@@ -42,6 +42,11 @@ def _timed(fn, repeats=3):
 
 
 def main():
+    train = os.environ.get("CRATERNAV_TRAIN_FRAMES")
+    if train:
+        # Retrain the shipped verifier first (never on the frames reported below).
+        train_main([*train.split(os.pathsep), "--out", str(MODEL_PATH)])
+        default_verifier.cache_clear()
     rows = {m: {"rec": [], "prec": [], "err": [], "ms": []} for m in ("known sun", "estimated sun", "edge_drawing")}
     az_err = []
     for k, (el, az, tilt) in enumerate(CASES):
@@ -80,43 +85,35 @@ def main():
         det, ms = _timed(lambda: detect_craters(img))
         print(f"skimage.data.moon() (512 x 512, real, unlabelled): {len(det)} craters, sun azimuth estimated "
               f"{det.sun_azimuth_deg:.0f} deg, {ms:.0f} ms; F1 cannot be measured without labels")
-    rendered(Path(os.environ.get("CRATERNAV_FRAMES", Path(__file__).resolve().parents[1] / "out" / "default")))
+    runs = os.environ.get("CRATERNAV_FRAMES", str(Path(__file__).resolve().parents[1] / "out" / "default"))
+    for run in runs.split(os.pathsep):
+        rendered(Path(run))
 
 
-def _match(truth, found, centre_frac=0.25, size_ratio=1.4):
-    """The scenes room's rule (scenes.pipeline.match_ellipses): centre within 0.25 a (>= 2 px), a within 1.4x."""
+def _match(truth, found):
+    """The scenes room's rule (scenes.pipeline.match_ellipses): centre within 0.25 a (>= 2 px), a within
+    1.4x, one to one by least total centre distance."""
     from scipy.optimize import linear_sum_assignment
 
     if len(truth) == 0 or len(found) == 0:
         return np.zeros(0, int), np.zeros(0, int)
     d = np.hypot(truth[:, None, 0] - found[None, :, 0], truth[:, None, 1] - found[None, :, 1])
-    ratio = found[None, :, 2] / truth[:, None, 2]
-    ok = (d <= np.maximum(centre_frac * truth[:, None, 2], 2.0)) & (ratio < size_ratio) & (ratio > 1 / size_ratio)
+    ok = match_gate(found, truth).T
     i, j = linear_sum_assignment(np.where(ok, d, 1e9))
     keep = ok[i, j]
     return i[keep], j[keep]
 
 
 def rendered(run_dir: Path):
-    frames = sorted(glob.glob(str(run_dir / "frames" / "*.json")))
+    """Score one rendered run (sun azimuth known): recall against the frame truth, precision against
+    every drawn rim (not destroyed or erased), centre RMS and the centre sigmas' calibration."""
+    frames = list(rendered_frames(run_dir))
     if not frames:
         print(f"no rendered frames under {run_dir} (run `make run` or set CRATERNAV_FRAMES)")
         return
-    all_rims = None
-    cat_path = run_dir / "terrain" / "craters_all.csv"
-    if cat_path.exists():
-        rows = list(csv.DictReader(open(cat_path)))
-        alive = [r for r in rows if r.get("destroyed", "0") == "0" and r.get("erased", "0") == "0"]
-        all_rims = tuple(np.array([[float(r[k]) for k in keys] for r in alive])
-                         for keys in (("x", "y", "z"), ("nx", "ny", "nz"), ("diameter",)))
     print(f"rendered frames in {run_dir} (D >= 20 px, sun azimuth known):")
-    recs, precs, precs_all, errs, ms = [], [], [], [], []
-    for jf in frames:
-        meta = json.load(open(jf))
-        img = read_image(Path(jf).parent / meta["image"])
-        K, R, t = (np.array(meta[k]) for k in ("K", "R_cw", "t_cw"))
-        truth = np.array([c["ellipse"] for c in meta["craters"]]).reshape(-1, 5)
-        az = image_sun_azimuth_deg(meta["sun_direction_w"], K, R, t, -R.T @ t * [1, 1, 0])
+    recs, precs, precs_all, errs, zs, ms = [], [], [], [], [], []
+    for name, img, az, truth, drawn in frames:
         det, dt = _timed(lambda: detect_craters(img, az), repeats=1)
         e = det.ellipses
         it, jf_ = _match(truth, e)
@@ -124,19 +121,20 @@ def rendered(run_dir: Path):
         mt, mf = np.isin(np.arange(len(truth)), it), np.isin(np.arange(len(e)), jf_)
         recs.append(mt[big_t].mean())
         precs.append(mf[big_f].mean())
-        errs.append(np.hypot(*(e[jf_, :2] - truth[it, :2]).T)[big_t[it]])
+        _, ja = _match(drawn, e)
+        precs_all.append(np.isin(np.arange(len(e)), ja)[big_f].mean())
+        sel = big_t[it]
+        errs.append(np.hypot(*(e[jf_, :2] - truth[it, :2]).T)[sel])
+        zs.append(((e[jf_, :2] - truth[it, :2]) / det.sigma[jf_, :2])[sel])
         ms.append(dt)
-        line = f"  {Path(jf).stem}: sun el {meta['sun_elevation_deg']:4.1f}: recall {recs[-1]:.2f}, precision {precs[-1]:.2f}"
-        if all_rims is not None:
-            E, ok = project_crater_ellipses(all_rims[0], all_rims[1], all_rims[2][:, 0] / 2, K, R, t)
-            _, ja = _match(E[ok], e)
-            precs_all.append(np.isin(np.arange(len(e)), ja)[big_f].mean())
-            line += f" (against all drawn rims {precs_all[-1]:.2f})"
-        print(line + f", {dt:.0f} ms")
-    err = np.concatenate(errs)
-    print(f"  mean: recall {np.mean(recs):.3f}, precision {np.mean(precs):.3f}"
-          + (f" (all drawn rims {np.mean(precs_all):.3f})" if precs_all else "")
-          + f", centre RMS {np.sqrt(np.mean(err ** 2)):.2f} px, {np.median(ms):.0f} ms/frame")
+        print(f"  {name}: recall {recs[-1]:.2f}, precision {precs[-1]:.2f} (against all drawn rims "
+              f"{precs_all[-1]:.2f}), {dt:.0f} ms")
+    err, z = np.concatenate(errs), np.concatenate(zs)
+    print(f"  mean: recall {np.mean(recs):.3f}, precision {np.mean(precs):.3f} "
+          f"(all drawn rims {np.mean(precs_all):.3f}), "
+          f"centre RMS {np.sqrt(np.mean(err ** 2)):.2f} px, centre error / sigma RMS {np.sqrt(np.mean(z ** 2)):.2f} "
+          f"(1 = calibrated), {np.median(ms):.0f} ms/frame")
+    print("  targets: recall >= 0.9, precision >= 0.95 (against all drawn rims), centre RMS <= 1 px, <= 200 ms")
 
 
 if __name__ == "__main__":

@@ -16,8 +16,18 @@ opposite sign at the rims. The default detector
 4. fits an ellipse to them (direct least squares, then a robust geometric fit to sub-pixel rim points,
    each moved from the shading edge out to the crest by the edge's intrinsic width, which a rounded,
    degraded rim spreads), with a covariance from the fit (inflated for the correlation of neighbouring
-   rim points), and rejects candidates without rim evidence on both the lit and the shadowed side, whose
-   interior does not darken towards the Sun, or with a poor fit.
+   rim points),
+5. verifies every fitted candidate with a learned model (:mod:`craternav.nav.verifier`, trained on
+   rendered frames by ``benchmarks/train_detect.py``) on its :data:`FEATURE_NAMES` (rim cover on the lit
+   and the shadowed side, edge contrast, fit residual and uncertainty, interior shading, rims nested
+   inside or outside): a crater probability (the ``score``), a correction of the rim size from the
+   shading edge out to the crest (a degraded rim's crest lies far outside its steepest wall) and the
+   centre's error variance, which raises the fit's sigmas where the rim departs from the shading model;
+   rejects candidates below ``min_score``, without rim evidence on both sides or whose interior does not
+   darken towards the Sun, and suppresses duplicates.
+
+The candidate budget (``max_candidates``, strongest blob responses first) bounds the time; diameters
+from ``min_diameter_px`` = 16 px leave room for the scored >= 20 px rims' size errors.
 
 ``method="edge_drawing"`` is the seed's baseline (Gao et al. 2015): denoise, multi-scale Edge Drawing and
 its least-squares ellipse detector, merging (smoothing) of repeated detections.
@@ -52,6 +62,7 @@ from scipy.spatial import cKDTree
 from .conics import conic_to_ellipse, is_real_ellipse
 from .imageio import as_gray_float, read_image
 from .types import wrap_angle
+from .verifier import default_verifier
 
 __all__ = [
     "Detections",
@@ -59,6 +70,10 @@ __all__ = [
     "detect_craters",
     "estimate_sun_azimuth",
     "image_sun_azimuth_deg",
+    "candidate_ellipses",
+    "crater_probability",
+    "corrected_rims",
+    "FEATURE_NAMES",
     "write_detections_csv",
     "read_detections_csv",
     "read_image",
@@ -86,6 +101,14 @@ SUN_CANDIDATES = 80
 SUN_RAYS = 32
 # The sun azimuth is estimated on the image halved until its smaller side is at most this (px).
 SUN_ESTIMATE_MAX_PX = 400
+# Hard gates before the verifier: the interior's shading must point to the Sun to within ~78 deg
+# (cos > 0.2), and the rim must be found on this fraction of the rays on each of the two sides.
+GATE_ALIGNMENT = 0.2
+GATE_RIM_COVER = 0.15
+# Two detections are one crater when their centres are closer than this fraction of the larger
+# semi-major axis and their sizes differ by less than the ratio.
+NMS_CENTRE_FRACTION = 0.5
+NMS_SIZE_RATIO = 2.0
 # Blurs run on the pyramid level where the local sigma is at least this (px): small kernels, fast.
 LOCAL_SIGMA_MIN = 1.25
 
@@ -157,7 +180,7 @@ class DetectorParams:
     max_diameter_px : float or None
         Largest; None means 0.9 x the smaller image side.
     min_score : float
-        Detections with a lower score are rejected (0-1).
+        Detections with a lower score, the learned verifier's crater probability, are rejected (0-1).
     min_axis_ratio : float
         Smallest accepted b / a (a crater seen at up to ~70 deg off its rim normal).
     response_threshold : float
@@ -167,14 +190,15 @@ class DetectorParams:
     n_rays : int
         Rays per candidate along which the rim is searched.
     max_candidates : int
-        Strongest blob candidates kept for rim fitting (bounds the time on cluttered images).
+        Strongest blob candidates kept for rim fitting (bounds the time on cluttered images: 600 keep a
+        1024 x 1024 rendered frame under 200 ms on two cores).
     """
 
-    min_diameter_px: float = 12.0
+    min_diameter_px: float = 16.0
     max_diameter_px: float | None = None
     min_score: float = 0.5
     min_axis_ratio: float = 0.35
-    response_threshold: float = 0.03
+    response_threshold: float = 0.015
     smoothing_px: float = 1.0
     n_rays: int = 64
     max_candidates: int = 600
@@ -308,10 +332,17 @@ def _sun_axis(gx, gy, params, shape) -> float | None:
 
 
 def _dark_side_direction(img, e: np.ndarray) -> np.ndarray:
-    """Unit complex direction (u + i v) from the lit towards the shadowed side inside each rim (N,).
+    """Unit complex direction (u + i v) from the lit towards the shadowed side inside each rim (N,)."""
+    h = _dark_side_harmonic(img, e)
+    return h / np.maximum(np.abs(h), 1e-12)
 
-    The first angular harmonic of the mean brightness on rays from the centre (0.2-0.85 of the rim):
-    it points to the brightest side; the shadow, and so the Sun, lies opposite.
+
+def _dark_side_harmonic(img, e: np.ndarray) -> np.ndarray:
+    """First angular harmonic of the brightness inside each rim, pointing from lit to dark (complex, N).
+
+    The mean brightness on rays from the centre (0.2-0.85 of the rim) as a function of the ray angle;
+    its first harmonic points to the brightest side, the shadow (and so the Sun) lies opposite. The
+    magnitude is the amplitude of that lit/shadow modulation (image contrast units).
     """
     phi = np.linspace(0, 2 * np.pi, 32, endpoint=False)
     rel = np.linspace(0.2, 0.85, 8)
@@ -319,8 +350,7 @@ def _dark_side_direction(img, e: np.ndarray) -> np.ndarray:
     X = e[:, 0, None, None] + rho[:, :, None] * rel * np.cos(phi)[None, :, None]
     Y = e[:, 1, None, None] + rho[:, :, None] * rel * np.sin(phi)[None, :, None]
     ring = _sample(img, X, Y).mean(axis=2)
-    c1 = np.sum((ring - ring.mean(axis=1, keepdims=True)) * np.exp(1j * phi), axis=1)
-    return -c1 / np.maximum(np.abs(c1), 1e-12)
+    return -np.mean((ring - ring.mean(axis=1, keepdims=True)) * np.exp(1j * phi), axis=1) * 2.0
 
 
 def _shading_azimuth(img, det: "Detections") -> float | None:
@@ -393,8 +423,8 @@ def image_sun_azimuth_deg(sun_direction_w, K, R_cw, t_cw, point_w=(0.0, 0.0, 0.0
 def _sample(field: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Bilinear samples of ``field`` at float coordinates of any 2-D shape (rows < 32767)."""
     shape = x.shape
-    xs = x.reshape(shape[0], -1).astype(np.float32)
-    ys = y.reshape(shape[0], -1).astype(np.float32)
+    xs = x.reshape(shape[0], -1).astype(np.float32, copy=False)
+    ys = y.reshape(shape[0], -1).astype(np.float32, copy=False)
     out = cv2.remap(field, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
     return out.reshape(shape)
 
@@ -559,12 +589,13 @@ def _crest_offset(q, radii, r_peak, q_peak, smoothing_px):
 
 def _rim_profiles(gx, gy, cx, cy, phi, radii, sun):
     """Rim evidence q = (dI/dr) (s . u) sampled at radii (N, K, M) on rays phi (K,) from centres (N,)."""
-    ux, uy = np.cos(phi), np.sin(phi)
-    X = cx[:, None, None] + radii * ux[None, :, None]
-    Y = cy[:, None, None] + radii * uy[None, :, None]
-    g = _sample(gx, X, Y) * ux[None, :, None] + _sample(gy, X, Y) * uy[None, :, None]
-    su = ux * sun[0] + uy * sun[1]
-    return g * su[None, :, None]
+    # Single precision throughout: these are the detector's largest arrays (candidates x rays x radii).
+    ux, uy = np.cos(phi).astype(np.float32), np.sin(phi).astype(np.float32)
+    radii = np.asarray(radii, dtype=np.float32)
+    X = np.asarray(cx, dtype=np.float32)[:, None, None] + radii * ux[None, :, None]
+    Y = np.asarray(cy, dtype=np.float32)[:, None, None] + radii * uy[None, :, None]
+    su = ux * np.float32(sun[0]) + uy * np.float32(sun[1])
+    return _sample(gx, X, Y) * (ux * su)[None, :, None] + _sample(gy, X, Y) * (uy * su)[None, :, None]
 
 
 def _candidates(img, gx, gy, sun, params):
@@ -631,11 +662,54 @@ def _detect_illumination(img, sun_az, params, gradients=None) -> Detections:
         sun_az = _estimate_sun(img, params)
         if sun_az is None:
             return Detections.empty(None)
+    e, sig, feats = _fit_candidates(img, sun_az, params, gradients)
+    if len(e) == 0:
+        return Detections.empty(sun_az)
+    score = crater_probability(feats)
+    e, sig = corrected_rims(e, sig, feats)
+    d_min, d_max = params.min_diameter_px, params.max_diameter_px or 0.9 * min(img.shape)
+    h, wdt = img.shape
+    # Hard gates the verifier is not asked to learn: a bowl darkens towards the Sun (a hill under the
+    # same light is the opposite), and the rim is seen on both the lit and the shadowed side.
+    accept = (score >= params.min_score) & (feats[:, 3] > GATE_ALIGNMENT) \
+        & (np.minimum(feats[:, 0], feats[:, 1]) >= GATE_RIM_COVER) \
+        & (e[:, 3] >= params.min_axis_ratio * e[:, 2]) \
+        & (2 * e[:, 2] >= 0.8 * d_min) & (2 * e[:, 2] <= 1.2 * d_max) \
+        & (e[:, 0] >= 0) & (e[:, 0] <= wdt - 1) & (e[:, 1] >= 0) & (e[:, 1] <= h - 1) \
+        & np.all(np.isfinite(sig), axis=1)
+    e, sig, score = e[accept], sig[accept], score[accept]
+    order = np.argsort(-score)
+    e, sig, score = e[order], sig[order], score[order]
+    # Near-concentric rims of similar size are one crater fitted twice (two scales); keep the better.
+    keep = _greedy_nms(e[:, :2], e[:, 2], centre_frac=NMS_CENTRE_FRACTION, size_ratio=NMS_SIZE_RATIO)
+    return Detections(e[keep], sig[keep], score[keep], float(sun_az))
+
+
+FEATURE_NAMES = (
+    "rim_cover_sun", "rim_cover_anti", "log_rim_contrast", "shading_alignment", "log_blob_response",
+    "axis_ratio", "log_semi_major", "log_fit_to_blob_size", "centre_shift_per_a", "log_centre_sigma_per_a",
+    "log_rim_residual_per_a", "log_shading_amplitude", "heuristic_score", "rim_cover",
+    "log_inner_rim_evidence", "log_outer_rim_evidence", "crest_shift_per_a", "log_cross_sun_sigma_per_a",
+)
+
+
+def _band_evidence(gx, gy, e, phi, sun, band, n_radii: int = 10) -> np.ndarray:
+    """Median over rays of the strongest rim evidence between ``band`` (fractions of the rim radius)."""
+    rho = _ellipse_radius(e, phi[None, :])
+    radii = rho[:, :, None] * np.linspace(band[0], band[1], n_radii)[None, None, :]
+    q = _rim_profiles(gx, gy, e[:, 0], e[:, 1], phi, radii, sun)
+    return np.median(q.max(axis=2), axis=1)
+
+
+def _fit_candidates(img, sun_az, params, gradients=None):
+    """Rim ellipses, their sigmas and verification features (:data:`FEATURE_NAMES`) of every blob
+    candidate whose rim could be fitted: arrays (N, 5), (N, 5), (N, len(FEATURE_NAMES))."""
+    none = np.zeros((0, 5)), np.zeros((0, 5)), np.zeros((0, len(FEATURE_NAMES)))
     gx, gy = _gradients(img, params.smoothing_px) if gradients is None else gradients
     sun = np.array([math.cos(math.radians(sun_az)), math.sin(math.radians(sun_az))])
     cand = _candidates(img, gx, gy, sun, params)
     if len(cand) == 0:
-        return Detections.empty(sun_az)
+        return none
     n_rays = int(params.n_rays)
     phi = np.arange(n_rays) * (2 * np.pi / n_rays)
     su = np.cos(phi) * sun[0] + np.sin(phi) * sun[1]
@@ -647,8 +721,8 @@ def _detect_illumination(img, sun_az, params, gradients=None) -> Detections:
 
     # Pass 1: coarse rim search about the blob's radius (its scale estimate is good to ~15 %), a
     # direct fit, reweighted by the fit's residuals so that a neighbour's rim does not pull it away.
-    cx, cy, a0 = cand[:, 0], cand[:, 1], cand[:, 2]
-    rel = np.linspace(0.55, 1.6, 40)
+    cx, cy, a0, resp = cand[:, 0], cand[:, 1], cand[:, 2], cand[:, 3]
+    rel = np.linspace(0.55, 1.6, 28)
     radii = a0[:, None, None] * rel[None, None, :]
     prior = np.exp(-0.5 * (np.log(rel) / 0.3) ** 2)
     q = _rim_profiles(gx, gy, cx, cy, phi, radii, sun) * prior
@@ -658,15 +732,15 @@ def _detect_illumination(img, sun_az, params, gradients=None) -> Detections:
     w = np.clip(q_peak / gnoise - 1.0, 0.0, None) * np.abs(su)
     good = np.sum(w > 0, axis=1) >= 8
     if not np.any(good):
-        return Detections.empty(sun_az)
-    cx, cy, a0, px, py, w = cx[good], cy[good], a0[good], px[good], py[good], w[good]
+        return none
+    cx, cy, a0, resp, px, py, w = cx[good], cy[good], a0[good], resp[good], px[good], py[good], w[good]
     nx, ny = (px - cx[:, None]) / a0[:, None], (py - cy[:, None]) / a0[:, None]
     wi = w
     for _ in range(3):
         conics = _fit_conics(nx, ny, wi)
         e_n, ok = _conics_to_ellipses(conics)
         if not np.any(ok):
-            return Detections.empty(sun_az)
+            return none
         r = np.where(ok[:, None], _radial_residuals(np.where(ok[:, None], e_n, [0, 0, 1, 1, 0]), nx, ny), 0.0)
         wi = w / (1.0 + (r / 0.08) ** 2)
     e = np.empty_like(e_n)
@@ -679,16 +753,17 @@ def _detect_illumination(img, sun_az, params, gradients=None) -> Detections:
     # Cheap rejection before the geometric fits: rim points near the direct fit on both sides.
     r_px = np.abs(r) * a0[:, None]
     near = (r_px < np.maximum(1.5, 0.1 * a0[:, None])) & (w > 0)
-    ok &= (near[:, su > 0].mean(axis=1) >= 0.3) & (near[:, su < 0].mean(axis=1) >= 0.3)
+    ok &= (near[:, su > 0].mean(axis=1) >= 0.2) & (near[:, su < 0].mean(axis=1) >= 0.2)
     if not np.any(ok):
-        return Detections.empty(sun_az)
+        return none
     e, px, py, w = e[ok], px[ok], py[ok], wi[ok]
-    e, _, _, _ = _geometric_fit(e, px, py, w, iterations=4)
+    cx, cy, a0, resp = cx[ok], cy[ok], a0[ok], resp[ok]
+    e, _, _, _ = _geometric_fit(e, px, py, w, iterations=3)
 
     # Pass 2: sub-pixel rim points along rays from the fitted centre, within a band about the fit.
     # The band reaches further out than in: the crest lies at or beyond the shading edge.
     half = np.maximum(2.0, 0.15 * e[:, 3])
-    offs = np.linspace(-1.0, 2.0, 49)
+    offs = np.linspace(-1.0, 2.0, 31)
     rho = _ellipse_radius(e, phi[None, :])
     radii = rho[:, :, None] + half[:, None, None] * offs[None, None, :]
     q = _rim_profiles(gx, gy, e[:, 0], e[:, 1], phi, radii, sun)
@@ -698,7 +773,10 @@ def _detect_illumination(img, sun_az, params, gradients=None) -> Detections:
     py = e[:, 1:2] + r_rim * np.sin(phi)
     contrast = q_peak / gnoise
     w = np.clip(contrast - 1.0, 0.0, None) * np.abs(su)
-    e, cov, res, wr = _geometric_fit(e, px, py, w, iterations=5)
+    e, cov, res, wr = _geometric_fit(e, px, py, w, iterations=4)
+    # Across the sun the shading says least about the rim: a centre that can slide that way is weak.
+    perp = np.array([-sun[1], sun[0]])
+    cross_sd = np.sqrt(np.maximum(np.einsum("i,nij,j->n", perp, cov[:, :2, :2], perp), 0.0))
     # Neighbouring rim points share the gradient filter's support (~RIM_CORRELATION_PX along the rim):
     # count independent points, not rays, or the fit's covariance is too optimistic.
     spacing = 2 * np.pi * np.sqrt(0.5 * (e[:, 2] ** 2 + e[:, 3] ** 2)) / n_rays
@@ -709,26 +787,85 @@ def _detect_illumination(img, sun_az, params, gradients=None) -> Detections:
     # Crater evidence: rim found on both the lit (anti-sun) and the shadowed (sun) side.
     tol = np.maximum(1.0, 0.1 * e[:, 2:3])
     hit = (np.abs(res) < tol) & (contrast > 2.0)
-    sun_side, anti_side = su > 0, su < 0
-    cov_sun = hit[:, sun_side].mean(axis=1)
-    cov_anti = hit[:, anti_side].mean(axis=1)
-    mean_contrast = np.sum(np.where(hit, contrast, 0.0), axis=1) / np.maximum(np.sum(hit, axis=1), 1)
+    cov_sun = hit[:, su > 0].mean(axis=1)
+    cov_anti = hit[:, su < 0].mean(axis=1)
+    n_hit = np.maximum(np.sum(hit, axis=1), 1)
+    mean_contrast = np.sum(np.where(hit, contrast, 0.0), axis=1) / n_hit
+    res_rms = np.sqrt(np.sum(np.where(hit, res * res, 0.0), axis=1) / n_hit)
     # Lit/shadow pairing inside the rim: the brightness must fall towards the Sun (a bowl, not a hill).
-    towards_dark = _dark_side_direction(img, e)
-    alignment = np.real(towards_dark * np.exp(-1j * math.radians(sun_az)))
-    score = np.minimum(cov_sun, cov_anti) * mean_contrast / (mean_contrast + 1.5) * np.clip(alignment, 0.0, 1.0)
-    d_min, d_max = params.min_diameter_px, params.max_diameter_px or 0.9 * min(img.shape)
-    h, wdt = img.shape
-    accept = (score >= params.min_score) & (e[:, 3] >= params.min_axis_ratio * e[:, 2]) \
-        & (2 * e[:, 2] >= 0.8 * d_min) & (2 * e[:, 2] <= 1.2 * d_max) \
-        & (e[:, 0] >= 0) & (e[:, 0] <= wdt - 1) & (e[:, 1] >= 0) & (e[:, 1] <= h - 1) \
-        & np.all(np.isfinite(sig), axis=1)
-    e, sig, score = e[accept], sig[accept], score[accept]
-    order = np.argsort(-score)
-    e, sig, score = e[order], sig[order], score[order]
-    # Near-concentric rims of similar size are one crater fitted twice (two scales); keep the better.
-    keep = _greedy_nms(e[:, :2], e[:, 2], centre_frac=0.35, size_ratio=1.7)
-    return Detections(e[keep], sig[keep], score[keep], float(sun_az))
+    harmonic = _dark_side_harmonic(img, e)
+    amplitude = np.abs(harmonic)
+    alignment = np.real(harmonic * np.exp(-1j * math.radians(sun_az))) / np.maximum(amplitude, 1e-12)
+    heuristic = np.minimum(cov_sun, cov_anti) * mean_contrast / (mean_contrast + 1.5) * np.clip(alignment, 0.0, 1.0)
+    # Another rim inside or just outside this one (a smaller crater fitted too large, a larger one too
+    # small): the strongest rim evidence there, relative to this rim's.
+    inner, outer = _band_evidence(gx, gy, e, phi, sun, (0.3, 0.8)), _band_evidence(gx, gy, e, phi, sun, (1.25, 1.8))
+    rim_q = np.maximum(np.median(np.where(hit, q_peak, 0.0), axis=1), 1e-6)
+    a = np.maximum(e[:, 2], 1e-6)
+    feats = np.column_stack([
+        cov_sun, cov_anti, np.log1p(mean_contrast), alignment, np.log(np.maximum(resp, 1e-6)),
+        e[:, 3] / a, np.log(a), np.log(a / a0), np.hypot(e[:, 0] - cx, e[:, 1] - cy) / a,
+        np.log(np.maximum(np.hypot(sig[:, 0], sig[:, 1]), 1e-6) / a), np.log(np.maximum(res_rms, 1e-3) / a),
+        np.log(np.maximum(amplitude, 1e-5)), heuristic, hit.mean(axis=1),
+        np.log(np.maximum(inner, 1e-6) / rim_q), np.log(np.maximum(outer, 1e-6) / rim_q),
+        np.sum(np.where(hit, r_rim - r_peak, 0.0), axis=1) / n_hit / a,
+        np.log(np.maximum(cross_sd * inflate, 1e-6) / a),
+    ])
+    feats = np.where(np.isfinite(feats), feats, 0.0)
+    return e, sig, feats
+
+
+def _verifier():
+    model = default_verifier()
+    if model.feature_names != FEATURE_NAMES:
+        raise ValueError(f"nav/detect_verifier.npz: expected a model of features {FEATURE_NAMES}, "
+                         f"got {model.feature_names}: retrain it with benchmarks/train_detect.py")
+    return model
+
+
+def crater_probability(features: np.ndarray) -> np.ndarray:
+    """Verifier probability that each fitted candidate (rows of :data:`FEATURE_NAMES` features) is a
+    crater rim, from the shipped model (``nav.verifier``, trained by ``benchmarks/train_detect.py``)."""
+    return _verifier().probability(features)
+
+
+def corrected_rims(e: np.ndarray, sig: np.ndarray, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Move fitted shading edges out to the rim crest with the shipped size model (``nav.verifier``).
+
+    Both semi-axes are scaled by the predicted ``a_rim / a_fitted`` (bounded to [0.8, 2.5]); the
+    regression's residual spread is added in quadrature to the axes' sigmas. Where the learned centre
+    error variance exceeds the fit's, every sigma grows by the same factor.
+    """
+    model = _verifier()
+    k = np.exp(np.clip(model.log_size_correction(features), math.log(0.8), math.log(2.5)))
+    e, sig = e.copy(), sig.copy()
+    e[:, 2:4] *= k[:, None]
+    # The learned centre variance is the total (fit and rim-model error); the fit's own covariance is
+    # a lower bound. The axes and tilt grow in proportion.
+    fit_var = np.maximum(0.5 * (sig[:, 0] ** 2 + sig[:, 1] ** 2), 1e-12)
+    grow = np.sqrt(np.maximum(1.0, model.centre_variance(features) / fit_var))
+    sig *= grow[:, None]
+    sig[:, 2:4] = np.hypot(sig[:, 2:4] * k[:, None], e[:, 2:4] * model.size_sd)
+    sig[:, 4] = np.minimum(sig[:, 4], np.pi)
+    return e, sig
+
+
+def candidate_ellipses(image, sun_azimuth_deg: float, params: DetectorParams | None = None):
+    """Every fitted rim candidate before verification, with its verification features.
+
+    For training and studying the verifier (``benchmarks/train_detect.py``); :func:`detect_craters`
+    is this followed by :func:`crater_probability`, the gates and the suppression of duplicates.
+
+    Returns
+    -------
+    ellipses, sigma : ndarray, shape (N, 5)
+    features : ndarray, shape (N, len(FEATURE_NAMES))
+    """
+    img = _normalise(image)
+    params = params or DetectorParams()
+    if img is None:
+        return np.zeros((0, 5)), np.zeros((0, 5)), np.zeros((0, len(FEATURE_NAMES)))
+    return _fit_candidates(img, float(sun_azimuth_deg), params)
 
 
 # --------------------------------------------------------------------------- Edge Drawing baseline

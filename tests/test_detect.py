@@ -240,3 +240,64 @@ def test_read_image_is_exported_where_the_cli_imports_it():
     import craternav.nav.imageio as imageio
 
     assert detect.read_image is imageio.read_image
+
+
+# ------------------------------------------------------------------------------- learned verifier
+
+
+def test_shipped_verifier_matches_the_detector_features():
+    from craternav.nav.detect import FEATURE_NAMES
+    from craternav.nav.verifier import default_verifier
+
+    model = default_verifier()
+    assert model.feature_names == FEATURE_NAMES
+    assert 0 < model.size_sd < 0.5
+
+
+def test_candidates_features_and_verifier_agree_with_detect(frames):
+    from craternav.nav.detect import FEATURE_NAMES, candidate_ellipses, corrected_rims, crater_probability
+
+    fr = frames[3]
+    e, sig, f = candidate_ellipses(fr.image, fr.sun_azimuth_image_deg)
+    assert f.shape == (len(e), len(FEATURE_NAMES)) and np.all(np.isfinite(f))
+    p = crater_probability(f)
+    assert np.all((p >= 0) & (p <= 1))
+    e2, sig2 = corrected_rims(e, sig, f)
+    np.testing.assert_array_equal(e2[:, :2], e[:, :2])
+    assert np.all(sig2[:, :2] >= sig[:, :2] - 1e-12)  # the learned error only adds to the fit's
+    # Every detection is a verified, corrected candidate.
+    det = detect_craters(fr.image, fr.sun_azimuth_image_deg)
+    d = np.hypot(det.ellipses[:, None, 0] - e2[None, :, 0], det.ellipses[:, None, 1] - e2[None, :, 1])
+    j = np.argmin(d, axis=1)
+    assert np.allclose(d[np.arange(len(det)), j], 0) and np.all(p[j] >= DetectorParams().min_score)
+
+
+def test_verifier_fit_separates_and_round_trips(tmp_path):
+    from craternav.nav.verifier import (Verifier, fit_log_variance, fit_logistic, fit_size_model, load_verifier,
+                                        save_verifier, standardisation)
+
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(600, 3))
+    y = (x[:, 0] ** 2 + x[:, 1] > 1.0).astype(float)  # needs the quadratic terms
+    mean, scale = standardisation(x)
+    w = fit_logistic(x, y, mean, scale, l2=0.1)
+    log_ratio = 0.3 * x[:, 2] + 0.05 * rng.normal(size=600)
+    size_w, size_sd = fit_size_model(x, log_ratio, mean, scale, l2=0.1)
+    sd = np.exp(0.5 * x[:, 0])  # error spread grows with feature 0
+    d2 = np.sum((sd[:, None] * rng.normal(size=(600, 2))) ** 2, axis=1)
+    centre_w = fit_log_variance(x, d2, mean, scale, l2=0.1)
+    model = Verifier(mean, scale, w, ("f0", "f1", "f2"), size_w, size_sd, centre_w)
+    assert np.mean((model.probability(x) >= 0.5) == (y == 1)) > 0.95
+    assert size_sd == pytest.approx(0.05, rel=0.2)
+    np.testing.assert_allclose(model.log_size_correction(x), log_ratio, atol=0.2)
+    v = model.centre_variance(np.array([[-1.5, 0, 0], [1.5, 0, 0]]))
+    assert v[1] / v[0] == pytest.approx(math.exp(3.0), rel=0.5)
+    path = tmp_path / "m.npz"
+    save_verifier(path, model)
+    back = load_verifier(path)
+    np.testing.assert_allclose(back.probability(x), model.probability(x))
+    assert back.feature_names == model.feature_names and back.size_sd == model.size_sd
+    with pytest.raises(ValueError, match="labels"):
+        fit_logistic(x, np.zeros(600), mean, scale)
+    with pytest.raises(ValueError, match="verifier model"):
+        load_verifier(tmp_path / "missing.npz")

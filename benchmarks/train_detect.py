@@ -1,0 +1,175 @@
+"""Train the crater detector's verifier (nav/detect_verifier.npz) on rendered and synthetic frames.
+
+Every rim candidate the illumination detector fits (``nav.detect.candidate_ellipses``, sun azimuth
+known) is labelled a crater when it matches, by the scenes room's rule (centre within 0.25 a, >= 2 px;
+semi-major axis within a factor 1.4), the projection of a crater whose rim is on the terrain: in a
+rendered run every crater of ``terrain/craters_all.csv`` that is neither destroyed nor erased (also the
+ones the catalogue leaves out as obscured: their rims are drawn), in a synthetic frame every drawn rim.
+The quadratic logistic verifier (nav.verifier) is fitted to those labels and written atomically.
+
+Usage (training frames are never the ones reported on)::
+
+    craternav dataset SCENE.toml --out /tmp/train --frames 24
+    python benchmarks/train_detect.py /tmp/train [/tmp/train2 ...] [--synthetic 16] [--out nav/detect_verifier.npz]
+
+The shipped model was trained with the defaults on two such runs of 24 frames, each a copy of
+scenes/dataset.toml with ``seed`` 5151 and 6262, ``altitude_range_m = [1700, 2300]`` and sun
+``elevation_deg = [12, 65]`` (64 frames with the 16 synthetic ones); it was scored on other runs
+(another seed, and the default scene).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import glob
+import json
+from pathlib import Path
+
+import numpy as np
+
+from craternav.nav.conics import project_crater_ellipses
+from craternav.nav.detect import FEATURE_NAMES, DetectorParams, candidate_ellipses, image_sun_azimuth_deg, read_image
+from craternav.nav.synthetic import synthetic_frame
+from craternav.nav.verifier import (MODEL_PATH, Verifier, fit_log_variance, fit_logistic, fit_size_model, save_verifier,
+                                    standardisation)
+
+# Candidates below this diameter (px) are left out: the targets score rims of 20 px and more.
+TRAIN_MIN_DIAMETER_PX = 16.0
+
+
+def rendered_frames(run_dir):
+    """Yield (name, image, sun azimuth in the image (deg), frame truth ellipses, all drawn rims) per frame."""
+    run_dir = Path(run_dir)
+    rims = None
+    cat = run_dir / "terrain" / "craters_all.csv"
+    if cat.exists():
+        with open(cat, newline="") as fh:
+            rows = [r for r in csv.DictReader(fh) if r.get("destroyed", "0") == "0" and r.get("erased", "0") == "0"]
+        rims = tuple(np.array([[float(r[k]) for k in keys] for r in rows]).reshape(-1, len(keys))
+                     for keys in (("x", "y", "z"), ("nx", "ny", "nz"), ("diameter",)))
+    for jf in sorted(glob.glob(str(run_dir / "frames" / "*.json"))):
+        meta = json.loads(Path(jf).read_text())
+        K, R, t = (np.array(meta[k], dtype=float) for k in ("K", "R_cw", "t_cw"))
+        truth = np.array([c["ellipse"] for c in meta["craters"]], dtype=float).reshape(-1, 5)
+        az = image_sun_azimuth_deg(meta["sun_direction_w"], K, R, t, -R.T @ t * [1, 1, 0])
+        drawn = truth
+        if rims is not None:
+            E, ok = project_crater_ellipses(rims[0], rims[1], rims[2][:, 0] / 2, K, R, t)
+            drawn = E[ok]
+        yield Path(jf).stem, read_image(Path(jf).parent / meta["image"]), az, truth, drawn
+
+
+def match_gate(found: np.ndarray, rims: np.ndarray, centre_frac=0.25, size_ratio=1.4) -> np.ndarray:
+    """(N_found, N_rims) booleans: the scenes room's matching gate (not one-to-one)."""
+    if len(found) == 0 or len(rims) == 0:
+        return np.zeros((len(found), len(rims)), bool)
+    d = np.hypot(found[:, None, 0] - rims[None, :, 0], found[:, None, 1] - rims[None, :, 1])
+    ratio = found[:, None, 2] / rims[None, :, 2]
+    return (d <= np.maximum(centre_frac * rims[None, :, 2], 2.0)) & (ratio < size_ratio) & (ratio > 1 / size_ratio)
+
+
+def size_targets(found: np.ndarray, rims: np.ndarray) -> np.ndarray:
+    """``log(a_rim / a_found)`` of the concentric rim (centre within 0.2 a_rim) whose size is closest,
+    among rims from 0.8 to 2.5 times the found one; NaN where there is none."""
+    out = np.full(len(found), np.nan)
+    if len(found) == 0 or len(rims) == 0:
+        return out
+    d = np.hypot(found[:, None, 0] - rims[None, :, 0], found[:, None, 1] - rims[None, :, 1])
+    lr = np.log(rims[None, :, 2] / found[:, None, 2])
+    ok = (d <= np.maximum(0.2 * rims[None, :, 2], 2.0)) & (lr > np.log(0.8)) & (lr < np.log(2.5))
+    cost = np.where(ok, np.abs(lr) + d / rims[None, :, 2], np.inf)
+    j = np.argmin(cost, axis=1)
+    has = np.isfinite(cost[np.arange(len(found)), j])
+    out[has] = lr[np.arange(len(found)), j][has]
+    return out
+
+
+def synthetic_training_frames(n: int, seed: int = 900):
+    """Synthetic frames of varied sun, tilt and size (nav.synthetic), as (name, image, azimuth, rims)."""
+    rng = np.random.default_rng(seed)
+    for k in range(n):
+        fr = synthetic_frame(768, n_craters=60, diameter_px=(14, 160), sun_elevation_deg=float(rng.uniform(12, 65)),
+                             sun_azimuth_deg=float(rng.uniform(0, 360)), tilt_deg=float(rng.uniform(0, 25)),
+                             noise=float(rng.uniform(0.005, 0.03)), seed=seed + k)
+        yield f"synthetic{k}", fr.image, fr.sun_azimuth_image_deg, fr.ellipses
+
+
+def collect(runs, n_synthetic: int, params: DetectorParams | None = None):
+    """Per training frame: the fitted candidate ellipses, their features and the frame's drawn rims."""
+    es, xs, rims = [], [], []
+    sources = [(name, img, az, drawn) for run in runs for name, img, az, _, drawn in rendered_frames(run)]
+    sources += list(synthetic_training_frames(n_synthetic))
+
+    for name, img, az, drawn in sources:
+        e, _, f = candidate_ellipses(img, az, params)
+        # The many small candidates (mostly true) would dominate the fit where it is never scored.
+        keep = 2 * e[:, 2] >= TRAIN_MIN_DIAMETER_PX
+        es.append(e[keep])
+        xs.append(f[keep])
+        rims.append(drawn)
+        print(f"  {name}: {int(keep.sum())} candidates", flush=True)
+    return es, xs, rims
+
+
+def labels(model: Verifier, es, xs, rims) -> np.ndarray:
+    """1 where a candidate, its size corrected by ``model``, matches a drawn rim."""
+    out = []
+    for e, f, r in zip(es, xs, rims):
+        out.append(match_gate(corrected(model, e, f), r).any(axis=1))
+    return np.concatenate(out).astype(float)
+
+
+def corrected(model: Verifier, e: np.ndarray, f: np.ndarray) -> np.ndarray:
+    k = np.exp(np.clip(model.log_size_correction(f), np.log(0.8), np.log(2.5)))
+    e = e.copy()
+    e[:, 2:4] *= k[:, None]
+    return e
+
+
+def fit(es, xs, rims, l2: float) -> Verifier:
+    """The size model from concentric candidates, then the verifier on the corrected sizes' matches."""
+    x = np.concatenate(xs)
+    mean, scale = standardisation(x)
+    target = np.concatenate([size_targets(e, r) for e, r in zip(es, rims)])
+    has = np.isfinite(target)
+    size_w, size_sd = fit_size_model(x[has], target[has], mean, scale, l2=l2)
+    probe = Verifier(mean, scale, np.zeros_like(size_w), FEATURE_NAMES, size_w, size_sd, np.zeros_like(size_w))
+    y = labels(probe, es, xs, rims)
+    w = fit_logistic(x, y, mean, scale, l2=l2)
+    # Centre errors of the matched candidates against their nearest matching rim.
+    sq = []
+    for e, f, r in zip(es, xs, rims):
+        gate = match_gate(corrected(probe, e, f), r)
+        d2 = np.sum((e[:, None, :2] - r[None, :, :2]) ** 2, axis=2) if len(r) else np.zeros((len(e), 0))
+        sq.append(np.where(gate.any(axis=1), np.min(np.where(gate, d2, np.inf), axis=1, initial=np.inf), np.nan))
+    sq = np.concatenate(sq)
+    has = np.isfinite(sq)
+    centre_w = fit_log_variance(x[has], sq[has], mean, scale, l2=l2)
+    return Verifier(mean, scale, w, FEATURE_NAMES, size_w, size_sd, centre_w)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("runs", nargs="+", help="rendered run folders (frames/*.json, terrain/craters_all.csv)")
+    ap.add_argument("--synthetic", type=int, default=16, help="synthetic frames added to the training set")
+    ap.add_argument("--l2", type=float, default=3.0, help="ridge penalty of the three regressions")
+    ap.add_argument("--out", default=str(MODEL_PATH))
+    args = ap.parse_args(argv)
+    es, xs, rims = collect(args.runs, args.synthetic)
+    # Frames with an odd index validate the model fitted on the even ones, then all are used.
+    probe = fit(es[::2], xs[::2], rims[::2], args.l2)
+    p = probe.probability(np.concatenate(xs[1::2]))
+    yv = labels(probe, es[1::2], xs[1::2], rims[1::2])
+    for thr in (0.3, 0.5, 0.7):
+        tp, fp = np.sum((p >= thr) & (yv == 1)), np.sum((p >= thr) & (yv == 0))
+        print(f"validation at p >= {thr}: {tp / max(np.sum(yv == 1), 1):.3f} of true candidates kept, "
+              f"precision {tp / max(tp + fp, 1):.3f}")
+    model = fit(es, xs, rims, args.l2)
+    y = labels(model, es, xs, rims)
+    save_verifier(args.out, model)
+    print(f"{len(y)} candidates ({int(y.sum())} craters) from {len(es)} frames, rim size residual "
+          f"{model.size_sd:.3f} (log) -> {args.out}")
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,202 @@
+"""The detector's learned stage: crater verification and rim-size correction from rim-candidate features.
+
+The illumination detector fits a rim ellipse to every blob candidate and measures how crater-like it
+is (rim cover on the lit and the shadowed side, edge contrast, fit residual and uncertainty, shading
+of the interior, size; ``nav.detect.FEATURE_NAMES``). Which combination separates craters from
+texture depends on the renderer and the terrain, so the weights are learned from rendered frames with
+known rims (``benchmarks/train_detect.py``) and shipped as a small ``.npz`` file read with numpy.
+
+The verifier is ``p = sigmoid(w . phi(z))`` with ``z`` the standardised features and ``phi(z)`` the
+constant, linear and all second-order terms, fitted by Newton's method (iteratively reweighted least
+squares) with an L2 penalty: deterministic, a few iterations. The fitted rim is the shading edge, the
+steepest brightness change; on a degraded crater the rounded crest (the catalogue's rim) lies well
+outside it. A ridge regression on the same terms predicts ``log(a_rim / a_fitted)``; its residual
+spread is part of the axes' uncertainty. A third regression predicts the log variance of the centre
+error, so that the reported sigmas hold on rendered rims as well as on sharp synthetic ones.
+
+References
+----------
+.. [1] C. M. Bishop, "Pattern Recognition and Machine Learning", Springer 2006, sec. 4.3.2-4.3.3
+       (logistic regression, iteratively reweighted least squares).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+MODEL_PATH = Path(__file__).with_name("detect_verifier.npz")
+
+
+@dataclass(frozen=True, eq=False)
+class Verifier:
+    """A fitted quadratic logistic model.
+
+    Attributes
+    ----------
+    mean, scale : ndarray, shape (F,)
+        Feature standardisation.
+    weights : ndarray, shape (1 + F + F (F + 1) / 2,)
+        Coefficients of :func:`quadratic_terms`.
+    feature_names : tuple of str
+        The features it was trained on, in order (checked against the detector's).
+    size_weights : ndarray, same shape as ``weights``
+        Ridge coefficients of ``log(a_rim / a_fitted)``.
+    size_sd : float
+        Residual standard deviation of that regression (log units).
+    centre_weights : ndarray, same shape as ``weights``
+        Coefficients of the centre error's log variance (:func:`fit_log_variance`).
+    """
+
+    mean: np.ndarray
+    scale: np.ndarray
+    weights: np.ndarray
+    feature_names: tuple
+    size_weights: np.ndarray
+    size_sd: float
+    centre_weights: np.ndarray
+
+    def __post_init__(self):
+        f = len(self.feature_names)
+        n = 1 + f + f * (f + 1) // 2
+        if np.shape(self.mean) != (f,) or np.shape(self.scale) != (f,) or np.shape(self.weights) != (n,) \
+                or np.shape(self.size_weights) != (n,) or np.shape(self.centre_weights) != (n,):
+            raise ValueError(f"mean, scale, weights, size_weights, centre_weights: expected shapes ({f},), ({f},), "
+                             f"and ({n},) for the weights")
+        if not np.all(np.asarray(self.scale) > 0):
+            raise ValueError("scale: expected positive feature scales")
+        if not (np.isfinite(self.size_sd) and self.size_sd >= 0):
+            raise ValueError(f"size_sd: expected a non-negative number, got {self.size_sd!r}")
+
+    def _design(self, features: np.ndarray) -> np.ndarray:
+        x = np.asarray(features, dtype=float).reshape(-1, len(self.feature_names))
+        return quadratic_terms((x - self.mean) / self.scale)
+
+    def probability(self, features: np.ndarray) -> np.ndarray:
+        """Crater probability of each row of ``features`` (N, F)."""
+        return _sigmoid(self._design(features) @ self.weights)
+
+    def log_size_correction(self, features: np.ndarray) -> np.ndarray:
+        """Predicted ``log(a_rim / a_fitted)`` per candidate: how far the rim crest lies beyond the
+        fitted shading edge (degraded rims are rounded, their crest well outside the steepest wall)."""
+        return self._design(features) @ self.size_weights
+
+    def centre_variance(self, features: np.ndarray) -> np.ndarray:
+        """Predicted variance (px^2) of each centre coordinate's error, learned from rendered frames:
+        the rim's departure from the shading model (rounded, overprinted rims), which the fit's own
+        covariance does not see."""
+        return np.exp(np.clip(self._design(features) @ self.centre_weights, -20, 10))
+
+
+def quadratic_terms(z: np.ndarray) -> np.ndarray:
+    """Design matrix [1, z_i, z_i z_j (i <= j)] of standardised features z (N, F)."""
+    i, j = np.triu_indices(z.shape[1])
+    return np.column_stack([np.ones(len(z)), z, z[:, i] * z[:, j]])
+
+
+def _sigmoid(t: np.ndarray) -> np.ndarray:
+    return 0.5 * (1.0 + np.tanh(0.5 * np.clip(t, -50, 50)))
+
+
+def standardisation(features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and (floored) standard deviation of each feature column."""
+    x = np.asarray(features, dtype=float)
+    return x.mean(axis=0), np.maximum(x.std(axis=0), 1e-6)
+
+
+def fit_size_model(features, log_ratio, mean, scale, *, l2: float = 1.0) -> tuple[np.ndarray, float]:
+    """Ridge regression of ``log(a_rim / a_fitted)`` on the quadratic terms; weights and residual SD."""
+    X = quadratic_terms((np.asarray(features, dtype=float) - mean) / scale)
+    y = np.asarray(log_ratio, dtype=float).reshape(-1)
+    if X.shape[0] != y.shape[0] or X.shape[0] < X.shape[1]:
+        raise ValueError(f"log_ratio: expected one value per feature row and at least {X.shape[1]} rows, "
+                         f"got {y.shape[0]}")
+    penalty = np.full(X.shape[1], float(l2))
+    penalty[0] = 1e-6
+    w = np.linalg.solve(X.T @ X + np.diag(penalty), X.T @ y)
+    return w, float(np.std(y - X @ w))
+
+
+def fit_log_variance(features, sq_error, mean, scale, *, l2: float = 1.0) -> np.ndarray:
+    """Ridge regression of the log variance of a 2-D error from its squared norms ``sq_error``.
+
+    With ``d^2 / 2`` exponential of mean ``sigma^2`` (two Gaussian coordinates), ``E[log(d^2 / 2)]``
+    is ``log sigma^2 - gamma`` (Euler's constant): the regression of ``log(d^2 / 2) + gamma`` is
+    one of ``log sigma^2``.
+    """
+    target = np.log(np.maximum(np.asarray(sq_error, dtype=float) / 2, 1e-6)) + np.euler_gamma
+    return fit_size_model(features, target, mean, scale, l2=l2)[0]
+
+
+def fit_logistic(features, labels, mean, scale, *, l2: float = 1.0, iterations: int = 30) -> np.ndarray:
+    """Quadratic logistic regression by penalised Newton iterations [1]_; the weights.
+
+    ``l2`` is the ridge penalty on all but the constant coefficient (in units of one sample's
+    log-likelihood).
+    """
+    X = quadratic_terms((np.asarray(features, dtype=float) - mean) / scale)
+    y = np.asarray(labels, dtype=float).reshape(-1)
+    if X.shape[0] != y.shape[0]:
+        raise ValueError(f"labels: expected one label per feature row, got {y.shape[0]} for {X.shape[0]}")
+    if not (np.any(y == 1) and np.any(y == 0)):
+        raise ValueError("labels: expected both classes present")
+    if not l2 > 0:
+        raise ValueError(f"l2: expected a number > 0, got {l2!r}")
+    penalty = np.full(X.shape[1], float(l2))
+    penalty[0] = 1e-6
+    w = np.zeros(X.shape[1])
+    for _ in range(iterations):
+        p = _sigmoid(X @ w)
+        g = X.T @ (p - y) + penalty * w
+        H = (X * np.maximum(p * (1 - p), 1e-9)[:, None]).T @ X + np.diag(penalty)
+        step = np.linalg.solve(H, g)
+        w -= step
+        if np.max(np.abs(step)) < 1e-7:
+            break
+    return w
+
+
+def save_verifier(path, model: Verifier) -> None:
+    """Write the model as ``.npz`` atomically (temp file in the same folder, then rename)."""
+    path = os.fspath(path)
+    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), prefix=".verifier-", suffix=".npz")
+    os.close(fd)
+    try:
+        os.chmod(tmp, 0o644)  # a shipped file: readable by all, unlike mkstemp's default
+        with open(tmp, "wb") as fh:
+            np.savez(fh, mean=model.mean, scale=model.scale, weights=model.weights,
+                     feature_names=np.array(model.feature_names), size_weights=model.size_weights,
+                     size_sd=np.array(model.size_sd), centre_weights=model.centre_weights)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def load_verifier(path=MODEL_PATH) -> Verifier:
+    """Read a model written by :func:`save_verifier`.
+
+    Raises
+    ------
+    ValueError
+        The file is missing or not a verifier model.
+    """
+    try:
+        with np.load(os.fspath(path), allow_pickle=False) as z:
+            return Verifier(z["mean"], z["scale"], z["weights"], tuple(str(n) for n in z["feature_names"]),
+                            z["size_weights"], float(z["size_sd"]), z["centre_weights"])
+    except (OSError, KeyError) as exc:
+        raise ValueError(f"{path}: expected a verifier model (.npz with mean, scale, weights, feature_names, "
+                         f"size_weights, size_sd, centre_weights): {exc}") from None
+
+
+@lru_cache(maxsize=1)
+def default_verifier() -> Verifier:
+    """The shipped model, ``nav/detect_verifier.npz`` (read once)."""
+    return load_verifier(MODEL_PATH)
