@@ -166,10 +166,12 @@ class NavSpec(_Spec):
     ``sun_azimuth = "known"`` hands the detector the image-plane sun direction from the frame's attitude (a lander
     knows it from its attitude prior and ephemeris); ``"estimate"`` makes it find it in the image.
     ``prior = "truth"`` identifies with a pose prior drawn around the true pose with the given sigmas;
-    ``"none"`` is lost in space.
+    ``"none"`` is lost in space. Identification uses the detections whose crater probability (`score`) is at
+    least ``identify_min_score``: the doubtful ones add more false triads than matches.
     """
 
     detector: Literal["illumination", "edge_drawing"] = "illumination"
+    identify_min_score: Annotated[float, Field(ge=0, le=1)] = 0.95
     sun_azimuth: Literal["known", "estimate"] = "known"
     prior: Literal["none", "truth"] = "none"
     prior_position_sigma_m: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 50.0
