@@ -1,12 +1,16 @@
 """Seconds per 1024 x 1024 frame (16 spp) of the default terrain, and the ratio to a bare mi.render.
 
-Targets on the 2-core machine (LLVM variant): <= 1.5 s per frame, ratio <= 1.15.
+Targets on the 2-core machine (LLVM variant): <= 1.5 s per frame, ratio <= 1.15. Wall and CPU time
+(all threads) are printed with the load average: the machine is shared, and CPU time is the steadier
+figure; on an idle 2-core machine the wall time is about half the CPU time. Also printed: stock
+Mitsuba's `direct` integrator on the same mesh and view, and the floor that the rays alone set.
 Run: .venv/bin/python benchmarks/bench_render.py
 """
 
 from __future__ import annotations
 
 import math
+import os
 import time
 
 import numpy as np
@@ -45,35 +49,91 @@ def stand_in_terrain(n: int, spacing_m: float):
     return vertices, faces
 
 
-def primary_rays_only(renderer, K, R, t, repeats=2):
-    """Seconds to intersect the frame's primary rays with the mesh and average a result per pixel."""
+def timed(fn, repeats):
+    """Median wall and CPU seconds (all threads of the process) of ``repeats`` calls after a first one.
+
+    Wall time on a shared 2-core machine depends on the other processes; CPU time much less so.
+    Every callable here ends in a host copy or ``dr.sync_thread``, so the kernels have run.
+    """
+    fn(0)  # the first call compiles (or loads the kernel cache)
+    wall, cpu = [], []
+    for k in range(1, repeats + 1):
+        t0, c0 = time.perf_counter(), time.process_time()
+        fn(k)
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return float(np.median(wall)), float(np.median(cpu))
+
+
+def ray_floors(renderer, K, R, t, sun, repeats=2):
+    """(wall, cpu) of the frame's jittered primary rays alone, and of those plus one shadow ray each."""
     import drjit as dr
     import mitsuba as mi
 
     n, spp, width = renderer.width * renderer.height * renderer.spp, renderer.spp, renderer.width
-    center = -R.T @ t
     m = R.T @ np.linalg.inv(K)
     M = mi.Matrix3f(*[dr.opaque(mi.Float, float(m[r, c])) for r in range(3) for c in range(3)])
-    origin = mi.Point3f(*[dr.opaque(mi.Float, float(x)) for x in center])
+    origin = mi.Point3f(*[dr.opaque(mi.Float, float(x)) for x in -R.T @ t])
+    to_sun = mi.Vector3f(*[dr.opaque(mi.Float, float(x)) for x in sun])
     sampler = mi.load_dict({"type": "independent"})
-    best = math.inf
-    for k in range(repeats + 1):
-        t0 = time.perf_counter()
+
+    def trace(k, shadow):
         sampler.seed(k, n)
         pixel = dr.arange(mi.UInt32, n) // spp
         u = mi.Float(pixel % width) - 0.5 + sampler.next_1d()
         v = mi.Float(pixel // width) - 0.5 + sampler.next_1d()
-        si = renderer.scene.ray_intersect(mi.Ray3f(origin, dr.normalize(M @ mi.Vector3f(u, v, 1.0))),
-                                          mi.RayFlags.Minimal | mi.RayFlags.ShadingFrame, True)
-        dr.block_sum(si.t, spp).numpy()
-        if k > 0:  # the first call compiles
-            best = min(best, time.perf_counter() - t0)
-    return best
+        ray = mi.Ray3f(origin, dr.normalize(M @ mi.Vector3f(u, v, 1.0)))
+        hit = renderer.scene.ray_intersect_preliminary(ray, True)
+        value = hit.t
+        if shadow:
+            p = ray(hit.t)
+            blocked = renderer.scene.ray_test(mi.Ray3f(p + 0.1 * to_sun, to_sun), True, hit.is_valid())
+            value = dr.select(blocked, 0.0, value)
+        dr.block_sum(value, spp).numpy()
+
+    return (timed(lambda k: trace(k, False), repeats), timed(lambda k: trace(k, True), repeats))
+
+
+def stock_direct(vertices, faces, K, R, t, sun, size, spp, repeats=2):
+    """(wall, cpu) of stock Mitsuba: `direct` integrator, `directional` emitter, `diffuse` BSDF, same mesh and view."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from craternav.render import mitsuba_camera_to_world, orient_faces_up
+
+    props = mi.Properties()
+    props["bsdf"] = mi.load_dict({"type": "diffuse"})
+    mesh = mi.Mesh("terrain", len(vertices), len(faces), props, has_vertex_normals=True)
+    params = mi.traverse(mesh)
+    params["vertex_positions"] = mi.Float(np.asarray(vertices, np.float32).ravel())
+    up = orient_faces_up(np.asarray(vertices, float), np.asarray(faces))
+    params["faces"] = mi.UInt32(up.astype(np.uint32).ravel())
+    params.update()
+    scene = mi.load_dict({
+        "type": "scene", "integrator": {"type": "direct"}, "terrain": mesh,
+        "sun": {"type": "directional", "direction": (-np.asarray(sun)).tolist(), "irradiance": 1361.0},
+        "sensor": {"type": "perspective", "fov_axis": "x", "fov": 2 * math.degrees(math.atan(size / 2 / K[0, 0])),
+                   "to_world": mi.ScalarTransform4f(mitsuba_camera_to_world(R, t)),
+                   "film": {"type": "hdrfilm", "width": size, "height": size, "pixel_format": "luminance",
+                            "rfilter": {"type": "box"}},
+                   "sampler": {"type": "independent", "sample_count": spp}},
+    })
+
+    def frame(k):
+        image = mi.render(scene, seed=k)  # returns before the kernels have run: evaluate and wait
+        dr.eval(image)
+        dr.sync_thread()
+
+    return timed(frame, repeats)
 
 
 def main():
+    import drjit as dr
+    import mitsuba as mi
+
     (vertices, faces), source = default_terrain()
     size, spp, frames = 1024, 16, 3
+    load_before = os.getloadavg()
     t0 = time.perf_counter()
     renderer = Renderer(vertices, faces, width=size, height=size, spp=spp, bsdf="lunar_lambert", sun_model="disk")
     t_build = time.perf_counter() - t0
@@ -91,23 +151,25 @@ def main():
     t0 = time.perf_counter()
     renderer.render(K, R, t, s, seed=0)
     t_first = time.perf_counter() - t0
-    times, bare = [], []
-    for k, (R, t, s) in enumerate(poses[1:], start=1):
-        t0 = time.perf_counter()
-        renderer.render(K, R, t, s, seed=k)
-        times.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        renderer.bare_render(K, R, t, s, seed=k)
-        bare.append(time.perf_counter() - t0)
-    per_frame, per_bare = float(np.median(times)), float(np.median(bare))
-    floor = primary_rays_only(renderer, K, *poses[1][:2])
-    print(f"terrain: {source}; {len(vertices)} vertices, {len(faces)} faces; variant {renderer.variant}")
+    ours = timed(lambda k: renderer.render(K, *poses[k], seed=k), frames)
+    bare = timed(lambda k: renderer.bare_render(K, *poses[k], seed=k), frames)
+    primary, primary_shadow = ray_floors(renderer, K, *poses[1])
+    stock = stock_direct(vertices, faces, K, *poses[1], size, spp)
+    load_after = os.getloadavg()
+    print(f"terrain: {source}; {len(vertices)} vertices, {len(faces)} faces")
+    print(f"variant {renderer.variant}; Embree {'on' if mi.MI_ENABLE_EMBREE else 'off'}; "
+          f"{dr.thread_count()} Dr.Jit threads on {os.cpu_count()} CPUs; "
+          f"load average {load_before[0]:.1f} before, {load_after[0]:.1f} after")
     print(f"scene build: {t_build:.2f} s; first (compiling) frame: {t_first:.2f} s")
-    print(f"render {size}x{size} @ {spp} spp: {per_frame:.2f} s/frame (target <= 1.5 s on LLVM)")
-    print(f"bare mi.render of the same scene: {per_bare:.2f} s/frame")
-    print(f"ratio render / bare mi.render: {per_frame / per_bare:.3f} (target <= 1.15)")
-    print(f"floor: the {size * size * spp / 1e6:.1f} M jittered primary rays alone, no shading or shadow: "
-          f"{floor:.2f} s")
+    print(f"render {size}x{size} @ {spp} spp: {ours[0]:.2f} s/frame wall (target <= 1.5 s on LLVM), "
+          f"{ours[1]:.2f} s CPU")
+    print(f"bare mi.render of the same scene: {bare[0]:.2f} s/frame wall, {bare[1]:.2f} s CPU")
+    print(f"ratio render / bare mi.render: {ours[0] / bare[0]:.3f} wall, {ours[1] / bare[1]:.3f} CPU (target <= 1.15)")
+    print(f"stock Mitsuba (direct integrator, directional emitter, diffuse BSDF, same mesh and view): "
+          f"{stock[0]:.2f} s/frame wall, {stock[1]:.2f} s CPU")
+    print(f"floor: the {size * size * spp / 1e6:.1f} M jittered primary rays alone: {primary[0]:.2f} s wall, "
+          f"{primary[1]:.2f} s CPU; with one shadow ray each: {primary_shadow[0]:.2f} s wall, "
+          f"{primary_shadow[1]:.2f} s CPU")
 
 
 if __name__ == "__main__":

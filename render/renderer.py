@@ -4,6 +4,12 @@ The scene (mesh, BSDF, integrator) is built once per terrain. Each frame generat
 pinhole rays from any K and pose, so fx != fy, skew and off-centre principal points are exact,
 and hands them to the scene's integrator; camera, Sun and seed enter the kernels as opaque
 Dr.Jit variables, so frames after the first reuse the compiled kernels.
+
+Where a frame's time goes (1024 x 1024 at 16 spp, default terrain, LLVM on 2 cores): nearly all of it
+in Embree, ~55 % on the primary rays and ~30 % on the shadow rays; shading is a few per cent. Hence
+one kernel per frame that traces, shades and records the depth and normal at the pixel centres
+(`Renderer._frame_pass`), and a hit record with only what the Sun integrator reads (`surface_hit`)
+instead of Mitsuba's full surface interaction (~8 % of the frame).
 """
 
 from __future__ import annotations
@@ -27,8 +33,6 @@ SUN_ANGULAR_DIAMETER_DEG = 0.53
 SOLAR_CONSTANT_W_M2 = 1361.0
 SUN_MODELS = ("disk", "directional")
 INTEGRATOR_NAME = "craternav_sun"
-# The BSDFs need the shading frame only; UV partials would cost time for nothing.
-_RAY_FLAGS = mi.RayFlags.Minimal | mi.RayFlags.ShadingFrame
 
 
 @dataclass(frozen=True)
@@ -38,7 +42,8 @@ class RenderResult:
     Attributes
     ----------
     radiance : (H, W) float32
-        Mean radiance over each pixel, W m^-2 sr^-1 (broadband, as the irradiance).
+        Radiance of each pixel, W m^-2 sr^-1 (broadband, as the irradiance): the mean of its spp
+        samples, one through the pixel centre and the others uniform over the pixel.
     depth : (H, W) float32
         z-depth (m) along the optical axis at the pixel centre; NaN where no surface.
     normals : (H, W, 3) float32
@@ -59,6 +64,43 @@ def sun_radiance_scale(irradiance_w_m2: float, half_angle_rad: float) -> float:
     directional (delta) Sun, weighted by E.
     """
     return 2.0 * irradiance_w_m2 / (1.0 + math.cos(half_angle_rad))
+
+
+def surface_hit(scene, ray, active=True):
+    """Where rays meet the scene's terrain mesh: validity, distance and unit shading normal.
+
+    Embree's preliminary intersection plus the normal interpolated from the hit triangle's vertex
+    normals (or its face normal on a flat-shaded mesh), i.e. the part of Mitsuba's
+    ``compute_surface_interaction`` that the Sun integrator and the depth and normal images use;
+    the rest (UVs, partials, instance transforms) would cost ~8 % of a frame for nothing.
+
+    Parameters
+    ----------
+    scene : mitsuba.Scene
+        A scene whose only shape is a triangle mesh.
+    ray : mitsuba.Ray3f
+        Rays with unit directions.
+
+    Returns
+    -------
+    (valid, t, n) : Bool, Float, Vector3f
+        Hit mask, distance along the ray and shading normal (meaningless where not valid).
+    """
+    shapes = scene.shapes()
+    if len(shapes) != 1 or not isinstance(shapes[0], mi.Mesh):
+        raise ValueError(f"scene: expected exactly one triangle mesh, got {[type(x).__name__ for x in shapes]}")
+    mesh = shapes[0]
+    pi = scene.ray_intersect_preliminary(ray, True, active)
+    valid = pi.is_valid()
+    if mesh.has_vertex_normals():
+        # Mitsuba's barycentric convention: p = (1 - b1 - b2) p0 + b1 p1 + b2 p2.
+        b1, b2 = pi.prim_uv.x, pi.prim_uv.y
+        face = mesh.face_indices(pi.prim_index, valid)
+        n = dr.normalize(mesh.vertex_normal(face.x, valid) * (1.0 - b1 - b2)
+                         + mesh.vertex_normal(face.y, valid) * b1 + mesh.vertex_normal(face.z, valid) * b2)
+    else:
+        n = mesh.face_normal(pi.prim_index, valid)
+    return valid, pi.t, n
 
 
 @cache
@@ -92,15 +134,31 @@ def register_integrator(variant: str) -> type:
             self.scale = dr.opaque(mi.Float, sun_radiance_scale(irradiance_w_m2, half_angle_rad))
 
         def sample(self, scene, sampler, ray, medium=None, active=True):
-            si = scene.ray_intersect(ray, _RAY_FLAGS, True, active)
-            valid = si.is_valid()
+            valid, t, n = surface_hit(scene, ray, active)
+            return self.radiance(scene, sampler, ray, t, n, valid), valid, []
+
+        def radiance(self, scene, sampler, ray, t, n, active):
+            """Sun-lit radiance leaving the hits (t, n) of ``ray`` towards its origin; 0 where not active.
+
+            One Sun sample and one shadow ray per lane; the BSDF is the mesh's, called directly
+            (one surface, so no virtual call).
+            """
+            frame = mi.Frame3f(n)
             sun_local = mi.warp.square_to_uniform_cone(sampler.next_2d(), self.cos_cutoff)
             to_sun = mi.Frame3f(self.sun_w).to_world(sun_local)
-            wo = si.to_local(to_sun)
-            lit = valid & (mi.Frame3f.cos_theta(wo) > 0) & (mi.Frame3f.cos_theta(si.wi) > 0)
-            value = si.bsdf(ray).eval(mi.BSDFContext(), si, wo, lit)
-            visible = lit & ~scene.ray_test(si.spawn_ray(to_sun), True, lit)
-            return dr.select(visible, value * self.scale, 0.0), valid, []
+            si = dr.zeros(mi.SurfaceInteraction3f)
+            si.sh_frame, si.wi = frame, frame.to_local(-ray.d)
+            wo = frame.to_local(to_sun)
+            lit = active & (mi.Frame3f.cos_theta(wo) > 0) & (mi.Frame3f.cos_theta(si.wi) > 0)
+            value = scene.shapes()[0].bsdf().eval(mi.BSDFContext(), si, wo, lit)
+            # Mitsuba's spawn_ray offset; along the shading normal, which is on the lit side of
+            # the triangle's plane wherever the two normals are less than 90 deg apart.
+            p = ray(t)
+            offset = (1.0 + dr.max(dr.abs(p))) * mi.math.RayEpsilon
+            # coherent=True: the lanes of an 8-ray packet are samples of one pixel, nearly the
+            # same shadow ray; Embree's coherent mode makes them ~30 % cheaper than incoherent.
+            visible = lit & ~scene.ray_test(mi.Ray3f(p + n * offset, to_sun), True, lit)
+            return dr.select(visible, value * self.scale, 0.0)
 
         def aov_names(self):
             return []
@@ -225,6 +283,9 @@ class Renderer:
         self._sampler = mi.load_dict({"type": "independent", "sample_count": self.spp})
         u, v = np.meshgrid(np.arange(self.width, dtype=np.float32), np.arange(self.height, dtype=np.float32))
         self._pixel_centres = (mi.Float(u.ravel()), mi.Float(v.ravel()))
+        # Compile the kernel that traces holes again now, not in whichever frame first has one.
+        self._trace_pixels(self._pixel_to_world(np.eye(3), np.eye(3)), self._opaque_point(np.zeros(3)),
+                           mi.Float(0.0, 1.0), mi.Float(0.0, 0.0))
 
     @staticmethod
     def _build_mesh(vertices, faces, bsdf, bsdf_values, smooth_normals):
@@ -249,24 +310,22 @@ class Renderer:
         """z-depth and shading normal (NaN on a miss) of rays through pixel positions (u, v)."""
         d = M @ mi.Vector3f(u, v, 1.0)
         norm = dr.norm(d)
-        si = self.scene.ray_intersect(mi.Ray3f(origin, d / norm), _RAY_FLAGS, True)
-        hit = si.is_valid()
+        valid, t, n = surface_hit(self.scene, mi.Ray3f(origin, d / norm))
         # The ray direction has z = 1 in the camera frame before normalisation (K's last row is
         # [0, 0, 1], R preserves length), so z-depth = distance / |K^-1 [u, v, 1]|.
-        depth = dr.select(hit, si.t / norm, dr.nan)
-        normal = dr.select(hit, si.sh_frame.n, dr.nan)
+        depth = dr.select(valid, t / norm, dr.nan)
+        normal = dr.select(valid, n, dr.nan)
         dr.eval(depth, normal)
         return depth.numpy(), np.stack([normal.x.numpy(), normal.y.numpy(), normal.z.numpy()], -1)
 
-    def _surface_pass(self, M, origin):
-        """z-depth and normals at pixel centres, and whether the camera is under the surface."""
-        depth, normals = self._trace_pixels(M, origin, *self._pixel_centres)
-        shape = (self.height, self.width)
-        depth, normals = depth.reshape(shape), normals.reshape(shape + (3,))
-        # Embree's ray-triangle test is not watertight: a ray exactly through a shared edge (common
-        # for grid meshes seen from round-numbered poses) can miss. Isolated misses inside the
-        # surface are traced again 1e-3 px away (not along a diagonal, so off the edge), by the same
-        # kernel: pixel positions are always an input array.
+    def _fill_holes(self, M, origin, depth, normals):
+        """Trace again the isolated misses inside the surface, in place.
+
+        Embree's ray-triangle test is not watertight: a ray exactly through a shared edge (common
+        for grid meshes seen from round-numbered poses) can miss. Isolated misses inside the
+        surface are traced again 1e-3 px away (not along a diagonal, so off the edge) by the
+        kernel of `_trace_pixels`, compiled in ``__init__``.
+        """
         miss = np.isnan(depth)
         padded = np.pad(miss, 1, constant_values=False)
         holes = miss & ~padded[:-2, 1:-1] & ~padded[2:, 1:-1] & ~padded[1:-1, :-2] & ~padded[1:-1, 2:]
@@ -276,21 +335,50 @@ class Renderer:
             pad = np.resize(np.arange(len(us)), max(len(us), 2))
             d2, n2 = self._trace_pixels(M, origin, mi.Float(us[pad] + 1.3e-3), mi.Float(vs[pad] + 0.7e-3))
             depth[vs, us], normals[vs, us] = d2[:len(us)], n2[:len(us)]
-        under = self.scene.ray_test(mi.Ray3f(origin, mi.Vector3f(0.0, 0.0, 1.0)), True, True)
-        return depth, normals.astype(np.float32), bool(under.numpy()[0])
 
-    def _radiance_pass(self, M, origin, seed):
-        n = self.width * self.height * self.spp
+    def _surface_pass(self, M, origin):
+        """z-depth and normals at the pixel centres alone (a frame with the Sun below the horizon)."""
+        depth, normals = self._trace_pixels(M, origin, *self._pixel_centres)
+        return depth.reshape(self.height, self.width), normals.reshape(self.height, self.width, 3)
+
+    def _frame_pass(self, M, origin, seed):
+        """Radiance, z-depth and normals of a frame in one kernel.
+
+        The ``spp`` samples of a pixel are consecutive lanes, so that each of Embree's 8-ray
+        packets looks at one pixel: such a packet costs about as much as a single ray (the samples
+        of a pixel in different packets, or one ray per pixel as a separate depth pass would
+        trace, cost 2-3x more per ray). Sample 0 of each pixel goes through the pixel centre and
+        gives the depth and normal; samples 1 to spp - 1 are uniform over the pixel. The pixel's
+        radiance is thus the mean under the filter ``(spp - 1)/spp box + 1/spp delta`` at the
+        centre; with spp = 1 the frame is point-sampled at the centres.
+
+        Measured alternatives (CPU time per frame, default terrain): a separate depth pass, +6 %;
+        the centre ray as an extra lane per pixel, +12 % (packets straddle pixels); tile or Morton
+        order of the pixels, no change; 16-wide packets (Dr.Jit's LLVM vector width 16), +7 %.
+        """
+        spp, n_pix = self.spp, self.width * self.height
+        n = n_pix * spp
         self._sampler.seed(dr.opaque(mi.UInt32, seed), n)
         idx = dr.arange(mi.UInt32, n)
-        pixel = idx // self.spp
+        pixel = idx // spp
+        centre = idx == pixel * spp
         # Pixel (u, v) covers [u - 1/2, u + 1/2] x [v - 1/2, v + 1/2] (centre of pixel 0 at 0).
-        u = mi.Float(pixel % self.width) - 0.5 + self._sampler.next_1d()
-        v = mi.Float(pixel // self.width) - 0.5 + self._sampler.next_1d()
-        ray = mi.Ray3f(origin, dr.normalize(M @ mi.Vector3f(u, v, 1.0)))
-        value, _, _ = self._integrator.sample(self.scene, self._sampler, ray, None, True)
-        image = dr.block_sum(value[0], self.spp) * (1.0 / self.spp)
-        return image.numpy().reshape(self.height, self.width)
+        jitter = dr.select(centre, 0.0, self._sampler.next_2d() - 0.5)
+        d = M @ mi.Vector3f(mi.Float(pixel % self.width) + jitter.x, mi.Float(pixel // self.width) + jitter.y, 1.0)
+        norm = dr.norm(d)
+        ray = mi.Ray3f(origin, d / norm)
+        valid, t, normal = surface_hit(self.scene, ray)
+        value = self._integrator.radiance(self.scene, self._sampler, ray, t, normal, valid)
+        # z-depth = distance / |K^-1 [u, v, 1]| (see `_trace_pixels`).
+        surface = [dr.select(valid, t / norm, dr.nan)] + [dr.select(valid, normal[k], dr.nan) for k in range(3)]
+        out = [dr.zeros(mi.Float, n_pix) for _ in surface]
+        for target, x in zip(out, surface):
+            dr.scatter(target, x, pixel, centre)
+        image = dr.block_sum(value, spp) * (1.0 / spp)
+        dr.eval(image, *out)
+        shape = (self.height, self.width)
+        return (image.numpy().reshape(shape), out[0].numpy().reshape(shape),
+                np.stack([x.numpy() for x in out[1:]], -1).reshape(shape + (3,)))
 
     def render(self, K, R_cw, t_cw, sun_direction_w, irradiance_w_m2: float = SOLAR_CONSTANT_W_M2,
                seed: int = 0) -> RenderResult:
@@ -334,23 +422,28 @@ class Renderer:
         M = self._pixel_to_world(K, R)
         center = camera_center(R, t)
         origin = self._opaque_point(center)
-        depth, normals, under = self._surface_pass(M, origin)
-        if under:
+        under = self.scene.ray_test(mi.Ray3f(origin, mi.Vector3f(0.0, 0.0, 1.0)), True, True)
+        if bool(under.numpy()[0]):
             raise ValueError(f"t_cw: the camera at world {np.round(center, 3).tolist()} m is under the "
                              "terrain surface")
-        if not np.isfinite(depth).any():
-            raise ValueError(f"R_cw, t_cw: no terrain in view from world {np.round(center, 3).tolist()} m "
-                             f"looking along {np.round(R[2], 4).tolist()} (the camera sees only sky)")
-        if sun[2] <= 0:
-            warnings.warn(f"sun_direction_w: the Sun is below the horizon (elevation "
-                          f"{math.degrees(math.asin(sun[2])):.2f} deg); rendering a dark frame",
-                          stacklevel=2)
+        dark = sun[2] <= 0
+        if dark:
+            depth, normals = self._surface_pass(M, origin)
             radiance = np.zeros((self.height, self.width), dtype=np.float32)
         else:
             self._integrator.set_sun(sun, float(irradiance_w_m2), self.sun_half_angle_rad)
-            radiance = self._radiance_pass(M, origin, int(seed))
-        return RenderResult(radiance=radiance.astype(np.float32), depth=depth.astype(np.float32),
-                            normals=normals)
+            radiance, depth, normals = self._frame_pass(M, origin, int(seed))
+        if not np.isfinite(depth).any():
+            raise ValueError(f"R_cw, t_cw: no terrain in view from world {np.round(center, 3).tolist()} m "
+                             f"looking along {np.round(R[2], 4).tolist()} (the camera sees only sky)")
+        self._fill_holes(M, origin, depth, normals)
+        if dark:
+            warnings.warn(f"sun_direction_w: the Sun is below the horizon (elevation "
+                          f"{math.degrees(math.asin(sun[2])):.2f} deg); rendering a dark frame",
+                          stacklevel=2)
+        return RenderResult(radiance=radiance.astype(np.float32, copy=False),
+                            depth=depth.astype(np.float32, copy=False),
+                            normals=normals.astype(np.float32, copy=False))
 
     def bare_render(self, K, R_cw, t_cw, sun_direction_w, irradiance_w_m2: float = SOLAR_CONSTANT_W_M2,
                     seed: int = 0) -> np.ndarray:
