@@ -10,6 +10,7 @@ attitude error 1 deg.
 
 from __future__ import annotations
 
+import os
 import time
 import warnings
 
@@ -38,7 +39,7 @@ def wrong(res, R, pos):
 
 
 def run(index, n, seed, false_fraction=0.0, prior=False):
-    out = {"eligible": 0, "correct": 0, "accepted": 0, "wrong": 0, "ms": []}
+    out = {"eligible": 0, "correct": 0, "accepted": 0, "wrong": 0, "ms": [], "cpu_ms": []}
     rng = np.random.default_rng(seed + 99)
     for k, R, t, pos in views(n, seed):
         det, truth = synthetic_detections(index.catalogue, K, R, t, sigma_px=0.5, false_fraction=false_fraction,
@@ -47,9 +48,10 @@ def run(index, n, seed, false_fraction=0.0, prior=False):
         if prior:
             p0 = pos + rng.normal(0, 0.005 * pos[2], 3)
             pr = PosePrior(R_cw=R, t_cw=-R @ p0, position_sigma_m=0.01 * pos[2], attitude_sigma_rad=np.radians(0.2))
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         res = identify(det, index, K, prior=pr, seed=k)
         out["ms"].append(1000 * (time.perf_counter() - t0))
+        out["cpu_ms"].append(1000 * (time.process_time() - c0))
         n_true = int(np.sum(truth >= 0))
         eligible = n_true >= 6
         out["eligible"] += eligible
@@ -64,6 +66,7 @@ def run(index, n, seed, false_fraction=0.0, prior=False):
 
 def main():
     warnings.simplefilter("ignore", RuntimeWarning)
+    print(f"load average {os.getloadavg()[0]:.2f} (1 min) on {os.cpu_count()} cores")
     t0 = time.perf_counter()
     cat = synthetic_catalogue(10_000, half_extent_m=30_000.0, seed=0)
     index = CatalogueIndex(cat)
@@ -73,12 +76,14 @@ def main():
     print(f"lost in space, 0.5 px noise: correct in {r['correct']}/{r['eligible']} frames with >= 6 detections "
           f"= {r['correct'] / max(r['eligible'], 1):.3f} (target >= 0.95); wrong poses {r['wrong']}")
     print(f"  time per frame: median {np.median(r['ms']):.0f} ms, 95th percentile {np.percentile(r['ms'], 95):.0f} ms "
-          f"(target <= 100 ms against 10,000 craters)")
+          f"(target <= 100 ms against 10,000 craters); CPU time median {np.median(r['cpu_ms']):.0f} ms, "
+          f"95th percentile {np.percentile(r['cpu_ms'], 95):.0f} ms")
 
     r = run(index, 1000, seed=2, false_fraction=0.3)
     print(f"1000 trials, 30 % false detections: accepted wrong poses {r['wrong']} (target 0), "
           f"poses accepted {r['accepted']}/1000, correct {r['correct']}/{r['eligible']} eligible; "
-          f"median {np.median(r['ms']):.0f} ms")
+          f"median {np.median(r['ms']):.0f} ms, 95th percentile {np.percentile(r['ms'], 95):.0f} ms "
+          f"(CPU median {np.median(r['cpu_ms']):.0f} ms)")
 
     r = run(index, 100, seed=3, prior=True)
     print(f"with a pose prior (1 % of altitude, 0.2 deg): correct {r['correct']}/{r['eligible']}, wrong {r['wrong']}, "

@@ -1,13 +1,15 @@
 """Pose benchmark: time per solve for N = 4, 10, 50 craters, and the Table 1 Monte Carlo (1000 trials).
 
 Prints each figure beside its target (issue 2). Timings are wall-clock on this machine, best of
-several repeats; the Monte Carlo runs the seed's nominal condition (r = 100 m rims seen from 2000 m,
+several repeats, with the CPU time of the same repeats beside them (the machine is shared: CPU time is
+the steadier figure), and the load average at the start; the Monte Carlo runs the seed's nominal condition (r = 100 m rims seen from 2000 m,
 Table 1 noise) and the descent condition at 2000 m (eq. 19 tilt noise), 1000 trials each.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import os
 import sys
 import time
 from pathlib import Path
@@ -42,43 +44,52 @@ def _scene(cfg, n, seed):
             return K, Catalogue(np.arange(n), c, nrm, r), m
 
 
-def _time_us(fn, repeats=7, min_time=0.3) -> float:
+def _time_us(fn, repeats=7, min_time=0.3) -> tuple[float, float]:
+    """Best wall and best CPU microseconds per call over ``repeats`` timed batches."""
     fn()
-    best = np.inf
+    best, best_cpu = np.inf, np.inf
     for _ in range(repeats):
-        k, t0 = 0, time.perf_counter()
+        k, t0, c0 = 0, time.perf_counter(), time.process_time()
         while True:
             fn()
             k += 1
             dt = time.perf_counter() - t0
             if dt > min_time / repeats:
                 break
-        best = min(best, dt / k)
-    return best * 1e6
+        best, best_cpu = min(best, dt / k), min(best_cpu, (time.process_time() - c0) / k)
+    return best * 1e6, best_cpu * 1e6
 
 
-def _line(label, value, unit, target=None, ok=None):
+def _line(label, value, unit, target=None, ok=None, extra=""):
     mark = "" if target is None else f"   target {target}: {'met' if ok else 'MISSED'}"
-    print(f"  {label:<52s} {value:>10.2f} {unit}{mark}")
+    print(f"  {label:<52s} {value:>10.2f} {unit}{extra}{mark}")
 
 
 def main():
     cfg = load_study(SCENE)
-    print("Time per solve (microseconds, best of repeats; craters on z = 0, Table 1 camera and noise)")
+    print(f"load average {os.getloadavg()[0]:.2f} (1 min) on {os.cpu_count()} cores")
+    print("Time per solve (microseconds, wall, best of repeats; CPU time beside it; craters on z = 0, "
+          "Table 1 camera and noise)")
     targets = {("linear", 4): 200.0, ("mle", 4): 10_000.0, ("mle", 50): 50_000.0}
     for n in (4, 10, 50):
         # Several geometries per N: the multi-start search costs more on some than others.
         scenes = [_scene(cfg, n, seed) for seed in range(5)]
+        given = [(ellipse_to_conic(m), cat.plane_conics()) for _, cat, m in scenes]
         for name, fn in (
             ("linear", lambda K, cat, m: solve_linear(ellipse_to_conic(m), cat.plane_conics(), K)),
+            ("linear, conics given", None),
             ("pnp", lambda K, cat, m: solve_pnp_centres(m, cat, K)),
             ("mle", lambda K, cat, m: estimate_pose(m, cat, K, sigma=TABLE1_SIGMA)),
             ("mle, default sigma", lambda K, cat, m: estimate_pose(m, cat, K)),
         ):
-            us = float(np.median([_time_us(lambda s=s: fn(*s), repeats=3, min_time=0.1) for s in scenes]))
+            if fn is None:  # the solver alone, without converting ellipses and rims to conics
+                calls = [lambda s=s, g=g: solve_linear(g[0], g[1], s[0]) for s, g in zip(scenes, given)]
+            else:
+                calls = [lambda s=s: fn(*s) for s in scenes]
+            us, cpu = (float(x) for x in np.median([_time_us(c, repeats=3, min_time=0.1) for c in calls], axis=0))
             target = targets.get((name, n))
             _line(f"{name:<20s} N = {n}", us, "us", None if target is None else f"<= {target:.0f} us",
-                  target is not None and us <= target)
+                  target is not None and us <= target, extra=f"  (CPU {cpu:9.1f} us)")
 
     print("\nMonte Carlo, 1000 trials per condition (the nominal Table 1 condition and the 2000 m descent step)")
     sub = dataclasses.replace(cfg, size_radius_m=(100.0,), alt_altitude_m=(2000.0,))

@@ -32,6 +32,9 @@ __all__ = [
     "dual_entries",
     "dual_to_ellipses",
     "rim_ellipses",
+    "camera_duals",
+    "congruence_map",
+    "duals_to_ellipses_jacobian",
 ]
 
 
@@ -42,9 +45,9 @@ def _as_ellipse_array(x, y, a, b, theta) -> np.ndarray:
         arr = np.stack(np.broadcast_arrays(*(np.asarray(v, dtype=float) for v in (x, y, a, b, theta))), axis=-1)
     if arr.ndim == 0 or arr.shape[-1] != 5:
         raise ValueError(f"ellipse: expected (..., 5) parameters (x, y, a, b, theta), got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise ValueError("ellipse: expected finite parameters, got NaN or inf")
-    if np.any(arr[..., 2] <= 0) or np.any(arr[..., 3] <= 0):
+    if (arr[..., 2:4] <= 0).any():
         raise ValueError("ellipse: expected semi-axes a > 0 and b > 0")
     return arr
 
@@ -65,18 +68,15 @@ def ellipse_to_conic(x, y=None, a=None, b=None, theta=None) -> np.ndarray:
     """
     e = _as_ellipse_array(x, y, a, b, theta)
     c, s = np.cos(e[..., 4]), np.sin(e[..., 4])
-    ia, ib = 1.0 / e[..., 2] ** 2, 1.0 / e[..., 3] ** 2
-    p = c * c * ia + s * s * ib
-    q = c * s * (ia - ib)
-    r = s * s * ia + c * c * ib
-    x0, y0 = e[..., 0], e[..., 1]
-    mx = -(p * x0 + q * y0)
-    my = -(q * x0 + r * y0)
-    k = p * x0 * x0 + 2 * q * x0 * y0 + r * y0 * y0 - 1.0
+    ia, ib = 1.0 / (e[..., 2] * e[..., 2]), 1.0 / (e[..., 3] * e[..., 3])
     out = np.empty(e.shape[:-1] + (3, 3))
-    out[..., 0, 0], out[..., 0, 1], out[..., 0, 2] = p, q, mx
-    out[..., 1, 0], out[..., 1, 1], out[..., 1, 2] = q, r, my
-    out[..., 2, 0], out[..., 2, 1], out[..., 2, 2] = mx, my, k
+    M = out[..., :2, :2]
+    M[..., 0, 0] = c * c * ia + s * s * ib
+    M[..., 0, 1] = M[..., 1, 0] = c * s * (ia - ib)
+    M[..., 1, 1] = s * s * ia + c * c * ib
+    m = -(M @ e[..., :2, None])[..., 0]  # -M c
+    out[..., :2, 2] = out[..., 2, :2] = m
+    out[..., 2, 2] = -np.einsum("...i,...i->...", m, e[..., :2]) - 1.0  # c^T M c - 1
     return out
 
 
@@ -199,7 +199,18 @@ def plane_conics(centers_xy, radii) -> np.ndarray:
     rr = np.asarray(radii, dtype=float)
     if c.ndim != 2 or c.shape[1] not in (2, 3) or rr.shape != (c.shape[0],):
         raise ValueError(f"centers_xy, radii: expected shapes (N, 2|3) and (N,), got {c.shape} and {rr.shape}")
-    return ellipse_to_conic(c[:, 0], c[:, 1], rr, rr, np.zeros_like(rr))
+    if not (np.isfinite(c).all() and np.isfinite(rr).all()):
+        raise ValueError("ellipse: expected finite parameters, got NaN or inf")
+    if (rr <= 0).any():
+        raise ValueError("ellipse: expected semi-axes a > 0 and b > 0")
+    # ellipse_to_conic with a = b = r and theta = 0, written out: [[I, -c], [-c^T, |c|^2 - r^2]] / r^2.
+    ir2 = 1.0 / (rr * rr)
+    xy = c[:, :2]
+    out = np.zeros((len(rr), 3, 3))
+    out[:, 0, 0] = out[:, 1, 1] = ir2
+    out[:, :2, 2] = out[:, 2, :2] = -xy * ir2[:, None]
+    out[:, 2, 2] = np.einsum("ij,ij->i", xy, xy) * ir2 - 1.0
+    return out
 
 
 def rim_plane_bases(normals) -> tuple[np.ndarray, np.ndarray]:
@@ -382,39 +393,67 @@ def dual_to_ellipses(D6, dD6=None):
     d_ellipses : ndarray, shape (..., 5, P)
         Only when ``dD6`` is given. The tilt's derivative is unbounded for a circle (a = b).
     """
-    s = -D6[..., 5]
-    ok = s > 0
-    Dn = D6 / np.where(ok, s, 1.0)[..., None]
-    cx, cy = -Dn[..., 3], -Dn[..., 4]
-    P = Dn[..., 0] + cx * cx
-    Q = Dn[..., 1] + cx * cy
-    S = Dn[..., 2] + cy * cy
-    X, Y = P - S, 2 * Q
-    hyp = np.hypot(X, Y)
-    half_tr = 0.5 * (P + S)
-    a = np.sqrt(np.maximum(half_tr + 0.5 * hyp, 1e-300))
-    b = np.sqrt(np.maximum(half_tr - 0.5 * hyp, 1e-300))
-    # S's larger eigenvalue a^2 has its eigenvector along the major axis.
-    theta = wrap_angle(0.5 * np.arctan2(Y, X))
-    E = np.stack([cx, cy, a, b, theta], axis=-1)
+    E, ok, Dn, hyp, X, Y, s_safe = _dual_values(D6)
     if dD6 is None:
         return E, ok
-    # d(D / s) = (dD + (D / s) dD22) / s, since s = -D22.
-    dDn = (dD6 + Dn[..., None] * dD6[..., 5:6, :]) / np.where(ok, s, 1.0)[..., None, None]
-    dcx, dcy = -dDn[..., 3, :], -dDn[..., 4, :]
-    cx_, cy_ = cx[..., None], cy[..., None]
-    dP = dDn[..., 0, :] + 2 * cx_ * dcx
-    dQ = dDn[..., 1, :] + dcx * cy_ + cx_ * dcy
-    dS = dDn[..., 2, :] + 2 * cy_ * dcy
-    dX, dY = dP - dS, 2 * dQ
-    X_, Y_ = X[..., None], Y[..., None]
-    hyp_ = np.maximum(hyp, 1e-300)[..., None]
-    dht = 0.5 * (dP + dS)
-    dhalf_hyp = 0.5 * (X_ * dX + Y_ * dY) / hyp_
-    da = (dht + dhalf_hyp) / (2 * a[..., None])
-    db = (dht - dhalf_hyp) / (2 * b[..., None])
-    dth = 0.5 * (X_ * dY - Y_ * dX) / np.maximum(X_ * X_ + Y_ * Y_, 1e-300)
-    return E, ok, np.stack([dcx, dcy, da, db, dth], axis=-2)
+    return E, ok, _ellipse_derivatives(E, Dn, hyp, X, Y, np.swapaxes(dD6, -1, -2) / s_safe[..., None, None])
+
+
+def _dual_values(D6):
+    """Ellipses of dual conics (..., 6), with the intermediates their derivatives reuse."""
+    s = -D6[..., 5]
+    ok = s > 0
+    s_safe = np.where(ok, s, 1.0)
+    Dn = D6 / s_safe[..., None]
+    E = np.empty(D6.shape[:-1] + (5,))
+    c = E[..., :2]
+    np.negative(Dn[..., 3:5], out=c)
+    # The centred shape S = Rot diag(a^2, b^2) Rot^T, entries (P, Q, S).
+    pqs = Dn[..., :3] + c[..., _PQS_I] * c[..., _PQS_J]
+    X, Y = pqs[..., 0] - pqs[..., 2], 2 * pqs[..., 1]
+    hyp = np.hypot(X, Y)
+    half_tr = 0.5 * (pqs[..., 0] + pqs[..., 2])
+    E[..., 2:4] = np.sqrt(np.maximum(half_tr[..., None] + hyp[..., None] * _HALF_PM, 1e-300))
+    # S's larger eigenvalue a^2 has its eigenvector along the major axis; wrap_angle, inlined (hot path).
+    E[..., 4] = np.mod(0.5 * np.arctan2(Y, X) + np.pi / 2, np.pi) - np.pi / 2
+    return E, ok, Dn, hyp, X, Y, s_safe
+
+
+def duals_to_ellipses_jacobian(D):
+    """:func:`dual_to_ellipses` of a stack ``D`` (..., 1 + P, 6): row 0 the dual conics, rows 1.. their
+    derivatives by P parameters. Returns ellipses (..., 5), ok (...), and dE (..., 5, P)."""
+    E, ok, Dn, hyp, X, Y, s_safe = _dual_values(D[..., 0, :])
+    return E, ok, _ellipse_derivatives(E, Dn, hyp, X, Y, D[..., 1:, :] / s_safe[..., None, None])
+
+
+def _ellipse_derivatives(E, Dn, hyp, X, Y, dT):
+    """``dE`` (..., 5, P) from the normalised dual ``Dn`` (..., 6) and ``dT = dD / s`` (..., P, 6), rows per parameter.
+
+    ``d(D / s) = (dD + (D / s) dD22) / s`` since ``s = -D22``; then the centre, the centred shape
+    ``(P, Q, S)``, and ``(a, b, theta)`` through the 3x3 Jacobian M of the closed-form eigen-decomposition.
+    """
+    dDn = dT + dT[..., 5:6] * Dn[..., None, :]
+    c = E[..., None, :2]
+    dc = -dDn[..., 3:5]  # (..., P, 2)
+    dpqs = dDn[..., :3] + dc[..., _PQS_I] * c[..., _PQS_J] + c[..., _PQS_I] * dc[..., _PQS_J]
+    ih = 1.0 / np.maximum(hyp, 1e-300)
+    # d(hyp / 2) / d(P, Q, S) = (X, 2 Y, -X) / (2 hyp) and d theta / d(P, Q, S) = (-Y, 2 X, Y) / (2 hyp^2).
+    hx, hy, ty, tx = 0.5 * X * ih, Y * ih, 0.5 * Y * ih * ih, X * ih * ih
+    M = np.empty(hyp.shape + (3, 3))
+    M[..., 0, 0], M[..., 0, 1], M[..., 0, 2] = 0.5 + hx, hy, 0.5 - hx
+    M[..., 1, 0], M[..., 1, 1], M[..., 1, 2] = 0.5 - hx, -hy, 0.5 + hx
+    M[..., 2, 0], M[..., 2, 1], M[..., 2, 2] = -ty, tx, ty
+    M[..., :2, :] *= 0.5 / E[..., 2:4, None]  # d sqrt(u) = du / (2 sqrt(u))
+    dE = np.empty(dT.shape[:-2] + (5, dT.shape[-2]))
+    dE[..., :2, :] = np.swapaxes(dc, -1, -2)
+    np.matmul(M, np.swapaxes(dpqs, -1, -2), out=dE[..., 2:, :])
+    return dE
+
+
+_HALF_PM = np.array([0.5, -0.5])
+# Index pairs of the centre products (cx cx, cx cy, cy cy) that centre the dual conic's 2x2 block.
+_PQS_I = np.array([0, 0, 1])
+_PQS_J = np.array([0, 1, 1])
 
 
 def rim_ellipses(K, R_cw, t_cw, centers, u, v, radii) -> tuple[np.ndarray, np.ndarray]:
@@ -436,6 +475,44 @@ def rim_ellipses(K, R_cw, t_cw, centers, u, v, radii) -> tuple[np.ndarray, np.nd
         The whole rim lies in front of the camera: ``-D[2, 2] = z_c^2 - r^2 |((R u)_z, (R v)_z)|^2 > 0``
         exactly when no rim point has zero depth, and the centre's depth ``z_c`` is positive.
     """
-    H = rim_homography_columns(K, R_cw, t_cw, centers, u, v)
-    E, ok = dual_to_ellipses(dual_entries(H, radii))
-    return E, ok & (H[..., 2, 2] > 0)
+    Rt = np.swapaxes(R_cw, -1, -2)
+    x1, x2 = u @ Rt, v @ Rt  # R u, R v, R c + t: the camera-frame columns of each rim's homography
+    x3 = centers @ Rt + np.asarray(t_cw)[..., None, :]
+    E, ok = dual_to_ellipses(camera_duals(x1, x2, x3, radii) @ congruence_map(K).T)
+    return E, ok & (x3 @ K[2] > 0)
+
+
+def camera_duals(x1, x2, x3, radii) -> np.ndarray:
+    """Six entries of the rims' camera-frame dual conics ``r^2 (x1 x1^T + x2 x2^T) - x3 x3^T``, (..., N, 6)."""
+    r2 = (radii**2)[:, None]
+    return r2 * (x1[..., _ROW] * x1[..., _COL] + x2[..., _ROW] * x2[..., _COL]) - x3[..., _ROW] * x3[..., _COL]
+
+
+def _sym_basis() -> np.ndarray:
+    """(6, 3, 3) symmetric matrices whose entry m (of the six) is 1: ``D = sum_m D6[m] B[m]``."""
+    B = np.zeros((6, 3, 3))
+    B[np.arange(6), _ROW, _COL] = 1.0
+    B[np.arange(6), _COL, _ROW] = 1.0
+    return B
+
+
+SYM_BASIS = _sym_basis()
+
+
+def congruence_map(K) -> np.ndarray:
+    """The 6x6 matrix of ``D -> K D K^T`` on the six entries (00, 01, 11, 02, 12, 22) of a symmetric D.
+
+    The last few are kept: a fit evaluates it for the same K many times.
+    """
+    K = np.asarray(K, dtype=float)
+    key = K.tobytes()
+    out = _CONGRUENCE.get(key)
+    if out is None:
+        if len(_CONGRUENCE) >= 16:
+            _CONGRUENCE.pop(next(iter(_CONGRUENCE)))
+        out = _CONGRUENCE[key] = np.einsum("ac,mcd,bd->abm", K, SYM_BASIS, K)[_ROW, _COL]
+        out.setflags(write=False)
+    return out
+
+
+_CONGRUENCE: dict[bytes, np.ndarray] = {}

@@ -17,9 +17,8 @@ References
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
-from .conics import dual_entries, dual_to_ellipses, rim_homography_columns, rim_plane_bases
+from .conics import _COL, _ROW, SYM_BASIS, camera_duals, congruence_map, duals_to_ellipses_jacobian, rim_plane_bases
 from .types import DegenerateGeometryError
 
 __all__ = [
@@ -38,9 +37,29 @@ PARAMETER_ORDER = ("px_m", "py_m", "pz_m", "wx_rad", "wy_rad", "wz_rad")
 
 
 def so3_exp(w) -> np.ndarray:
-    """Rotation matrices ``exp([w]_x)`` of rotation vectors ``w`` (..., 3) -> (..., 3, 3)."""
+    """Rotation matrices ``exp([w]_x)`` of rotation vectors ``w`` (..., 3) -> (..., 3, 3) (Rodrigues).
+
+    ``exp([w]_x) = I + s [w]_x + c [w]_x^2`` with ``s = sin|w| / |w|``, ``c = (1 - cos|w|) / |w|^2`` and
+    ``[w]_x^2 = w w^T - |w|^2 I``; ``s`` and ``c`` are taken from their Taylor series below 1e-4 rad,
+    where the quotients lose precision.
+    """
     w = np.asarray(w, dtype=float)
-    return Rotation.from_rotvec(w.reshape(-1, 3)).as_matrix().reshape(w.shape[:-1] + (3, 3))
+    th2 = np.einsum("...i,...i->...", w, w)
+    th = np.sqrt(th2)
+    small = th < 1e-4
+    safe = np.where(small, 1.0, th)
+    s = np.where(small, 1.0 - th2 / 6.0, np.sin(safe) / safe)
+    c = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(safe)) / (safe * safe))
+    sw = s[..., None] * w
+    out = (c[..., None] * w)[..., :, None] * w[..., None, :]
+    out[..., [0, 1, 2], [0, 1, 2]] += (1.0 - c * th2)[..., None]
+    out[..., 0, 1] -= sw[..., 2]
+    out[..., 1, 0] += sw[..., 2]
+    out[..., 0, 2] += sw[..., 1]
+    out[..., 2, 0] -= sw[..., 1]
+    out[..., 1, 2] -= sw[..., 0]
+    out[..., 2, 1] += sw[..., 0]
+    return out
 
 
 def rotation_angle(R_a, R_b) -> np.ndarray:
@@ -55,18 +74,28 @@ def perturbed_poses(R, p, delta) -> tuple[np.ndarray, np.ndarray]:
     return so3_exp(delta[..., 3:]) @ R, p + delta[..., :3]
 
 
-def _skew(x) -> np.ndarray:
-    X = np.zeros(x.shape + (3,))
-    X[..., 0, 1], X[..., 0, 2], X[..., 1, 2] = -x[..., 2], x[..., 1], -x[..., 0]
-    X[..., 1, 0], X[..., 2, 0], X[..., 2, 1] = x[..., 2], -x[..., 1], x[..., 0]
-    return X
+def _commutators() -> np.ndarray:
+    """(3, 6, 6): the six entries of ``[e_k]_x D - D [e_k]_x`` as a linear map of D's six entries."""
+    gen = np.zeros((3, 3, 3))
+    for k in range(3):
+        gen[k][[(k + 2) % 3, (k + 1) % 3], [(k + 1) % 3, (k + 2) % 3]] = [1.0, -1.0]
+    B = SYM_BASIS
+    C = gen[:, None] @ B[None] - B[None] @ gen[:, None]  # (3, 6 basis, 3, 3)
+    return np.swapaxes(C[..., _ROW, _COL], 1, 2)
+
+
+_COMM6_FLAT = np.transpose(_commutators(), (2, 0, 1)).reshape(6, 18)  # D6 @ this = the three commutators' entries
 
 
 def ellipse_jacobian(K, R, p, centers, u, v, radii):
     """Predicted ellipses and their analytic Jacobian w.r.t. the pose, batched over poses.
 
-    With ``H = K [R u, R v, R (c - p)]`` and ``R -> exp([w]_x) R``, ``dH/dw`` of a column ``K R x`` is
-    ``-K [R x]_x`` and ``d h3 / dp = -K R``; the chain rule runs through the dual conic
+    In the camera frame a rim's dual conic is ``Dc = r^2 (x1 x1^T + x2 x2^T) - x3 x3^T`` with
+    ``x1, x2, x3 = R u, R v, R (c - p)``, and the image's is ``D = K Dc K^T``. Under
+    ``R -> exp([w]_x) R`` every ``x`` turns by ``[w]_x``, so ``dDc/dw_k = [e_k]_x Dc - Dc [e_k]_x``;
+    a move ``dp`` shifts ``x3`` by ``-R dp``, so ``dDc/dp_k = R e_k x3^T + x3 (R e_k)^T``. Both, and
+    ``D`` itself, are linear maps of six entries, applied as matrix products over all rims and poses at
+    once; the chain rule continues through the dual conic's ellipse parameters
     (:func:`craternav.nav.conics.dual_to_ellipses`).
 
     Parameters
@@ -89,19 +118,19 @@ def ellipse_jacobian(K, R, p, centers, u, v, radii):
     ok : ndarray of bool, shape (..., N)
         The rim lies in front of the camera.
     """
-    t = -np.einsum("...ij,...j->...i", R, p)
-    H = rim_homography_columns(K, R, t, centers, u, v)
-    # Columns R u, R v, R (c - p); each K R x moves by -K [R x]_x dw, and K R (c - p) by -K R dp.
-    B = np.empty(p.shape[:-1] + centers.shape + (3,))
-    B[..., 0], B[..., 1], B[..., 2] = u, v, centers - p[..., None, :]
-    X = R[..., None, :, :] @ B
-    KX = K @ _skew(np.swapaxes(X, -1, -2))  # (..., N, 3 columns, 3, 3)
-    dH = np.zeros(H.shape + (6,))
-    dH[..., 3:] = -np.swapaxes(KX, -3, -2)
-    dH[..., :, 2, :3] = -(K @ R)[..., None, :, :]
-    D6, dD6 = dual_entries(H, radii, dH)
-    E, ok, dE = dual_to_ellipses(D6, dD6)
-    return E, dE, ok & (H[..., 2, 2] > 0)
+    R = np.asarray(R, dtype=float)
+    p = np.asarray(p, dtype=float)
+    Rt = np.swapaxes(R, -1, -2)  # rows: the columns R e_k
+    x1, x2 = u @ Rt, v @ Rt  # (..., N, 3)
+    x3 = (centers - p[..., None, :]) @ Rt
+    Z = np.empty(x3.shape[:-1] + (7, 6))
+    Z[..., 0, :] = camera_duals(x1, x2, x3, radii)
+    Rk = Rt[..., None, :, :]  # (..., 1, 3, 3)
+    Z[..., 1:4, :] = Rk[..., _ROW] * x3[..., None, _COL] + x3[..., None, _ROW] * Rk[..., _COL]
+    Z[..., 4:7, :] = (Z[..., 0, :] @ _COMM6_FLAT).reshape(x3.shape[:-1] + (3, 6))
+    D = Z @ congruence_map(K).T  # (..., N, 7, 6)
+    E, ok, dE = duals_to_ellipses_jacobian(D)
+    return E, dE, ok & (x3 @ K[2] > 0)
 
 
 def fisher_information(J, sigma) -> np.ndarray:

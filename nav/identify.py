@@ -488,7 +488,9 @@ def _verify(det: Detections, sig: np.ndarray, index: CatalogueIndex, K, d_idx, c
             break
         sub = _spread_subset(det.ellipses[d_idx], m_fit)
         try:
-            pose = estimate_pose(det.ellipses[d_idx[sub]], cat.subset(c_idx[sub]), K, sig[d_idx[sub]], initial=initial)
+            # The hypothesis's pose is a start in the right basin: refine it rather than search afresh.
+            pose = estimate_pose(det.ellipses[d_idx[sub]], cat.subset(c_idx[sub]), K, sig[d_idx[sub]], initial=initial,
+                                 refine_only=initial is not None)
         except ValueError as exc:
             return None, d_idx, c_idx, None, f"pose solver refused the matches ({exc})"
         P = pose.covariance if pose.covariance is not None else np.zeros((6, 6))
@@ -538,13 +540,16 @@ def _verify(det: Detections, sig: np.ndarray, index: CatalogueIndex, K, d_idx, c
     return None, d_idx, c_idx, None, reason
 
 
-def _gated_pairs(det: Detections, sig, E: np.ndarray, gate: float, shift=(0.0, 0.0)):
+def _gated_pairs(det: Detections, sig, E: np.ndarray, gate: float, shift=(0.0, 0.0), tree: cKDTree | None = None):
     """Detection/prediction pairs (di, cj, chi2) within the per-ellipse chi-square gate; predictions
-    optionally shifted in the image (for the chance-match test)."""
+    optionally shifted in the image (for the chance-match test). ``tree``: a k-d tree of the unshifted
+    predicted centres ``E[:, :2]``, where the caller reuses one."""
     pred = E.copy()
     pred[:, :2] += shift
     reach = math.sqrt(gate) * np.max(sig[:, :2], axis=1)
-    near = cKDTree(pred[:, :2]).query_ball_point(det.ellipses[:, :2], reach)
+    tree = cKDTree(E[:, :2]) if tree is None else tree
+    # Shifting the predictions by s is querying the detections shifted by -s.
+    near = tree.query_ball_point(det.ellipses[:, :2] - np.asarray(shift), reach)
     di = np.repeat(np.arange(len(det)), [len(v) for v in near])
     cj = np.fromiter((j for v in near for j in v), dtype=int, count=len(di))
     if len(di) == 0:
@@ -576,10 +581,11 @@ def _chance_level(det: Detections, sig, E: np.ndarray, gate: float, seed: int, n
     rng = np.random.default_rng(seed)
     scale = 4.0 * float(np.median(det.ellipses[:, 2])) + 20.0
     counts = []
+    tree = cKDTree(E[:, :2])
     for _ in range(n_shifts):
         ang = rng.uniform(0, 2 * np.pi)
         shift = rng.uniform(1.0, 3.0) * scale * np.array([math.cos(ang), math.sin(ang)])
-        di, _, _ = _gated_pairs(det, sig, E, gate, shift)
+        di, _, _ = _gated_pairs(det, sig, E, gate, shift, tree)
         counts.append(len(np.unique(di)))
     return float(np.mean(counts))
 
@@ -768,7 +774,11 @@ def _identify_lost(det, sig, index, K, params, seed):
     desc = triad_descriptors(conics, rot)
     finite = np.all(np.isfinite(desc), axis=1)
     rot, desc = rot[finite], desc[finite]
-    dist, j = index.tree.query(desc, k=2)
+    # Neighbours beyond max_descriptor_distance / nndr cannot change either test (a second neighbour
+    # that far passes the ratio test whenever the first passes the distance test), so the search stops
+    # there: the same matches, found faster where an image triad has no counterpart.
+    bound = params.max_descriptor_distance / params.nndr * (1.0 + 1e-9) + 1e-12
+    dist, j = index.tree.query(desc, k=2, distance_upper_bound=bound)
     good = (dist[:, 0] <= params.max_descriptor_distance) & (dist[:, 0] < params.nndr * dist[:, 1])
     if not np.any(good):
         return _failure("no_hypothesis", "no triad matched the catalogue index (distance and ratio tests)",

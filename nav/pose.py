@@ -33,13 +33,12 @@ from .conics import (
     conic_to_ellipse,
     ellipse_to_conic,
     is_real_ellipse,
-    normalize_conic,
     plane_conics,
     rim_ellipses,
     rim_plane_bases,
 )
-from .crlb import ellipse_jacobian, invert_fisher, perturbed_poses
-from .types import Crater, DegenerateGeometryError, wrap_angle
+from .crlb import ellipse_jacobian, invert_fisher
+from .types import Crater, DegenerateGeometryError
 
 __all__ = [
     "PoseEstimate",
@@ -53,9 +52,12 @@ __all__ = [
 # Offsets (in tilt-free standard deviations) of the second round's screened grid along the two widest
 # axes, and how many of its lowest-cost points are refined.
 _GRID_WIDE = np.linspace(-7.0, 7.0, 11)
+_GRID_UNIT = np.stack(np.meshgrid(_GRID_WIDE, _GRID_WIDE, indexing="ij"), axis=-1).reshape(-1, 2)  # (121, 2) nodes
 _GRID_KEEP = 16
 _GRID_NEEDED = 3.0  # tilt-free / full tilt standard deviation above which round 2 searches a grid
-_PROFILE_ITER = 6
+_PROFILE_ITER = 1  # chord-method steps that put each grid node on the tilt-free valley
+_PROFILE_FREE = np.array([0, 1, 2, 5])  # position and heading: what the valley's profile fits at fixed tilts
+_LINEAR_MAX = 12  # most rims the linear start is solved from (its pairs grow as N^2)
 
 #: The seed's measurement noise (Table 1): 5 px on centre and semi-axes, 1.25 deg on the tilt.
 TABLE1_SIGMA = np.array([5.0, 5.0, 5.0, 5.0, np.radians(1.25)])
@@ -104,11 +106,17 @@ class PoseEstimate:
 # ---------------------------------------------------------------------------------------------- inputs
 
 
+def _det3(M) -> float:
+    """Determinant of one 3x3 matrix, in scalar arithmetic (np.linalg.det costs more in call overhead)."""
+    (a, b, c), (d, e, f), (g, h, i) = M.tolist()
+    return a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+
+
 def _check_K(K) -> np.ndarray:
     K = np.asarray(K, dtype=float)
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+    if K.shape != (3, 3) or not np.isfinite(K).all():
         raise ValueError(f"K: expected a finite 3x3 matrix, got shape {K.shape}")
-    if abs(K[2, 2]) < 1e-12 or abs(np.linalg.det(K / K[2, 2])) < 1e-9:
+    if abs(K[2, 2]) < 1e-12 or abs(_det3(K / K[2, 2])) < 1e-9:
         raise ValueError("K: expected a non-singular intrinsic matrix, got a singular one")
     return K / K[2, 2]
 
@@ -178,9 +186,9 @@ def _crater_arrays(craters) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def _check_spread(centers: np.ndarray, radii: np.ndarray):
     """Raise on nearly concentric or collinear rim centres (the pose is then barely determined)."""
-    d = centers - centers.mean(axis=0)
+    d = centers - centers.sum(axis=0) / len(centers)
     s = np.linalg.svd(d, compute_uv=False)
-    if s[0] < 1e-3 * radii.mean():
+    if s[0] < 1e-3 * radii.sum() / len(radii):
         raise DegenerateGeometryError("craters: expected distinct rim centres, got (nearly) concentric rims")
     if s[1] < 1e-3 * s[0]:
         raise DegenerateGeometryError("craters: expected rim centres that are not collinear, got (nearly) collinear ones")
@@ -198,11 +206,67 @@ def _check_edge_on(ellipses: np.ndarray, min_axis_ratio: float = 0.02):
 def _orthonormalise(M: np.ndarray) -> np.ndarray:
     """The rotation nearest to M in the Frobenius norm (polar factor via SVD, det +1)."""
     U, _, Vt = np.linalg.svd(M)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    return U @ D @ Vt
+    R = U @ Vt
+    if _det3(R) < 0:
+        R -= 2.0 * np.outer(U[:, 2], Vt[2])  # U diag(1, 1, -1) Vt
+    return R
 
 
 # ---------------------------------------------------------------------------------------- linear method
+
+
+def _real_ellipse_mask(A: np.ndarray, detA: np.ndarray, tol: float = 1e-12) -> np.ndarray:
+    """:func:`craternav.nav.conics.is_real_ellipse` for finite symmetric (N, 3, 3) conics with known
+    determinants: the 2x2 block definite (``det M > tol tr(M)^2``) and ``tr(M) det(A) < 0``, since
+    ``det A = det M f(c)`` with the form's value ``f(c)`` at the centre of opposite sign to ``tr M``."""
+    p, q, s = A[:, 0, 0], A[:, 0, 1], A[:, 1, 1]
+    tr = p + s
+    return (p * s - q * q > tol * tr * tr) & (tr * detA < 0)
+
+
+def _linear_pose(A: np.ndarray, C: np.ndarray, K: np.ndarray, plane_xy: np.ndarray, detA=None,
+                 detC=None) -> PoseEstimate:
+    """The linear method on validated input: image conics A, plane conics C (N, 3, 3), their rim centres (N, 2)."""
+    G = K.T @ A @ K
+    # Real ellipses are non-degenerate, so det != 0 and the cube root scales each to det = 1;
+    # det(K^T A K) = det(A) det(K)^2.
+    n = len(A)
+    if detA is None:
+        detA, detC = np.split(np.linalg.det(np.concatenate([A, C])), 2)
+    dK = _det3(K)
+    X = np.concatenate([G, C])  # both stacks scaled to det 1, inverted, and paired in one call each
+    X /= np.cbrt(np.concatenate([detA * (dK * dK), detC]))[:, None, None]
+    i, j = _pairs(n)
+    PQ = np.linalg.inv(X)[np.concatenate([j, j + n])] @ X[np.concatenate([i, i + n])]
+    P, Qt = PQ[: len(i)], PQ[len(i):].swapaxes(1, 2)
+    # Row-major vec: vec(P M) = (P (x) I) m and vec(M Q) = (I (x) Q^T) m, i.e.
+    # L[n, a, b, c, d] = P[n, a, c] delta_bd - delta_ac Q[n, d, b].
+    L = P[:, :, None, :, None] * _I3[None, None, :, None, :] - _I3[None, :, None, :, None] * Qt[:, None, :, None, :]
+    _, sv, Vt = np.linalg.svd(L.reshape(-1, 9), full_matrices=False)
+    if sv[-2] < 1e-9 * sv[0]:
+        raise DegenerateGeometryError("craters: expected a one-dimensional solution space, got a degenerate geometry")
+    M = Vt[-1].reshape(3, 3)
+    M = M / np.sqrt(M[0, 1] ** 2 + M[1, 1] ** 2 + M[2, 1] ** 2)
+    # Depth of the rims' centroid: m7 x + m8 y + m9 > 0 in front of the camera.
+    xc, yc = plane_xy.sum(axis=0) / len(plane_xy)
+    if M[2, 0] * xc + M[2, 1] * yc + M[2, 2] < 0:
+        M = -M
+    r1, r2 = M[:, 0], M[:, 1]
+    B = np.empty((3, 3))
+    B[:, :2] = M[:, :2]
+    B[:, 2] = r1[1] * r2[2] - r1[2] * r2[1], r1[2] * r2[0] - r1[0] * r2[2], r1[0] * r2[1] - r1[1] * r2[0]
+    return PoseEstimate(R=_orthonormalise(B), t=M[:, 2].copy(), method="linear")
+
+
+_I3 = np.eye(3)
+_PAIRS: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """All pairs i < j of n items (cached: the same few counts recur)."""
+    if n not in _PAIRS:
+        _PAIRS[n] = np.triu_indices(n, k=1)
+    return _PAIRS[n]
 
 
 def solve_linear(image_conics, plane_conics, K) -> PoseEstimate:
@@ -242,43 +306,27 @@ def solve_linear(image_conics, plane_conics, K) -> PoseEstimate:
     if C.ndim != 3 or C.shape[1:] != (3, 3):
         raise ValueError(f"plane_conics: expected an (N, 3, 3) array of conics, got shape {C.shape}")
     _check_count(len(A), len(C))
-    for name, X in (("image_conics", A), ("plane_conics", C)):
-        if not np.all(np.isfinite(X)):
-            raise ValueError(f"{name}: expected finite values, got NaN or inf")
-    bad = np.flatnonzero(~is_real_ellipse(A))
-    if bad.size:
-        raise ValueError(f"image_conics[{bad[0]}]: expected a real ellipse, got a conic that is not one")
-    try:
-        plane_e = conic_to_ellipse(C)
-    except ValueError:
-        bad = np.flatnonzero(~is_real_ellipse(C))
-        raise ValueError(f"plane_conics[{bad[0]}]: expected a real ellipse, got a conic that is not one") from None
-    _check_spread(np.c_[plane_e[:, :2], np.zeros(len(C))], plane_e[:, 2])
-
-    # Real ellipses are non-degenerate, so det != 0 and the cube root scales each to det = 1.
-    G = np.swapaxes(K, 0, 1) @ A @ K
-    G = G / np.cbrt(np.linalg.det(G))[:, None, None]
-    Cn = C / np.cbrt(np.linalg.det(C))[:, None, None]
-    i, j = np.triu_indices(len(A), k=1)
-    P = np.linalg.solve(G[j], G[i])
-    Q = np.linalg.solve(Cn[j], Cn[i])
-    # Row-major vec: vec(P M) = (P (x) I) m and vec(M Q) = (I (x) Q^T) m.
-    L = np.zeros((len(i), 3, 3, 3, 3))
-    idx = np.arange(3)
-    L[:, :, idx, :, idx] = P[None]  # P (x) I: L[n, a, k, c, k] = P[n, a, c]
-    L[:, idx, :, idx, :] -= np.swapaxes(Q, 1, 2)[None]  # I (x) Q^T: L[n, k, b, k, d] = Q[n, d, b]
-    _, s, Vt = np.linalg.svd(L.reshape(-1, 9), full_matrices=False)
-    if s[-2] < 1e-9 * s[0]:
-        raise DegenerateGeometryError("craters: expected a one-dimensional solution space, got a degenerate geometry")
-    M = Vt[-1].reshape(3, 3)
-    M = M / np.linalg.norm(M[:, 1])
-    # Depth of the rims' centroid: m7 x + m8 y + m9 > 0 in front of the camera.
-    xc, yc = plane_e[:, 0].mean(), plane_e[:, 1].mean()
-    if M[2, 0] * xc + M[2, 1] * yc + M[2, 2] < 0:
-        M = -M
-    r1, r2, t = M[:, 0], M[:, 1], M[:, 2]
-    R = _orthonormalise(np.column_stack([r1, r2, np.cross(r1, r2)]))
-    return PoseEstimate(R=R, t=t.copy(), method="linear")
+    if not np.isfinite(A).all():
+        raise ValueError("image_conics: expected finite values, got NaN or inf")
+    if not np.isfinite(C).all():
+        raise ValueError("plane_conics: expected finite values, got NaN or inf")
+    A = 0.5 * (A + A.swapaxes(1, 2))
+    C = 0.5 * (C + C.swapaxes(1, 2))
+    detA, detC = np.split(np.linalg.det(np.concatenate([A, C])), 2)
+    for name, X, d in (("image_conics", A, detA), ("plane_conics", C, detC)):
+        real = _real_ellipse_mask(X, d)
+        if not real.all():
+            i = np.flatnonzero(~real)[0]
+            raise ValueError(f"{name}[{i}]: expected a real ellipse, got a conic that is not one")
+    # Centres -M^-1 m of the plane conics, and their size sqrt(-f(c) / (tr M / 2)) (the radius of a circle).
+    p, q, s, mx, my = C[:, 0, 0], C[:, 0, 1], C[:, 1, 1], C[:, 0, 2], C[:, 1, 2]
+    detm = p * s - q * q
+    centres = np.zeros((len(C), 3))
+    centres[:, 0], centres[:, 1] = (q * my - s * mx) / detm, (q * mx - p * my) / detm
+    size = np.sqrt(-2.0 * detC / (detm * (p + s)))
+    _check_spread(centres, size)
+    xy = centres[:, :2]
+    return _linear_pose(A, C, K, xy, detA, detC)
 
 
 # ------------------------------------------------------------------------------------------------ PnP
@@ -342,6 +390,9 @@ def _default_sigma(ellipses: np.ndarray, pixel_sigma: float = 1.0) -> np.ndarray
     return sig
 
 
+_SWAP = [0, 1, 3, 2, 4]  # the other reading of (x, y, a, b, theta): a and b exchanged
+
+
 class _Model:
     """Whitened residuals of measured ellipses against rims, with the a/b labelling ambiguity resolved.
 
@@ -352,79 +403,101 @@ class _Model:
     """
 
     def __init__(self, K, ellipses, centers, normals, radii, weights):
-        self.K = K
-        self.meas = ellipses
-        self.c = centers
+        self.K, self.c, self.r = K, centers, radii
         self.u, self.v = rim_plane_bases(normals)
-        self.r = radii
-        self.w = weights  # (N, 5) inverse standard deviations (0 = ignored)
-        swapped = ellipses[:, [0, 1, 3, 2, 4]].copy()
+        swapped = ellipses[:, _SWAP].copy()
         swapped[:, 4] += np.pi / 2
         self.readings = np.stack([ellipses, swapped])  # (2, N, 5)
-        self.w2 = np.stack([weights, weights[:, [0, 1, 3, 2, 4]]])
+        self._weigh(weights)
 
-    def _residuals(self, E):
-        """Per reading, whitened residuals (2, ..., N, 5); predicted ``E`` is (..., N, 5)."""
-        d = self.readings.reshape((2,) + (1,) * (E.ndim - 2) + self.meas.shape) - E[None]
-        d[..., 4] = wrap_angle(d[..., 4])
-        return d * self.w2.reshape((2,) + (1,) * (E.ndim - 2) + self.meas.shape)
+    def _weigh(self, weights):
+        self.w = weights  # (N, 5) inverse standard deviations (0 = ignored)
+        self.w2 = np.stack([weights, weights[:, _SWAP]])
 
-    def cost(self, R, p):
+    def tilt_free(self) -> "_Model":
+        """The same model with every tilt residual ignored."""
+        out = object.__new__(_Model)
+        out.K, out.c, out.r, out.u, out.v, out.readings = self.K, self.c, self.r, self.u, self.v, self.readings
+        w = self.w.copy()
+        w[:, 4] = 0.0
+        out._weigh(w)
+        return out
+
+    def _picked(self, E):
+        """Whitened residuals (..., N, 5) of the closer reading of each crater, and whether it is the swapped one."""
+        d = self.readings.reshape((2,) + (1,) * (E.ndim - 2) + self.readings.shape[1:]) - E
+        d[..., 4] = np.mod(d[..., 4] + np.pi / 2, np.pi) - np.pi / 2  # wrap_angle, inlined (hot path)
+        d *= self.w2.reshape((2,) + (1,) * (E.ndim - 2) + self.w2.shape[1:])
+        ss = np.einsum("...k,...k->...", d, d)
+        swap = ss[1] < ss[0]
+        return np.where(swap[..., None], d[1], d[0]), swap
+
+    def residuals(self, R, p):
+        """Whitened residuals (..., 5N) of poses (..., 3, 3), (..., 3), and whether every rim is in front."""
         t = -np.einsum("...ij,...j->...i", R, p)
         E, ok = rim_ellipses(self.K, R, t, self.c, self.u, self.v, self.r)
-        rr = np.sum(self._residuals(E) ** 2, axis=-1).min(axis=0)
-        return np.where(ok.all(axis=-1), rr.sum(axis=-1), np.inf)
+        res, _ = self._picked(E)
+        return res.reshape(res.shape[:-2] + (-1,)), ok.all(axis=-1)
+
+    def cost(self, R, p):
+        res, ok = self.residuals(R, p)
+        return np.where(ok, np.einsum("...k,...k->...", res, res), np.inf)
 
     def linearise(self, R, p):
-        """Cost (...,), gradient-ready whitened residuals (..., 5N) and Jacobian (..., 5N, 6)."""
+        """Cost (...,), whitened residuals (..., 5N) and their Jacobian (..., 5N, 6)."""
         E, J, ok = ellipse_jacobian(self.K, R, p, self.c, self.u, self.v, self.r)
-        res = self._residuals(E)
-        pick = np.argmin(np.sum(res**2, axis=-1), axis=0)  # (..., N): the closer reading
-        r = np.where(pick[..., None] == 0, res[0], res[1])
-        w = np.where(pick[..., None] == 0, self.w, self.w[:, [0, 1, 3, 2, 4]])
-        # Residual = reading - prediction: its Jacobian is -w dE, with a and b exchanged for reading 1.
-        Jsw = np.where(pick[..., None, None] == 0, J, J[..., [0, 1, 3, 2, 4], :])
-        Jr = -w[..., None] * Jsw
-        cost = np.where(ok.all(axis=-1), np.sum(r**2, axis=(-2, -1)), np.inf)
+        r, swap = self._picked(E)
+        # Residual = reading - prediction, whitened by the reading's weights: its Jacobian is -w dE for
+        # either reading (reading 1 compares the measured b with the predicted a, so dE is not permuted).
+        Jr = J * -np.where(swap[..., None], self.w2[1], self.w2[0])[..., None]
         lead = r.shape[:-2]
-        return cost, r.reshape(lead + (-1,)), Jr.reshape(lead + (-1, 6))
+        r = r.reshape(lead + (-1,))
+        cost = np.where(ok.all(axis=-1), np.einsum("...k,...k->...", r, r), np.inf)
+        return cost, r, Jr.reshape(lead + (-1, 6))
 
 
 def _levenberg_marquardt(
-    model: _Model, R, p, max_iter: int = 40, tol: float = 1e-4, prune: float = 25.0, free=None, max_damping: float = 10.0
+    model: _Model, R, p, max_iter: int = 40, tol: float = 1e-4, prune: float = 25.0, free=None, max_damping: float = 10.0,
+    state=None,
 ):
-    """Batched Levenberg-Marquardt [3]_ over S starts: (R (S,3,3), p (S,3)) -> refined poses, costs.
+    """Batched Levenberg-Marquardt [3]_ over S starts: (R (S,3,3), p (S,3)) -> poses, costs, residuals, Jacobians.
 
     A start stops once the Gauss-Newton decrease it predicts falls below ``tol`` (chi-square units), an
-    accepted step gains less than ``10 tol``, a step predicted to gain less than ``100 tol`` fails (a kink
-    of the two-reading likelihood, where the quadratic model does not hold), or the damping exceeds
-    ``max_damping``.
-    After a few iterations, starts whose cost exceeds the best by more than ``prune``, or that lie within
+    accepted step gains less than ``10 tol``, a step predicted to gain less than ``100 tol`` (or than
+    ``1e-5`` of the cost) fails (a kink of the two-reading likelihood, where the quadratic
+    model does not hold), or the damping exceeds ``max_damping``.
+    From the second iteration, starts whose cost exceeds the best by more than ``prune``, or that lie within
     one standard deviation of a better start, are dropped. ``free`` (6 booleans) restricts the fit to
-    some parameters; ``prune = inf`` keeps every start.
+    some parameters; ``prune = inf`` keeps every start. ``state`` is ``model.linearise(R, p)`` where
+    the caller has it already.
     """
-    free = np.ones(6, dtype=bool) if free is None else np.asarray(free, dtype=bool)
+    free = None if free is None else np.asarray(free, dtype=float)
     R, p = np.array(R, dtype=float), np.array(p, dtype=float)
     lam = np.full(len(R), 1e-3)
-    cost, r, J = model.linearise(R, p)
+    cost, r, J = model.linearise(R, p) if state is None else (np.array(x) for x in state)
     active = np.isfinite(cost)
-    eye = np.eye(6)
-    frozen = np.diag((~free).astype(float))
+    diag = np.arange(6)
     for it in range(max_iter):
         idx = np.flatnonzero(active)
         if idx.size == 0:
             break
-        Ja, ra = J[idx] * free, r[idx]
-        JtJ = np.einsum("ski,skj->sij", Ja, Ja)
-        g = np.einsum("ski,sk->si", Ja, ra)
-        A = JtJ + lam[idx, None, None] * (np.einsum("sii->si", JtJ)[:, :, None] * eye + 1e-12 * eye) + frozen
+        Ja, ra = (J[idx], r[idx]) if idx.size < len(R) else (J, r)
+        if free is not None:
+            Ja = Ja * free
+        JtJ = np.swapaxes(Ja, 1, 2) @ Ja
+        g = (ra[:, None, :] @ Ja)[:, 0]
+        A = JtJ.copy()
+        lam_a = lam[idx, None]
+        A[:, diag, diag] = JtJ[:, diag, diag] * (1.0 + lam_a) + 1e-12 * lam_a + (0.0 if free is None else 1.0 - free)
         step = -np.linalg.solve(A, g[..., None])[..., 0]
         # Predicted decrease of the damped step: -2 g.step - step.JtJ.step.
-        predicted = -2 * np.einsum("si,si->s", g, step) - np.einsum("si,sij,sj->s", step, JtJ, step)
-        Rn, pn = perturbed_poses(R[idx], p[idx], step)
+        predicted = -np.einsum("si,si->s", step, 2 * g + (JtJ @ step[..., None])[..., 0])
+        Rn, pn = _retract(R[idx], p[idx], step)
         c2, r2, J2 = model.linearise(Rn, pn)
-        better = c2 < cost[idx]
-        small = (better & ((predicted < tol) | (cost[idx] - c2 < 10 * tol))) | (~better & (predicted < 100 * tol))
+        c0 = cost[idx]
+        better = c2 < c0
+        small = (better & ((predicted < tol) | (c0 - c2 < 10 * tol))) \
+            | (~better & (predicted < np.maximum(100 * tol, 1e-5 * c0)))
         acc = idx[better]
         R[acc], p[acc], cost[acc], r[acc], J[acc] = Rn[better], pn[better], c2[better], r2[better], J2[better]
         lam[idx] = np.where(better, lam[idx] * 0.2, lam[idx] * 10.0)
@@ -432,33 +505,88 @@ def _levenberg_marquardt(
         # two-reading likelihood can keep Gauss-Newton dithering there at no gain.
         active[idx[small]] = False
         active &= lam < max_damping
-        if it >= 3 and np.isfinite(prune):
+        if it >= 1 and np.isfinite(prune) and len(R) > 1:
             active &= cost <= cost.min() + prune
             active &= ~_duplicates(R, p, cost, J)
-    return R, p, cost
+    return R, p, cost, r, J
+
+
+def _retract(R, p, delta):
+    """Poses moved by parameter steps ``delta`` (S, 6): position added, attitude turned by the Cayley
+    rotation ``(I - [h]_x)^-1 (I + [h]_x)``, ``h = w / 2``.
+
+    It agrees with ``exp([w]_x)`` (:func:`craternav.nav.crlb.perturbed_poses`) to second order, so the
+    Jacobians and covariances, taken w.r.t. exp, hold unchanged, and costs a third of the operations:
+    ``I + k ([h]_x + h h^T - |h|^2 I)`` with ``k = 2 / (1 + |h|^2)``.
+    """
+    h = 0.5 * delta[:, 3:]
+    n2 = np.einsum("si,si->s", h, h)
+    k = 2.0 / (1.0 + n2)
+    kh = k[:, None] * h
+    C = kh[:, :, None] * h[:, None, :]
+    C[:, [0, 1, 2], [0, 1, 2]] += (1.0 - k * n2)[:, None]
+    C[:, 0, 1] -= kh[:, 2]
+    C[:, 1, 0] += kh[:, 2]
+    C[:, 0, 2] += kh[:, 1]
+    C[:, 2, 0] -= kh[:, 1]
+    C[:, 1, 2] -= kh[:, 0]
+    C[:, 2, 1] += kh[:, 0]
+    return C @ R, p + delta[:, :3]
 
 
 def _duplicates(R, p, cost, J) -> np.ndarray:
     """Starts within one standard deviation (the best start's Fisher metric) of a start of lower cost."""
     best = int(np.argmin(cost))
     F = J[best].T @ J[best]
-    d = np.concatenate([p - p[best], _rotvec(R @ R[best].T)], axis=1)  # (S, 6) w.r.t. the best
-    diff = d[:, None, :] - d[None, :, :]
-    m2 = np.einsum("abi,ij,abj->ab", diff, F, diff)
-    return np.any((m2 < 1.0) & (cost[None, :] < cost[:, None]), axis=1)
+    # Offsets from the best: position, and the small-angle rotation vector (skew part) of R R_best^T.
+    d = np.empty((len(R), 6))
+    d[:, :3] = p - p[best]
+    Rr = R @ R[best].T
+    d[:, 3], d[:, 4], d[:, 5] = Rr[:, 2, 1] - Rr[:, 1, 2], Rr[:, 0, 2] - Rr[:, 2, 0], Rr[:, 1, 0] - Rr[:, 0, 1]
+    d[:, 3:] *= 0.5
+    # |d_a - d_b|_F^2 = q_a + q_b - 2 d_a^T F d_b.
+    G = d @ F @ d.T
+    q = np.diagonal(G)
+    m2 = q[:, None] + q[None, :] - 2.0 * G
+    return ((m2 < 1.0) & (cost[None, :] < cost[:, None])).any(axis=1)
 
 
-def _rotvec(R) -> np.ndarray:
-    """Rotation vectors of (S, 3, 3) rotations (small angles: the skew part suffices for a metric)."""
-    return 0.5 * np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1)
+def _scaled_fisher_sd(F, scale) -> np.ndarray:
+    """Standard deviations of the six parameters from Fisher informations (..., 6, 6), position scaled by ``scale``."""
+    s = np.array([scale] * 3 + [1.0] * 3)
+    cov = np.linalg.pinv(F * s[:, None] * s[None, :])
+    return np.sqrt(np.maximum(np.diagonal(cov, axis1=-2, axis2=-1), 1e-24)) / s
 
 
-def _tilt_sd(model: _Model, R, p, centers) -> np.ndarray:
-    """Standard deviations of the camera's two tilts (rad) under ``model``'s linearisation at a pose."""
-    _, _, J = model.linearise(R[None], p[None])
-    scale = np.array([float(np.linalg.norm(p - centers.mean(axis=0)))] * 3 + [1.0] * 3)
-    Fs = (J[0].T @ J[0]) * scale[:, None] * scale[None, :]
-    return np.sqrt(np.maximum(np.diag(np.linalg.pinv(Fs))[3:5], 1e-24))
+def _profile_grid(coarse: _Model, model: _Model, R0, p0, J0, sd_tilt, keep: int):
+    """Poses along the tilt-free cost's valley over a grid of the camera's two tilts; the ``keep`` of lowest full cost.
+
+    The valley (the tilt/translation ambiguity) is followed by the chord method: position and heading
+    at each node start from the linear prediction ``-F_oo^-1 F_ot dt`` of the tilt-free Fisher
+    information ``F`` at the centre and take :data:`_PROFILE_ITER` Gauss-Newton steps with the
+    centre's tilt-free Jacobian ``J0``, so the whole grid costs a few projections and no Jacobian.
+    """
+    dt = _GRID_UNIT * sd_tilt
+    F = J0.T @ J0
+    Jo = J0[:, _PROFILE_FREE]
+    # One solve for both: the valley's linear prediction, and the chord step (J_o^T J_o)^-1 J_o^T.
+    X = np.linalg.solve(F[_PROFILE_FREE[:, None], _PROFILE_FREE], np.hstack([F[_PROFILE_FREE, 3:5] @ dt.T, Jo.T]))
+    delta = np.zeros((len(dt), 6))
+    delta[:, 3:5] = dt
+    delta[:, _PROFILE_FREE] = -X[:, : len(dt)].T
+    chord = X[:, len(dt):]  # (4, 5N): the least-squares step of the centre's linearisation
+    for it in range(_PROFILE_ITER + 1):
+        Rg, pg = _retract(R0, p0, delta)
+        E, ok = rim_ellipses(coarse.K, Rg, -np.einsum("sij,sj->si", Rg, pg), coarse.c, coarse.u, coarse.v, coarse.r)
+        if it == _PROFILE_ITER:
+            break
+        # Residual = measurement - prediction, and J0 is the residual's Jacobian: step = -J0^+ res.
+        res, _ = coarse._picked(E)
+        delta[:, _PROFILE_FREE] -= res.reshape(len(dt), -1) @ chord.T
+    res, _ = model._picked(E)
+    cost = np.where(ok.all(axis=-1), np.einsum("snk,snk->s", res, res), np.inf)
+    best = np.argsort(cost)[:keep]
+    return Rg[best], pg[best]
 
 
 def _nadir_starts(ellipses, centers, radii, K):
@@ -494,6 +622,7 @@ def estimate_pose(
     sigma=None,
     *,
     initial=None,
+    refine_only: bool = False,
     max_iter: int = 60,
 ) -> PoseEstimate:
     """Maximum-likelihood camera pose from crater rims (the project's estimator).
@@ -504,13 +633,19 @@ def estimate_pose(
     per crater (see ``_Model``). The tilt term of a near-circle is rugged: a small pose change turns its
     predicted major axis a lot, so the likelihood has many narrow basins. The search therefore runs:
 
-    1. Levenberg-Marquardt (batched) on the tilt-free cost, which is smooth, from several starts: the
-       seed's linear solution (rims on one horizontal plane), both IPPE branches on the centres, OpenCV's
-       PnP, two nadir guesses, and ``initial``.
+    1. Two Levenberg-Marquardt steps (batched) on the tilt-free cost, which is smooth, from several
+       starts: the seed's linear solution (rims on one horizontal plane), both IPPE branches on the
+       centres, OpenCV's PnP, two nadir guesses, and ``initial`` (only ``initial`` with ``refine_only``).
+       They need only reach the right basin; round 3 converges.
     2. Where the tilts sharpen the camera's tilt more than threefold, the profile of the tilt-free cost on
        an 11 x 11 grid of the two camera tilts (+-7 tilt-free standard deviations; position and heading
-       fitted at each node), screened by the full cost; the 16 best nodes join the round-1 solutions.
-    3. Levenberg-Marquardt on the full likelihood from all of them; the lowest cost wins and is polished.
+       follow the valley at each node by the chord method, no Jacobian per node), screened by the full
+       cost; the 16 best nodes join the round-1 solutions.
+    3. Levenberg-Marquardt on the full likelihood from all of them (starts far above the best, or
+       within one standard deviation of a better one, are dropped as they go); the lowest cost wins and
+       is polished to a tight tolerance.
+
+    Every Jacobian is analytic and evaluated for all craters and starts at once.
 
     Parameters
     ----------
@@ -524,6 +659,9 @@ def estimate_pose(
         component. Default: 1 px on centre and axes, ``sqrt(2) / (a - b)`` rad on the tilt.
     initial : tuple (R_cw, t_cw), optional
         An extra start (a prior pose).
+    refine_only : bool
+        Start from ``initial`` alone (no linear, PnP or nadir starts): the fast path for a pose known
+        roughly already (identification's hypotheses). The tilt grid of step 2 still runs where needed.
     max_iter : int
         Most iterations of the full-likelihood round.
 
@@ -536,17 +674,19 @@ def estimate_pose(
     Raises
     ------
     ValueError
-        Bad input (CONTRACT.md).
+        Bad input (CONTRACT.md), or ``refine_only`` without ``initial``.
     DegenerateGeometryError
         Concentric or collinear rims, a rim seen edge-on, an ill-conditioned Fisher information, or no start
         that converges with every rim in front of the camera.
     """
+    if refine_only and initial is None:
+        raise ValueError("initial: expected a pose (R_cw, t_cw) with refine_only=True, got None")
     K = _check_K(K)
     e = _image_ellipses(image_conics)
     c, n, r = _crater_arrays(craters)
     _check_count(len(e), len(c))
     n = n / np.linalg.norm(n, axis=1, keepdims=True)
-    if not (np.all(np.isfinite(c)) and np.all(np.isfinite(n)) and np.all(np.isfinite(r)) and np.all(r > 0)):
+    if not (np.isfinite(c).all() and np.isfinite(n).all() and np.isfinite(r).all() and (r > 0).all()):
         raise ValueError("craters: expected finite centres and normals and radii > 0")
     _check_edge_on(e)
     _check_spread(c, r)
@@ -557,7 +697,7 @@ def estimate_pose(
             sig = np.broadcast_to(np.asarray(sigma, dtype=float), e.shape)
         except ValueError:
             raise ValueError(f"sigma: expected an array broadcastable to ({len(e)}, 5), got shape {np.shape(sigma)}") from None
-        if np.any(np.isnan(sig)) or np.any(sig <= 0):
+        if np.isnan(sig).any() or (sig <= 0).any():
             raise ValueError("sigma: expected positive standard deviations (inf to ignore a component)")
     with np.errstate(divide="ignore"):
         w = np.where(np.isinf(sig), 0.0, 1.0 / sig)
@@ -566,25 +706,32 @@ def estimate_pose(
     starts, labels = [], []
 
     def add(R, pos, label):
-        if np.all(np.isfinite(R)) and np.all(np.isfinite(pos)):
-            starts.append((_orthonormalise(R), np.asarray(pos, dtype=float)))
+        # The solvers' rotations are orthonormal already (Rodrigues, SVD polar factor, nadir); a given
+        # initial pose is made so.
+        if np.isfinite(R).all() and np.isfinite(pos).all():
+            starts.append((_orthonormalise(R) if label == "initial" else R, np.asarray(pos, dtype=float)))
             labels.append(label)
 
-    coplanar = np.all(np.abs(n[:, 2]) > 1 - 1e-9) and np.ptp(c[:, 2]) < 1e-9 * max(1.0, np.abs(c).max())
-    if coplanar:
-        z0 = c[0, 2]
-        shifted = np.c_[c[:, :2], np.zeros(len(c))]
-        try:
-            lin = solve_linear(ellipse_to_conic(e), plane_conics(shifted, r), K)
-            add(lin.R, lin.position + [0.0, 0.0, z0], "linear")
-        except ValueError:
-            pass
-        for R, t in _pnp(shifted, e[:, :2], K, generic=True):
-            add(R, -R.T @ t + [0.0, 0.0, z0], "ippe")
-    for R, t in _pnp(c, e[:, :2], K, generic=False):
-        add(R, -R.T @ t, "pnp")
-    for R, pos in _nadir_starts(e, c, r, K):
-        add(R, pos, "nadir")
+    if not refine_only:
+        coplanar = (np.abs(n[:, 2]) > 1 - 1e-9).all() and np.ptp(c[:, 2]) < 1e-9 * max(1.0, np.abs(c).max())
+        if coplanar:
+            z0 = c[0, 2]
+            shifted = np.c_[c[:, :2], np.zeros(len(c))]
+            # The linear start from at most _LINEAR_MAX rims: its pairs grow as N^2, and it is only a start.
+            sel = slice(None)
+            if len(c) > _LINEAR_MAX:
+                sel = np.unique(np.linspace(0, len(c) - 1, _LINEAR_MAX).round().astype(int))
+            try:
+                lin = _linear_pose(ellipse_to_conic(e[sel]), plane_conics(shifted[sel], r[sel]), K, shifted[sel, :2])
+                add(lin.R, lin.position + [0.0, 0.0, z0], "linear")
+            except ValueError:
+                pass
+            for R, t in _pnp(shifted, e[:, :2], K, generic=True):
+                add(R, -R.T @ t + [0.0, 0.0, z0], "ippe")
+        for R, t in _pnp(c, e[:, :2], K, generic=False):
+            add(R, -R.T @ t, "pnp")
+        for R, pos in _nadir_starts(e, c, r, K):
+            add(R, pos, "nadir")
     if initial is not None:
         R0, t0 = (np.asarray(x, dtype=float) for x in initial)
         add(R0, -R0.T @ t0.reshape(3), "initial")
@@ -594,39 +741,39 @@ def estimate_pose(
     Rs = np.array([s[0] for s in starts])
     ps = np.array([s[1] for s in starts])
     # Round 1, tilts ignored: a smooth cost whose minimum is near the right basin of the full one.
-    w_free = w.copy()
-    w_free[:, 4] = 0.0
-    coarse = _Model(K, e, c, n, r, w_free)
-    R1, p1, cost1 = _levenberg_marquardt(coarse, Rs, ps, max_iter=5, tol=1e-2)
+    coarse = model.tilt_free()
+    R1, p1, cost1, _, _ = _levenberg_marquardt(coarse, Rs, ps, max_iter=2, tol=1e-2)
     b1 = int(np.argmin(cost1))
     if not np.isfinite(cost1[b1]):
         raise DegenerateGeometryError("craters: no start converged with every rim in front of the camera")
     # Round 2: the profile of the tilt-free cost over the camera's two tilts (the tilt/translation
-    # ambiguity): on a grid of tilts, fit position and heading only, so the grid follows the curved
-    # valley; then screen the grid by the full cost and refine the best few. Needed only where the
-    # measured tilts sharpen the tilt far beyond the rest (near-circles with a precise tilt): their
-    # cost is then rugged on the scale of the tilt-free uncertainty.
-    sd_free = _tilt_sd(coarse, R1[b1], p1[b1], c)
-    sd_full = _tilt_sd(model, R1[b1], p1[b1], c)
+    # ambiguity), screened by the full cost. Needed only where the measured tilts sharpen the tilt far
+    # beyond the rest (near-circles with a precise tilt): their cost is then rugged on the scale of the
+    # tilt-free uncertainty.
+    _, _, J1 = model.linearise(R1[b1][None], p1[b1][None])
+    J_full = J1[0]
+    J_free = J_full.reshape(len(e), 5, 6).copy()
+    J_free[:, 4] = 0.0
+    J_free = J_free.reshape(-1, 6)
+    rng = float(np.linalg.norm(p1[b1] - c.mean(axis=0)))
+    sd_free, sd_full = _scaled_fisher_sd(np.stack([J_free.T @ J_free, J_full.T @ J_full]), rng)[:, 3:5]
     R2, p2, names = R1, p1, list(labels)
     if np.max(sd_free / sd_full) > _GRID_NEEDED:
-        g1, g2 = np.meshgrid(_GRID_WIDE * sd_free[0], _GRID_WIDE * sd_free[1], indexing="ij")
-        offsets = np.zeros((g1.size, 6))
-        offsets[:, 3], offsets[:, 4] = g1.ravel(), g2.ravel()
-        Rg, pg = perturbed_poses(np.repeat(R1[b1][None], len(offsets), 0), np.repeat(p1[b1][None], len(offsets), 0), offsets)
-        Rg, pg, _ = _levenberg_marquardt(coarse, Rg, pg, max_iter=_PROFILE_ITER, tol=1e-2, prune=np.inf,
-                                         free=[True, True, True, False, False, True])
-        keep = np.argsort(model.cost(Rg, pg))[:_GRID_KEEP]
-        R2, p2 = np.concatenate([Rg[keep], R1]), np.concatenate([pg[keep], p1])
-        names = ["grid"] * len(keep) + names
-    R2, p2, cost2 = _levenberg_marquardt(model, R2, p2, max_iter=max_iter)
+        Rg, pg = _profile_grid(coarse, model, R1[b1], p1[b1], J_free, sd_free, _GRID_KEEP)
+        R2, p2 = np.concatenate([Rg, R1]), np.concatenate([pg, p1])
+        names = ["grid"] * len(Rg) + names
+    # To a tolerance that separates basins; the polish below converges the winner.
+    R2, p2, cost2, r2, J2 = _levenberg_marquardt(model, R2, p2, max_iter=max_iter, tol=1e-2)
     best = int(np.argmin(cost2))
     if not np.isfinite(cost2[best]):
         raise DegenerateGeometryError("craters: no start converged with every rim in front of the camera")
-    # Polish the winner alone with a tight tolerance: exact on noiseless data.
-    Rf, pf, cf = _levenberg_marquardt(model, R2[best][None], p2[best][None], max_iter=max_iter, tol=1e-12, max_damping=1e8)
+    # Polish the winner alone with a tight tolerance: exact on noiseless data, and a relative 1e-9 of the
+    # cost on noisy data (a parameter precision of about 1e-4 standard deviations).
+    k = slice(best, best + 1)
+    tol = 1e-12 + 1e-9 * float(cost2[best])
+    Rf, pf, cf, _, Jf = _levenberg_marquardt(model, R2[k], p2[k], max_iter=max_iter, tol=tol, max_damping=1e8,
+                                             state=(cost2[k], r2[k], J2[k]))
     R_best, p_best, cost_best = Rf[0], pf[0], float(cf[0])
-    _, _, Jf = model.linearise(R_best[None], p_best[None])
     cov = invert_fisher(Jf[0].T @ Jf[0], float(np.linalg.norm(p_best - c.mean(axis=0))))
     return PoseEstimate(
         R=R_best, t=-R_best @ p_best, covariance=cov, cost=cost_best, dof=5 * len(e) - 6, method=f"mle:{names[best]}"

@@ -18,10 +18,11 @@ from craternav.nav.conics import (
     project_circle,
     project_crater_ellipses,
     project_craters,
+    congruence_map,
     rim_ellipses,
     rim_plane_bases,
 )
-from craternav.nav.crlb import ellipse_jacobian, perturbed_poses
+from craternav.nav.crlb import ellipse_jacobian, perturbed_poses, so3_exp
 from craternav.nav.types import Camera, Crater, Ellipse, wrap_angle
 
 K = Camera.table1().K
@@ -196,6 +197,23 @@ def test_analytic_jacobian_matches_finite_differences():
         diff = Ep - Em
         diff[:, 4] = wrap_angle(diff[:, 4])
         assert np.allclose(J[..., k], diff / (2 * d[k]), rtol=1e-4, atol=1e-4 * np.abs(J[..., k]).max())
+
+
+def test_so3_exp_matches_scipy_at_every_scale():
+    rng = np.random.default_rng(4)
+    w = rng.normal(size=(200, 3)) * np.logspace(-12, 0.5, 200)[:, None]  # through the Taylor branch
+    assert np.allclose(so3_exp(w), Rotation.from_rotvec(w).as_matrix(), rtol=0, atol=1e-15)
+    assert np.array_equal(so3_exp(np.zeros(3)), np.eye(3))
+    assert so3_exp(w.reshape(10, 20, 3)).shape == (10, 20, 3, 3)
+
+
+def test_congruence_map_is_K_D_K_transpose():
+    rng = np.random.default_rng(6)
+    D = rng.normal(size=(3, 3))
+    D = D + D.T
+    six = lambda M: M[[0, 0, 1, 0, 1, 2], [0, 1, 1, 2, 2, 2]]  # noqa: E731
+    Kg = K + np.array([[0.0, 2.5, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])  # with skew
+    assert np.allclose(congruence_map(Kg) @ six(D), six(Kg @ D @ Kg.T))
 
 
 def test_value_types_validate_and_canonicalise():

@@ -138,6 +138,31 @@ def test_estimate_pose_beats_the_linear_method_on_table1_noise():
     assert rms(mle) < 2.0 * rms(bound)
 
 
+def test_residual_jacobian_matches_finite_differences_for_swapped_readings():
+    # A near-circle measured with its axes' order swapped (major axis along the true minor) is compared
+    # through its second reading (b, a, theta + pi/2); the whitened residual's Jacobian must still be
+    # its derivative (a regression: the a and b rows were once exchanged for such craters).
+    from craternav.nav.conics import rim_ellipses
+    from craternav.nav.crlb import perturbed_poses
+    from craternav.nav.pose import _Model
+
+    cat, e = scene(4, seed=11, flat=False, R=R_OBLIQUE, p=np.array([0.0, 0.0, 2000.0]), spread=500.0)
+    m = e.copy()
+    i = int(np.argmin(e[:, 2] - e[:, 3]))
+    m[i, 4] = wrap_angle(e[i, 4] + np.pi / 2 + 0.05)  # off the wrap of the tilt residual
+    w = np.c_[np.ones((4, 4)), np.full(4, 30.0)]
+    model = _Model(K, m, cat.centers, cat.normals / np.linalg.norm(cat.normals, axis=1, keepdims=True), cat.radii, w)
+    E, _ = rim_ellipses(K, R_OBLIQUE[None], (-R_OBLIQUE @ [0.0, 0.0, 2000.0])[None], model.c, model.u, model.v, model.r)
+    assert model._picked(E)[1][0].tolist() == [k == i for k in range(4)]  # crater i takes its second reading
+    _, _, J = model.linearise(R_OBLIQUE[None], np.array([[0.0, 0.0, 2000.0]]))
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = 1e-3 if k < 3 else 1e-7
+        (Rp, pp), (Rm, pm) = perturbed_poses(R_OBLIQUE, [0.0, 0.0, 2000.0], d), perturbed_poses(R_OBLIQUE, [0.0, 0.0, 2000.0], -d)
+        fd = (model.residuals(Rp[None], pp[None])[0] - model.residuals(Rm[None], pm[None])[0])[0] / (2 * d[k])
+        assert np.allclose(J[0, :, k], fd, rtol=1e-4, atol=1e-5 * np.abs(fd).max())
+
+
 def test_estimate_pose_is_deterministic():
     cat, e = scene(4, seed=2)
     m = noisy(e, TABLE1_SIGMA, np.random.default_rng(3))
@@ -150,6 +175,21 @@ def test_initial_pose_is_used_as_a_start():
     cat, e = scene(5, seed=8, flat=False)
     est = estimate_pose(e, cat, K, initial=(R_TABLE1, -R_TABLE1 @ P_TABLE1))
     assert errors(est)[0] < 1e-5
+
+
+def test_refine_only_starts_from_the_initial_pose_alone():
+    cat, e = scene(5, seed=8, flat=False)
+    est = estimate_pose(e, cat, K, initial=(R_TABLE1, -R_TABLE1 @ P_TABLE1), refine_only=True)
+    assert errors(est)[0] < 1e-5 and est.method == "mle:initial"
+    # From a rough pose (20 m, 0.3 deg off), on noisy data: the same minimum as the full search.
+    m = noisy(e, np.full(5, 0.5), np.random.default_rng(2))
+    sigma = [0.5, 0.5, 0.5, 0.5, np.inf]
+    R0 = Rotation.from_rotvec(np.radians([0.3, -0.2, 0.1])).as_matrix() @ R_TABLE1
+    rough = estimate_pose(m, cat, K, sigma=sigma, initial=(R0, -R0 @ (P_TABLE1 + [20.0, -10.0, 15.0])), refine_only=True)
+    full = estimate_pose(m, cat, K, sigma=sigma)
+    assert np.linalg.norm(rough.position - full.position) < 1e-3 and rough.cost == pytest.approx(full.cost, abs=1e-6)
+    with pytest.raises(ValueError, match="initial"):
+        estimate_pose(e, cat, K, refine_only=True)
 
 
 # ---------------------------------------------------------------------------------------------- bad input
