@@ -1,6 +1,9 @@
 """The whole loop on a tiny scene: files as CONTRACT.md fixes them, resumable datasets, Dask, failures, CLI."""
 
 import json
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import cv2
@@ -97,21 +100,38 @@ def _frame_bytes(out: Path) -> dict:
     return {p.name: p.read_bytes() for p in sorted((out / "frames").iterdir()) if not p.name.startswith(".")}
 
 
-def test_dataset_is_resumable_and_equals_an_uninterrupted_run(tiny, tmp_path):
-    whole = tmp_path / "whole"
-    build_dataset(tiny, whole, 3, progress=False)
-    part = tmp_path / "part"
-    build_dataset(tiny, part, 3, progress=False)
-    # Simulate a kill: one frame lost its JSON (its other files half there), and a temp file lies around.
-    (part / "frames" / "000001.json").unlink()
-    (part / "frames" / "000001.png").write_bytes(b"half")
-    (part / "frames" / ".000002.png.x.tmp").write_bytes(b"partial")
-    build_dataset(tiny, part, 3, progress=False)
+def _dataset_process(scene, out):
+    return subprocess.Popen([sys.executable, "-m", "craternav.scenes.cli", "dataset", str(scene), "--out", str(out),
+                             "--frames", "3", "--quiet"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+
+
+def test_dataset_killed_and_rerun_equals_an_uninterrupted_run(tiny, tmp_path):
+    whole, part = tmp_path / "whole", tmp_path / "part"
+    assert _dataset_process(tiny, whole).wait(timeout=120) == 0
+    run = _dataset_process(tiny, part)
+    deadline = time.monotonic() + 120
+    while not (part / "frames" / "000000.json").exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    run.kill()                                      # mid-run, wherever it is
+    run.wait()
+    assert len(list((part / "frames").glob("??????.json"))) < 3
+    (part / "frames" / ".000002.png.x.tmp").write_bytes(b"partial")   # as a kill mid-write leaves it
+    rerun = _dataset_process(tiny, part)
+    assert rerun.wait(timeout=120) == 0, rerun.stderr.read().decode()
     assert _frame_bytes(part) == _frame_bytes(whole)
     assert json.loads((part / "index.json").read_text()) == json.loads((whole / "index.json").read_text())
     index = json.loads((whole / "index.json").read_text())
     assert [f["frame"] for f in index["frames"]] == [0, 1, 2]
     assert (whole / index["frames"][0]["mask"]).is_file()
+
+
+def test_dataset_redoes_a_frame_whose_json_is_missing(tiny, tmp_path):
+    build_dataset(tiny, tmp_path, 2, progress=False)
+    (tmp_path / "frames" / "000001.json").unlink()
+    (tmp_path / "frames" / "000001.png").write_bytes(b"half")
+    build_dataset(tiny, tmp_path, 2, progress=False)
+    assert (tmp_path / "frames" / "000001.json").is_file()
+    assert cv2.imread(str(tmp_path / "frames" / "000001.png"), cv2.IMREAD_UNCHANGED).shape == (128, 128)
 
 
 def test_failed_frame_is_recorded_and_the_run_goes_on(tmp_path):
