@@ -16,8 +16,7 @@ import math
 
 import numpy as np
 
-__all__ = ["R_NADIR", "FrameSpec", "attitude_to_R_cw", "frame_specs", "frame_seed", "image_sun_azimuth_deg",
-           "visible_craters"]
+__all__ = ["R_NADIR", "FrameSpec", "attitude_to_R_cw", "frame_specs", "frame_seed", "visible_craters"]
 
 R_NADIR = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
 
@@ -115,18 +114,6 @@ def _random_spec(model, index: int) -> FrameSpec:
         position, attitude = pose.position_m, pose.attitude_deg
     az, el = sun.azimuths(), sun.elevations()
     return _spec(index, position, attitude, rng.uniform(min(az), max(az)), rng.uniform(min(el), max(el)), fseed)
-
-
-def image_sun_azimuth_deg(sun_direction_w, R_cw, t_cw, K, point_w) -> float:
-    """Direction in the image towards the Sun at a ground point, degrees from +u towards +v (DEVELOPING.md).
-
-    It is the image direction into which a short step from ``point_w`` towards the Sun projects.
-    """
-    step = 1e-3 * np.linalg.norm(R_cw @ point_w + t_cw)
-    p = np.stack([point_w, point_w + step * np.asarray(sun_direction_w)]) @ R_cw.T + t_cw
-    uv = (p @ K.T)[:, :2] / (p @ K.T)[:, 2:]
-    d = uv[1] - uv[0]
-    return math.degrees(math.atan2(d[1], d[0]))
 
 
 def visible_craters(ids, centers, normals, radii, K, R_cw, t_cw, width, height, depth,

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .config import Scene, load_scene
-from .frames import FrameSpec, image_sun_azimuth_deg, visible_craters
+from .frames import FrameSpec, visible_craters
 from .io import write_csv, write_json, write_npy
 
 __all__ = ["World", "prepare_terrain", "load_world", "render_frame", "navigate_frame", "score_frame",
@@ -163,7 +163,7 @@ def _pose_prior(spec: FrameSpec, nav_spec, seed: int):
 
 def navigate_frame(world: World, spec: FrameSpec, image: np.ndarray, sun_direction_w: np.ndarray) -> dict:
     """Detect craters in the image, identify them against the map and estimate the pose."""
-    from craternav.nav.detect import detect_craters
+    from craternav.nav.detect import detect_craters, image_sun_azimuth_deg
     from craternav.nav.identify import CatalogueIndex, identify
 
     nav = world.scene.model.nav
@@ -171,7 +171,7 @@ def navigate_frame(world: World, spec: FrameSpec, image: np.ndarray, sun_directi
     sun_az = None
     if nav.sun_azimuth == "known":
         ground = spec.position - np.array([0.0, 0.0, spec.position[2]])
-        sun_az = image_sun_azimuth_deg(sun_direction_w, spec.R_cw, spec.t_cw, world.K, ground)
+        sun_az = image_sun_azimuth_deg(sun_direction_w, world.K, spec.R_cw, spec.t_cw, ground)
     detections = detect_craters(image, sun_azimuth_deg=sun_az, method=nav.detector)
     t1 = time.perf_counter()
     if world.index is None:

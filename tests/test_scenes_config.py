@@ -10,7 +10,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from craternav.scenes.config import SceneError, load_scene, parse_scene
-from craternav.scenes.frames import attitude_to_R_cw, frame_specs, image_sun_azimuth_deg
+from craternav.nav.detect import image_sun_azimuth_deg
+from craternav.scenes.frames import attitude_to_R_cw, frame_specs
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 
@@ -124,5 +125,5 @@ def test_nadir_attitude_and_image_sun_direction():
     K = np.array([[1000.0, 0, 500], [0, 1000, 500], [0, 0, 1]])
     t = -R @ np.array([0, 0, 2000.0])
     # A sun in the east lights from image right (0 deg); in the north, from image top (-90 deg).
-    assert image_sun_azimuth_deg(np.array([1.0, 0, 1]) / 2**0.5, R, t, K, np.zeros(3)) == pytest.approx(0, abs=1e-6)
-    assert image_sun_azimuth_deg(np.array([0, 1.0, 1]) / 2**0.5, R, t, K, np.zeros(3)) == pytest.approx(-90, abs=1e-6)
+    assert image_sun_azimuth_deg(np.array([1.0, 0, 1]) / 2**0.5, K, R, t, np.zeros(3)) == pytest.approx(0, abs=1e-6)
+    assert image_sun_azimuth_deg(np.array([0, 1.0, 1]) / 2**0.5, K, R, t, np.zeros(3)) == pytest.approx(-90, abs=1e-6)
