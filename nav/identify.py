@@ -106,6 +106,8 @@ class IdentifyParams:
     big_rim_px, min_big_rim_fraction : float
         A pose is refused when fewer than this fraction of the rims it predicts in view with a
         semi-major axis >= big_rim_px (and >= twice the smallest detection) are matched (with >= 5 such rims).
+        At 0.1 a wrong pose (366 m, 10 deg off) with 17 chi-square-consistent matches passed on a rendered
+        default-scene frame, explaining 17 % of its 36 large rims; right poses there explain far more.
     gate_px : float
         Centre gate (px) for growing a hypothesis from its PnP pose, together with ``gate_rel`` x a.
     gate_rel : float
@@ -134,7 +136,7 @@ class IdentifyParams:
     max_attitude_sigma_deg: float = 0.2
     chance_alpha: float = 1e-6
     big_rim_px: float = 10.0
-    min_big_rim_fraction: float = 0.1
+    min_big_rim_fraction: float = 0.3
     gate_px: float = 4.0
     gate_rel: float = 0.1
     prior_alpha: float = 1e-4
