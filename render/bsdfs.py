@@ -30,14 +30,7 @@ from functools import cache
 import drjit as dr
 import mitsuba as mi
 
-
-def _check_range(name: str, value: float, lo: float, hi: float, lo_open: bool = False,
-                 hi_open: bool = False) -> None:
-    bad = (not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value)
-           or value < lo or value > hi or (lo_open and value == lo) or (hi_open and value == hi))
-    if bad:
-        interval = f"{'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}"
-        raise ValueError(f"{name}: expected a number in {interval}, got {value!r}")
+from .checks import check_range
 
 
 @dataclass(frozen=True)
@@ -53,7 +46,7 @@ class LambertParams:
     albedo: float = 0.12
 
     def __post_init__(self):
-        _check_range("albedo", self.albedo, 0.0, 1.0)
+        check_range("albedo", self.albedo, 0.0, 1.0)
 
 
 @dataclass(frozen=True)
@@ -73,7 +66,7 @@ class LunarLambertParams:
     albedo: float = 0.12
 
     def __post_init__(self):
-        _check_range("albedo", self.albedo, 0.0, 1.0)
+        check_range("albedo", self.albedo, 0.0, 1.0)
 
 
 @dataclass(frozen=True)
@@ -112,12 +105,12 @@ class HapkeParams:
     h: float = 0.06
 
     def __post_init__(self):
-        _check_range("w", self.w, 0.0, 1.0, lo_open=True)
-        _check_range("b", self.b, 0.0, 1.0, hi_open=True)
-        _check_range("c", self.c, -1.0, 1.0)
-        _check_range("theta_bar_deg", self.theta_bar_deg, 0.0, 60.0)
-        _check_range("B0", self.B0, 0.0, 1e6)
-        _check_range("h", self.h, 0.0, 1e6, lo_open=True)
+        check_range("w", self.w, 0.0, 1.0, lo_open=True)
+        check_range("b", self.b, 0.0, 1.0, hi_open=True)
+        check_range("c", self.c, -1.0, 1.0)
+        check_range("theta_bar_deg", self.theta_bar_deg, 0.0, 60.0)
+        check_range("B0", self.B0, 0.0, 1e6)
+        check_range("h", self.h, 0.0, 1e6, lo_open=True)
 
 
 BSDF_PARAMS = {"lambert": LambertParams, "lunar_lambert": LunarLambertParams, "hapke": HapkeParams}

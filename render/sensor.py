@@ -19,31 +19,15 @@ References
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
+from .checks import check_range
+
 PLANCK_J_S = 6.62607015e-34
 LIGHT_SPEED_M_S = 299792458.0
-
-
-def _positive(name, value):
-    if not (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value > 0):
-        raise ValueError(f"{name}: expected a finite number > 0, got {value!r}")
-
-
-def _non_negative(name, value):
-    if not (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value >= 0):
-        raise ValueError(f"{name}: expected a finite number >= 0, got {value!r}")
-
-
-def _fraction(name, value, lo_open=True):
-    ok = (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-          and (value > 0 if lo_open else value >= 0) and value <= 1)
-    if not ok:
-        raise ValueError(f"{name}: expected a number in {'(' if lo_open else '['}0, 1], got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -116,22 +100,21 @@ class SensorParams:
     auto_max_exposure_s: float = 1.0
 
     def __post_init__(self):
-        _fraction("quantum_efficiency", self.quantum_efficiency)
+        check_range("quantum_efficiency", self.quantum_efficiency, 0, 1, lo_open=True)
         if self.exposure_s is not None:
-            _positive("exposure_s", self.exposure_s)
+            check_range("exposure_s", self.exposure_s, 0, lo_open=True)
         for name in ("pixel_pitch_m", "f_number", "wavelength_m", "full_well_e", "gain_dn_per_e",
                      "auto_max_exposure_s"):
-            _positive(name, getattr(self, name))
-        _fraction("optics_transmittance", self.optics_transmittance)
+            check_range(name, getattr(self, name), 0, lo_open=True)
+        check_range("optics_transmittance", self.optics_transmittance, 0, 1, lo_open=True)
         for name in ("read_noise_e", "dark_current_e_s", "dark_offset_dn", "psf_sigma_px", "prnu", "dsnu_e"):
-            _non_negative(name, getattr(self, name))
+            check_range(name, getattr(self, name), 0)
         if not (isinstance(self.bit_depth, int) and not isinstance(self.bit_depth, bool) and 1 <= self.bit_depth <= 16):
             raise ValueError(f"bit_depth: expected an integer in [1, 16], got {self.bit_depth!r}")
         if not (isinstance(self.pattern_seed, int) and self.pattern_seed >= 0):
             raise ValueError(f"pattern_seed: expected an integer >= 0, got {self.pattern_seed!r}")
-        if not (isinstance(self.auto_percentile, (int, float)) and 0 < self.auto_percentile <= 100):
-            raise ValueError(f"auto_percentile: expected a number in (0, 100], got {self.auto_percentile!r}")
-        _fraction("auto_fraction", self.auto_fraction)
+        check_range("auto_percentile", self.auto_percentile, 0, 100, lo_open=True)
+        check_range("auto_fraction", self.auto_fraction, 0, 1, lo_open=True)
 
     @property
     def max_dn(self) -> int:
