@@ -39,14 +39,14 @@ def build_dataset(scene_path: str | Path, out_dir: str | Path, frames: int, *, w
     todo = [s for s in specs if not frame_paths(out_dir, s.index)["json"].is_file()]
     K = scene.model.camera.K()
     failures = []
-    results = map_frames(frame_task, todo, (str(scene.path), str(terrain_dir), False),
+    results = map_frames(frame_task, todo, (str(scene.path), str(terrain_dir), False, True),
                          workers=workers or scene.model.run.workers, scheduler=scheduler)
     for spec, rendered, _, _, error in tqdm(results, total=len(todo), desc=f"dataset {scene.name}", unit="frame",
                                             disable=not progress):
         if error is not None:
             failures.append({"frame": spec.index, "error": error.splitlines()[0]})
             continue
-        write_frame(out_dir, K, spec, rendered, extras=True)
+        write_frame(out_dir, K, spec, rendered)
     entries = []
     for spec in specs:
         paths = frame_paths(out_dir, spec.index)

@@ -123,8 +123,9 @@ def load_world(scene_path: str | Path, terrain_dir: str | Path) -> World:
     return world
 
 
-def render_frame(world: World, spec: FrameSpec) -> dict:
-    """Render one frame and its truth: the sensor image, z-depth, normals, crater mask and visible rims."""
+def render_frame(world: World, spec: FrameSpec, with_mask: bool = False) -> dict:
+    """Render one frame and its truth: the sensor image, z-depth, normals, visible rims and, when asked (datasets),
+    the per-pixel crater-id mask, which costs a good part of a second at 1024 x 1024."""
     from craternav.render import crater_id_mask, expose, sun_direction
 
     m = world.scene.model
@@ -137,7 +138,8 @@ def render_frame(world: World, spec: FrameSpec) -> dict:
     cat = world.truth
     ids, ellipses = visible_craters(cat.ids, cat.centers, cat.normals, cat.radii, world.K, spec.R_cw, spec.t_cw,
                                     width, height, result.depth)
-    mask = crater_id_mask(result.depth, world.K, spec.R_cw, spec.t_cw, cat.ids, cat.centers, cat.normals, cat.radii)
+    mask = (crater_id_mask(result.depth, world.K, spec.R_cw, spec.t_cw, cat.ids, cat.centers, cat.normals,
+                           cat.radii) if with_mask else None)
     real = world.on_dem
     _, real_ellipses = visible_craters(real.ids, real.centers, real.normals, real.radii, world.K, spec.R_cw,
                                        spec.t_cw, width, height, result.depth)
@@ -268,9 +270,9 @@ def frame_paths(out_dir: Path, index: int) -> dict[str, Path]:
             "json": base.with_suffix(".json")}
 
 
-def write_frame(out_dir: Path, world_K: np.ndarray, spec: FrameSpec, rendered: dict, nav: dict | None = None,
-                *, extras: bool = False) -> Path:
-    """Write a frame's files; the JSON goes last, so that its presence means the frame is whole."""
+def write_frame(out_dir: Path, world_K: np.ndarray, spec: FrameSpec, rendered: dict, nav: dict | None = None) -> Path:
+    """Write a frame's files (with normals and mask where it was rendered with a mask); the JSON goes last, so
+    that its presence means the frame is whole."""
     from craternav.render import write_png16
 
     paths = frame_paths(out_dir, spec.index)
@@ -284,7 +286,7 @@ def write_frame(out_dir: Path, world_K: np.ndarray, spec: FrameSpec, rendered: d
         "sun_elevation_deg": spec.sun_elevation_deg, "seed": spec.seed,
         "craters": [{"id": _id(i), "ellipse": e} for i, e in zip(rendered["truth_ids"], rendered["truth_ellipses"])],
     }
-    if extras:
+    if rendered["mask"] is not None:
         write_npy(paths["normals"], rendered["normals"].astype(np.float16))
         write_png16(paths["mask"], (rendered["mask"] + 1).astype(np.uint16))
         truth.update({"normals": paths["normals"].name, "mask": paths["mask"].name})

@@ -26,7 +26,8 @@ from .pipeline import load_world, navigate_frame, prepare_terrain, render_frame,
 __all__ = ["run_scene", "frame_task", "map_frames", "summarise"]
 
 
-def frame_task(spec: FrameSpec, scene_path: str, terrain_dir: str, navigate: bool, threads: int | None = None):
+def frame_task(spec: FrameSpec, scene_path: str, terrain_dir: str, navigate: bool, with_mask: bool = False,
+               threads: int | None = None):
     """Work on one frame in whichever process runs it; never raises (a failure is returned as text)."""
     try:
         if threads:
@@ -35,7 +36,7 @@ def frame_task(spec: FrameSpec, scene_path: str, terrain_dir: str, navigate: boo
             dr.set_thread_count(threads)
         world = load_world(scene_path, terrain_dir)
         t0 = time.perf_counter()
-        rendered = render_frame(world, spec)
+        rendered = render_frame(world, spec, with_mask)
         nav = navigate_frame(world, spec, rendered["image"], rendered["sun_direction_w"]) if navigate else None
         return spec, rendered, nav, time.perf_counter() - t0, None
     except Exception as exc:  # one bad frame is recorded, and the run goes on
@@ -54,13 +55,12 @@ def map_frames(task: Callable, specs: list[FrameSpec], args: tuple, *, workers: 
         from dask.distributed import Client, as_completed
 
         with Client(scheduler) as client:
-            futures = [client.submit(task, spec, *args, pure=False) for spec in specs]
+            futures = {client.submit(task, spec, *args, pure=False): spec for spec in specs}
             for fut in as_completed(futures):
                 try:
                     yield fut.result()
                 except Exception as exc:
-                    spec = specs[futures.index(fut)]
-                    yield spec, None, None, 0.0, f"worker lost: {exc.__class__.__name__}: {exc}"
+                    yield futures[fut], None, None, 0.0, f"worker lost: {exc.__class__.__name__}: {exc}"
         return
     if workers <= 1:
         for spec in specs:
@@ -153,8 +153,8 @@ def run_scene(scene_path: str | Path, out_dir: str | Path, *, frames: int | None
     workers = workers or scene.model.run.workers
     rows, errors = [], []
     K = scene.model.camera.K()
-    results = map_frames(frame_task, specs, (str(scene.path), str(terrain_dir), navigate), workers=workers,
-                         scheduler=scheduler)
+    results = map_frames(frame_task, specs, (str(scene.path), str(terrain_dir), navigate, False),
+                         workers=workers, scheduler=scheduler)
     for spec, rendered, nav, seconds, error in tqdm(results, total=len(specs), desc=scene.name, unit="frame",
                                                     disable=not progress):
         if error is not None:

@@ -57,6 +57,7 @@ def test_run_writes_contract_outputs(ran):
         assert (out / "terrain" / name).is_file()
     frames = sorted((out / "frames").glob("??????.json"))
     assert [p.stem for p in frames] == ["000000", "000001", "000002", "000003"]
+    assert not list((out / "frames").glob("*.mask.png"))   # masks are for datasets only
     meta = json.loads(frames[1].read_text())
     for key in ("image", "depth", "K", "R_cw", "t_cw", "sun_direction_w", "sun_azimuth_deg", "sun_elevation_deg",
                 "craters", "estimate"):
