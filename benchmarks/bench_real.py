@@ -1,0 +1,120 @@
+"""Crater detection on a real, hand-labelled Mars image: precision, recall and F1 (issue 5).
+
+The image and its labels are PyCDA's holdout tile (Klear et al., PyCDA, MIT licence): a 1700 x 1700 px
+8-bit tile of Mars imagery with 409 craters labelled by hand (centre and diameter, px). They ship
+inside PyCDA's source distribution, which is fetched once from the Python registry with
+``pip download pycda==0.1.16`` into ``out/data/`` (nothing is installed); without the registry this
+benchmark says so and stops.
+
+Scoring follows PyCDA's own rule (``pycda.error_stats``): a detection matches a labelled crater when
+the distance between (x, y, D) and (x', y', D') is at most 0.4 D', one to one, nearest first. Recall
+is over the labelled craters with D >= the size cut; a detection is a false positive when it matches
+no labelled crater (of any size) and its D is at least the cut. Both sun-azimuth modes are scored:
+estimated from the image (what a user pointing the detector at a new frame gets) and the best fixed
+azimuth found by scanning (an upper bound on what knowing the Sun would give). The seed's Edge
+Drawing detector is the baseline. Figure to compare with (DOMAIN.md): open CNN detectors, F1 about
+0.6-0.7 for D >= 10 px and 0.77 for D >= 20 px on this kind of imagery; Edge Drawing alone 0.06.
+
+Run: .venv/bin/python benchmarks/bench_real.py
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import tarfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from craternav.nav.detect import detect_craters
+from craternav.nav.imageio import read_image
+
+DATA = Path(__file__).resolve().parents[1] / "out" / "data"
+SDIST = "pycda-0.1.16.tar.gz"
+MEMBERS = {"image": "pycda-0.1.16/pycda/sample_imgs/holdout_tile.pgm",
+           "labels": "pycda-0.1.16/pycda/sample_imgs/holdout_tile_labels.csv"}
+MATCH_FRACTION = 0.4
+SIZE_CUTS_PX = (10.0, 20.0)
+
+
+def fetch() -> dict[str, Path] | None:
+    """Paths of the tile and its labels, downloading PyCDA's sdist once; None without the registry."""
+    paths = {k: DATA / Path(m).name for k, m in MEMBERS.items()}
+    if all(p.exists() for p in paths.values()):
+        return paths
+    DATA.mkdir(parents=True, exist_ok=True)
+    sdist = DATA / SDIST
+    if not sdist.exists():
+        cmd = [sys.executable, "-m", "pip", "download", "pycda==0.1.16", "--no-deps", "--no-binary", ":all:",
+               "-q", "-d", str(DATA)]
+        if subprocess.run(cmd, capture_output=True).returncode != 0 or not sdist.exists():
+            return None
+    with tarfile.open(sdist) as tar:
+        for key, member in MEMBERS.items():
+            data = tar.extractfile(member).read()
+            tmp = paths[key].with_suffix(paths[key].suffix + ".part")
+            tmp.write_bytes(data)
+            tmp.replace(paths[key])
+    return paths
+
+
+def match(pred: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """PyCDA's one-to-one matching of (x, y, D) rows: (pred matched?, truth matched?), nearest pairs first."""
+    d = np.linalg.norm(pred[None, :, :] - truth[:, None, :], axis=2) / truth[:, 2:3]
+    ti, pi = np.nonzero(d <= MATCH_FRACTION)
+    order = np.argsort(d[ti, pi], kind="stable")
+    pm, tm = np.zeros(len(pred), bool), np.zeros(len(truth), bool)
+    for t, p in zip(ti[order], pi[order]):
+        if not (tm[t] or pm[p]):
+            tm[t] = pm[p] = True
+    return pm, tm
+
+
+def scores(pred: np.ndarray, truth: np.ndarray, cut: float) -> tuple[float, float, float]:
+    """(precision, recall, F1) for craters of diameter >= ``cut`` px (module docstring)."""
+    pm, tm = match(pred, truth)
+    big = truth[:, 2] >= cut
+    tp, fn = int(tm[big].sum()), int((~tm[big]).sum())
+    fp = int((~pm & (pred[:, 2] >= cut)).sum())
+    p = tp / max(tp + fp, 1)
+    r = tp / max(tp + fn, 1)
+    return p, r, 2 * p * r / max(p + r, 1e-12)
+
+
+def as_xyd(det) -> np.ndarray:
+    """Detections as (x, y, D) rows, D the mean of the two axes."""
+    e = det.ellipses
+    return np.c_[e[:, 0], e[:, 1], e[:, 2] + e[:, 3]] if len(e) else np.zeros((0, 3))
+
+
+def main():
+    paths = fetch()
+    if paths is None:
+        print("real Mars tile: PyCDA's sdist could not be fetched from the Python registry; nothing measured")
+        return
+    image = read_image(paths["image"])
+    # PyCDA's columns are named long, lat: image column (x) and row (y), in pixels.
+    truth = np.loadtxt(paths["labels"], delimiter=",", skiprows=1)
+    print(f"real Mars tile (PyCDA holdout, {image.shape[1]} x {image.shape[0]} px, {len(truth)} labelled craters, "
+          f"{int((truth[:, 2] >= 10).sum())} of D >= 10 px, {int((truth[:, 2] >= 20).sum())} of D >= 20 px)")
+    t = time.perf_counter()
+    estimated = detect_craters(image)
+    ms = 1000 * (time.perf_counter() - t)
+    runs = {f"illumination, sun estimated ({estimated.sun_azimuth_deg:.0f} deg), {ms:.0f} ms": estimated}
+    scan = {az: detect_craters(image, float(az)) for az in range(0, 360, 30)}
+    best = max(scan, key=lambda az: scores(as_xyd(scan[az]), truth, SIZE_CUTS_PX[0])[2])
+    runs[f"illumination, best fixed azimuth of 12 ({best} deg)"] = scan[best]
+    runs["edge_drawing (the seed's baseline)"] = detect_craters(image, method="edge_drawing")
+    for name, det in runs.items():
+        cells = []
+        for cut in SIZE_CUTS_PX:
+            p, r, f1 = scores(as_xyd(det), truth, cut)
+            cells.append(f"D >= {cut:.0f} px: P {p:.3f} R {r:.3f} F1 {f1:.3f}")
+        print(f"  {name:<58s} {len(det):4d} det   " + "   ".join(cells))
+    print("  target (issue 5): F1 about 0.7 for D >= 10 px, as open CNN detectors (DOMAIN.md: 0.6-0.7; 0.77 for D >= 20)")
+
+
+if __name__ == "__main__":
+    main()
