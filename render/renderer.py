@@ -256,9 +256,11 @@ class Renderer:
         params = make_bsdf_params(bsdf, bsdf_params)
         vertices, faces = _check_mesh(vertices_w, faces)
         self.variant = select_variant()
-        if not dr.is_jit_v(mi.Float):
-            raise RuntimeError(f"Mitsuba variant {self.variant!r} is not vectorised; craternav.render "
-                               "needs a CUDA or LLVM variant (install libllvm19)")
+        self._vectorised = dr.is_jit_v(mi.Float)
+        if not self._vectorised:
+            warnings.warn(f"Mitsuba variant {self.variant!r} traces one sample at a time from Python (~150 us "
+                          f"each: {width * height * spp * 1.5e-4 / 60:.1f} min per {width} x {height} frame at "
+                          f"{spp} spp); install libllvm19 for the LLVM variant", stacklevel=2)
         register_bsdfs(self.variant)
         register_integrator(self.variant)
         self.width, self.height, self.spp = int(width), int(height), int(spp)
@@ -282,10 +284,9 @@ class Renderer:
         self._integrator = self.scene.integrator()
         self._sampler = mi.load_dict({"type": "independent", "sample_count": self.spp})
         u, v = np.meshgrid(np.arange(self.width, dtype=np.float32), np.arange(self.height, dtype=np.float32))
-        self._pixel_centres = (mi.Float(u.ravel()), mi.Float(v.ravel()))
+        self._pixel_centres = (u.ravel(), v.ravel())
         # Compile the kernel that traces holes again now, not in whichever frame first has one.
-        self._trace_pixels(self._pixel_to_world(np.eye(3), np.eye(3)), self._opaque_point(np.zeros(3)),
-                           mi.Float(0.0, 1.0), mi.Float(0.0, 0.0))
+        self._trace_pixels(np.eye(3), np.zeros(3), np.array([0.0, 1.0]), np.array([0.0, 0.0]))
 
     @staticmethod
     def _build_mesh(vertices, faces, bsdf, bsdf_values, smooth_normals):
@@ -293,22 +294,25 @@ class Renderer:
         props["bsdf"] = mi.load_dict({"type": bsdf, **bsdf_values})
         mesh = mi.Mesh("terrain", len(vertices), len(faces), props, has_vertex_normals=smooth_normals)
         params = mi.traverse(mesh)
-        params["vertex_positions"] = mi.Float(vertices.astype(np.float32).ravel())
-        params["faces"] = mi.UInt32(faces.astype(np.uint32).ravel())
+        # The buffers' own types: mi.Float / mi.UInt32 on JIT variants, dynamic arrays on scalar ones.
+        params["vertex_positions"] = type(params["vertex_positions"])(vertices.astype(np.float32).ravel())
+        params["faces"] = type(params["faces"])(faces.astype(np.uint32).ravel())
         params.update()
         return mesh
 
-    def _pixel_to_world(self, K, R):
-        """Opaque 3x3 ``M = R^T K^-1``: the world direction of pixel (u, v) is M [u, v, 1]."""
-        m = R.T @ np.linalg.inv(K)
-        return mi.Matrix3f(*[dr.opaque(mi.Float, float(m[r, c])) for r in range(3) for c in range(3)])
+    @staticmethod
+    def _opaque(m, center):
+        """``M = R^T K^-1`` (the world direction of pixel (u, v) is M [u, v, 1]) and the camera centre as
+        opaque Dr.Jit values, so that a new pose does not recompile the kernels (plain on scalar variants)."""
+        M = mi.Matrix3f(*[dr.opaque(mi.Float, float(m[r, c])) for r in range(3) for c in range(3)])
+        return M, mi.Point3f(*[dr.opaque(mi.Float, float(x)) for x in center])
 
-    def _opaque_point(self, p):
-        return mi.Point3f(*[dr.opaque(mi.Float, float(x)) for x in p])
-
-    def _trace_pixels(self, M, origin, u, v):
-        """z-depth and shading normal (NaN on a miss) of rays through pixel positions (u, v)."""
-        d = M @ mi.Vector3f(u, v, 1.0)
+    def _trace_pixels(self, m, center, u, v):
+        """z-depth and shading normal (NaN on a miss) of rays through pixel positions (u, v) (arrays)."""
+        if not self._vectorised:
+            return self._scalar_samples(m, center, u, v, spp=1)[1:]
+        M, origin = self._opaque(m, center)
+        d = M @ mi.Vector3f(mi.Float(u), mi.Float(v), 1.0)
         norm = dr.norm(d)
         valid, t, n = surface_hit(self.scene, mi.Ray3f(origin, d / norm))
         # The ray direction has z = 1 in the camera frame before normalisation (K's last row is
@@ -318,7 +322,36 @@ class Renderer:
         dr.eval(depth, normal)
         return depth.numpy(), np.stack([normal.x.numpy(), normal.y.numpy(), normal.z.numpy()], -1)
 
-    def _fill_holes(self, M, origin, depth, normals):
+    def _scalar_samples(self, m, center, u, v, spp, seed=None):
+        """Radiance (None without ``seed``), z-depth and normals at pixel positions (u, v), one sample at a time.
+
+        The scalar variant's path, the same estimator as `_frame_pass` (sample 0 through the
+        position, the others uniform over the pixel) and the same integrator code on scalar values.
+        """
+        n = len(u)
+        radiance, depth, normals = np.zeros(n), np.full(n, np.nan), np.full((n, 3), np.nan)
+        if seed is not None:
+            self._sampler.seed(seed, 1)
+        origin = self._opaque(m, center)[1]
+        for i in range(n):
+            total = 0.0
+            for s in range(spp):
+                jitter = np.array(self._sampler.next_2d()) - 0.5 if s else np.zeros(2)
+                d = m @ np.array([u[i] + jitter[0], v[i] + jitter[1], 1.0])
+                norm = float(np.linalg.norm(d))
+                ray = mi.Ray3f(origin, mi.Vector3f(*(d / norm)))
+                valid, t, normal = surface_hit(self.scene, ray)
+                if not valid:
+                    continue
+                if s == 0:
+                    depth[i], normals[i] = t / norm, np.array(normal)
+                if seed is not None:
+                    # Monochrome in effect: the BSDFs return equal channels on RGB variants.
+                    total += np.ravel(self._integrator.radiance(self.scene, self._sampler, ray, t, normal, valid))[0]
+            radiance[i] = total / spp
+        return (radiance if seed is not None else None), depth, normals
+
+    def _fill_holes(self, m, center, depth, normals):
         """Trace again the isolated misses inside the surface, in place.
 
         Embree's ray-triangle test is not watertight: a ray exactly through a shared edge (common
@@ -333,15 +366,15 @@ class Renderer:
             vs, us = np.nonzero(holes)
             # At least two lanes: Dr.Jit treats a one-element array as a scalar, another kernel.
             pad = np.resize(np.arange(len(us)), max(len(us), 2))
-            d2, n2 = self._trace_pixels(M, origin, mi.Float(us[pad] + 1.3e-3), mi.Float(vs[pad] + 0.7e-3))
+            d2, n2 = self._trace_pixels(m, center, us[pad] + 1.3e-3, vs[pad] + 0.7e-3)
             depth[vs, us], normals[vs, us] = d2[:len(us)], n2[:len(us)]
 
-    def _surface_pass(self, M, origin):
+    def _surface_pass(self, m, center):
         """z-depth and normals at the pixel centres alone (a frame with the Sun below the horizon)."""
-        depth, normals = self._trace_pixels(M, origin, *self._pixel_centres)
+        depth, normals = self._trace_pixels(m, center, *self._pixel_centres)
         return depth.reshape(self.height, self.width), normals.reshape(self.height, self.width, 3)
 
-    def _frame_pass(self, M, origin, seed):
+    def _frame_pass(self, m, center, seed):
         """Radiance, z-depth and normals of a frame in one kernel.
 
         The ``spp`` samples of a pixel are consecutive lanes, so that each of Embree's 8-ray
@@ -356,6 +389,11 @@ class Renderer:
         the centre ray as an extra lane per pixel, +12 % (packets straddle pixels); tile or Morton
         order of the pixels, no change; 16-wide packets (Dr.Jit's LLVM vector width 16), +7 %.
         """
+        shape = (self.height, self.width)
+        if not self._vectorised:
+            radiance, depth, normals = self._scalar_samples(m, center, *self._pixel_centres, self.spp, seed)
+            return radiance.reshape(shape), depth.reshape(shape), normals.reshape(shape + (3,))
+        M, origin = self._opaque(m, center)
         spp, n_pix = self.spp, self.width * self.height
         n = n_pix * spp
         self._sampler.seed(dr.opaque(mi.UInt32, seed), n)
@@ -376,7 +414,6 @@ class Renderer:
             dr.scatter(target, x, pixel, centre)
         image = dr.block_sum(value, spp) * (1.0 / spp)
         dr.eval(image, *out)
-        shape = (self.height, self.width)
         return (image.numpy().reshape(shape), out[0].numpy().reshape(shape),
                 np.stack([x.numpy() for x in out[1:]], -1).reshape(shape + (3,)))
 
@@ -419,24 +456,23 @@ class Renderer:
             raise ValueError(f"irradiance_w_m2: expected a finite number >= 0, got {irradiance_w_m2!r}")
         if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or not 0 <= seed < 2**32:
             raise ValueError(f"seed: expected an integer in [0, 2^32), got {seed!r}")
-        M = self._pixel_to_world(K, R)
+        m = R.T @ np.linalg.inv(K)
         center = camera_center(R, t)
-        origin = self._opaque_point(center)
-        under = self.scene.ray_test(mi.Ray3f(origin, mi.Vector3f(0.0, 0.0, 1.0)), True, True)
-        if bool(under.numpy()[0]):
+        up = mi.Ray3f(self._opaque(m, center)[1], mi.Vector3f(0.0, 0.0, 1.0))
+        if bool(np.ravel(self.scene.ray_test(up, True, True))[0]):
             raise ValueError(f"t_cw: the camera at world {np.round(center, 3).tolist()} m is under the "
                              "terrain surface")
         dark = sun[2] <= 0
         if dark:
-            depth, normals = self._surface_pass(M, origin)
+            depth, normals = self._surface_pass(m, center)
             radiance = np.zeros((self.height, self.width), dtype=np.float32)
         else:
             self._integrator.set_sun(sun, float(irradiance_w_m2), self.sun_half_angle_rad)
-            radiance, depth, normals = self._frame_pass(M, origin, int(seed))
+            radiance, depth, normals = self._frame_pass(m, center, int(seed))
         if not np.isfinite(depth).any():
             raise ValueError(f"R_cw, t_cw: no terrain in view from world {np.round(center, 3).tolist()} m "
                              f"looking along {np.round(R[2], 4).tolist()} (the camera sees only sky)")
-        self._fill_holes(M, origin, depth, normals)
+        self._fill_holes(m, center, depth, normals)
         if dark:
             warnings.warn(f"sun_direction_w: the Sun is below the horizon (elevation "
                           f"{math.degrees(math.asin(sun[2])):.2f} deg); rendering a dark frame",

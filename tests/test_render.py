@@ -90,6 +90,43 @@ def test_old_llvm_falls_back_without_crashing():
     assert "libLLVM 15" in out.stderr
 
 
+
+SCALAR_RENDER = """
+import sys, warnings
+import mitsuba as mi, numpy as np
+from craternav.render import Renderer
+d = np.load(sys.argv[1])
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    renderer = Renderer(d["v"], d["f"], width=16, height=12, spp=8, bsdf="lunar_lambert")
+out = renderer.render(d["K"], d["R"], d["t"], d["sun"], seed=1)
+np.savez(sys.argv[2], radiance=out.radiance, depth=out.depth, normals=out.normals, variant=mi.variant(),
+         warnings=[str(w.message) for w in caught])
+"""
+
+
+def test_scalar_variant_renders_what_llvm_renders(tmp_path, bumpy):
+    """Without a usable libLLVM the renderer falls back to the scalar variant, says so, and renders the same frame."""
+    K = np.array([[14.0, 0, 7.5], [0, 14.0, 5.5], [0, 0, 1]])
+    R, t = look_at([40.0, -250.0, 300.0], [0.0, 0.0, 0.0])
+    sun = sun_direction(120, 25)
+    np.savez(tmp_path / "scene.npz", v=bumpy[0], f=bumpy[1], K=K, R=R, t=t, sun=sun)
+    env = dict(os.environ, CRATERNAV_MI_VARIANT="scalar_rgb")
+    out = subprocess.run([sys.executable, "-c", SCALAR_RENDER, str(tmp_path / "scene.npz"), str(tmp_path / "out.npz")],
+                         env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    scalar = np.load(tmp_path / "out.npz")
+    assert str(scalar["variant"]) == "scalar_rgb"
+    assert len(scalar["warnings"]) == 1 and "one sample at a time" in str(scalar["warnings"][0])
+    llvm = Renderer(*bumpy, width=16, height=12, spp=8, bsdf="lunar_lambert").render(K, R, t, sun, seed=1)
+    np.testing.assert_allclose(scalar["depth"], llvm.depth, rtol=1e-5)
+    np.testing.assert_allclose(scalar["normals"], llvm.normals, atol=1e-4)
+    # Different random streams: the same estimator, so the same image up to its sampling noise.
+    lit = llvm.radiance > 0.05 * llvm.radiance.max()
+    assert lit.mean() > 0.5
+    assert abs(scalar["radiance"][lit].mean() / llvm.radiance[lit].mean() - 1) < 0.02
+
+
 # -- Geometry ------------------------------------------------------------------------------------------------
 
 
