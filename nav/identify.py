@@ -9,8 +9,11 @@ Two entry points, one verification:
 - Lost in space: projective invariants of crater triads (:mod:`craternav.nav.invariants`) in a k-d tree
   built once per catalogue (:class:`CatalogueIndex`); image triads query it with the nearest-neighbour
   distance ratio; hypotheses are ranked by how many other triad matches vote for the same
-  correspondences, posed from their three centres (PnP), and grown into the largest consistent set of
-  detections (RANSAC-style).
+  correspondences and, where the best voted few do not settle the frame, by how many detections they
+  explain around their triad (an affine check of all hypotheses at once); each is posed from its three
+  centres (PnP) and grown into the largest consistent set of detections (RANSAC-style): grown, re-posed
+  from what it explains (robustly, so that a wrong match or two cannot tilt the pose) and grown again
+  until the set stops growing.
 
 Every identification is verified with :func:`craternav.nav.pose.estimate_pose` and a chi-square test of
 every matched ellipse's residual against its uncertainty, and of their sum; then three guards against a
@@ -36,6 +39,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
@@ -90,7 +94,11 @@ class IdentifyParams:
         Nearest-neighbour distance ratio: a triad match is kept when the best distance is below this
         fraction of the second best [2]_.
     max_hypotheses : int
-        Triad hypotheses posed and grown, best voted first.
+        Triad hypotheses posed and grown: the ``vote_first_hypotheses`` best voted first, then the rest
+        in order of their local support (how many detections they explain around their triad, checked
+        for all hypotheses at once), votes breaking ties.
+    vote_first_hypotheses : int
+        Hypotheses tried by votes alone before the local check is computed (clean frames end there).
     max_verifications : int
         Calls of estimate_pose per frame (each is the full maximum-likelihood fit).
     max_pose_craters : int
@@ -108,6 +116,9 @@ class IdentifyParams:
         semi-major axis >= big_rim_px (and >= twice the smallest detection) are matched (with >= 5 such rims).
         At 0.1 a wrong pose (366 m, 10 deg off) with 17 chi-square-consistent matches passed on a rendered
         default-scene frame, explaining 17 % of its 36 large rims; right poses there explain far more.
+        (That pose was the right hypothesis grown from a least-squares pose dragged by two wrong matches;
+        growth now re-poses robustly, and that frame gets the right pose from 121 matches:
+        tests/test_identify.py.)
     gate_px : float
         Centre gate (px) for growing a hypothesis from its PnP pose, together with ``gate_rel`` x a.
     gate_rel : float
@@ -130,6 +141,7 @@ class IdentifyParams:
     max_descriptor_distance: float = 0.5
     nndr: float = 0.95
     max_hypotheses: int = 60
+    vote_first_hypotheses: int = 3
     max_verifications: int = 4
     max_pose_craters: int = 12
     max_position_sigma_frac: float = 0.006
@@ -145,7 +157,7 @@ class IdentifyParams:
 
     def __post_init__(self):
         for name in ("min_matches", "min_matches_prior", "triad_neighbours", "max_triad_detections",
-                     "max_hypotheses", "max_verifications", "max_pose_craters"):
+                     "max_hypotheses", "vote_first_hypotheses", "max_verifications", "max_pose_craters"):
             v = getattr(self, name)
             if int(v) != v or v < 1:
                 raise ValueError(f"{name}: expected a positive integer, got {v!r}")
@@ -323,7 +335,8 @@ class CatalogueIndex:
 
     Attributes
     ----------
-    catalogue, triads (T, 3), descriptors (T, 7), tree (cKDTree over descriptors), xy_tree (over centres).
+    catalogue, triads (T, 3), descriptors (T, 7), tree (cKDTree over descriptors), xy_tree (over centres),
+    neighbours (N, neighbours): each crater's nearest craters of at least min_size_ratio its radius (-1: none).
     """
 
     def __init__(self, catalogue: Catalogue, *, neighbours: int = 12, min_size_ratio: float = 0.7):
@@ -342,6 +355,7 @@ class CatalogueIndex:
         self.xy_tree = cKDTree(xy)
         self.max_radius = float(r.max())
         nbr = _larger_neighbours(xy, r, int(neighbours), float(min_size_ratio))
+        self.neighbours = nbr
         triads = _triads_from_neighbours(nbr)
         self.triads = ordered_triads(xy, triads, +1.0)
         self.descriptors = triad_descriptors(self.conics, self.triads)
@@ -760,6 +774,124 @@ def _grow(det: Detections, index: CatalogueIndex, K, R, t, size, params, det_tre
     return d_idx[sel], c_idx[sel]
 
 
+def _robust_centre_pose(det: Detections, cat: Catalogue, K, d_idx, c_idx, threshold_px: float):
+    """Pose (R, t) from matched centres that a few wrong matches cannot drag, or None.
+
+    RANSAC over the centres [3]_ (OpenCV's, deterministic), refitted on its inliers. Centres in one part of
+    a near-nadir view of a flat site barely tell a tilt from a shift of the camera (on a rendered 2000 m
+    frame, a pose 10 deg and 370 m off fitted 15 matched centres to 2.3 px RMS), so a least-squares fit
+    with two wrong matches among twenty can sit that far off, and growing from it only collects more
+    matches near the first ones; the robust pose from the same matches was 1 deg off and grew to the
+    whole frame.
+    """
+    obj = np.ascontiguousarray(cat.centers[c_idx], dtype=np.float64)
+    img = np.ascontiguousarray(det.ellipses[d_idx, :2], dtype=np.float64)
+    try:
+        ok, rvec, tvec, inliers = cv2.solvePnPRansac(obj, img, K, None, iterationsCount=100,
+                                                     reprojectionError=float(threshold_px), confidence=0.99,
+                                                     flags=cv2.SOLVEPNP_SQPNP)
+    except cv2.error:
+        return None
+    if not ok or inliers is None or len(inliers) < 4 or not (np.all(np.isfinite(rvec)) and np.all(np.isfinite(tvec))):
+        return None
+    return cv2.Rodrigues(rvec)[0], tvec.reshape(3)
+
+
+def _centre_residuals(det: Detections, cat: Catalogue, K, rt, d_idx, c_idx) -> np.ndarray:
+    """Distances (px) between the detected centres and the matched rim centres projected with rt = (R, t)."""
+    c = cat.centers[c_idx] @ rt[0].T + rt[1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = (c @ K.T)[:, :2] / c[:, 2:3]
+    r = np.hypot(*(uv - det.ellipses[d_idx, :2]).T)
+    return np.where(np.isfinite(r) & (c[:, 2] > 0), r, np.inf)
+
+
+def _grow_converged(det, index, K, R, t, size, params, det_tree, rounds: int = 4):
+    """Grow a hypothesis from pose (R, t), re-pose from what it explains and grow again until the explained
+    set stops growing: returns (d_idx, c_idx, (R, t)), the largest set and the pose it was grown from.
+
+    The triad's own pose is a weak baseline, and so is a least-squares pose of a first, local set that
+    holds a wrong match or two; from five matches on the re-pose is robust (:func:`_robust_centre_pose`),
+    so that the right hypothesis reaches the whole frame instead of settling on a tilted twin of the pose
+    that explains one corner of it.
+    """
+    cat = index.catalogue
+    d_idx, c_idx = _grow(det, index, K, R, t, size, params, det_tree)
+    best = (d_idx, c_idx, (R, t))
+    for _ in range(rounds):
+        if len(d_idx) < 4:
+            break
+        try:
+            pnp = solve_pnp_centres(det.ellipses[d_idx], cat.subset(c_idx), K)
+        except ValueError:
+            break
+        rt = (pnp.R, pnp.t)
+        if len(d_idx) >= 5 and np.max(_centre_residuals(det, cat, K, rt, d_idx, c_idx)) > params.gate_px:
+            # A match the least-squares pose cannot explain: a wrong one may be dragging it. (A clean set,
+            # the common case, skips RANSAC: the least-squares pose is then the better one anyway.)
+            robust = _robust_centre_pose(det, cat, K, d_idx, c_idx, params.gate_px)
+            if robust is not None:
+                rt = robust
+        d_idx, c_idx = _grow(det, index, K, rt[0], rt[1], size, params, det_tree)
+        if len(d_idx) <= len(best[0]):
+            break
+        best = (d_idx, c_idx, rt)
+    return best
+
+
+def _local_support(det: Detections, index: CatalogueIndex, hyp_img, hyp_cat, size, params) -> np.ndarray:
+    """Per triad hypothesis, how many detections besides its own three sit where it puts the catalogue
+    neighbours of its craters (H,): a cheap geometric check of all hypotheses at once.
+
+    The triad's three centre correspondences fix an affine map from the site plane to the image, exact
+    for the triad and close to the projection around it; the neighbours of the triad's craters (the
+    craters of similar size nearby, :attr:`CatalogueIndex.neighbours`) are mapped with it, and a
+    neighbour counts when a detection of about the predicted size lies within the growth gate. A right
+    hypothesis explains several of them, a wrong one only what chance puts there; the invariants' votes
+    rank them far less well where the large detections include many false ones (on rendered frames the
+    right triads were ranked 150th and beyond by votes, first by this count).
+    """
+    e = det.ellipses
+    cat = index.catalogue
+    xy = np.asarray(cat.centers[:, :2], dtype=float)
+    r = np.asarray(cat.radii, dtype=float)
+    H = len(hyp_img)
+    origin = xy[hyp_cat].mean(axis=1)  # (H, 2): site coordinates about each triad, for conditioning
+    local = xy[hyp_cat] - origin[:, None, :]
+    A = np.concatenate([local, np.ones((H, 3, 1))], axis=2)  # rows (x, y, 1) of the triad's craters
+    ok_h = np.abs(np.linalg.det(A)) > 1e-9 * np.max(np.abs(local), axis=(1, 2)) ** 2
+    A[~ok_h] = np.eye(3)
+    M = np.linalg.solve(A, e[hyp_img, :2])  # (H, 3, 2): (u, v) = (x, y, 1) @ M
+    scale = np.sqrt(np.abs(np.linalg.det(M[:, :2, :])))  # px per metre
+    nb = np.sort(index.neighbours[hyp_cat].reshape(H, -1), axis=1)
+    valid = nb >= 0
+    valid[:, 1:] &= nb[:, 1:] != nb[:, :-1]
+    valid &= np.all(nb[:, :, None] != hyp_cat[:, None, :], axis=2) & ok_h[:, None]
+    nbc = np.maximum(nb, 0)
+    P = np.einsum("hlx,hxy->hly", xy[nbc] - origin[:, None, :], M[:, :2, :]) + M[:, None, 2, :]
+    a_pred = scale[:, None] * r[nbc]
+    w, h = size
+    with np.errstate(invalid="ignore"):
+        valid &= (a_pred >= 0.4 * float(e[:, 2].min())) & (P[..., 0] >= 0) & (P[..., 0] <= w - 1) \
+            & (P[..., 1] >= 0) & (P[..., 1] <= h - 1)
+    row, col = np.nonzero(valid)
+    if len(row) == 0:
+        return np.zeros(H, dtype=int)
+    a_q = a_pred[row, col]
+    gate = params.gate_px + params.gate_rel * a_q
+    dist, j = cKDTree(e[:, :2]).query(P[row, col], k=1, distance_upper_bound=float(gate.max()))
+    hit = np.isfinite(dist) & (dist <= gate)
+    jj = np.minimum(j, len(e) - 1)
+    hit &= np.abs(np.log(e[jj, 2] / a_q)) < math.log(1.35)
+    hit &= np.all(jj[:, None] != hyp_img[row], axis=1)
+    return np.bincount(row[hit], minlength=H)
+
+
+def _shared_pairs(d1, c1, d2, c2) -> int:
+    """Number of (detection, crater) pairs two match sets have in common."""
+    return len(set(zip(d1.tolist(), c1.tolist())) & set(zip(d2.tolist(), c2.tolist())))
+
+
 def _identify_lost(det, sig, index, K, params, seed):
     cat = index.catalogue
     n = len(det)
@@ -793,13 +925,24 @@ def _identify_lost(det, sig, index, K, params, seed):
     uniq, inv, counts = np.unique(pairs, axis=0, return_inverse=True, return_counts=True)
     votes = counts[inv.reshape(-1)].reshape(-1, 3).sum(axis=1)
     tie = rng.random(len(votes))
-    order = np.lexsort((tie, hyp_dist, -votes))[: params.max_hypotheses]
-
     size = _image_size(K, params)
+
+    def ranked():
+        # The best voted few first: where the detections are clean they are right, and settle the frame
+        # at once. Only if they do not, every hypothesis is checked locally and the rest taken in that order.
+        by_votes = np.lexsort((tie, hyp_dist, -votes))
+        first = by_votes[: min(params.vote_first_hypotheses, params.max_hypotheses)]
+        yield from first
+        support = _local_support(det, index, hyp_img, hyp_cat, size, params)
+        rest = np.ones(len(votes), bool)
+        rest[first] = False
+        by_support = np.lexsort((tie, hyp_dist, -votes, -support))
+        yield from by_support[rest[by_support]][: params.max_hypotheses - len(first)]
+
     det_tree = cKDTree(det.ellipses[:, :2])
     best = None
     tried = set()
-    for h in order:
+    for h in ranked():
         key = (tuple(hyp_img[h]), tuple(hyp_cat[h]))
         if key in tried:
             continue
@@ -808,24 +951,20 @@ def _identify_lost(det, sig, index, K, params, seed):
             pnp = solve_pnp_centres(det.ellipses[hyp_img[h]], cat.subset(hyp_cat[h]), K)
         except ValueError:
             continue
-        d_idx, c_idx = _grow(det, index, K, pnp.R, pnp.t, size, params, det_tree)
-        if len(d_idx) >= 4:
-            # Re-pose from every explained detection, then grow again: the triad alone is a weak baseline.
-            try:
-                pnp = solve_pnp_centres(det.ellipses[d_idx], cat.subset(c_idx), K)
-                d_idx, c_idx = _grow(det, index, K, pnp.R, pnp.t, size, params, det_tree)
-            except ValueError:
-                pass
+        d_idx, c_idx, pose_rt = _grow_converged(det, index, K, pnp.R, pnp.t, size, params, det_tree)
+        # Confirmed: a second hypothesis grew into (mostly) the same large set; one more will not beat it.
+        confirmed = best is not None and min(len(d_idx), len(best[0])) >= max(2 * params.min_matches, 0.3 * n) \
+            and _shared_pairs(d_idx, c_idx, best[0], best[1]) >= 0.8 * min(len(d_idx), len(best[0]))
         if best is None or len(d_idx) > len(best[0]):
-            best = (d_idx, c_idx, pnp)
-        if len(best[0]) >= max(params.min_matches, 0.6 * n):
+            best = (d_idx, c_idx, pose_rt)
+        if len(best[0]) >= max(params.min_matches, 0.6 * n) or confirmed:
             break
     if best is None or len(best[0]) < params.min_matches:
         got = 0 if best is None else len(best[0])
         return _failure("no_hypothesis", f"best hypothesis explains {got} detections, fewer than "
                         f"{params.min_matches}", "lost_in_space")
-    d_idx, c_idx, pnp = best
-    pose, d_idx, c_idx, c2, reason = _verify(det, sig, index, K, d_idx, c_idx, params, initial=(pnp.R, pnp.t))
+    d_idx, c_idx, pose_rt = best
+    pose, d_idx, c_idx, c2, reason = _verify(det, sig, index, K, d_idx, c_idx, params, initial=pose_rt)
     if pose is None:
         return _failure("verification_failed", reason, "lost_in_space")
     return _success(det, sig, index, K, pose, params, d_idx, c_idx, c2, reason, "lost_in_space", seed)

@@ -1,5 +1,7 @@
 """Crater identification: lost in space, with a prior, under noise and false detections; never a wrong pose."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -176,3 +178,84 @@ def test_pose_prior_from_sigmas(index):
     assert res.ok and res.mode == "prior" and not _is_wrong(res, R, pos)
     with pytest.raises(ValueError, match="position_sigma_m"):
         PosePrior(R_cw=R, t_cw=t)
+
+
+# ------------------------------------------------------------------ a rendered frame (regression)
+
+DATA = Path(__file__).parent / "data" / "identify_default_frame2.npz"
+
+
+@pytest.fixture(scope="module")
+def frame2():
+    """Frame 2 of ``craternav run scenes/default.toml`` (2000 m nadir, sun 30 deg elevation at azimuth 45 deg).
+
+    Holds K, the true R_cw and t_cw, the frame seed, the map's 853 crater records (no DEM) and two sets of
+    detections with score >= 0.95 (what the loop identifies with), each with the crater id every detection
+    truly is (-1: none; the nearest true rim at the true pose):
+
+    - ``a``: the frame's 197 detections as the loop saw them, on which identification used to settle on a
+      pose 366 m and 10 deg off (refused only by the coverage guard);
+    - ``b``: the same frame re-detected by a revised detector, 10 % of its 217 detections dropped at
+      random (195 left): the right triads rank 163rd and 226th by votes, beyond max_hypotheses.
+
+    Every crater of the tile is kept: the view covers two thirds of it, and dropping the others changes
+    the index's neighbour triads and so the ranking of hypotheses, after which the old code happened to
+    find the right pose on ``a``.
+    """
+    f = np.load(DATA)
+    cat = Catalogue(f["cat_ids"], f["cat_centers"], f["cat_normals"], f["cat_radii"])
+    cases = {p: (Detections(f[f"{p}ellipses"], f[f"{p}sigma"], f[f"{p}score"]), f[f"{p}truth_ids"]) for p in ("", "b_")}
+    return CatalogueIndex(cat), f["K"], f["R_cw"], f["t_cw"], int(f["seed"]), {"a": cases[""], "b": cases["b_"]}
+
+
+def _check_right_or_none(res, R, t):
+    """Never the wrong pose: a pose, if any, within 1 % of the altitude and 0.5 deg (the twin: 366 m, 10 deg)."""
+    if res.ok:
+        pos = -R.T @ t
+        pos_err = float(np.linalg.norm(res.pose.position - pos))
+        att_err = float(np.degrees(rotation_angle(res.pose.R, R)))
+        assert pos_err < 0.01 * pos[2] and att_err < 0.5, (pos_err, att_err, res.reason)
+
+
+def _check_right(res, R, t, truth_ids):
+    _check_right_or_none(res, R, t)
+    assert res.ok and res.mode == "lost_in_space", res.reason
+    assert len(res.detection_index) >= 100  # the whole frame is explained, not one part of it
+    assert np.mean(truth_ids[res.detection_index] == res.catalogue_ids) >= 0.95
+
+
+@pytest.mark.parametrize("min_big_rim_fraction", [0.3, 0.0])
+@pytest.mark.parametrize("vote_first_hypotheses", [None, 60])
+def test_rendered_frame_gets_the_right_pose_not_its_tilted_twin(frame2, min_big_rim_fraction, vote_first_hypotheses):
+    """The right triad hypothesis was generated (20th by votes) but re-posed by least squares from a first
+    local set that held two wrong matches: 10 deg and 370 m off, it grew to 20 matches in one part of the
+    image and verification settled there (17 chi-square-consistent matches), refused only by the coverage
+    guard (17 % of the 36 large rims it predicts are detected). Growth now re-poses robustly until the set
+    stops growing, and hypotheses are ranked by their local support: either gives the right pose, which
+    explains 121 detections. ``vote_first_hypotheses=60`` keeps the old, votes-only ranking (so the robust
+    growth alone must find it); with the coverage guard off (0.0) the frame must still never get the
+    wrong pose."""
+    index, K, R, t, seed, cases = frame2
+    det, truth_ids = cases["a"]
+    ranking = {} if vote_first_hypotheses is None else {"vote_first_hypotheses": vote_first_hypotheses}
+    res = identify(det, index, K, seed=seed, min_big_rim_fraction=min_big_rim_fraction, **ranking)
+    _check_right(res, R, t, truth_ids)
+
+
+def test_rendered_frame_right_for_any_tie_break(frame2):
+    """Seeds only break ties between equally ranked hypotheses: none may turn the frame into a wrong pose."""
+    index, K, R, t, _, cases = frame2
+    det, truth_ids = cases["a"]
+    for seed in range(3):
+        _check_right(identify(det, index, K, seed=seed, min_big_rim_fraction=0.0), R, t, truth_ids)
+
+
+def test_right_triads_ranked_low_by_votes_are_found_by_local_support(frame2):
+    """Where many large detections are false, the invariants' votes rank the right triads beyond
+    max_hypotheses (no pose at all); checking every hypothesis around its triad ranks them first."""
+    index, K, R, t, seed, cases = frame2
+    det, truth_ids = cases["b"]
+    for guard in (0.3, 0.0):
+        _check_right(identify(det, index, K, seed=seed, min_big_rim_fraction=guard), R, t, truth_ids)
+        votes_only = identify(det, index, K, seed=seed, min_big_rim_fraction=guard, vote_first_hypotheses=60)
+        _check_right_or_none(votes_only, R, t)
