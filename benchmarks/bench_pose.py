@@ -70,14 +70,16 @@ def main():
     print(f"load average {os.getloadavg()[0]:.2f} (1 min) on {os.cpu_count()} cores")
     print("Time per solve (microseconds, wall, best of repeats; CPU time beside it; craters on z = 0, "
           "Table 1 camera and noise)")
+    # solve_linear's input is conics: its target is on the solver alone; the line with the conversion of the
+    # measured ellipses and the catalogue's rims to conics is printed beside it.
     targets = {("linear", 4): 200.0, ("mle", 4): 10_000.0, ("mle", 50): 50_000.0}
     for n in (4, 10, 50):
         # Several geometries per N: the multi-start search costs more on some than others.
         scenes = [_scene(cfg, n, seed) for seed in range(5)]
         given = [(ellipse_to_conic(m), cat.plane_conics()) for _, cat, m in scenes]
         for name, fn in (
-            ("linear", lambda K, cat, m: solve_linear(ellipse_to_conic(m), cat.plane_conics(), K)),
-            ("linear, conics given", None),
+            ("linear", None),
+            ("linear + to conics", lambda K, cat, m: solve_linear(ellipse_to_conic(m), cat.plane_conics(), K)),
             ("pnp", lambda K, cat, m: solve_pnp_centres(m, cat, K)),
             ("mle", lambda K, cat, m: estimate_pose(m, cat, K, sigma=TABLE1_SIGMA)),
             ("mle, default sigma", lambda K, cat, m: estimate_pose(m, cat, K)),

@@ -23,10 +23,13 @@ References
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
+from scipy.linalg.lapack import dgeqrf, dgesdd
 
 from .catalogue import Catalogue
 from .conics import (
@@ -114,11 +117,15 @@ def _det3(M) -> float:
 
 def _check_K(K) -> np.ndarray:
     K = np.asarray(K, dtype=float)
-    if K.shape != (3, 3) or not np.isfinite(K).all():
+    if K.shape != (3, 3) or not all(map(math.isfinite, K.ravel().tolist())):
         raise ValueError(f"K: expected a finite 3x3 matrix, got shape {K.shape}")
-    if abs(K[2, 2]) < 1e-12 or abs(_det3(K / K[2, 2])) < 1e-9:
+    k22 = float(K[2, 2])
+    if abs(k22) < 1e-12:
         raise ValueError("K: expected a non-singular intrinsic matrix, got a singular one")
-    return K / K[2, 2]
+    K = K / k22
+    if abs(_det3(K)) < 1e-9:
+        raise ValueError("K: expected a non-singular intrinsic matrix, got a singular one")
+    return K
 
 
 def _image_ellipses(image_conics) -> np.ndarray:
@@ -187,10 +194,15 @@ def _crater_arrays(craters) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def _check_spread(centers: np.ndarray, radii: np.ndarray):
     """Raise on nearly concentric or collinear rim centres (the pose is then barely determined)."""
     d = centers - centers.sum(axis=0) / len(centers)
-    s = np.linalg.svd(d, compute_uv=False)
-    if s[0] < 1e-3 * radii.sum() / len(radii):
+    s0, s1 = np.linalg.svd(d, compute_uv=False)[:2].tolist()
+    _check_spread_values(s0, s1, radii.sum() / len(radii))
+
+
+def _check_spread_values(s0: float, s1: float, mean_radius: float):
+    """:func:`_check_spread` from the two largest singular values ``s0 >= s1`` of the centred rim centres."""
+    if s0 < 1e-3 * mean_radius:
         raise DegenerateGeometryError("craters: expected distinct rim centres, got (nearly) concentric rims")
-    if s[1] < 1e-3 * s[0]:
+    if s1 < 1e-3 * s0:
         raise DegenerateGeometryError("craters: expected rim centres that are not collinear, got (nearly) collinear ones")
 
 
@@ -213,60 +225,143 @@ def _orthonormalise(M: np.ndarray) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------- linear method
+#
+# At the few craters of a frame the linear method's cost is the number of NumPy calls, not the arithmetic:
+# the conics travel as one component-major array (row k: entry k of every conic, contiguous), each step
+# is one call on it whatever N, and the per-crater checks run on Python floats.
 
-
-def _real_ellipse_mask(A: np.ndarray, detA: np.ndarray, tol: float = 1e-12) -> np.ndarray:
-    """:func:`craternav.nav.conics.is_real_ellipse` for finite symmetric (N, 3, 3) conics with known
-    determinants: the 2x2 block definite (``det M > tol tr(M)^2``) and ``tr(M) det(A) < 0``, since
-    ``det A = det M f(c)`` with the form's value ``f(c)`` at the centre of opposite sign to ``tr M``."""
-    p, q, s = A[:, 0, 0], A[:, 0, 1], A[:, 1, 1]
-    tr = p + s
-    return (p * s - q * q > tol * tr * tr) & (tr * detA < 0)
-
-
-def _linear_pose(A: np.ndarray, C: np.ndarray, K: np.ndarray, plane_xy: np.ndarray, detA=None,
-                 detC=None) -> PoseEstimate:
-    """The linear method on validated input: image conics A, plane conics C (N, 3, 3), their rim centres (N, 2)."""
-    G = K.T @ A @ K
-    # Real ellipses are non-degenerate, so det != 0 and the cube root scales each to det = 1;
-    # det(K^T A K) = det(A) det(K)^2.
-    n = len(A)
-    if detA is None:
-        detA, detC = np.split(np.linalg.det(np.concatenate([A, C])), 2)
-    dK = _det3(K)
-    X = np.concatenate([G, C])  # both stacks scaled to det 1, inverted, and paired in one call each
-    X /= np.cbrt(np.concatenate([detA * (dK * dK), detC]))[:, None, None]
-    i, j = _pairs(n)
-    PQ = np.linalg.inv(X)[np.concatenate([j, j + n])] @ X[np.concatenate([i, i + n])]
-    P, Qt = PQ[: len(i)], PQ[len(i):].swapaxes(1, 2)
-    # Row-major vec: vec(P M) = (P (x) I) m and vec(M Q) = (I (x) Q^T) m, i.e.
-    # L[n, a, b, c, d] = P[n, a, c] delta_bd - delta_ac Q[n, d, b].
-    L = P[:, :, None, :, None] * _I3[None, None, :, None, :] - _I3[None, :, None, :, None] * Qt[:, None, :, None, :]
-    _, sv, Vt = np.linalg.svd(L.reshape(-1, 9), full_matrices=False)
-    if sv[-2] < 1e-9 * sv[0]:
-        raise DegenerateGeometryError("craters: expected a one-dimensional solution space, got a degenerate geometry")
-    M = Vt[-1].reshape(3, 3)
-    M = M / np.sqrt(M[0, 1] ** 2 + M[1, 1] ** 2 + M[2, 1] ** 2)
-    # Depth of the rims' centroid: m7 x + m8 y + m9 > 0 in front of the camera.
-    xc, yc = plane_xy.sum(axis=0) / len(plane_xy)
-    if M[2, 0] * xc + M[2, 1] * yc + M[2, 2] < 0:
-        M = -M
-    r1, r2 = M[:, 0], M[:, 1]
-    B = np.empty((3, 3))
-    B[:, :2] = M[:, :2]
-    B[:, 2] = r1[1] * r2[2] - r1[2] * r2[1], r1[2] * r2[0] - r1[0] * r2[2], r1[0] * r2[1] - r1[1] * r2[0]
-    return PoseEstimate(R=_orthonormalise(B), t=M[:, 2].copy(), method="linear")
-
-
-_I3 = np.eye(3)
+# Row-major indices of the four entries whose products make each cofactor of a 3x3 matrix:
+# cof_ij = X[i+1, j+1] X[i+2, j+2] - X[i+1, j+2] X[i+2, j+1], indices mod 3.
+_COFACTOR_INDEX = np.array(
+    [[3 * ((i + u) % 3) + (j + v) % 3 for i in range(3) for j in range(3)] for u, v in ((1, 1), (2, 2), (1, 2), (2, 1))]
+)
+_TRIU9 = np.asfortranarray(np.triu(np.ones((9, 9))))  # Fortran order: R comes out as LAPACK takes it
 _PAIRS: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
 
+@lru_cache(maxsize=8)
+def _stack_map(K_bytes: bytes) -> np.ndarray:
+    """The (18, 9) map from a conic's row-major entries to those of its symmetric part (rows 2k) and of
+    ``K^T X K`` for that part (rows 2k + 1), for the K whose bytes are given (cached: one camera recurs)."""
+    K = np.frombuffer(K_bytes).reshape(3, 3)
+    symmetric = 0.5 * (np.eye(9) + np.eye(9)[[0, 3, 6, 1, 4, 7, 2, 5, 8]])
+    # Row-major vec(K^T X K) = (K (x) K)^T vec(X).
+    normalised = (K[:, None, :, None] * K[None, :, None, :]).reshape(9, 9).T @ symmetric
+    return np.stack([symmetric, normalised], axis=1).reshape(18, 9)
+
+
+def _pair_rows() -> tuple[np.ndarray, np.ndarray]:
+    """Where a pair's 81 entries of ``L = P (x) I - I (x) Q^T`` take their two terms from ``[vec P, vec Q, 0]``.
+
+    Row-major vec: ``vec(P M) = (P (x) I) m`` and ``vec(M Q) = (I (x) Q^T) m``, so
+    ``L[(a, b), (c, d)] = P[a, c] delta_bd - delta_ac Q[d, b]``: entry ``plus`` minus entry ``minus``, 18
+    (the zero) where a delta vanishes. The entries are ordered ``(c, d, a, b)``: L's columns outermost, so
+    that the stacked pairs come out as L in the column-major order LAPACK takes.
+    """
+    plus, minus = np.full((2, 3, 3, 3, 3), 18)
+    for a, b, c in np.ndindex(3, 3, 3):
+        plus[c, b, a, b] = 3 * a + c
+        minus[a, c, a, b] = 9 + 3 * c + b
+    return plus.ravel(), minus.ravel()
+
+
+_PAIR_PLUS, _PAIR_MINUS = _pair_rows()
+
+
 def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """All pairs i < j of n items (cached: the same few counts recur)."""
+    """Columns ``j`` and ``i`` of :func:`_conic_stack`'s stack for all pairs ``i < j`` of n rims, each pair's
+    normalised image conics then its plane conics (cached: the same few counts recur)."""
     if n not in _PAIRS:
-        _PAIRS[n] = np.triu_indices(n, k=1)
+        i, j = np.triu_indices(n, k=1)
+        _PAIRS[n] = np.c_[j + 2 * n, j + n].ravel(), np.c_[i + 2 * n, i + n].ravel()
     return _PAIRS[n]
+
+
+def _conic_stack(X: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The linear method's conics, component-major, with their cofactors and determinants.
+
+    Parameters
+    ----------
+    X : ndarray, shape (2N, 9)
+        Image conics A then plane conics C, row-major.
+    K : ndarray, shape (3, 3)
+
+    Returns
+    -------
+    Z : ndarray, shape (9, 4N)
+        Columns: A and C made symmetric, then ``G = K^T A K``, then the same map of C (unused; it keeps
+        the map one product).
+    cof : ndarray, shape (9, 4N)
+        Their cofactor matrices (the transposed adjugates), in closed form: np.linalg.det and inv cost
+        mostly call overhead here.
+    det : ndarray, shape (4N,)
+    """
+    Z = (_stack_map(K.tobytes()) @ X.T).reshape(9, -1)
+    T = Z.take(_COFACTOR_INDEX, axis=0)
+    cof = T[0] * T[1] - T[2] * T[3]
+    return Z, cof, np.add.reduce(Z[:3] * cof[:3], axis=0)
+
+
+def _frame_rotation(r1: tuple, r2: tuple) -> np.ndarray:
+    """The rotation nearest to ``B = [r1 r2 r1 x r2]`` in the Frobenius norm (B's polar factor), in closed form.
+
+    ``r3 = r1 x r2`` is orthogonal to r1 and r2, so ``B^T B`` is block diagonal: the Gram matrix S of r1
+    and r2, and ``|r3|^2 = det S``. The polar factor ``B (B^T B)^-1/2`` is then ``[r1 r2] S^-1/2`` beside
+    ``r3 / |r3|``; for a 2x2 S, ``sqrt(S) = (S + d I) / tau`` with ``d = sqrt(det S)`` and
+    ``tau = sqrt(tr S + 2 d)``, so ``S^-1/2 = adj(S + d I) / (d tau)``. ``det B = d^2 > 0``: the factor
+    is a proper rotation. Parallel r1 and r2 (``d = 0``) leave it to :func:`_orthonormalise`.
+    """
+    a1, a2, a3 = r1
+    b1, b2, b3 = r2
+    c1, c2, c3 = a2 * b3 - a3 * b2, a3 * b1 - a1 * b3, a1 * b2 - a2 * b1
+    d = math.sqrt(c1 * c1 + c2 * c2 + c3 * c3)
+    if d == 0.0:
+        return _orthonormalise(np.array([[a1, b1, c1], [a2, b2, c2], [a3, b3, c3]]))
+    s11, s12, s22 = a1 * a1 + a2 * a2 + a3 * a3, a1 * b1 + a2 * b2 + a3 * b3, b1 * b1 + b2 * b2 + b3 * b3
+    k = 1.0 / (d * math.sqrt(s11 + s22 + 2.0 * d))
+    u, v, w = (s22 + d) * k, -s12 * k, (s11 + d) * k
+    return np.array([
+        u * a1 + v * b1, v * a1 + w * b1, c1 / d,
+        u * a2 + v * b2, v * a2 + w * b2, c2 / d,
+        u * a3 + v * b3, v * a3 + w * b3, c3 / d,
+    ]).reshape(3, 3)
+
+
+def _linear_solution(Z: np.ndarray, cof: np.ndarray, det: np.ndarray, centroid: tuple[float, float]) -> PoseEstimate:
+    """The linear method from :func:`_conic_stack`'s output and the rims' centroid on the plane (x, y)."""
+    n = len(det) // 4
+    # Each conic X scaled to det 1, X / g with g = cbrt(det X) (real ellipses have det != 0), has the
+    # inverse adj(X) g / det X, adj(X) = cof(X)^T.
+    g = np.cbrt(det)
+    jj, ii = _pairs(n)
+    terms = np.zeros((len(jj) // 2, 19))
+    np.matmul((cof * (g / det)).T.take(jj, axis=0).reshape(-1, 2, 3, 3).swapaxes(2, 3),
+              (Z / g).T.take(ii, axis=0).reshape(-1, 2, 3, 3), out=terms[:, :18].reshape(-1, 2, 3, 3))
+    # All pairs' rows of L, stacked (see _pair_rows); gathered, not a product with a 0/1 matrix, which
+    # threaded BLAS would slow at large N.
+    by_entry = terms.T
+    L = np.subtract(by_entry.take(_PAIR_PLUS, axis=0), by_entry.take(_PAIR_MINUS, axis=0)).reshape(9, -1).T
+    # L's right singular vectors are those of R in L = QR: the QR step spares the left ones (one per row of
+    # L, 9 per pair) that an SVD of L forms.
+    qr = dgeqrf(L, overwrite_a=1)[0]
+    _, sv, Vt, info = dgesdd(qr[:9] * _TRIU9, overwrite_a=1)
+    if info > 0:
+        raise np.linalg.LinAlgError("SVD did not converge")
+    if sv[-2] < 1e-9 * sv[0]:
+        raise DegenerateGeometryError("craters: expected a one-dimensional solution space, got a degenerate geometry")
+    m1, m2, m3, m4, m5, m6, m7, m8, m9 = Vt[-1].tolist()
+    scale = math.sqrt(m2 * m2 + m5 * m5 + m8 * m8)  # ||r2||
+    # Depth of the rims' centroid: m7 x + m8 y + m9 > 0 in front of the camera.
+    if m7 * centroid[0] + m8 * centroid[1] + m9 < 0:
+        scale = -scale
+    R = _frame_rotation((m1 / scale, m4 / scale, m7 / scale), (m2 / scale, m5 / scale, m8 / scale))
+    return PoseEstimate(R=R, t=np.array([m3 / scale, m6 / scale, m9 / scale]), method="linear")
+
+
+def _linear_pose(A: np.ndarray, C: np.ndarray, K: np.ndarray, plane_xy: np.ndarray) -> PoseEstimate:
+    """The linear method on validated input: image conics A, plane conics C (N, 3, 3), their rim centres (N, 2)."""
+    return _linear_solution(*_conic_stack(np.concatenate([A, C]).reshape(-1, 9), K),
+                            (plane_xy.sum(axis=0) / len(plane_xy)).tolist())
 
 
 def solve_linear(image_conics, plane_conics, K) -> PoseEstimate:
@@ -278,7 +373,7 @@ def solve_linear(image_conics, plane_conics, K) -> PoseEstimate:
     pairs ``i < j`` are stacked and ``m`` is the right singular vector of the smallest singular value;
     it is scaled so that ``||r2|| = 1`` with the sign that puts the craters in front of the camera, and
     ``r3 = r1 x r2``, as in the paper. The paper does not say how to make R orthonormal under noise:
-    here ``[r1 r2 r3]`` is replaced by its nearest rotation (SVD polar factor), t is kept as scaled.
+    here ``[r1 r2 r3]`` is replaced by its nearest rotation (its polar factor), t is kept as scaled.
 
     Parameters
     ----------
@@ -305,28 +400,36 @@ def solve_linear(image_conics, plane_conics, K) -> PoseEstimate:
         raise ValueError(f"image_conics: expected an (N, 3, 3) array of conics, got shape {A.shape}")
     if C.ndim != 3 or C.shape[1:] != (3, 3):
         raise ValueError(f"plane_conics: expected an (N, 3, 3) array of conics, got shape {C.shape}")
-    _check_count(len(A), len(C))
-    if not np.isfinite(A).all():
-        raise ValueError("image_conics: expected finite values, got NaN or inf")
-    if not np.isfinite(C).all():
-        raise ValueError("plane_conics: expected finite values, got NaN or inf")
-    A = 0.5 * (A + A.swapaxes(1, 2))
-    C = 0.5 * (C + C.swapaxes(1, 2))
-    detA, detC = np.split(np.linalg.det(np.concatenate([A, C])), 2)
-    for name, X, d in (("image_conics", A, detA), ("plane_conics", C, detC)):
-        real = _real_ellipse_mask(X, d)
-        if not real.all():
-            i = np.flatnonzero(~real)[0]
-            raise ValueError(f"{name}[{i}]: expected a real ellipse, got a conic that is not one")
-    # Centres -M^-1 m of the plane conics, and their size sqrt(-f(c) / (tr M / 2)) (the radius of a circle).
-    p, q, s, mx, my = C[:, 0, 0], C[:, 0, 1], C[:, 1, 1], C[:, 0, 2], C[:, 1, 2]
-    detm = p * s - q * q
-    centres = np.zeros((len(C), 3))
-    centres[:, 0], centres[:, 1] = (q * my - s * mx) / detm, (q * mx - p * my) / detm
-    size = np.sqrt(-2.0 * detC / (detm * (p + s)))
-    _check_spread(centres, size)
-    xy = centres[:, :2]
-    return _linear_pose(A, C, K, xy, detA, detC)
+    n = len(A)
+    _check_count(n, len(C))
+    X = np.concatenate([A, C]).reshape(-1, 9)
+    if not np.isfinite(X).all():
+        name = "image_conics" if not np.isfinite(A).all() else "plane_conics"
+        raise ValueError(f"{name}: expected finite values, got NaN or inf")
+    Z, cof, det = stack = _conic_stack(X, K)
+    (p, s), (c20, c21, c22), d = Z[:5:4, : 2 * n].tolist(), cof[6:, : 2 * n].tolist(), det[: 2 * n].tolist()
+    xs, ys, size = [], [], 0.0
+    for k in range(2 * n):
+        # conics.is_real_ellipse: the 2x2 block M definite (det M > 1e-12 tr(M)^2) and tr(M) det < 0, since
+        # det = det M f(c) with the form's value f(c) at the centre of opposite sign to tr M.
+        tr = p[k] + s[k]
+        if not (c22[k] > 1e-12 * tr * tr and tr * d[k] < 0):
+            name = "image_conics" if k < n else "plane_conics"
+            raise ValueError(f"{name}[{k % n}]: expected a real ellipse, got a conic that is not one")
+        if k >= n:
+            # A plane conic's centre -M^-1 m = (cof_20, cof_21) / cof_22 and size sqrt(-f(c) / (tr M / 2))
+            # (the radius of a circle), f(c) = det / det M.
+            xs.append(c20[k] / c22[k])
+            ys.append(c21[k] / c22[k])
+            size += math.sqrt(-2.0 * d[k] / (c22[k] * tr))
+    # The centres' two singular values: the square roots of their 2x2 scatter matrix's eigenvalues.
+    xc, yc = sum(xs) / n, sum(ys) / n
+    sxx = sxy = syy = 0.0
+    for x, y in zip(xs, ys):
+        sxx, sxy, syy = sxx + (x - xc) * (x - xc), sxy + (x - xc) * (y - yc), syy + (y - yc) * (y - yc)
+    half, rad = 0.5 * (sxx + syy), math.hypot(0.5 * (sxx - syy), sxy)
+    _check_spread_values(math.sqrt(half + rad), math.sqrt(max(half - rad, 0.0)), size / n)
+    return _linear_solution(*stack, (xc, yc))
 
 
 # ------------------------------------------------------------------------------------------------ PnP

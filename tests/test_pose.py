@@ -62,6 +62,57 @@ def test_solve_linear_is_exact_without_noise(n):
     assert isinstance(est, PoseEstimate) and est.covariance is None
 
 
+
+def _seed_linear_reference(A, C, K):
+    """Gao et al.'s linear method written out plainly with np.linalg: the reference for solve_linear."""
+    G = K.T @ A @ K
+    X = np.concatenate([G, C])
+    X = X / np.cbrt(np.linalg.det(X))[:, None, None]
+    Xinv, n, I3 = np.linalg.inv(X), len(A), np.eye(3)
+    L = np.concatenate([np.kron(Xinv[j] @ X[i], I3) - np.kron(I3, (Xinv[n + j] @ X[n + i]).T)
+                        for i, j in zip(*np.triu_indices(n, k=1))])
+    M = np.linalg.svd(L)[2][-1].reshape(3, 3)
+    M = M / np.linalg.norm(M[:, 1])
+    centroid = np.mean([np.linalg.solve(c[:2, :2], -c[:2, 2]) for c in C], axis=0)
+    if M[2] @ np.r_[centroid, 1.0] < 0:
+        M = -M
+    U, _, Vt = np.linalg.svd(np.c_[M[:, :2], np.cross(M[:, 0], M[:, 1])])
+    return U @ Vt, M[:, 2]
+
+
+@pytest.mark.parametrize("n", [3, 4, 10])
+def test_solve_linear_is_the_seed_method_on_noisy_input(n):
+    rng = np.random.default_rng(20 + n)
+    for seed in range(5):
+        cat, e = scene(n, seed=200 + seed)
+        A, C = ellipse_to_conic(noisy(e, TABLE1_SIGMA, rng)), cat.plane_conics()
+        R, t = _seed_linear_reference(A, C, K)
+        est = solve_linear(A, C, K)
+        assert np.abs(est.R - R).max() < 1e-8 and np.abs(est.t - t).max() < 1e-8 * np.linalg.norm(t)
+        # Only the symmetric part of a conic counts, and not its scale or sign.
+        skew = np.triu(rng.normal(size=(n, 3, 3)), 1) * 1e-6
+        again = solve_linear(-3.0 * (A + skew - skew.swapaxes(1, 2)), C, K)
+        assert np.abs(again.R - est.R).max() < 1e-8
+
+
+def test_linear_method_pieces_match_numpy():
+    from craternav.nav.pose import _conic_stack, _frame_rotation
+
+    rng = np.random.default_rng(3)
+    X, Kr = rng.normal(size=(6, 3, 3)), np.triu(rng.normal(size=(3, 3))) + 3.0 * np.eye(3)
+    Z, cof, det = _conic_stack(X.reshape(6, 9), Kr)
+    S = 0.5 * (X + X.swapaxes(1, 2))
+    Y = np.concatenate([S, Kr.T @ S @ Kr])  # image, plane, normalised image conics and the filler
+    assert np.allclose(Z.T.reshape(-1, 3, 3), Y) and np.allclose(det, np.linalg.det(Y))
+    assert np.allclose(cof.T.reshape(-1, 3, 3).swapaxes(1, 2), np.linalg.inv(Y) * det[:, None, None])
+    for _ in range(100):
+        r1, r2 = np.eye(3)[:2] * rng.uniform(0.5, 2.0) + rng.normal(size=(2, 3)) * 0.3
+        U, _, Vt = np.linalg.svd(np.c_[r1, r2, np.cross(r1, r2)])
+        assert np.allclose(_frame_rotation(tuple(r1), tuple(r2)), U @ Vt, rtol=0.0, atol=1e-13)
+    R = _frame_rotation((1.0, 0.0, 0.0), (2.0, 0.0, 0.0))  # parallel: no unique polar factor, still a rotation
+    assert np.allclose(R @ R.T, np.eye(3)) and np.linalg.det(R) == pytest.approx(1.0)
+
+
 def test_solve_pnp_centres_is_exact_for_point_like_rims():
     # The ellipse centre is not the projected rim centre; for tiny rims the bias vanishes.
     for flat in (True, False):
@@ -216,6 +267,26 @@ def test_bad_inputs_raise_value_errors(solver):
         call(A, C, np.zeros((3, 3)))
     with pytest.raises(ValueError, match="K"):
         call(A, C, np.eye(2))
+
+
+def test_solve_linear_reports_the_first_bad_input():
+    cat, e = scene(4, seed=1)
+    A, C = ellipse_to_conic(e), cat.plane_conics()
+    a, c = A.copy(), C.copy()
+    a[3, 0, 1], c[0, 2, 2] = np.nan, np.inf
+    with pytest.raises(ValueError, match="^image_conics: expected finite"):
+        solve_linear(a, c, K)
+    with pytest.raises(ValueError, match="^plane_conics: expected finite"):
+        solve_linear(A, c, K)
+    a[3], c[0] = np.diag([1.0, -1.0, -1.0]), np.eye(3)  # a hyperbola, an imaginary ellipse
+    c[2] = np.diag([1.0, 1e-14, -1.0])  # too thin
+    with pytest.raises(ValueError, match=r"^image_conics\[3\]: expected a real ellipse"):
+        solve_linear(a, c, K)
+    with pytest.raises(ValueError, match=r"^plane_conics\[0\]: expected a real ellipse"):
+        solve_linear(A, c, K)
+    c[0] = C[0]
+    with pytest.raises(ValueError, match=r"^plane_conics\[2\]: expected a real ellipse"):
+        solve_linear(A, c, K)
 
 
 def test_estimate_pose_rejects_bad_sigma_and_craters():
