@@ -103,6 +103,9 @@ class IdentifyParams:
         Calls of estimate_pose per frame (each is the full maximum-likelihood fit).
     max_pose_craters : int
         Matches (well spread, large first) that estimate_pose is solved from; all matches are tested.
+    max_refine_craters : int
+        Matches (chosen the same way) that a verified pose is then refined from, kept where every match
+        still passes its gates.
     max_position_sigma_frac : float
         A verified pose is still refused when its position 1-sigma (largest axis of the covariance)
         exceeds this fraction of the range to the matched craters ...
@@ -144,6 +147,7 @@ class IdentifyParams:
     vote_first_hypotheses: int = 3
     max_verifications: int = 4
     max_pose_craters: int = 12
+    max_refine_craters: int = 60
     max_position_sigma_frac: float = 0.006
     max_attitude_sigma_deg: float = 0.2
     chance_alpha: float = 1e-6
@@ -157,7 +161,8 @@ class IdentifyParams:
 
     def __post_init__(self):
         for name in ("min_matches", "min_matches_prior", "triad_neighbours", "max_triad_detections",
-                     "max_hypotheses", "vote_first_hypotheses", "max_verifications", "max_pose_craters"):
+                     "max_hypotheses", "vote_first_hypotheses", "max_verifications", "max_pose_craters",
+                     "max_refine_craters"):
             v = getattr(self, name)
             if int(v) != v or v < 1:
                 raise ValueError(f"{name}: expected a positive integer, got {v!r}")
@@ -482,6 +487,40 @@ def _spread_subset(e: np.ndarray, m: int) -> np.ndarray:
     return np.array(chosen)
 
 
+def _match_chi2(det: Detections, sig, cat: Catalogue, K, d_idx, c_idx, R, t, P) -> np.ndarray:
+    """Chi-square (5 dof) of each matched ellipse against its prediction from the pose (R, t) of covariance P;
+    inf where the rim does not project to an ellipse."""
+    E, S, ok = _predict_with_cov(cat, c_idx, K, R, t, P)
+    if not np.all(ok):
+        return np.where(ok, 0.0, np.inf)
+    # Whitened by detection variance plus prediction variance (diagonal: conservative enough at the small
+    # pose uncertainty of a verified fit, and keeps the a/b reading rule of ellipse_chi2).
+    total_sig = np.sqrt(sig[d_idx] ** 2 + np.clip(np.diagonal(S, axis1=1, axis2=2), 0.0, None))
+    return ellipse_chi2(det.ellipses[d_idx], E, total_sig)
+
+
+def _refine_verified(det, sig, cat, K, d_idx, c_idx, pose, c2, params, gate_each, gate_total):
+    """The verified pose refined from up to ``params.max_refine_craters`` of its matches, with their chi2,
+    where every match still passes both gates; else ``(pose, c2)`` as verified.
+
+    The verification fits few matches to stay fast while the set may still hold wrong ones; once it is
+    verified, the rest of the consistent matches are information the pose should use (on a rendered
+    default-scene frame: 0.28 deg attitude error from 12 of 121 matches, 0.05 deg from 60).
+    """
+    sub = _spread_subset(det.ellipses[d_idx], params.max_refine_craters)
+    try:
+        refined = estimate_pose(det.ellipses[d_idx[sub]], cat.subset(c_idx[sub]), K, sig[d_idx[sub]],
+                                initial=(pose.R, pose.t), refine_only=True)
+    except ValueError:
+        return pose, c2
+    if refined.covariance is None:
+        return pose, c2
+    c2r = _match_chi2(det, sig, cat, K, d_idx, c_idx, refined.R, refined.t, refined.covariance)
+    if np.all(c2r <= gate_each) and float(np.sum(c2r)) <= gate_total:
+        return refined, c2r
+    return pose, c2
+
+
 def _verify(det: Detections, sig: np.ndarray, index: CatalogueIndex, K, d_idx, c_idx, params,
             initial=None, min_matches=None):
     """Verify matches: estimate_pose, then a chi-square test of every matched ellipse and of their sum.
@@ -510,14 +549,7 @@ def _verify(det: Detections, sig: np.ndarray, index: CatalogueIndex, K, d_idx, c
         except ValueError as exc:
             return None, d_idx, c_idx, None, f"pose solver refused the matches ({exc})"
         P = pose.covariance if pose.covariance is not None else np.zeros((6, 6))
-        E, S, ok = _predict_with_cov(cat, c_idx, K, pose.R, pose.t, P)
-        if not np.all(ok):
-            c2 = np.where(ok, 0.0, np.inf)
-        else:
-            # Whitened by detection variance plus prediction variance (diagonal: conservative enough at
-            # the small pose uncertainty of a verified fit, and keeps the a/b reading rule of ellipse_chi2).
-            total_sig = np.sqrt(sig[d_idx] ** 2 + np.clip(np.diagonal(S, axis1=1, axis2=2), 0.0, None))
-            c2 = ellipse_chi2(det.ellipses[d_idx], E, total_sig)
+        c2 = _match_chi2(det, sig, cat, K, d_idx, c_idx, pose.R, pose.t, P)
         bad = c2 > gate_each
         in_fit = np.zeros(len(d_idx), bool)
         in_fit[sub] = True
@@ -544,7 +576,9 @@ def _verify(det: Detections, sig: np.ndarray, index: CatalogueIndex, K, d_idx, c
                     f"pose too uncertain from {len(d_idx)} consistent matches: position sigma {sig_p:.0f} m "
                     f"({100 * sig_p / rng:.2f} % of range, limit {100 * params.max_position_sigma_frac:.2f} %), "
                     f"attitude sigma {sig_a:.2f} deg (limit {params.max_attitude_sigma_deg:.2f})")
-            return pose, d_idx, c_idx, c2, f"verified {len(d_idx)} matches, chi2 {total:.1f} <= {gate_total:.1f}"
+            if len(d_idx) > len(sub):
+                pose, c2 = _refine_verified(det, sig, cat, K, d_idx, c_idx, pose, c2, params, gate_each, gate_total)
+            return pose, d_idx, c_idx, c2, f"verified {len(d_idx)} matches, chi2 {float(np.sum(c2)):.1f} <= {gate_total:.1f}"
         reason = (f"chi-square test failed: worst ellipse {float(np.max(c2)):.1f} (gate {gate_each:.1f}), "
                   f"sum {total:.1f} (gate {gate_total:.1f}) over {len(d_idx)} matches")
         # Drop every failing match (or the worst, if the sum alone failed) and solve again.
