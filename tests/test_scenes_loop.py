@@ -45,6 +45,26 @@ def tiny(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
+def tiny_random(tmp_path_factory):
+    """The tiny scene with random views and Suns: as many frames as a dataset asks for."""
+    path = tmp_path_factory.mktemp("scene") / "tiny_random.toml"
+    text = TINY.split("[trajectory]")[0] + """[trajectory]
+kind = "random"
+altitude_range_m = [260.0, 320.0]
+xy_range_m = 10.0
+attitude_sigma_deg = 2.0
+[sun]
+sampling = "random"
+elevation_deg = [25.0, 50.0]
+azimuth_deg = [0.0, 360.0]
+[render]
+spp = 2
+"""
+    path.write_text(text)
+    return path
+
+
+@pytest.fixture(scope="module")
 def ran(tiny, tmp_path_factory):
     out = tmp_path_factory.mktemp("run")
     summary = run_scene(tiny, out, progress=False)
@@ -101,28 +121,33 @@ def _frame_bytes(out: Path) -> dict:
     return {p.name: p.read_bytes() for p in sorted((out / "frames").iterdir()) if not p.name.startswith(".")}
 
 
+# Enough frames that the kill, polled for just after the first one is written, lands mid-run.
+KILLED_FRAMES = 8
+
+
 def _dataset_process(scene, out):
     return subprocess.Popen([sys.executable, "-m", "craternav.scenes.cli", "dataset", str(scene), "--out", str(out),
-                             "--frames", "3", "--quiet"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+                             "--frames", str(KILLED_FRAMES), "--quiet"], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE)
 
 
-def test_dataset_killed_and_rerun_equals_an_uninterrupted_run(tiny, tmp_path):
+def test_dataset_killed_and_rerun_equals_an_uninterrupted_run(tiny_random, tmp_path):
     whole, part = tmp_path / "whole", tmp_path / "part"
-    assert _dataset_process(tiny, whole).wait(timeout=120) == 0
-    run = _dataset_process(tiny, part)
+    assert _dataset_process(tiny_random, whole).wait(timeout=120) == 0
+    run = _dataset_process(tiny_random, part)
     deadline = time.monotonic() + 120
     while not (part / "frames" / "000000.json").exists() and time.monotonic() < deadline:
-        time.sleep(0.05)
+        time.sleep(0.01)
     run.kill()                                      # mid-run, wherever it is
     run.wait()
-    assert len(list((part / "frames").glob("??????.json"))) < 3
+    assert len(list((part / "frames").glob("??????.json"))) < KILLED_FRAMES
     (part / "frames" / ".000002.png.x.tmp").write_bytes(b"partial")   # as a kill mid-write leaves it
-    rerun = _dataset_process(tiny, part)
+    rerun = _dataset_process(tiny_random, part)
     assert rerun.wait(timeout=120) == 0, rerun.stderr.read().decode()
     assert _frame_bytes(part) == _frame_bytes(whole)
     assert json.loads((part / "index.json").read_text()) == json.loads((whole / "index.json").read_text())
     index = json.loads((whole / "index.json").read_text())
-    assert [f["frame"] for f in index["frames"]] == [0, 1, 2]
+    assert [f["frame"] for f in index["frames"]] == list(range(KILLED_FRAMES))
     assert (whole / index["frames"][0]["mask"]).is_file()
 
 
