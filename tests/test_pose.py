@@ -62,7 +62,6 @@ def test_solve_linear_is_exact_without_noise(n):
     assert isinstance(est, PoseEstimate) and est.covariance is None
 
 
-
 def _seed_linear_reference(A, C, K):
     """Gao et al.'s linear method written out plainly with np.linalg: the reference for solve_linear."""
     G = K.T @ A @ K
