@@ -259,3 +259,18 @@ def test_right_triads_ranked_low_by_votes_are_found_by_local_support(frame2):
         _check_right(identify(det, index, K, seed=seed, min_big_rim_fraction=guard), R, t, truth_ids)
         votes_only = identify(det, index, K, seed=seed, min_big_rim_fraction=guard, vote_first_hypotheses=60)
         _check_right_or_none(votes_only, R, t)
+
+
+def test_verified_pose_is_refined_from_all_its_matches(frame2):
+    """The verification fits 12 matches; the verified pose is then refined from up to 60 of the 100+ it explains:
+    on this frame 0.28 deg attitude error from the 12 alone, 0.05 deg after refining."""
+    index, K, R, t, seed, cases = frame2
+    pos = -R.T @ t
+    for det, _ in cases.values():
+        errors = {}
+        for m in (60, 12):  # 12: no more matches than the verification fit used, i.e. no refinement
+            res = identify(det, index, K, seed=seed, max_refine_craters=m)
+            assert res.ok, res.reason
+            errors[m] = (np.linalg.norm(res.pose.position - pos), np.degrees(rotation_angle(res.pose.R, R)))
+        assert errors[60][0] < 0.0025 * pos[2] and errors[60][1] < 0.08
+        assert errors[60][0] < 0.5 * errors[12][0] and errors[60][1] < 0.5 * errors[12][1]
