@@ -52,7 +52,7 @@ from __future__ import annotations
 import csv
 import math
 import os
-import tempfile
+import uuid
 from dataclasses import dataclass
 
 import cv2
@@ -980,10 +980,10 @@ def write_detections_csv(path, detections: Detections) -> None:
     if not isinstance(detections, Detections):
         raise ValueError(f"detections: expected a Detections, got {type(detections).__name__}")
     path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".detections-", suffix=".csv.tmp")
+    # A fresh name opened exclusively: the file gets the umask's mode, not mkstemp's 0600.
+    tmp = os.path.join(os.path.dirname(os.path.abspath(path)), f".detections-{os.getpid()}-{uuid.uuid4().hex}.csv.tmp")
     try:
-        with os.fdopen(fd, "w", newline="") as fh:
+        with open(tmp, "x", newline="") as fh:
             wr = csv.writer(fh)
             wr.writerow(CSV_COLUMNS)
             for e, s, c in zip(detections.ellipses, detections.sigma, detections.score):

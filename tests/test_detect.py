@@ -1,6 +1,7 @@
 """Crater detection on synthetic frames with exact rims, on a real lunar image, and on bad input."""
 
 import math
+import os
 
 import numpy as np
 import pytest
@@ -206,7 +207,12 @@ def test_read_image_converts_colour_files(tmp_path):
 def test_detections_csv_round_trip(tmp_path, frames):
     det = detect_craters(frames[0].image, frames[0].sun_azimuth_image_deg)
     path = tmp_path / "det.csv"
-    write_detections_csv(path, det)
+    old = os.umask(0o022)
+    try:
+        write_detections_csv(path, det)
+    finally:
+        os.umask(old)
+    assert path.stat().st_mode & 0o777 == 0o644  # the umask's mode, not a temporary file's 0600
     back = read_detections_csv(path)
     np.testing.assert_allclose(back.ellipses, det.ellipses)
     np.testing.assert_allclose(back.sigma, det.sigma)

@@ -104,6 +104,16 @@ def test_atomic_write_leaves_nothing_on_failure(tmp_path, monkeypatch):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json"]
 
 
+def test_written_files_get_the_umask_mode(tmp_path):
+    """Reports and datasets are shared: a file is as readable as any other the user writes (not 0600)."""
+    old = os.umask(0o022)
+    try:
+        written = [atomic_write_bytes(tmp_path / "a.bin", b"1"), write_json(tmp_path / "b.json", {"x": 1})]
+    finally:
+        os.umask(old)
+    assert [p.stat().st_mode & 0o777 for p in written] == [0o644, 0o644]
+
+
 def test_score_counts_real_but_uncatalogued_craters_as_true_detections():
     from types import SimpleNamespace
 
