@@ -6,14 +6,20 @@ inside PyCDA's source distribution, which is fetched once from the Python regist
 ``pip download pycda==0.1.16`` into ``out/data/`` (nothing is installed); without the registry this
 benchmark says so and stops.
 
-Scoring follows PyCDA's own rule (``pycda.error_stats``): a detection matches a labelled crater when
-the distance between (x, y, D) and (x', y', D') is at most 0.4 D', one to one, nearest first. Recall
+Scoring follows PyCDA's rule (``pycda.error_stats``): a detection matches a labelled crater when the
+distance between (x, y, D) and (x', y', D') is at most 0.4 D', one to one (here greedily, nearest pairs first). Recall
 is over the labelled craters with D >= the size cut; a detection is a false positive when it matches
 no labelled crater (of any size) and its D is at least the cut. Both sun-azimuth modes are scored:
 estimated from the image (what a user pointing the detector at a new frame gets) and the best fixed
 azimuth found by scanning (an upper bound on what knowing the Sun would give). The seed's Edge
 Drawing detector is the baseline. Figure to compare with (DOMAIN.md): open CNN detectors, F1 about
 0.6-0.7 for D >= 10 px and 0.77 for D >= 20 px on this kind of imagery; Edge Drawing alone 0.06.
+
+The detector's rims here come out larger than the hand labels (the rim-size model is learned from rendered
+frames), so a third line calibrates the size on labels, two-fold: the factor
+(``nav.detect.rim_scale_from_labels``) is measured on one half of the tile (x below or above its middle) and
+applied (``rescale_rims``) to the detections of the other half, which are scored against that half's labels;
+the two halves' counts are pooled. No label is used to score the detections it calibrated.
 
 Run: .venv/bin/python benchmarks/bench_real.py
 """
@@ -28,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from craternav.nav.detect import detect_craters
+from craternav.nav.detect import detect_craters, rescale_rims, rim_scale_from_labels
 from craternav.nav.imageio import read_image
 
 DATA = Path(__file__).resolve().parents[1] / "out" / "data"
@@ -72,15 +78,22 @@ def match(pred: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return pm, tm
 
 
-def scores(pred: np.ndarray, truth: np.ndarray, cut: float) -> tuple[float, float, float]:
-    """(precision, recall, F1) for craters of diameter >= ``cut`` px (module docstring)."""
+def counts(pred: np.ndarray, truth: np.ndarray, cut: float) -> np.ndarray:
+    """(true positives, false negatives, false positives) for craters of diameter >= ``cut`` px."""
     pm, tm = match(pred, truth)
     big = truth[:, 2] >= cut
-    tp, fn = int(tm[big].sum()), int((~tm[big]).sum())
-    fp = int((~pm & (pred[:, 2] >= cut)).sum())
-    p = tp / max(tp + fp, 1)
-    r = tp / max(tp + fn, 1)
+    return np.array([tm[big].sum(), (~tm[big]).sum(), (~pm & (pred[:, 2] >= cut)).sum()])
+
+
+def prf(tp: int, fn: int, fp: int) -> tuple[float, float, float]:
+    """(precision, recall, F1) of counts."""
+    p, r = tp / max(tp + fp, 1), tp / max(tp + fn, 1)
     return p, r, 2 * p * r / max(p + r, 1e-12)
+
+
+def scores(pred: np.ndarray, truth: np.ndarray, cut: float) -> tuple[float, float, float]:
+    """(precision, recall, F1) for craters of diameter >= ``cut`` px (module docstring)."""
+    return prf(*counts(pred, truth, cut))
 
 
 def as_xyd(det) -> np.ndarray:
@@ -113,6 +126,22 @@ def main():
             p, r, f1 = scores(as_xyd(det), truth, cut)
             cells.append(f"D >= {cut:.0f} px: P {p:.3f} R {r:.3f} F1 {f1:.3f}")
         print(f"  {name:<58s} {len(det):4d} det   " + "   ".join(cells))
+    # Two-fold size calibration (module docstring): scale from one half, scored on the other.
+    middle = image.shape[1] / 2
+    side_t, side_d = truth[:, 0] >= middle, estimated.ellipses[:, 0] >= middle
+    pooled = {cut: np.zeros(3, int) for cut in SIZE_CUTS_PX}
+    factors = []
+    for half in (False, True):
+        scale = rim_scale_from_labels(estimated.subset(side_d != half), truth[side_t != half, :2],
+                                      truth[side_t != half, 2])
+        factors.append(scale)
+        test = as_xyd(rescale_rims(estimated.subset(side_d == half), scale))
+        for cut in SIZE_CUTS_PX:
+            pooled[cut] += counts(test, truth[side_t == half], cut)
+    cells = [f"D >= {cut:.0f} px: P {p:.3f} R {r:.3f} F1 {f1:.3f}"
+             for cut in SIZE_CUTS_PX for p, r, f1 in [prf(*pooled[cut])]]
+    name = f"  ... rim size calibrated two-fold (x {factors[0]:.2f} / x {factors[1]:.2f})"
+    print(f"{name:<60s} {len(estimated):4d} det   " + "   ".join(cells))
     print("  target (issue 5): F1 about 0.7 for D >= 10 px, as open CNN detectors (DOMAIN.md: 0.6-0.7; 0.77 for D >= 20)")
 
 

@@ -73,6 +73,8 @@ __all__ = [
     "candidate_ellipses",
     "crater_probability",
     "corrected_rims",
+    "rim_scale_from_labels",
+    "rescale_rims",
     "FEATURE_NAMES",
     "write_detections_csv",
     "read_detections_csv",
@@ -970,6 +972,57 @@ def detect_craters(image, sun_azimuth_deg: float | None = None, *, method: str =
     if method == "edge_drawing":
         return _detect_edge_drawing(img, sun_azimuth_deg, params)
     return _detect_illumination(img, sun_azimuth_deg, params)
+
+
+# --------------------------------------------------------------------------- size calibration
+
+
+def rim_scale_from_labels(detections: Detections, centres_xy, diameters, max_offset: float = 0.3) -> float:
+    """Median ratio of labelled to detected rim diameter, over labels with a detection centred on them.
+
+    The rim-size model is learned from the project's rendered frames; imagery of another kind, or labels
+    drawn to another convention, can see rims systematically larger or smaller. This measures the factor
+    from labelled craters, for :func:`rescale_rims` (on PyCDA's hand-labelled Mars tile: 0.82, measured on
+    one half of the tile and applied to the other by benchmarks/bench_real.py).
+
+    Parameters
+    ----------
+    detections : Detections
+    centres_xy : array_like, shape (M, 2)
+        Labelled crater centres (px).
+    diameters : array_like, shape (M,)
+        Labelled diameters (px).
+    max_offset : float
+        A label counts when the nearest detection's centre is within ``max_offset`` x its diameter.
+
+    Returns
+    -------
+    float
+        The factor; NaN when no label has a detection centred on it.
+    """
+    c = np.asarray(centres_xy, dtype=float).reshape(-1, 2)
+    d = np.asarray(diameters, dtype=float).reshape(-1)
+    if len(c) != len(d) or not (np.all(np.isfinite(c)) and np.all(np.isfinite(d)) and np.all(d > 0)):
+        raise ValueError(f"centres_xy, diameters: expected (M, 2) and (M,) finite values with diameters > 0, "
+                         f"got shapes {c.shape} and {d.shape}")
+    if len(detections) == 0 or len(d) == 0:
+        return float("nan")
+    e = detections.ellipses
+    dist, j = cKDTree(e[:, :2]).query(c)
+    near = dist <= max_offset * d
+    if not near.any():
+        return float("nan")
+    return float(np.median(d[near] / (e[j[near], 2] + e[j[near], 3])))
+
+
+def rescale_rims(detections: Detections, scale: float) -> Detections:
+    """The detections with both semi-axes, and their uncertainties, multiplied by ``scale`` (centres kept)."""
+    if not (isinstance(scale, (int, float, np.floating)) and math.isfinite(scale) and scale > 0):
+        raise ValueError(f"scale: expected a finite number > 0, got {scale!r}")
+    e, sig = detections.ellipses.copy(), detections.sigma.copy()
+    e[:, 2:4] *= scale
+    sig[:, 2:4] *= scale
+    return Detections(e, sig, detections.score, detections.sun_azimuth_deg)
 
 
 # --------------------------------------------------------------------------- files

@@ -14,6 +14,8 @@ from craternav.nav.detect import (
     estimate_sun_azimuth,
     image_sun_azimuth_deg,
     read_detections_csv,
+    rescale_rims,
+    rim_scale_from_labels,
     write_detections_csv,
 )
 from craternav.nav.imageio import read_image
@@ -307,3 +309,25 @@ def test_verifier_fit_separates_and_round_trips(tmp_path):
         fit_logistic(x, np.zeros(600), mean, scale)
     with pytest.raises(ValueError, match="verifier model"):
         load_verifier(tmp_path / "missing.npz")
+
+
+def test_rim_size_calibration_recovers_a_labelling_scale(frames):
+    """Labels drawn 20 % smaller than the rims: the factor measured from them is 0.8 x the one from the true
+    rims, and rescaling the detections by it makes them agree with those labels."""
+    fr = frames[0]
+    det = detect_craters(fr.image, fr.sun_azimuth_image_deg)
+    centres, diameters = fr.ellipses[:, :2], fr.ellipses[:, 2] + fr.ellipses[:, 3]
+    unbiased = rim_scale_from_labels(det, centres, diameters)
+    assert abs(unbiased - 1) < 0.03  # on the frames it was learned for, the size model is unbiased
+    scale = rim_scale_from_labels(det, centres, 0.8 * diameters)
+    assert scale == pytest.approx(0.8 * unbiased, rel=1e-9)
+    scaled = rescale_rims(det, scale)
+    np.testing.assert_allclose(scaled.ellipses[:, 2:4], det.ellipses[:, 2:4] * scale)
+    np.testing.assert_allclose(scaled.sigma[:, 2:4], det.sigma[:, 2:4] * scale)
+    np.testing.assert_array_equal(scaled.ellipses[:, [0, 1, 4]], det.ellipses[:, [0, 1, 4]])
+    assert rim_scale_from_labels(scaled, centres, 0.8 * diameters) == pytest.approx(1.0, rel=1e-9)
+    assert np.isnan(rim_scale_from_labels(Detections.empty(), centres, diameters))
+    with pytest.raises(ValueError, match="scale"):
+        rescale_rims(det, 0.0)
+    with pytest.raises(ValueError, match="diameters"):
+        rim_scale_from_labels(det, centres, -diameters)
