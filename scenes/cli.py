@@ -93,10 +93,12 @@ def _cmd_dataset(args) -> int:
 
 
 def _cmd_detect(args) -> int:
-    from craternav.nav.detect import detect_craters, read_image, write_detections_csv
+    from craternav.nav.detect import detect_craters, read_image, rescale_rims, write_detections_csv
 
     image = read_image(args.image)
     detections = detect_craters(image, sun_azimuth_deg=args.sun_azimuth, method=args.method)
+    if args.rim_scale != 1.0:
+        detections = rescale_rims(detections, args.rim_scale)
     write_detections_csv(args.out, detections)
     print(f"{len(detections.ellipses)} craters -> {args.out}")
     return 0
@@ -146,6 +148,9 @@ def _parser() -> argparse.ArgumentParser:
     det.add_argument("--sun-azimuth", type=_finite_float, metavar="DEG",
                      help="image direction towards the Sun, deg from +u towards +v; estimated when left out")
     det.add_argument("--method", choices=["illumination", "edge_drawing"], default="illumination")
+    det.add_argument("--rim-scale", type=_positive_float, default=1.0, metavar="FACTOR",
+                     help="multiply the rims' semi-axes by this (a size calibration from labelled craters: "
+                          "nav.detect.rim_scale_from_labels)")
     det.set_defaults(fn=_cmd_detect)
 
     st = sub.add_parser("study", help="numerical studies")

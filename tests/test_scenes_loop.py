@@ -202,6 +202,22 @@ def test_cli_terrain_and_detect(tiny, tmp_path, capsys):
     assert (tmp_path / "d.csv").read_text().splitlines()[0].startswith("x,y,a,b,theta")
 
 
+def test_cli_detect_rim_scale(tmp_path):
+    from craternav.nav.detect import read_detections_csv
+    from craternav.nav.synthetic import synthetic_frame
+
+    fr = synthetic_frame(256, n_craters=8, diameter_px=(20, 60), sun_elevation_deg=30, sun_azimuth_deg=40, seed=1)
+    cv2.imwrite(str(tmp_path / "f.png"), (fr.image * 65535).astype(np.uint16))
+    args = ["detect", str(tmp_path / "f.png"), "--sun-azimuth", str(fr.sun_azimuth_image_deg)]
+    assert main([*args, "--out", str(tmp_path / "a.csv")]) == 0
+    assert main([*args, "--out", str(tmp_path / "b.csv"), "--rim-scale", "0.8"]) == 0
+    a, b = read_detections_csv(tmp_path / "a.csv"), read_detections_csv(tmp_path / "b.csv")
+    assert len(a) >= 4
+    np.testing.assert_allclose(b.ellipses[:, 2:4], 0.8 * a.ellipses[:, 2:4])
+    np.testing.assert_allclose(b.ellipses[:, :2], a.ellipses[:, :2])
+    assert main([*args, "--out", str(tmp_path / "c.csv"), "--rim-scale", "-1"]) == 2
+
+
 def test_local_processes_give_the_same_frames(tiny, ran, tmp_path):
     summary = run_scene(tiny, tmp_path, workers=2, progress=False, report=False)
     assert summary["failed_frames"] == 0
