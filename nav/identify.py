@@ -779,17 +779,24 @@ def _image_triads(e: np.ndarray, k: int) -> np.ndarray:
     return _triads_from_neighbours(nbr)
 
 
+def _project_centres(points_w: np.ndarray, K, R, t) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel positions (N, 2) of world points through K, R, t and their depths (N,) along the optical axis;
+    points at or behind the camera get non-finite or meaningless positions (check depth > 0)."""
+    c = points_w @ R.T + t
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return (c @ K.T)[:, :2] / c[:, 2:3], c[:, 2]
+
+
 def _grow(det: Detections, index: CatalogueIndex, K, R, t, size, params, det_tree: cKDTree):
     """Detections explained by pose (R, t): one-to-one nearest predicted centres within the gate."""
     cat = index.catalogue
     rows = _in_view(index, K, R, t, size)
     if len(rows) == 0:
         return np.zeros(0, int), np.zeros(0, int)
-    c = cat.centers[rows] @ R.T + t
-    front = c[:, 2] > 0
-    rows, c = rows[front], c[front]
-    uv = (c @ K.T)[:, :2] / c[:, 2:3]
-    a_pred = 0.5 * (K[0, 0] + K[1, 1]) * cat.radii[rows] / c[:, 2]
+    uv, z = _project_centres(cat.centers[rows], K, R, t)
+    front = z > 0
+    rows, uv, z = rows[front], uv[front], z[front]
+    a_pred = 0.5 * (K[0, 0] + K[1, 1]) * cat.radii[rows] / z
     w, h = size
     vis = (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= h - 1) \
         & (a_pred >= 0.4 * float(det.ellipses[:, 2].min()))
@@ -833,11 +840,9 @@ def _robust_centre_pose(det: Detections, cat: Catalogue, K, d_idx, c_idx, thresh
 
 def _centre_residuals(det: Detections, cat: Catalogue, K, rt, d_idx, c_idx) -> np.ndarray:
     """Distances (px) between the detected centres and the matched rim centres projected with rt = (R, t)."""
-    c = cat.centers[c_idx] @ rt[0].T + rt[1]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = (c @ K.T)[:, :2] / c[:, 2:3]
+    uv, z = _project_centres(cat.centers[c_idx], K, *rt)
     r = np.hypot(*(uv - det.ellipses[d_idx, :2]).T)
-    return np.where(np.isfinite(r) & (c[:, 2] > 0), r, np.inf)
+    return np.where(np.isfinite(r) & (z > 0), r, np.inf)
 
 
 def _grow_converged(det, index, K, R, t, size, params, det_tree, rounds: int = 4):
