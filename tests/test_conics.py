@@ -25,9 +25,8 @@ from craternav.nav.conics import (
 from craternav.nav.crlb import ellipse_jacobian, perturbed_poses, so3_exp
 from craternav.nav.types import Camera, Crater, Ellipse, wrap_angle
 
-K = Camera.table1().K
-R_TABLE1 = (np.diag([1.0, -1.0, -1.0]).T @ Rotation.from_euler("XYZ", [5.73, 5.73, 11.46], degrees=True).as_matrix()).T
-P_TABLE1 = np.array([1500.0, 1500.0, 2000.0])
+from table1 import K, P_TABLE1, R_TABLE1
+
 
 ellipses = st.tuples(
     st.floats(-2000, 2000),

@@ -15,11 +15,9 @@ from craternav.nav.pose import (
     solve_linear,
     solve_pnp_centres,
 )
-from craternav.nav.types import Camera, wrap_angle
+from craternav.nav.types import wrap_angle
 
-K = Camera.table1().K
-R_TABLE1 = (np.diag([1.0, -1.0, -1.0]).T @ Rotation.from_euler("XYZ", [5.73, 5.73, 11.46], degrees=True).as_matrix()).T
-P_TABLE1 = np.array([1500.0, 1500.0, 2000.0])
+from table1 import K, P_TABLE1, R_TABLE1, attitude_R_cw
 
 
 def scene(n=4, seed=0, flat=True, radius=(60.0, 120.0), R=R_TABLE1, p=P_TABLE1, spread=600.0):
@@ -143,7 +141,7 @@ def test_estimate_pose_covariance_and_chi2():
 # ------------------------------------------------------------------------------------ statistics and CRLB
 
 
-R_OBLIQUE = (np.diag([1.0, -1.0, -1.0]).T @ Rotation.from_euler("XYZ", [35.0, 10.0, 20.0], degrees=True).as_matrix()).T
+R_OBLIQUE = attitude_R_cw([35.0, 10.0, 20.0])
 
 
 @pytest.mark.parametrize(
