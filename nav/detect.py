@@ -16,7 +16,10 @@ opposite sign at the rims. The default detector
 4. fits an ellipse to them (direct least squares, then a robust geometric fit to sub-pixel rim points,
    each moved from the shading edge out to the crest by the edge's intrinsic width, which a rounded,
    degraded rim spreads), with a covariance from the fit (inflated for the correlation of neighbouring
-   rim points),
+   rim points); across the sun direction, where the shading shows no edge and the arcs say least, the
+   centre is blended with the axis about which the interior shading is mirror-symmetric (a bowl lit
+   from one side is symmetric about the line through its centre along the sun;
+   :func:`mirror_symmetry_shift`),
 5. verifies every fitted candidate with a learned model (:mod:`craternav.nav.verifier`, trained on
    rendered frames by ``benchmarks/train_detect.py``) on its :data:`FEATURE_NAMES` (rim cover on the lit
    and the shadowed side, edge contrast, fit residual and uncertainty, interior shading, rims nested
@@ -75,6 +78,7 @@ __all__ = [
     "corrected_rims",
     "rim_scale_from_labels",
     "rescale_rims",
+    "mirror_symmetry_shift",
     "FEATURE_NAMES",
     "write_detections_csv",
     "read_detections_csv",
@@ -103,6 +107,15 @@ SUN_CANDIDATES = 80
 SUN_RAYS = 32
 # The sun azimuth is estimated on the image halved until its smaller side is at most this (px).
 SUN_ESTIMATE_MAX_PX = 400
+#: Mirror-symmetry search (fractions of the rim's radius): the disk compared, the largest shift and the step.
+MIRROR_REACH = 0.9
+MIRROR_MAX_SHIFT = 0.45
+MIRROR_STEP = 0.04
+#: RMS ratios, on rendered candidates across the sun, of the mirror centre's error to the width of its cost
+#: minimum and of the fitted centre's error to its sigma, that calibrate the blend of the two
+#: (benchmarks/calibrate_mirror.py; the verifier's centre variance later calibrates the final sigmas).
+MIRROR_SIGMA_FACTOR = 0.36
+FIT_CROSS_SUN_SIGMA_FACTOR = 2.67
 # Hard gates before the verifier: the interior's shading must point to the Sun to within ~78 deg
 # (cos > 0.2), and the rim must be found on this fraction of the rays on each of the two sides.
 GATE_ALIGNMENT = 0.2
@@ -194,16 +207,19 @@ class DetectorParams:
     max_candidates : int
         Strongest blob candidates kept for rim fitting (bounds the time on cluttered images: 600 keep a
         1024 x 1024 rendered frame under 200 ms on two cores).
+    mirror_symmetry : bool
+        Blend each centre across the sun with its mirror-symmetry estimate (:func:`mirror_symmetry_shift`).
     """
 
     min_diameter_px: float = 16.0
     max_diameter_px: float | None = None
-    min_score: float = 0.5
+    min_score: float = 0.7
     min_axis_ratio: float = 0.35
     response_threshold: float = 0.015
     smoothing_px: float = 1.0
     n_rays: int = 64
     max_candidates: int = 600
+    mirror_symmetry: bool = True
 
     def __post_init__(self):
         if not (math.isfinite(self.min_diameter_px) and self.min_diameter_px >= 4):
@@ -222,6 +238,8 @@ class DetectorParams:
             raise ValueError(f"n_rays: expected an integer >= 16, got {self.n_rays!r}")
         if int(self.max_candidates) != self.max_candidates or self.max_candidates < 1:
             raise ValueError(f"max_candidates: expected a positive integer, got {self.max_candidates!r}")
+        if not isinstance(self.mirror_symmetry, (bool, np.bool_)):
+            raise ValueError(f"mirror_symmetry: expected True or False, got {self.mirror_symmetry!r}")
 
 
 # --------------------------------------------------------------------------- image preparation
@@ -370,12 +388,13 @@ def _estimate_sun(img, params) -> float | None:
     while min(small.shape) > SUN_ESTIMATE_MAX_PX:
         small = cv2.pyrDown(small)
     f = img.shape[0] / small.shape[0]
-    # The strongest blobs carry the sign and the refinement; fewer candidates keep this cheap.
+    # The strongest blobs carry the sign and the refinement; fewer candidates keep this cheap. The mirror
+    # blend is left out: the shading of a hill is as symmetric as a bowl's, so it would favour neither sign.
     sp = DetectorParams(**{**params.__dict__, "min_diameter_px": max(8.0, params.min_diameter_px / f),
                            "max_diameter_px": None if params.max_diameter_px is None
                            else max(params.max_diameter_px / f, 9.0),
                            "max_candidates": min(params.max_candidates, SUN_CANDIDATES),
-                           "n_rays": min(params.n_rays, SUN_RAYS)})
+                           "n_rays": min(params.n_rays, SUN_RAYS), "mirror_symmetry": False})
     gx, gy = _gradients(small, sp.smoothing_px)
     axis = _sun_axis(gx, gy, sp, small.shape)
     if axis is None:
@@ -687,6 +706,78 @@ def _detect_illumination(img, sun_az, params, gradients=None) -> Detections:
     return Detections(e[keep], sig[keep], score[keep], float(sun_az))
 
 
+def mirror_symmetry_shift(image, ellipses, sun_azimuth_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """Image shift (px) of each rim's centre, across the sun, onto its interior's axis of mirror symmetry.
+
+    A circular bowl under a distant Sun is shaded symmetrically about the plane through its axis and
+    the Sun; in the rim's own frame (the affine map taking its ellipse to the unit circle) that plane
+    is the line through the centre along the mapped sun direction ``s'``. For trial shifts ``c p'``
+    (``p'`` perpendicular to ``s'``, ``|c| <= MIRROR_MAX_SHIFT`` in steps of ``MIRROR_STEP``) the
+    brightness at ``c p' + x s' + y p'`` is compared with its mirror image ``c p' + x s' - y p'`` over
+    the disk of radius ``MIRROR_REACH``; the mean absolute difference is least on the axis (parabolic
+    refinement between steps). Along the sun the rim arcs fix the centre; across it they are weakest.
+
+    Parameters
+    ----------
+    image : ndarray, shape (H, W), float32
+        The (denoised) image.
+    ellipses : ndarray, shape (N, 5)
+        Rims ``(x, y, a, b, theta)`` (px, rad).
+    sun_azimuth_deg : float
+        Image-plane direction towards the Sun, deg from +u towards +v.
+
+    Returns
+    -------
+    shift : ndarray, shape (N, 2)
+        ``(du, dv)`` that moves each centre onto its axis.
+    sigma : ndarray, shape (N,)
+        Standard error of the shift (px): ``MIRROR_SIGMA_FACTOR`` x the distance over which the cost
+        at its minimum doubles; infinite where the minimum lies at the edge of the search.
+
+    References
+    ----------
+    .. [1] Y. Liu, H. Hel-Or, C. Kaplan, L. Van Gool, "Computational symmetry in computer vision and
+           computer graphics", Found. Trends Comput. Graph. Vis. 5(1-2), 2010, sec. 3 (reflection
+           symmetry as the minimum of a mirrored intensity difference).
+    """
+    e = np.asarray(ellipses, dtype=float).reshape(-1, 5)
+    if len(e) == 0:
+        return np.zeros((0, 2)), np.zeros(0)
+    az = math.radians(sun_azimuth_deg)
+    ct, st = np.cos(e[:, 4]), np.sin(e[:, 4])
+    # L maps the unit circle onto the ellipse: x = centre + L z.
+    L = np.stack([np.stack([ct * e[:, 2], -st * e[:, 3]], -1), np.stack([st * e[:, 2], ct * e[:, 3]], -1)], -2)
+    s_z = np.linalg.solve(L, np.broadcast_to([math.cos(az), math.sin(az)], (len(e), 2))[..., None])[..., 0]
+    s_z /= np.linalg.norm(s_z, axis=1, keepdims=True)
+    L_s = np.einsum("nij,nj->ni", L, s_z)
+    L_p = np.einsum("nij,nj->ni", L, np.column_stack([-s_z[:, 1], s_z[:, 0]]))
+    n_shift, n_half = int(round(MIRROR_MAX_SHIFT / MIRROR_STEP)), int(round(MIRROR_REACH / MIRROR_STEP))
+    # Mirror pairs every third step, on rows three steps apart, suffice: the shading is smooth on that scale.
+    along = np.linspace(-MIRROR_REACH, MIRROR_REACH, 2 * n_half + 1)[::3].astype(np.float32)
+    across = (np.arange(-(n_shift + n_half), n_shift + n_half + 1) * MIRROR_STEP).astype(np.float32)
+    centre, L_s, L_p32 = e[:, :2].astype(np.float32), L_s.astype(np.float32), L_p.astype(np.float32)
+    grid = [centre[:, None, None, c] + along[None, :, None] * L_s[:, None, None, c]
+            + across[None, None, :] * L_p32[:, None, None, c] for c in (0, 1)]
+    img = _sample(np.asarray(image, dtype=np.float32), *grid)
+    j = np.arange(1, n_half + 1, 3)
+    disk = (np.hypot(along[:, None], j[None, :] * MIRROR_STEP) <= MIRROR_REACH).astype(np.float32)
+    m = np.arange(-n_shift, n_shift + 1)[:, None] + (n_shift + n_half)
+    diff = img[:, :, m + j]
+    diff -= img[:, :, m - j]
+    cost = np.einsum("nasj,aj->ns", np.abs(diff, out=diff), disk)
+    k = np.argmin(cost, axis=1)
+    kc = np.clip(k, 1, cost.shape[1] - 2)
+    rows = np.arange(len(e))
+    left, centre, right = cost[rows, kc - 1], cost[rows, kc], cost[rows, kc + 1]
+    curvature = left - 2 * centre + right
+    interior = (k == kc) & (curvature > 0)
+    frac = np.where(interior, 0.5 * (left - right) / np.where(interior, curvature, 1.0), 0.0)
+    # Standard error from the cost's width at its minimum, scaled to the errors measured on rendered frames.
+    steps = np.sqrt(np.where(interior, 2.0 * cost[rows, k] / np.where(interior, curvature, 1.0), np.inf))
+    sd = MIRROR_SIGMA_FACTOR * MIRROR_STEP * steps * np.linalg.norm(L_p, axis=1)
+    return ((k - n_shift + frac) * MIRROR_STEP)[:, None] * L_p, sd
+
+
 FEATURE_NAMES = (
     "rim_cover_sun", "rim_cover_anti", "log_rim_contrast", "shading_alignment", "log_blob_response",
     "axis_ratio", "log_semi_major", "log_fit_to_blob_size", "centre_shift_per_a", "log_centre_sigma_per_a",
@@ -785,6 +876,11 @@ def _fit_candidates(img, sun_az, params, gradients=None):
     inflate = np.sqrt(np.maximum(1.0, RIM_CORRELATION_PX / spacing)) * SIGMA_MODEL_FACTOR
     sig = np.sqrt(np.clip(np.diagonal(cov, axis1=1, axis2=2), 0.0, None)) * inflate[:, None]
     e, sig = _canonical(e, sig)
+    if params.mirror_symmetry:
+        shift, sd_mirror = mirror_symmetry_shift(cv2.GaussianBlur(img, (0, 0), params.smoothing_px), e, sun_az)
+        # Inverse-variance blend across the sun: the fit's sigma there against the mirror estimate's.
+        sd_fit2 = FIT_CROSS_SUN_SIGMA_FACTOR**2 * ((sig[:, 0] * sun[1]) ** 2 + (sig[:, 1] * sun[0]) ** 2)
+        e[:, :2] += (sd_fit2 / (sd_fit2 + sd_mirror**2))[:, None] * shift
 
     # Crater evidence: rim found on both the lit (anti-sun) and the shadowed (sun) side.
     tol = np.maximum(1.0, 0.1 * e[:, 2:3])

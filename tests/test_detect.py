@@ -13,6 +13,7 @@ from craternav.nav.detect import (
     detect_craters,
     estimate_sun_azimuth,
     image_sun_azimuth_deg,
+    mirror_symmetry_shift,
     read_detections_csv,
     rescale_rims,
     rim_scale_from_labels,
@@ -175,6 +176,8 @@ def test_bad_parameters_raise():
         detect_craters(img, sun_azimuth_deg=float("nan"))
     with pytest.raises(ValueError, match="min_diameter_px"):
         DetectorParams(min_diameter_px=1)
+    with pytest.raises(ValueError, match="mirror_symmetry"):
+        DetectorParams(mirror_symmetry="yes")
     with pytest.raises(TypeError):
         detect_craters(img, no_such_parameter=3)
 
@@ -278,6 +281,58 @@ def test_candidates_features_and_verifier_agree_with_detect(frames):
     d = np.hypot(det.ellipses[:, None, 0] - e2[None, :, 0], det.ellipses[:, None, 1] - e2[None, :, 1])
     j = np.argmin(d, axis=1)
     assert np.allclose(d[np.arange(len(det)), j], 0) and np.all(p[j] >= DetectorParams().min_score)
+    # The mirror blend moves the fitted centres across the sun only (in each rim's own circle frame: in the
+    # image too for the nearly circular rims of a nadir view), and leaves the rest of each rim.
+    fr = frames[0]
+    e, _, _ = candidate_ellipses(fr.image, fr.sun_azimuth_image_deg)
+    fitted, _, _ = candidate_ellipses(fr.image, fr.sun_azimuth_image_deg, DetectorParams(mirror_symmetry=False))
+    np.testing.assert_array_equal(e[:, 2:], fitted[:, 2:])
+    move = e[:, :2] - fitted[:, :2]
+    az = math.radians(fr.sun_azimuth_image_deg)
+    round_ = e[:, 3] > 0.95 * e[:, 2]
+    along = np.abs(move[round_] @ [math.cos(az), math.sin(az)])
+    assert round_.sum() >= 10 and np.all(along <= 0.1 * np.hypot(*move[round_].T) + 1e-9)
+    assert np.any(np.hypot(*move.T) > 0.1)
+
+
+def _shaded_bowl(size, ellipse, sun_local_deg):
+    """Image of a bowl lit along ``sun_local_deg`` in its rim's circle frame, and that sun's image azimuth."""
+    x, y, a, b, th = ellipse
+    L = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]]) @ np.diag([a, b])
+    s = np.array([math.cos(math.radians(sun_local_deg)), math.sin(math.radians(sun_local_deg))])
+    v, u = np.mgrid[:size, :size].astype(float)
+    z = np.einsum("ij,jmn->imn", np.linalg.inv(L), np.stack([u - x, v - y]))
+    rho2 = z[0] ** 2 + z[1] ** 2
+    along = s[0] * z[0] + s[1] * z[1]
+    # Darker towards the Sun inside the rim, a bright far wall, and a plain surface outside.
+    img = 0.5 + np.where(rho2 < 1, -0.35 * along * (1.2 - rho2) + 0.15 * rho2, 0.15 * np.exp(-(rho2 - 1) * 6))
+    s_img = L @ s
+    return img.astype(np.float32), math.degrees(math.atan2(s_img[1], s_img[0]))
+
+
+@pytest.mark.parametrize("ellipse, sun_local", [((100.0, 96.0, 30.0, 30.0, 0.0), 35.0),
+                                                 ((101.0, 99.0, 34.0, 20.0, 0.6), 120.0)])
+def test_mirror_symmetry_shift_finds_the_axis_across_the_sun(ellipse, sun_local):
+    img, az = _shaded_bowl(200, ellipse, sun_local)
+    s = np.array([math.cos(math.radians(az)), math.sin(math.radians(az))])
+    truth = np.array(ellipse)
+    for offset in (-6.0, 4.0):
+        moved = truth.copy()
+        # Off the axis across the sun (in the rim's own frame): the shift brings the centre back.
+        x, y, a, b, th = ellipse
+        L = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]]) @ np.diag([a, b])
+        sz = np.linalg.solve(L, s)
+        pz = np.array([-sz[1], sz[0]]) / np.linalg.norm(sz)
+        moved[:2] += offset / a * (L @ pz)
+        shift, sd = mirror_symmetry_shift(img, moved[None], az)
+        np.testing.assert_allclose(moved[:2] + shift[0], truth[:2], atol=0.3)
+        assert 0 < sd[0] < 2.0
+    # Off along the sun: the same axis, no shift.
+    along = truth.copy()
+    along[:2] += 5.0 * s
+    shift, _ = mirror_symmetry_shift(img, along[None], az)
+    assert np.hypot(*shift[0]) < 0.3
+    assert mirror_symmetry_shift(img, np.zeros((0, 5)), az)[0].shape == (0, 2)
 
 
 def test_verifier_fit_separates_and_round_trips(tmp_path):
