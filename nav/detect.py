@@ -757,8 +757,8 @@ def mirror_symmetry_shift(image, ellipses, sun_azimuth_deg: float) -> tuple[np.n
     # Mirror pairs every third step, on rows three steps apart, suffice: the shading is smooth on that scale.
     along = np.linspace(-MIRROR_REACH, MIRROR_REACH, 2 * n_half + 1)[::3].astype(np.float32)
     across = (np.arange(-(n_shift + n_half), n_shift + n_half + 1) * MIRROR_STEP).astype(np.float32)
-    centre, L_s, L_p32 = e[:, :2].astype(np.float32), L_s.astype(np.float32), L_p.astype(np.float32)
-    grid = [centre[:, None, None, c] + along[None, :, None] * L_s[:, None, None, c]
+    origin, L_s, L_p32 = e[:, :2].astype(np.float32), L_s.astype(np.float32), L_p.astype(np.float32)
+    grid = [origin[:, None, None, c] + along[None, :, None] * L_s[:, None, None, c]
             + across[None, None, :] * L_p32[:, None, None, c] for c in (0, 1)]
     img = _sample(np.asarray(image, dtype=np.float32), *grid)
     j = np.arange(1, n_half + 1, 3)
