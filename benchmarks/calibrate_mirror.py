@@ -6,8 +6,8 @@ frame-truth rim of D >= 20 px, the centre error across the sun is measured for t
 mirror-symmetry estimate (``mirror_symmetry_shift``). The factors are the RMS of the mirror errors in units of
 the cost minimum's width and of the fit's errors in units of its sigma, so that both sigmas of the blend are
 calibrated; the centre errors across the sun of the fit, the mirror estimate and the inverse-variance blend
-of the two are printed beside them. No
-verifier is involved: the factor can be calibrated before the verifier is retrained on blended centres.
+of the two are printed beside them. No verifier is involved: the factors are calibrated before the verifier
+is retrained on blended centres.
 
 Usage::
 
@@ -46,7 +46,7 @@ def cross_sun_errors(runs):
 
 
 def main(argv=None):
-    runs = (sys.argv[1:] if argv is None else argv)
+    runs = sys.argv[1:] if argv is None else argv
     if not runs:
         raise SystemExit("usage: calibrate_mirror.py RUN_DIR [RUN_DIR ...]")
     fit, mirror, sd_fit, width = cross_sun_errors(runs).T

@@ -295,10 +295,16 @@ def test_candidates_features_and_verifier_agree_with_detect(frames):
     assert np.any(np.hypot(*move.T) > 0.1)
 
 
+def _circle_to_rim(ellipse):
+    """The affine part L of the map from the unit circle onto a rim: x = centre + L z."""
+    _, _, a, b, th = ellipse
+    return np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]]) @ np.diag([a, b])
+
+
 def _shaded_bowl(size, ellipse, sun_local_deg):
     """Image of a bowl lit along ``sun_local_deg`` in its rim's circle frame, and that sun's image azimuth."""
-    x, y, a, b, th = ellipse
-    L = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]]) @ np.diag([a, b])
+    x, y = ellipse[:2]
+    L = _circle_to_rim(ellipse)
     s = np.array([math.cos(math.radians(sun_local_deg)), math.sin(math.radians(sun_local_deg))])
     v, u = np.mgrid[:size, :size].astype(float)
     z = np.einsum("ij,jmn->imn", np.linalg.inv(L), np.stack([u - x, v - y]))
@@ -316,14 +322,13 @@ def test_mirror_symmetry_shift_finds_the_axis_across_the_sun(ellipse, sun_local)
     img, az = _shaded_bowl(200, ellipse, sun_local)
     s = np.array([math.cos(math.radians(az)), math.sin(math.radians(az))])
     truth = np.array(ellipse)
+    # Off the axis across the sun (in the rim's own frame): the shift brings the centre back.
+    L = _circle_to_rim(ellipse)
+    sz = np.linalg.solve(L, s)
+    across = L @ np.array([-sz[1], sz[0]]) / np.linalg.norm(sz)
     for offset in (-6.0, 4.0):
         moved = truth.copy()
-        # Off the axis across the sun (in the rim's own frame): the shift brings the centre back.
-        x, y, a, b, th = ellipse
-        L = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]]) @ np.diag([a, b])
-        sz = np.linalg.solve(L, s)
-        pz = np.array([-sz[1], sz[0]]) / np.linalg.norm(sz)
-        moved[:2] += offset / a * (L @ pz)
+        moved[:2] += offset / ellipse[2] * across
         shift, sd = mirror_symmetry_shift(img, moved[None], az)
         np.testing.assert_allclose(moved[:2] + shift[0], truth[:2], atol=0.3)
         assert 0 < sd[0] < 2.0
