@@ -179,7 +179,8 @@ def normalize_conic(A) -> np.ndarray:
     p, q, r, detm, cx, cy, fc = _ellipse_parts(A)
     # det(A) = det(M) f(c): test each factor against its own scale, since det(A) of a small ellipse far
     # from the origin is tiny without being degenerate.
-    k = A[..., 2, 2] / np.max(np.abs(A), axis=(-2, -1))
+    scale = np.max(np.abs(A), axis=(-2, -1))
+    k = A[..., 2, 2] / np.where(scale > 0, scale, 1.0)  # the zero matrix fails the det(M) test below
     if np.any(np.abs(detm) <= 1e-14 * (p + r) ** 2) or np.any(np.abs(fc) <= 1e-12 * np.maximum(np.abs(k), np.abs(fc - k))):
         raise ValueError("conic: expected a non-degenerate conic (det != 0), got a singular one")
     d = np.linalg.det(A)
