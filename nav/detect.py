@@ -108,6 +108,8 @@ SUN_RAYS = 32
 # The sun azimuth is estimated on the image halved until its smaller side is at most this (px).
 SUN_ESTIMATE_MAX_PX = 400
 #: Mirror-symmetry search (fractions of the rim's radius): the disk compared, the largest shift and the step.
+#: The blend's error across the sun on rendered runs used for neither calibration nor scoring is flat for
+#: reaches of 0.9-1.1 (1.37-1.33 px) and worse outside (0.7: 1.59 px, 1.3: 1.53 px).
 MIRROR_REACH = 0.9
 MIRROR_MAX_SHIFT = 0.45
 MIRROR_STEP = 0.04
