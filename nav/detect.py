@@ -880,11 +880,13 @@ def _fit_candidates(img, sun_az, params, gradients=None):
     inflate = np.sqrt(np.maximum(1.0, RIM_CORRELATION_PX / spacing)) * SIGMA_MODEL_FACTOR
     sig = np.sqrt(np.clip(np.diagonal(cov, axis1=1, axis2=2), 0.0, None)) * inflate[:, None]
     e, sig = _canonical(e, sig)
+    blend = np.zeros(len(e))
     if params.mirror_symmetry:
         shift, sd_mirror = mirror_symmetry_shift(cv2.GaussianBlur(img, (0, 0), params.smoothing_px), e, sun_az)
         # Inverse-variance blend across the sun: the fit's sigma there against the mirror estimate's.
         sd_fit2 = FIT_CROSS_SUN_SIGMA_FACTOR**2 * ((sig[:, 0] * sun[1]) ** 2 + (sig[:, 1] * sun[0]) ** 2)
-        e[:, :2] += (sd_fit2 / (sd_fit2 + sd_mirror**2))[:, None] * shift
+        blend = sd_fit2 / (sd_fit2 + sd_mirror**2)
+        e[:, :2] += blend[:, None] * shift
 
     # Crater evidence: rim found on both the lit (anti-sun) and the shadowed (sun) side.
     tol = np.maximum(1.0, 0.1 * e[:, 2:3])
@@ -914,6 +916,12 @@ def _fit_candidates(img, sun_az, params, gradients=None):
         np.log(np.maximum(cross_sd * inflate, 1e-6) / a),
     ])
     feats = np.where(np.isfinite(feats), feats, 0.0)
+    # The blend measured the centre across the sun, where the fit knew least: there its variance shrinks by the
+    # blend's weight (the scalar Kalman update of diag(sig_x^2, sig_y^2) along perp), along the sun it stays the
+    # fit's. After the features, which describe the fit.
+    var = sig[:, :2] ** 2
+    spread = var * perp
+    sig[:, :2] = np.sqrt(np.maximum(var - blend[:, None] * spread**2 / np.maximum(spread @ perp, 1e-300)[:, None], 0.0))
     return e, sig, feats
 
 

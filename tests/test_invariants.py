@@ -13,6 +13,7 @@ from craternav.nav.invariants import (
     pair_invariant,
     triad_descriptors,
     triad_invariants,
+    triad_plane_descriptors,
 )
 from craternav.nav.synthetic import nadir_pose
 
@@ -56,6 +57,28 @@ def test_invariants_of_projected_rims_match_the_plane_under_tilted_views():
         # Counter-clockwise in the world seen from above is clockwise in the image: same order.
         np.testing.assert_array_equal(img, world)
         np.testing.assert_allclose(triad_descriptors(ellipse_to_conic(e), img), d_world, atol=1e-8)
+
+
+def test_triad_plane_descriptors_are_those_of_the_image_of_rims_off_the_ground_plane():
+    rng = np.random.default_rng(5)
+    K = np.array([[1236.1, 0, 511.5], [0, 1236.1, 511.5], [0, 0, 1]])
+    xy = rng.uniform(-400, 400, (5, 2))
+    r = rng.uniform(30, 90, 5)
+    triads = ordered_triads(xy, np.array([[0, 1, 2], [1, 3, 4], [0, 2, 4]]), +1.0)
+    # On flat ground, at any height, the triads' own planes are the ground plane.
+    flat = np.c_[xy, np.full(5, 37.0)]
+    np.testing.assert_allclose(triad_plane_descriptors(flat, r, triads), triad_descriptors(plane_conics(xy, r), triads),
+                               atol=1e-9)
+    # On a slope (rims in the plane z = 0.3 x - 0.2 y, as on a crater wall), the (x, y) conics are wrong and
+    # the triads' planes right: the image of the rims has the latter's invariants.
+    normal = np.array([-0.3, 0.2, 1.0]) / np.linalg.norm([-0.3, 0.2, 1.0])
+    slope = np.c_[xy, 0.3 * xy[:, 0] - 0.2 * xy[:, 1]]
+    R, t = nadir_pose(3000.0, 20, 30)
+    e, ok = project_crater_ellipses(slope, np.tile(normal, (5, 1)), r, K, R, t)
+    assert ok.all()
+    seen = triad_descriptors(ellipse_to_conic(e), triads)
+    np.testing.assert_allclose(triad_plane_descriptors(slope, r, triads), seen, atol=1e-7)
+    assert np.max(np.abs(triad_descriptors(plane_conics(xy, r), triads) - seen)) > 0.01
 
 
 def test_cyclic_rotation_shifts_the_pairs_and_keeps_the_triad_term():
