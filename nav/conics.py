@@ -24,6 +24,7 @@ __all__ = [
     "normalize_conic",
     "is_real_ellipse",
     "plane_conics",
+    "rims_seen_from_above",
     "rim_plane_bases",
     "project_circle",
     "project_craters",
@@ -212,6 +213,42 @@ def plane_conics(centers_xy, radii) -> np.ndarray:
     out[:, :2, 2] = out[:, 2, :2] = -xy * ir2[:, None]
     out[:, 2, 2] = np.einsum("ij,ij->i", xy, xy) * ir2 - 1.0
     return out
+
+
+def rims_seen_from_above(centers, normals, radii) -> np.ndarray:
+    """Conics in world (x, y) metres, shape (N, 3, 3), of rims seen from straight above.
+
+    Each rim circle (centre, unit normal of its plane, radius) is projected vertically onto z = 0: an
+    ellipse where the rim plane is tilted, ``(x - c)^T (M M^T)^-1 (x - c) = r^2`` with M the (x, y) rows
+    of the rim plane's axes (:func:`rim_plane_bases`). A level rim gives :func:`plane_conics`'s circle.
+    This is what a camera looking down sees of a tilted rim, up to the parallax of its height, which only
+    a known camera position could add.
+
+    Parameters
+    ----------
+    centers : array_like, shape (N, 3) or (N, 2)
+        Rim centres (a third column, if any, is ignored).
+    normals : array_like, shape (N, 3)
+        Normals of the rim planes, pointing up (z > 0).
+    radii : array_like, shape (N,)
+    """
+    A = plane_conics(centers, radii)
+    n = np.asarray(normals, dtype=float)
+    if n.shape != (len(A), 3) or not np.isfinite(n).all():
+        raise ValueError(f"normals: expected a finite ({len(A)}, 3) array, got shape {n.shape}")
+    n = n / np.linalg.norm(n, axis=1, keepdims=True)
+    if (n[:, 2] <= 1e-6).any():
+        raise ValueError("normals: expected rim planes facing up (normal z > 0), got an edge-on or upside-down one")
+    u, v = rim_plane_bases(n)
+    M = np.stack([u[:, :2], v[:, :2]], axis=-1)
+    # plane_conics's circle, [[I, -c], [-c^T, |c|^2 - r^2]] / r^2, with the shape I made (M M^T)^-1.
+    Q = np.linalg.inv(M @ np.swapaxes(M, 1, 2)) * A[:, :1, :1]
+    c = np.asarray(centers, dtype=float)[:, :2]
+    Qc = np.einsum("nij,nj->ni", Q, c)
+    A[:, :2, :2] = Q
+    A[:, :2, 2] = A[:, 2, :2] = -Qc
+    A[:, 2, 2] = np.einsum("ni,ni->n", c, Qc) - 1.0
+    return A
 
 
 def rim_plane_bases(normals) -> tuple[np.ndarray, np.ndarray]:

@@ -46,10 +46,10 @@ from scipy.spatial import cKDTree
 from scipy.stats import chi2, poisson
 
 from .catalogue import Catalogue
-from .conics import ellipse_to_conic, rim_ellipses, rim_plane_bases
+from .conics import ellipse_to_conic, rim_ellipses, rim_plane_bases, rims_seen_from_above
 from .crlb import perturbed_poses
 from .detect import Detections
-from .invariants import cyclic_rotations, ordered_triads, triad_descriptors, triad_plane_descriptors
+from .invariants import cyclic_rotations, ordered_triads, triad_descriptors
 from .pose import PoseEstimate, estimate_pose, solve_pnp_centres
 from .types import wrap_angle
 
@@ -329,11 +329,10 @@ class CatalogueIndex:
 
     Each crater forms triads with pairs of its ``neighbours`` nearest craters of at least
     ``min_size_ratio`` times its radius: the craters that are detected whenever it is (the image forms its
-    triads the same way, from detections at least as large). Each triad's rims are taken as circles in the
-    plane through their three centres (:func:`craternav.nav.invariants.triad_plane_conics`): on rough ground
-    their (x, y) positions alone put the descriptors off by the relief's parallax (for the true projected rims of
-    the descent scene's 2000 m frame, over 8 km of rough ground: median error 0.22 on (x, y), 0.10 in the
-    triads' planes).
+    triads the same way, from detections at least as large). Rims are taken as seen from straight above
+    (:func:`craternav.nav.conics.rims_seen_from_above`): where rim planes tilt, as on rough ground, their
+    (x, y) circles would put the descriptors off (for the true projected rims of the descent scene's
+    2000 m frame: median error 0.22 with circles, 0.07 seen from above).
 
     Parameters
     ----------
@@ -359,13 +358,14 @@ class CatalogueIndex:
         self.catalogue = catalogue
         xy = np.asarray(catalogue.centers[:, :2], dtype=float)
         r = np.asarray(catalogue.radii, dtype=float)
+        self.conics = rims_seen_from_above(catalogue.centers, catalogue.normals, r)
         self.xy_tree = cKDTree(xy)
         self.max_radius = float(r.max())
         nbr = _larger_neighbours(xy, r, int(neighbours), float(min_size_ratio))
         self.neighbours = nbr
         triads = _triads_from_neighbours(nbr)
         self.triads = ordered_triads(xy, triads, +1.0)
-        self.descriptors = triad_plane_descriptors(catalogue.centers, r, self.triads)
+        self.descriptors = triad_descriptors(self.conics, self.triads)
         finite = np.all(np.isfinite(self.descriptors), axis=1)
         self.triads, self.descriptors = self.triads[finite], self.descriptors[finite]
         self.tree = cKDTree(self.descriptors)

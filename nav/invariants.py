@@ -23,15 +23,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from .conics import normalize_conic, plane_conics, rim_plane_bases
+from .conics import normalize_conic
 
 __all__ = [
     "adjugate",
     "pair_invariant",
     "triad_invariants",
     "triad_descriptors",
-    "triad_plane_conics",
-    "triad_plane_descriptors",
     "ordered_triads",
     "cyclic_rotations",
     "DESCRIPTOR_SIZE",
@@ -78,45 +76,7 @@ def triad_descriptors(conics: np.ndarray, triads: np.ndarray) -> np.ndarray:
     if len(triads) == 0:
         return np.zeros((0, DESCRIPTOR_SIZE))
     C = np.asarray(conics, dtype=float)
-    return _descriptors(C[triads[:, 0]], C[triads[:, 1]], C[triads[:, 2]])
-
-
-def triad_plane_descriptors(centers, radii, triads) -> np.ndarray:
-    """:func:`triad_descriptors` of catalogue triads (T, 3), each triad's rims in its own plane
-    (:func:`triad_plane_conics`)."""
-    C = triad_plane_conics(centers, radii, triads)
-    return _descriptors(C[:, 0], C[:, 1], C[:, 2])
-
-
-def _descriptors(A_i, A_j, A_k) -> np.ndarray:
-    return np.arcsinh(triad_invariants(A_i, A_j, A_k))
-
-
-def triad_plane_conics(centers, radii, triads) -> np.ndarray:
-    """Conics (T, 3, 3, 3) of each triad's three rims as circles in the plane through their centres.
-
-    The invariants hold for coplanar conics; rims of a rough site are not on one plane, but any three rim
-    centres are. Each triad's plane has the upward normal ``n`` and axes ``u`` (world +x projected onto it;
-    +y where n is close to x) and ``v = n x u``, so that seen from above it keeps the world's handedness, as
-    :func:`ordered_triads` with ``clockwise_sign = +1`` assumes; its origin is the triad's first centre.
-    On a flat site these are the world (x, y) conics of the rims (:func:`craternav.nav.conics.plane_conics`).
-
-    Parameters
-    ----------
-    centers : ndarray, shape (N, 3)
-        Rim centres (world metres).
-    radii : ndarray, shape (N,)
-    triads : ndarray, shape (T, 3)
-        Indices into ``centers``.
-    """
-    t = np.asarray(triads, dtype=int).reshape(-1, 3)
-    P = np.asarray(centers, dtype=float)[t]
-    n = np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0])
-    n *= np.where(n[:, 2:3] < 0, -1.0, 1.0) / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
-    u, v = rim_plane_bases(n)
-    rel = P - P[:, :1]
-    xy = np.stack([np.einsum("tkd,td->tk", rel, u), np.einsum("tkd,td->tk", rel, v)], axis=-1)
-    return plane_conics(xy.reshape(-1, 2), np.asarray(radii, dtype=float)[t].reshape(-1)).reshape(len(t), 3, 3, 3)
+    return np.arcsinh(triad_invariants(C[triads[:, 0]], C[triads[:, 1]], C[triads[:, 2]]))
 
 
 def cyclic_rotations(triads: np.ndarray) -> np.ndarray:

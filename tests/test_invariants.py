@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from craternav.nav.conics import ellipse_to_conic, plane_conics, project_crater_ellipses
+from craternav.nav.conics import ellipse_to_conic, plane_conics, project_crater_ellipses, rims_seen_from_above
 from craternav.nav.invariants import (
     adjugate,
     cyclic_rotations,
@@ -13,7 +13,6 @@ from craternav.nav.invariants import (
     pair_invariant,
     triad_descriptors,
     triad_invariants,
-    triad_plane_descriptors,
 )
 from craternav.nav.synthetic import nadir_pose
 
@@ -59,26 +58,27 @@ def test_invariants_of_projected_rims_match_the_plane_under_tilted_views():
         np.testing.assert_allclose(triad_descriptors(ellipse_to_conic(e), img), d_world, atol=1e-8)
 
 
-def test_triad_plane_descriptors_are_those_of_the_image_of_rims_off_the_ground_plane():
-    rng = np.random.default_rng(5)
-    K = np.array([[1236.1, 0, 511.5], [0, 1236.1, 511.5], [0, 0, 1]])
-    xy = rng.uniform(-400, 400, (5, 2))
+def test_tilted_rims_seen_from_above_have_the_invariants_of_a_camera_looking_down():
+    # A camera far above (nearly orthographic, so heights give no parallax) sees tilted rims as ellipses:
+    # their triads' invariants are those of the rims seen from above, not of their (x, y) circles.
+    rng = np.random.default_rng(6)
+    K = np.array([[123610.0, 0, 511.5], [0, 123610.0, 511.5], [0, 0, 1]])
+    c = np.c_[rng.uniform(-400, 400, (5, 2)), rng.uniform(-60, 60, 5)]
     r = rng.uniform(30, 90, 5)
-    triads = ordered_triads(xy, np.array([[0, 1, 2], [1, 3, 4], [0, 2, 4]]), +1.0)
-    # On flat ground, at any height, the triads' own planes are the ground plane.
-    flat = np.c_[xy, np.full(5, 37.0)]
-    np.testing.assert_allclose(triad_plane_descriptors(flat, r, triads), triad_descriptors(plane_conics(xy, r), triads),
-                               atol=1e-9)
-    # On a slope (rims in the plane z = 0.3 x - 0.2 y, as on a crater wall), the (x, y) conics are wrong and
-    # the triads' planes right: the image of the rims has the latter's invariants.
-    normal = np.array([-0.3, 0.2, 1.0]) / np.linalg.norm([-0.3, 0.2, 1.0])
-    slope = np.c_[xy, 0.3 * xy[:, 0] - 0.2 * xy[:, 1]]
-    R, t = nadir_pose(3000.0, 20, 30)
-    e, ok = project_crater_ellipses(slope, np.tile(normal, (5, 1)), r, K, R, t)
+    tilt = np.radians(rng.uniform(5, 20, 5))
+    azimuth = rng.uniform(0, 2 * np.pi, 5)
+    normals = np.c_[np.sin(tilt) * np.cos(azimuth), np.sin(tilt) * np.sin(azimuth), np.cos(tilt)]
+    triads = ordered_triads(c[:, :2], np.array([[0, 1, 2], [1, 3, 4], [0, 2, 4]]), +1.0)
+    e, ok = project_crater_ellipses(c, normals, r, K, *nadir_pose(200_000.0))
     assert ok.all()
     seen = triad_descriptors(ellipse_to_conic(e), triads)
-    np.testing.assert_allclose(triad_plane_descriptors(slope, r, triads), seen, atol=1e-7)
-    assert np.max(np.abs(triad_descriptors(plane_conics(xy, r), triads) - seen)) > 0.01
+    np.testing.assert_allclose(triad_descriptors(rims_seen_from_above(c, normals, r), triads), seen, atol=2e-3)
+    assert np.max(np.abs(triad_descriptors(plane_conics(c, r), triads) - seen)) > 0.02
+    # A level rim is plane_conics's circle; an edge-on one is refused.
+    np.testing.assert_allclose(rims_seen_from_above(c, np.tile([0.0, 0, 1], (5, 1)), r), plane_conics(c, r),
+                               rtol=1e-12, atol=1e-15)
+    with pytest.raises(ValueError, match="normals"):
+        rims_seen_from_above(c, np.tile([1.0, 0, 0], (5, 1)), r)
 
 
 def test_cyclic_rotation_shifts_the_pairs_and_keeps_the_triad_term():
