@@ -284,9 +284,12 @@ def test_candidates_features_and_verifier_agree_with_detect(frames):
     # The mirror blend moves the fitted centres across the sun only (in each rim's own circle frame: in the
     # image too for the nearly circular rims of a nadir view), and leaves the rest of each rim.
     fr = frames[0]
-    e, _, _ = candidate_ellipses(fr.image, fr.sun_azimuth_image_deg)
-    fitted, _, _ = candidate_ellipses(fr.image, fr.sun_azimuth_image_deg, DetectorParams(mirror_symmetry=False))
+    e, sig, _ = candidate_ellipses(fr.image, fr.sun_azimuth_image_deg)
+    fitted, sig_fit, _ = candidate_ellipses(fr.image, fr.sun_azimuth_image_deg, DetectorParams(mirror_symmetry=False))
     np.testing.assert_array_equal(e[:, 2:], fitted[:, 2:])
+    # What the blend measured shrinks the centre's sigmas, and only theirs.
+    np.testing.assert_array_equal(sig[:, 2:], sig_fit[:, 2:])
+    assert np.all(sig[:, :2] <= sig_fit[:, :2] + 1e-12) and np.any(sig[:, :2] < 0.9 * sig_fit[:, :2])
     move = e[:, :2] - fitted[:, :2]
     az = math.radians(fr.sun_azimuth_image_deg)
     round_ = e[:, 3] > 0.95 * e[:, 2]
