@@ -20,7 +20,6 @@ from __future__ import annotations
 import math
 import sys
 
-import cv2
 import numpy as np
 
 from craternav.nav import detect
@@ -34,7 +33,8 @@ def cross_sun_errors(runs):
     for run in runs:
         for _, img, az, truth, _ in rendered_frames(run):
             e, sigma, _ = candidate_ellipses(img, az, DetectorParams(mirror_symmetry=False))
-            blurred = cv2.GaussianBlur(detect._normalise(img), (0, 0), DetectorParams().smoothing_px)
+            # The detector's own denoising (nav.detect), as its blend sees the image.
+            blurred = detect._gradients(detect._normalise(img), DetectorParams().smoothing_px)[2]
             shift, sd = mirror_symmetry_shift(blurred, e, az)
             p = np.array([-math.sin(math.radians(az)), math.cos(math.radians(az))])
             gate = match_gate(e, truth) & (2 * truth[None, :, 2] >= 20)

@@ -263,11 +263,12 @@ def _normalise(image) -> np.ndarray | None:
     return ((img - np.float32(lo)) / np.float32(hi - lo)).astype(np.float32)
 
 
-def _gradients(img: np.ndarray, smoothing_px: float) -> tuple[np.ndarray, np.ndarray]:
+def _gradients(img: np.ndarray, smoothing_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The image's gradients (x, y) after denoising, and the denoised image."""
     g = cv2.GaussianBlur(img, (0, 0), smoothing_px)
     gx = cv2.Scharr(g, cv2.CV_32F, 1, 0, scale=1.0 / 32.0)
     gy = cv2.Scharr(g, cv2.CV_32F, 0, 1, scale=1.0 / 32.0)
-    return gx, gy
+    return gx, gy, g
 
 
 def _pyramid(img: np.ndarray, levels: int) -> list[np.ndarray]:
@@ -399,13 +400,13 @@ def _estimate_sun(img, params) -> float | None:
                            else max(params.max_diameter_px / f, 9.0),
                            "max_candidates": min(params.max_candidates, SUN_CANDIDATES),
                            "n_rays": min(params.n_rays, SUN_RAYS), "mirror_symmetry": False})
-    gx, gy = _gradients(small, sp.smoothing_px)
-    axis = _sun_axis(gx, gy, sp, small.shape)
+    gradients = _gradients(small, sp.smoothing_px)
+    axis = _sun_axis(*gradients[:2], sp, small.shape)
     if axis is None:
         return None
     best = None
     for az in (axis, axis + 180.0):
-        det = _detect_illumination(small, az, sp, (gx, gy))
+        det = _detect_illumination(small, az, sp, gradients)
         total = float(np.sum(det.score))
         if best is None or total > best[0]:
             best = (total, az, det)
@@ -802,7 +803,7 @@ def _fit_candidates(img, sun_az, params, gradients=None):
     """Rim ellipses, their sigmas and verification features (:data:`FEATURE_NAMES`) of every blob
     candidate whose rim could be fitted: arrays (N, 5), (N, 5), (N, len(FEATURE_NAMES))."""
     none = np.zeros((0, 5)), np.zeros((0, 5)), np.zeros((0, len(FEATURE_NAMES)))
-    gx, gy = _gradients(img, params.smoothing_px) if gradients is None else gradients
+    gx, gy, smoothed = _gradients(img, params.smoothing_px) if gradients is None else gradients
     sun = np.array([math.cos(math.radians(sun_az)), math.sin(math.radians(sun_az))])
     cand = _candidates(img, gx, gy, sun, params)
     if len(cand) == 0:
@@ -882,7 +883,7 @@ def _fit_candidates(img, sun_az, params, gradients=None):
     e, sig = _canonical(e, sig)
     blend = np.zeros(len(e))
     if params.mirror_symmetry:
-        shift, sd_mirror = mirror_symmetry_shift(cv2.GaussianBlur(img, (0, 0), params.smoothing_px), e, sun_az)
+        shift, sd_mirror = mirror_symmetry_shift(smoothed, e, sun_az)
         # Inverse-variance blend across the sun: the fit's sigma there against the mirror estimate's.
         sd_fit2 = FIT_CROSS_SUN_SIGMA_FACTOR**2 * ((sig[:, 0] * sun[1]) ** 2 + (sig[:, 1] * sun[0]) ** 2)
         blend = sd_fit2 / (sd_fit2 + sd_mirror**2)
