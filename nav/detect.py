@@ -881,7 +881,6 @@ def _fit_candidates(img, sun_az, params, gradients=None):
     inflate = np.sqrt(np.maximum(1.0, RIM_CORRELATION_PX / spacing)) * SIGMA_MODEL_FACTOR
     sig = np.sqrt(np.clip(np.diagonal(cov, axis1=1, axis2=2), 0.0, None)) * inflate[:, None]
     e, sig = _canonical(e, sig)
-    blend = np.zeros(len(e))
     if params.mirror_symmetry:
         shift, sd_mirror = mirror_symmetry_shift(smoothed, e, sun_az)
         # Inverse-variance blend across the sun: the fit's sigma there against the mirror estimate's.
@@ -917,12 +916,14 @@ def _fit_candidates(img, sun_az, params, gradients=None):
         np.log(np.maximum(cross_sd * inflate, 1e-6) / a),
     ])
     feats = np.where(np.isfinite(feats), feats, 0.0)
-    # The blend measured the centre across the sun, where the fit knew least: there its variance shrinks by the
-    # blend's weight (the scalar Kalman update of diag(sig_x^2, sig_y^2) along perp), along the sun it stays the
-    # fit's. After the features, which describe the fit.
-    var = sig[:, :2] ** 2
-    spread = var * perp
-    sig[:, :2] = np.sqrt(np.maximum(var - blend[:, None] * spread**2 / np.maximum(spread @ perp, 1e-300)[:, None], 0.0))
+    if params.mirror_symmetry:
+        # The blend measured the centre across the sun, where the fit knew least: there its variance shrinks by
+        # the blend's weight (the scalar Kalman update of diag(sig_x^2, sig_y^2) along perp), along the sun it
+        # stays the fit's. After the features, which describe the fit.
+        var = sig[:, :2] ** 2
+        spread = var * perp
+        shrink = blend[:, None] * spread**2 / np.maximum(spread @ perp, 1e-300)[:, None]
+        sig[:, :2] = np.sqrt(np.maximum(var - shrink, 0.0))
     return e, sig, feats
 
 
