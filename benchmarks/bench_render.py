@@ -19,13 +19,14 @@ from craternav.render import Renderer, sun_direction
 
 
 def default_terrain():
-    """The default terrain's mesh from craternav.terrain, or a cratered fractal stand-in."""
+    """The default terrain's mesh and grid shape from craternav.terrain, or a cratered fractal stand-in."""
     try:
         from craternav.terrain import TerrainParams, generate
         tile = generate(TerrainParams(), seed=0)
-        return tile.mesh_arrays(), "craternav.terrain.generate(TerrainParams(), seed=0)"
+        return tile.mesh_arrays(), tile.dem.shape, "craternav.terrain.generate(TerrainParams(), seed=0)"
     except Exception as exc:  # noqa: BLE001 - any failure of the other room: say so and measure on the stand-in
-        return stand_in_terrain(1024, 2.0), f"stand-in fractal heightfield 1024^2 (terrain failed: {exc!r})"
+        return (stand_in_terrain(1024, 2.0), (1024, 1024),
+                f"stand-in fractal heightfield 1024^2 (terrain failed: {exc!r})")
 
 
 def stand_in_terrain(n: int, spacing_m: float):
@@ -131,11 +132,12 @@ def main():
     import drjit as dr
     import mitsuba as mi
 
-    (vertices, faces), source = default_terrain()
+    (vertices, faces), shape, source = default_terrain()
     size, spp, frames = 1024, 16, 3
     load_before = os.getloadavg()
     t0 = time.perf_counter()
-    renderer = Renderer(vertices, faces, width=size, height=size, spp=spp, bsdf="lunar_lambert", sun_model="disk")
+    renderer = Renderer(vertices, faces, width=size, height=size, spp=spp, bsdf="lunar_lambert", sun_model="disk",
+                        heightfield_shape=shape)
     t_build = time.perf_counter() - t0
     f = size / 2 / math.tan(math.radians(22.5))
     K = np.array([[f, 0, (size - 1) / 2], [0, f, (size - 1) / 2], [0, 0, 1.0]])

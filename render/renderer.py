@@ -26,6 +26,7 @@ import numpy as np
 
 from .bsdfs import make_bsdf_params, register_bsdfs
 from .geometry import camera_center, check_intrinsics, check_pose
+from .shadows import LIT, UNDECIDED, cell_states, heightfield_grid
 from .variant import select_variant
 
 #: Mean angular diameter of the Sun at 1 AU.
@@ -66,7 +67,19 @@ def sun_radiance_scale(irradiance_w_m2: float, half_angle_rad: float) -> float:
     return 2.0 * irradiance_w_m2 / (1.0 + math.cos(half_angle_rad))
 
 
-def surface_hit(scene, ray, active=True):
+def corner_normals(mesh):
+    """The vertex normals at each face's three corners, as 9 flat arrays (x, y, z of corner 0, then 1, 2).
+
+    With them `surface_hit` gathers a hit's normals by its face index alone: ~3 % of a frame less
+    than looking up the face's vertex indices first (on JIT variants; 36 bytes per face).
+    """
+    params = mi.traverse(mesh)
+    normals = np.asarray(params["vertex_normals"]).reshape(-1, 3)
+    faces = np.asarray(params["faces"]).reshape(-1, 3)
+    return tuple(mi.Float(np.ascontiguousarray(normals[faces[:, k], c])) for k in range(3) for c in range(3))
+
+
+def surface_hit(scene, ray, active=True, corners=None):
     """Where rays meet the scene's terrain mesh: validity, distance and unit shading normal.
 
     Embree's preliminary intersection plus the normal interpolated from the hit triangle's vertex
@@ -80,6 +93,10 @@ def surface_hit(scene, ray, active=True):
         A scene whose only shape is a triangle mesh.
     ray : mitsuba.Ray3f
         Rays with unit directions.
+    active : bool or mitsuba.Bool
+        Lanes to trace.
+    corners : tuple of 9 mitsuba.Float, optional
+        `corner_normals` of the mesh, where it has vertex normals: the same normals, gathered faster.
 
     Returns
     -------
@@ -93,11 +110,15 @@ def surface_hit(scene, ray, active=True):
     pi = scene.ray_intersect_preliminary(ray, True, active)
     valid = pi.is_valid()
     if mesh.has_vertex_normals():
+        if corners is None:
+            face = mesh.face_indices(pi.prim_index, valid)
+            n0, n1, n2 = (mesh.vertex_normal(face[k], valid) for k in range(3))
+        else:
+            g = [dr.gather(mi.Float, c, pi.prim_index, valid) for c in corners]
+            n0, n1, n2 = (mi.Vector3f(*g[3 * k:3 * k + 3]) for k in range(3))
         # Mitsuba's barycentric convention: p = (1 - b1 - b2) p0 + b1 p1 + b2 p2.
         b1, b2 = pi.prim_uv.x, pi.prim_uv.y
-        face = mesh.face_indices(pi.prim_index, valid)
-        n = dr.normalize(mesh.vertex_normal(face.x, valid) * (1.0 - b1 - b2)
-                         + mesh.vertex_normal(face.y, valid) * b1 + mesh.vertex_normal(face.z, valid) * b2)
+        n = dr.normalize(n0 * (1.0 - b1 - b2) + n1 * b1 + n2 * b2)
     else:
         n = mesh.face_normal(pi.prim_index, valid)
     return valid, pi.t, n
@@ -115,7 +136,8 @@ def register_integrator(variant: str) -> type:
         One Sun sample per camera sample, drawn uniformly over the disk's cone, with a shadow
         ray: the Sun is the only light, and its cone is far narrower than any BSDF lobe, so
         light sampling alone is the efficient estimator (no MIS needed). Sun direction, cone
-        and scale are opaque Dr.Jit variables set by `set_sun`.
+        and scale are opaque Dr.Jit variables set by `set_sun`. On a heightfield, `set_cells`
+        limits the shadow rays to the cells that the vertices' own rays leave undecided.
 
         References
         ----------
@@ -126,6 +148,20 @@ def register_integrator(variant: str) -> type:
         def __init__(self, props):
             mi.SamplingIntegrator.__init__(self, props)
             self.set_sun(np.array([0.0, 0.0, 1.0]), SOLAR_CONSTANT_W_M2, 0.0)
+            self.cells = None
+            self.corners = None  # the mesh's `corner_normals`, set by the Renderer
+
+        def set_cells(self, states, grid):
+            """Trace shadow rays only in the `UNDECIDED` cells of a heightfield (see `render.shadows`).
+
+            ``states`` is the (H - 1, W - 1) array of `render.shadows.cell_states`, ``grid`` the
+            ``(x0, dx, y0, dy)`` of `heightfield_grid`; None for either traces every shadow ray.
+            """
+            if states is None or grid is None:
+                self.cells = None
+                return
+            self.cells = mi.UInt32(np.ascontiguousarray(states, dtype=np.uint32).ravel())
+            self.cell_grid = tuple(float(g) for g in grid) + tuple(int(n) for n in states.shape)
 
         def set_sun(self, direction_w, irradiance_w_m2: float, half_angle_rad: float):
             d = np.asarray(direction_w, dtype=float)
@@ -134,7 +170,7 @@ def register_integrator(variant: str) -> type:
             self.scale = dr.opaque(mi.Float, sun_radiance_scale(irradiance_w_m2, half_angle_rad))
 
         def sample(self, scene, sampler, ray, medium=None, active=True):
-            valid, t, n = surface_hit(scene, ray, active)
+            valid, t, n = surface_hit(scene, ray, active, self.corners)
             return self.radiance(scene, sampler, ray, t, n, valid), valid, []
 
         def radiance(self, scene, sampler, ray, t, n, active):
@@ -155,9 +191,18 @@ def register_integrator(variant: str) -> type:
             # the triangle's plane wherever the two normals are less than 90 deg apart.
             p = ray(t)
             offset = (1.0 + dr.max(dr.abs(p))) * mi.math.RayEpsilon
+            shadow_ray = mi.Ray3f(p + n * offset, to_sun)
             # coherent=True: the lanes of an 8-ray packet are samples of one pixel, nearly the
             # same shadow ray; Embree's coherent mode makes them ~30 % cheaper than incoherent.
-            visible = lit & ~scene.ray_test(mi.Ray3f(p + n * offset, to_sun), True, lit)
+            if self.cells is None:
+                visible = lit & ~scene.ray_test(shadow_ray, True, lit)
+            else:
+                x0, dx, y0, dy, rows, cols = self.cell_grid
+                i = dr.clip(mi.Int32(dr.floor((p.y - y0) / dy)), 0, rows - 1)
+                j = dr.clip(mi.Int32(dr.floor((p.x - x0) / dx)), 0, cols - 1)
+                state = dr.gather(mi.UInt32, self.cells, mi.UInt32(i * cols + j), lit)
+                trace = lit & (state == UNDECIDED)
+                visible = lit & ((state == LIT) | (trace & ~scene.ray_test(shadow_ray, True, trace)))
             return dr.select(visible, value * self.scale, 0.0)
 
         def aov_names(self):
@@ -231,6 +276,10 @@ class Renderer:
         Angular diameter of the solar disk.
     smooth_normals : bool
         Interpolated vertex normals (True) or flat faces.
+    heightfield_shape : (int, int), optional
+        ``(H, W)`` where the vertices are a row-major H x W heightfield grid (as `craternav.terrain` writes
+        them): each frame then traces one shadow ray per vertex in view, and a sample's own shadow ray
+        only in the cells whose vertices disagree (`render.shadows`), which takes a quarter off a frame.
 
     Attributes
     ----------
@@ -244,7 +293,7 @@ class Renderer:
     def __init__(self, vertices_w, faces, *, width: int = 1024, height: int = 1024, spp: int = 16,
                  bsdf: str = "lunar_lambert", bsdf_params: dict | None = None,
                  sun_model: str = "disk", sun_angular_diameter_deg: float = SUN_ANGULAR_DIAMETER_DEG,
-                 smooth_normals: bool = True):
+                 smooth_normals: bool = True, heightfield_shape: tuple[int, int] | None = None):
         for name, value in (("width", width), ("height", height), ("spp", spp)):
             if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"{name}: expected a positive integer, got {value!r}")
@@ -268,6 +317,12 @@ class Renderer:
         self.sun_model = sun_model
         self.sun_half_angle_rad = (0.0 if sun_model == "directional"
                                    else math.radians(sun_angular_diameter_deg) / 2.0)
+        # The scalar variant traces one sample at a time: the vertices' rays would not pay there.
+        self._grid = (heightfield_grid(vertices, heightfield_shape)
+                      if heightfield_shape is not None and self._vectorised else None)
+        if self._grid is not None:
+            self._grid_shape = tuple(int(n) for n in heightfield_shape)
+            self._z_range = (float(vertices[:, 2].min()), float(vertices[:, 2].max()))
         faces = orient_faces_up(vertices, faces)
         self.scene = mi.load_dict({
             "type": "scene",
@@ -282,6 +337,8 @@ class Renderer:
             "terrain": self._build_mesh(vertices, faces, bsdf, dataclasses.asdict(params), smooth_normals),
         })
         self._integrator = self.scene.integrator()
+        if self._vectorised and smooth_normals:
+            self._integrator.corners = corner_normals(self.scene.shapes()[0])
         self._sampler = mi.load_dict({"type": "independent", "sample_count": self.spp})
         u, v = np.meshgrid(np.arange(self.width, dtype=np.float32), np.arange(self.height, dtype=np.float32))
         self._pixel_centres = (u.ravel(), v.ravel())
@@ -314,7 +371,7 @@ class Renderer:
         M, origin = self._opaque(m, center)
         d = M @ mi.Vector3f(mi.Float(u), mi.Float(v), 1.0)
         norm = dr.norm(d)
-        valid, t, n = surface_hit(self.scene, mi.Ray3f(origin, d / norm))
+        valid, t, n = surface_hit(self.scene, mi.Ray3f(origin, d / norm), True, self._integrator.corners)
         # The ray direction has z = 1 in the camera frame before normalisation (K's last row is
         # [0, 0, 1], R preserves length), so z-depth = distance / |K^-1 [u, v, 1]|.
         depth = dr.select(valid, t / norm, dr.nan)
@@ -369,6 +426,62 @@ class Renderer:
             d2, n2 = self._trace_pixels(m, center, us[pad] + 1.3e-3, vs[pad] + 0.7e-3)
             depth[vs, us], normals[vs, us] = d2[:len(us)], n2[:len(us)]
 
+    def _set_sun(self, sun, irradiance_w_m2, m, center):
+        """The Sun of the next frame; on a heightfield also the cells that its vertices' rays decide."""
+        self._integrator.set_sun(sun, irradiance_w_m2, self.sun_half_angle_rad)
+        if self._grid is not None:
+            self._integrator.set_cells(self._cell_states(sun, m, center), self._grid)
+
+    def _view_block(self, m, center) -> tuple[int, int, int, int]:
+        """Rows ``i0:i1`` and columns ``j0:j1`` of the heightfield's vertices that a frame can see, 3 to spare.
+
+        The frame's samples lie in its pixels' frustum between the lowest and the highest vertex, whose
+        ground plan is the hull of the corner rays' points at those two heights (and of the camera,
+        where it is lower than the highest vertex). A view that reaches the horizon sees all of it.
+        """
+        h, w = self._grid_shape
+        x0, dx, y0, dy = self._grid
+        rays = np.array([[u, v, 1.0] for u in (-0.5, self.width - 0.5) for v in (-0.5, self.height - 0.5)]) @ m.T
+        if np.any(rays[:, 2] >= 0):
+            return 0, h, 0, w
+        z_lo, z_hi = self._z_range
+        t = np.stack([np.maximum((z_hi - center[2]) / rays[:, 2], 0.0), (z_lo - center[2]) / rays[:, 2]])
+        ground = center[None, None, :2] + t[..., None] * rays[None, :, :2]
+        cols, rows = (ground[..., 0] - x0) / dx, (ground[..., 1] - y0) / dy
+        spare = 3
+        return (int(max(np.floor(rows.min()) - spare, 0)), int(min(np.ceil(rows.max()) + spare + 1, h)),
+                int(max(np.floor(cols.min()) - spare, 0)), int(min(np.ceil(cols.max()) + spare + 1, w)))
+
+    def _cell_states(self, sun, m, center) -> np.ndarray:
+        """`render.shadows.cell_states` of the cells in view, from two rays per vertex; the others undecided.
+
+        The rays leave each vertex just above it (a heightfield's outside is up) towards the lowest and
+        the highest point of the solar disk on its central azimuth (the same point for a directional Sun).
+        """
+        h, w = self._grid_shape
+        states = np.full((h - 1, w - 1), UNDECIDED, np.uint8)
+        i0, i1, j0, j1 = self._view_block(m, center)
+        if i1 - i0 < 2 or j1 - j0 < 2:
+            return states
+        index = (np.arange(i0, i1)[:, None] * w + np.arange(j0, j1)[None, :]).ravel()
+        p = self.scene.shapes()[0].vertex_position(mi.UInt32(index.astype(np.uint32)))
+        origin = mi.Point3f(p.x, p.y, p.z + (1.0 + dr.max(dr.abs(p))) * mi.math.RayEpsilon)
+        horizontal = np.hypot(sun[0], sun[1])
+        azimuth = sun[:2] / horizontal if horizontal > 1e-12 else np.array([0.0, 1.0])
+        elevation, half = math.asin(min(max(sun[2], -1.0), 1.0)), self.sun_half_angle_rad
+
+        def towards(el):
+            d = [azimuth[0] * math.cos(el), azimuth[1] * math.cos(el), math.sin(el)]
+            return mi.Vector3f(*[dr.opaque(mi.Float, float(x)) for x in d])
+
+        blocked_lo = self.scene.ray_test(mi.Ray3f(origin, towards(elevation - half)), True, True)
+        blocked_hi = (blocked_lo if half == 0 else
+                      self.scene.ray_test(mi.Ray3f(origin, towards(elevation + half)), True, blocked_lo))
+        dr.eval(blocked_lo, blocked_hi)
+        shape = (i1 - i0, j1 - j0)
+        states[i0:i1 - 1, j0:j1 - 1] = cell_states(~blocked_lo.numpy().reshape(shape), blocked_hi.numpy().reshape(shape))
+        return states
+
     def _surface_pass(self, m, center):
         """z-depth and normals at the pixel centres alone (a frame with the Sun below the horizon)."""
         depth, normals = self._trace_pixels(m, center, *self._pixel_centres)
@@ -405,7 +518,7 @@ class Renderer:
         d = M @ mi.Vector3f(mi.Float(pixel % self.width) + jitter.x, mi.Float(pixel // self.width) + jitter.y, 1.0)
         norm = dr.norm(d)
         ray = mi.Ray3f(origin, d / norm)
-        valid, t, normal = surface_hit(self.scene, ray)
+        valid, t, normal = surface_hit(self.scene, ray, True, self._integrator.corners)
         value = self._integrator.radiance(self.scene, self._sampler, ray, t, normal, valid)
         # z-depth = distance / |K^-1 [u, v, 1]| (see `_trace_pixels`).
         surface = [dr.select(valid, t / norm, dr.nan)] + [dr.select(valid, normal[k], dr.nan) for k in range(3)]
@@ -467,7 +580,7 @@ class Renderer:
             depth, normals = self._surface_pass(m, center)
             radiance = np.zeros((self.height, self.width), dtype=np.float32)
         else:
-            self._integrator.set_sun(sun, float(irradiance_w_m2), self.sun_half_angle_rad)
+            self._set_sun(sun, float(irradiance_w_m2), m, center)
             radiance, depth, normals = self._frame_pass(m, center, int(seed))
         if not np.isfinite(depth).any():
             raise ValueError(f"R_cw, t_cw: no terrain in view from world {np.round(center, 3).tolist()} m "
@@ -504,7 +617,8 @@ class Renderer:
         sensor_params["x_fov"] = 2.0 * math.degrees(math.atan(self.width / 2.0 / K[0, 0]))
         sensor_params.update()
         sun = np.asarray(sun_direction_w, dtype=float)
-        self._integrator.set_sun(sun / np.linalg.norm(sun), float(irradiance_w_m2), self.sun_half_angle_rad)
+        R, t = check_pose(R_cw, t_cw)
+        self._set_sun(sun / np.linalg.norm(sun), float(irradiance_w_m2), R.T @ np.linalg.inv(K), camera_center(R, t))
         image = mi.render(self.scene, spp=self.spp, seed=seed)
         return np.asarray(image)[..., 0]
 

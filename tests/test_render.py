@@ -357,12 +357,75 @@ def test_sun_disk_casts_penumbra_and_directional_sun_a_hard_shadow():
     assert _crossing(x, hard, 0.5) == pytest.approx(tip, abs=0.05)
 
 
+# -- Shadow rays only where a heightfield's vertices disagree -------------------------------------------------------
+
+
+def test_cell_states_need_the_whole_block_around_a_cell():
+    from craternav.render.shadows import DARK, LIT, UNDECIDED, cell_states
+
+    lit = np.ones((9, 8), bool)
+    lit[4, 5] = False
+    states = cell_states(lit, ~lit)
+    undecided = np.zeros((8, 7), bool)
+    undecided[2:6, 3:7] = True  # the cells whose 4 x 4 vertex blocks hold vertex (4, 5)
+    np.testing.assert_array_equal(states == UNDECIDED, undecided)
+    assert np.all(states[~undecided] == LIT)
+    assert np.all(cell_states(~lit & False, np.ones_like(lit)) == DARK)
+    with pytest.raises(ValueError, match="lit_lo, blocked_hi"):
+        cell_states(lit, lit[:, :-1])
+
+
+def test_heightfield_grid_reads_the_steps_and_refuses_other_meshes(bumpy):
+    from craternav.render.shadows import heightfield_grid
+    from craternav.terrain import TerrainParams, generate
+
+    tile = generate(TerrainParams(size_px=32, spacing_m=3.0, min_diameter_m=12.0), seed=1)
+    vertices, _ = tile.mesh_arrays()
+    x0, y0 = tile.origin_m
+    assert heightfield_grid(vertices, tile.dem.shape) == pytest.approx((x0, 3.0, y0, -3.0))
+    assert heightfield_grid(bumpy[0], (41, 41)) == pytest.approx((-200.0, 10.0, -200.0, 10.0))
+    with pytest.raises(ValueError, match="heightfield_shape"):
+        heightfield_grid(vertices, (16, 64))  # the right count, not the grid
+    with pytest.raises(ValueError, match="heightfield_shape"):
+        heightfield_grid(vertices[np.random.default_rng(0).permutation(len(vertices))], tile.dem.shape)
+    with pytest.raises(ValueError, match="heightfield_shape"):
+        heightfield_grid(vertices, (31, 32))
+
+
+@pytest.mark.parametrize("sun_model", ["disk", "directional"])
+def test_cells_decided_by_vertices_render_the_frame_that_every_shadow_ray_gives(sun_model):
+    from craternav.render.shadows import DARK, LIT, UNDECIDED
+
+    xs = np.linspace(-300.0, 300.0, 121)
+    X, Y = np.meshgrid(xs, xs)
+    z = (6 * np.sin(X / 23) * np.cos(Y / 31) + bowl_heights(X, Y, (40, -30), 90.0, 30.0)
+         + bowl_heights(X, Y, (-120, 100), 50.0, 15.0))
+    mesh = grid_mesh(xs, xs, z)
+    K = np.array([[90.0, 0, 39.5], [0, 90.0, 29.5], [0, 0, 1]])
+    R, t = look_at([-60.0, -250.0, 420.0], [0.0, 0.0, 0.0])
+    every = Renderer(*mesh, width=80, height=60, spp=8, sun_model=sun_model)
+    cells = Renderer(*mesh, width=80, height=60, spp=8, sun_model=sun_model, heightfield_shape=z.shape)
+    for azimuth, elevation in [(100.0, 12.0), (250.0, 30.0)]:
+        sun = sun_direction(azimuth, elevation)
+        reference = every.render(K, R, t, sun, seed=4).radiance
+        assert np.mean(reference == 0) > 0.05  # shadows to decide
+        # Equal but for the rounding of two kernels and the few samples in shadows too thin to reach a
+        # vertex (render.shadows): 2-3 of these 4800 pixels, on 5 m cells under a grazing Sun.
+        differ = np.abs(cells.render(K, R, t, sun, seed=4).radiance - reference) > 1e-5 * reference.max()
+        assert differ.mean() < 1e-3
+        m, center = R.T @ np.linalg.inv(K), -R.T @ t
+        i0, i1, j0, j1 = cells._view_block(m, center)
+        counts = np.bincount(cells._cell_states(sun, m, center)[i0:i1 - 1, j0:j1 - 1].ravel(), minlength=3)
+        assert counts[LIT] > 2 * counts[UNDECIDED] and counts[DARK] > 0  # most cells decided
+
+
 # -- Speed: the scene is built once ---------------------------------------------------------------------------------
 
 
-def test_frames_reuse_compiled_kernels(bumpy):
+@pytest.mark.parametrize("heightfield_shape", [None, (41, 41)])
+def test_frames_reuse_compiled_kernels(bumpy, heightfield_shape):
     vertices, faces = bumpy
-    renderer = Renderer(vertices, faces, width=32, height=32, spp=2)
+    renderer = Renderer(vertices, faces, width=32, height=32, spp=2, heightfield_shape=heightfield_shape)
     K1 = np.array([[40.0, 0, 15.5], [0, 40.0, 15.5], [0, 0, 1]])
     K2 = np.array([[45.0, 1.0, 14.0], [0, 38.0, 16.0], [0, 0, 1]])
     R1, t1 = look_at([-150.0, -200.0, 250.0], [0.0, 0.0, 0.0])
