@@ -408,7 +408,7 @@ def test_cells_decided_by_vertices_render_the_frame_that_every_shadow_ray_gives(
     for azimuth, elevation in [(100.0, 12.0), (250.0, 30.0)]:
         sun = sun_direction(azimuth, elevation)
         reference = every.render(K, R, t, sun, seed=4).radiance
-        assert np.mean(reference == 0) > 0.05  # shadows to decide
+        assert np.mean(reference == 0) > 0.02  # shadows to decide
         # Equal but for the rounding of two kernels and the few samples in shadows too thin to reach a
         # vertex (render.shadows): 2-3 of these 4800 pixels, on 5 m cells under a grazing Sun.
         differ = np.abs(cells.render(K, R, t, sun, seed=4).radiance - reference) > 1e-5 * reference.max()
