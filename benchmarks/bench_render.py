@@ -1,5 +1,9 @@
 """Seconds per 1024 x 1024 frame (16 spp) of the default terrain, and the ratio to a bare mi.render.
 
+The renderer is given the terrain's grid (``heightfield_shape``), as `craternav run` gives it, so that
+shadow rays are traced only where the vertices' rays leave a cell undecided; the same frames with every
+shadow ray traced are timed beside it, with the count of pixels in which the two differ.
+
 Targets on the 2-core machine (LLVM variant): <= 1.5 s per frame, ratio <= 1.15. Wall and CPU time
 (all threads) are printed with the load average: the machine is shared, and CPU time is the steadier
 figure; on an idle 2-core machine the wall time is about half the CPU time. Also printed: stock
@@ -155,6 +159,12 @@ def main():
     t_first = time.perf_counter() - t0
     ours = timed(lambda k: renderer.render(K, *poses[k], seed=k), frames)
     bare = timed(lambda k: renderer.bare_render(K, *poses[k], seed=k), frames)
+    every = Renderer(vertices, faces, width=size, height=size, spp=spp, bsdf="lunar_lambert", sun_model="disk")
+    every.render(K, *poses[0], seed=0)
+    traced = timed(lambda k: every.render(K, *poses[k], seed=k), frames)
+    sample = [r.render(K, *poses[1], seed=1).radiance for r in (renderer, every)]
+    differ = int(np.sum(np.abs(sample[0] - sample[1]) > 1e-5 * sample[1].max()))
+    del every
     primary, primary_shadow = ray_floors(renderer, K, *poses[1])
     stock = stock_direct(vertices, faces, K, *poses[1], size, spp)
     load_after = os.getloadavg()
@@ -165,6 +175,8 @@ def main():
     print(f"scene build: {t_build:.2f} s; first (compiling) frame: {t_first:.2f} s")
     print(f"render {size}x{size} @ {spp} spp: {ours[0]:.2f} s/frame wall (target <= 1.5 s on LLVM), "
           f"{ours[1]:.2f} s CPU")
+    print(f"the same with every sample's shadow ray traced (no heightfield_shape): {traced[0]:.2f} s/frame wall, "
+          f"{traced[1]:.2f} s CPU; pixels that differ by more than 1e-5 of the peak: {differ} of {size * size}")
     print(f"bare mi.render of the same scene: {bare[0]:.2f} s/frame wall, {bare[1]:.2f} s CPU")
     print(f"ratio render / bare mi.render: {ours[0] / bare[0]:.3f} wall, {ours[1] / bare[1]:.3f} CPU (target <= 1.15)")
     print(f"stock Mitsuba (direct integrator, directional emitter, diffuse BSDF, same mesh and view): "

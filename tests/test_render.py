@@ -453,7 +453,7 @@ def test_surface_hit_matches_mitsuba_surface_interaction(bumpy):
     # The renderer's reduced hit record against Mitsuba's own compute_surface_interaction.
     import mitsuba as mi
 
-    from craternav.render.renderer import surface_hit
+    from craternav.render.renderer import corner_normals, surface_hit
 
     vertices, faces = bumpy
     rng = np.random.default_rng(4)
@@ -471,6 +471,10 @@ def test_surface_hit_matches_mitsuba_surface_interaction(bumpy):
         np.testing.assert_allclose(np.asarray(t)[ok], np.asarray(si.t)[ok], rtol=1e-6)
         np.testing.assert_allclose(np.stack([np.asarray(c) for c in n], 1)[ok],
                                    np.stack([np.asarray(c) for c in si.sh_frame.n], 1)[ok], atol=2e-6)
+        if smooth:  # the same normals gathered by face index
+            n_corners = surface_hit(scene, ray, True, corner_normals(scene.shapes()[0]))[2]
+            np.testing.assert_allclose(np.stack([np.asarray(c) for c in n_corners], 1)[ok],
+                                       np.stack([np.asarray(c) for c in n], 1)[ok], atol=1e-6)
 
 
 def test_depth_and_normals_do_not_depend_on_the_seed(bumpy):
