@@ -6,10 +6,12 @@ and hands them to the scene's integrator; camera, Sun and seed enter the kernels
 Dr.Jit variables, so frames after the first reuse the compiled kernels.
 
 Where a frame's time goes (1024 x 1024 at 16 spp, default terrain, LLVM on 2 cores): nearly all of it
-in Embree, ~55 % on the primary rays and ~30 % on the shadow rays; shading is a few per cent. Hence
-one kernel per frame that traces, shades and records the depth and normal at the pixel centres
-(`Renderer._frame_pass`), and a hit record with only what the Sun integrator reads (`surface_hit`)
-instead of Mitsuba's full surface interaction (~8 % of the frame).
+in Embree. Tracing every sample's shadow ray, ~55 % goes to the primary rays and ~30 % to the shadow
+rays; shading is a few per cent. Hence one kernel per frame that traces, shades and records the depth
+and normal at the pixel centres (`Renderer._frame_pass`), a hit record with only what the Sun
+integrator reads (`surface_hit`) instead of Mitsuba's full surface interaction (~8 % of the frame),
+and, on a heightfield, shadow rays only in the cells that the vertices' own rays leave undecided
+(`render.shadows`: 1.5 s a frame instead of 2.0-2.1 s, ~5 % of it on the vertices' rays).
 """
 
 from __future__ import annotations
