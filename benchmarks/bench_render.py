@@ -164,7 +164,6 @@ def main():
     traced = timed(lambda k: every.render(K, *poses[k], seed=k), frames)
     sample = [r.render(K, *poses[1], seed=1).radiance for r in (renderer, every)]
     differ = int(np.sum(np.abs(sample[0] - sample[1]) > 1e-5 * sample[1].max()))
-    del every
     primary, primary_shadow = ray_floors(renderer, K, *poses[1])
     stock = stock_direct(vertices, faces, K, *poses[1], size, spp)
     load_after = os.getloadavg()
