@@ -157,11 +157,8 @@ def register_integrator(variant: str) -> type:
             """Trace shadow rays only in the `UNDECIDED` cells of a heightfield (see `render.shadows`).
 
             ``states`` is the (H - 1, W - 1) array of `render.shadows.cell_states`, ``grid`` the
-            ``(x0, dx, y0, dy)`` of `heightfield_grid`; None for either traces every shadow ray.
+            ``(x0, dx, y0, dy)`` of `heightfield_grid`.
             """
-            if states is None or grid is None:
-                self.cells = None
-                return
             self.cells = mi.UInt32(np.ascontiguousarray(states, dtype=np.uint32).ravel())
             self.cell_grid = tuple(float(g) for g in grid) + tuple(int(n) for n in states.shape)
 
@@ -319,9 +316,9 @@ class Renderer:
         self.sun_model = sun_model
         self.sun_half_angle_rad = (0.0 if sun_model == "directional"
                                    else math.radians(sun_angular_diameter_deg) / 2.0)
-        # The scalar variant traces one sample at a time: the vertices' rays would not pay there.
-        self._grid = (heightfield_grid(vertices, heightfield_shape)
-                      if heightfield_shape is not None and self._vectorised else None)
+        self._grid = None if heightfield_shape is None else heightfield_grid(vertices, heightfield_shape)
+        if not self._vectorised:
+            self._grid = None  # one sample at a time from Python: the vertices' rays would not pay
         if self._grid is not None:
             self._grid_shape = tuple(int(n) for n in heightfield_shape)
             self._z_range = (float(vertices[:, 2].min()), float(vertices[:, 2].max()))

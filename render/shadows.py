@@ -6,10 +6,11 @@ One shadow ray per mesh vertex towards the disk's lowest point, and one towards 
 first is blocked, decide a cell when every vertex around it agrees; the integrator then traces a
 sample's own shadow ray only in the cells left undecided, along the shadows' edges.
 
-Measured on the default terrain (1024 x 1024 frames at 2000 m, 16 spp, sun 15-45 deg): 0-5 % of
-the samples fall in undecided cells, and 0-26 of the 16.8 M samples get another visibility than
-their own shadow ray gives (507 at 5 deg, where a fifth of the ground is in shadow): shadows too thin
-to reach any of the 16 vertices around a cell.
+Counted sample by sample on the default terrain (1024 x 1024 frames at 2000 m, 16 spp, sun 15-45 deg):
+0-5 % of the samples fall in undecided cells, and 0-26 of the 16.8 M samples get another visibility
+than their own shadow ray gives (507 at 5 deg, where a fifth of the ground is in shadow): shadows too
+thin to reach any of the 16 vertices around a cell. `benchmarks/bench_render.py` prints how many
+pixels of its frame differ from the frame with every shadow ray traced.
 """
 
 from __future__ import annotations
@@ -52,8 +53,8 @@ def heightfield_grid(vertices_w, shape) -> tuple[float, float, float, float]:
                and np.allclose(x, x0 + dx * np.arange(w)[None, :], rtol=0, atol=tol * max(w, h))
                and np.allclose(y, y0 + dy * np.arange(h)[:, None], rtol=0, atol=tol * max(w, h)))
     if not regular:
-        raise ValueError(f"heightfield_shape: the vertices are not a row-major {h} x {w} grid with x along rows "
-                         "and y along columns at uniform steps")
+        raise ValueError(f"heightfield_shape: the vertices are not a row-major {h} x {w} grid (x stepping along "
+                         "each row, y from row to row, at uniform steps)")
     return float(x0), float(dx), float(y0), float(dy)
 
 

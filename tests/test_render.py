@@ -390,6 +390,8 @@ def test_heightfield_grid_reads_the_steps_and_refuses_other_meshes(bumpy):
         heightfield_grid(vertices[np.random.default_rng(0).permutation(len(vertices))], tile.dem.shape)
     with pytest.raises(ValueError, match="heightfield_shape"):
         heightfield_grid(vertices, (31, 32))
+    with pytest.raises(ValueError, match="heightfield_shape"):
+        Renderer(*bumpy, width=8, height=8, spp=1, heightfield_shape=(41, 40))
 
 
 @pytest.mark.parametrize("sun_model", ["disk", "directional"])
