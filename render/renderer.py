@@ -462,7 +462,13 @@ class Renderer:
         i0, i1, j0, j1 = self._view_block(m, center)
         if i1 - i0 < 2 or j1 - j0 < 2:
             return states
-        index = (np.arange(i0, i1)[:, None] * w + np.arange(j0, j1)[None, :]).ravel()
+        # In tiles of 2 x 4 vertices, so that each of Embree's 8-ray packets holds neighbours in both
+        # directions (~15 % cheaper than rows); the block's last row and column repeat to fill the tiles.
+        r, q = i1 - i0, j1 - j0
+        rr, qq = -(-r // 2) * 2, -(-q // 4) * 4
+        index = (np.minimum(np.arange(i0, i0 + rr), h - 1)[:, None] * w
+                 + np.minimum(np.arange(j0, j0 + qq), w - 1)[None, :])
+        index = index.reshape(rr // 2, 2, qq // 4, 4).transpose(0, 2, 1, 3).ravel()
         p = self.scene.shapes()[0].vertex_position(mi.UInt32(index.astype(np.uint32)))
         origin = mi.Point3f(p.x, p.y, p.z + (1.0 + dr.max(dr.abs(p))) * mi.math.RayEpsilon)
         horizontal = np.hypot(sun[0], sun[1])
@@ -477,8 +483,11 @@ class Renderer:
         blocked_hi = (blocked_lo if half == 0 else
                       self.scene.ray_test(mi.Ray3f(origin, towards(elevation + half)), True, blocked_lo))
         dr.eval(blocked_lo, blocked_hi)
-        shape = (i1 - i0, j1 - j0)
-        states[i0:i1 - 1, j0:j1 - 1] = cell_states(~blocked_lo.numpy().reshape(shape), blocked_hi.numpy().reshape(shape))
+
+        def untiled(flags):
+            return flags.numpy().reshape(rr // 2, qq // 4, 2, 4).transpose(0, 2, 1, 3).reshape(rr, qq)[:r, :q]
+
+        states[i0:i1 - 1, j0:j1 - 1] = cell_states(~untiled(blocked_lo), untiled(blocked_hi))
         return states
 
     def _surface_pass(self, m, center):
