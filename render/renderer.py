@@ -287,6 +287,9 @@ class Renderer:
         same size and spp (used by `bare_render`).
     variant : str
         The Mitsuba variant in use.
+    shadow_cells : bool
+        Whether shadow rays are traced only in the cells that the vertices leave undecided (a
+        `heightfield_shape` on a JIT variant) rather than for every sample.
     """
 
     def __init__(self, vertices_w, faces, *, width: int = 1024, height: int = 1024, spp: int = 16,
@@ -319,6 +322,7 @@ class Renderer:
         self._grid = None if heightfield_shape is None else heightfield_grid(vertices, heightfield_shape)
         if not self._vectorised:
             self._grid = None  # one sample at a time from Python: the vertices' rays would not pay
+        self.shadow_cells = self._grid is not None
         if self._grid is not None:
             self._grid_shape = tuple(int(n) for n in heightfield_shape)
             self._z_range = (float(vertices[:, 2].min()), float(vertices[:, 2].max()))

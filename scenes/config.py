@@ -145,9 +145,14 @@ class SunSpec(_Spec):
 
 
 class RenderSpec(_Spec):
+    """How frames are rendered. ``shadow_rays = "cells"`` traces a sample's shadow ray only where the terrain's
+    vertices disagree about the Sun (`craternav.render.shadows`, a quarter of a frame's time saved); ``"every"``
+    traces one for every sample, the reference the cells are measured against."""
+
     spp: Annotated[int, Field(ge=1, le=65536)] = 16
     bsdf: str = "lunar_lambert"
     bsdf_params: dict[str, Any] = {}
+    shadow_rays: Literal["cells", "every"] = "cells"
 
 
 class MapSpec(_Spec):

@@ -112,7 +112,7 @@ def load_world(scene_path: str | Path, terrain_dir: str | Path) -> World:
     vertices, faces = tile.mesh_arrays()
     renderer = Renderer(vertices, faces, width=m.camera.width, height=m.camera.height, spp=m.render.spp,
                         bsdf=m.render.bsdf, bsdf_params=dict(m.render.bsdf_params), sun_model=m.sun.model,
-                        heightfield_shape=tile.dem.shape)
+                        heightfield_shape=tile.dem.shape if m.render.shadow_rays == "cells" else None)
     truth = read_catalogue_csv(Path(terrain_dir) / "craters.csv")
     drawn = tile.catalogue.subset(tile.catalogue.in_tile & ~tile.catalogue.destroyed & ~tile.catalogue.erased)
     on_dem = Catalogue(drawn.id, drawn.centers, drawn.normals, drawn.radius)

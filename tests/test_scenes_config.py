@@ -45,6 +45,7 @@ def test_default_scene_is_table1_camera():
     ({"trajectory": {"kind": "spiral"}}, "trajectory.kind"),
     ({"trajectory": {"altitude_range_m": [3000, 1000]}}, "trajectory"),
     ({"render": {"spp": 0}}, "render.spp"),
+    ({"render": {"shadow_rays": "some"}}, "render.shadow_rays"),
     ({"nav": {"map": {"missing_frac": 1.5}}}, "nav.map.missing_frac"),
     ({"nav": {"detector": "magic"}}, "nav.detector"),
     ({"colour": 3}, "colour"),

@@ -12,6 +12,7 @@ import pytest
 
 from craternav.scenes.cli import main
 from craternav.scenes.dataset import build_dataset
+from craternav.scenes.pipeline import load_world
 from craternav.scenes.runner import run_scene
 
 TINY = """
@@ -241,3 +242,21 @@ def test_a_crashed_worker_loses_only_its_own_frame():
     assert [r[0] for r in results] == [0, 1, 2, 3]
     assert [r[1] for r in results] == ["done", None, "done", "done"]
     assert "crashed" in results[1][4]
+
+
+def test_every_shadow_ray_traced_gives_the_frames_of_the_cells(tiny, ran, tmp_path):
+    # `shadow_rays = "every"` is the reference that the default's cells are measured against (render.shadows).
+    path = tmp_path / "every.toml"
+    path.write_text(TINY.replace("[render]\nspp = 2", "[render]\nspp = 2\nshadow_rays = \"every\""))
+    summary = run_scene(path, tmp_path / "out", progress=False, report=False)
+    assert summary["failed_frames"] == 0
+    out, _ = ran
+    assert not load_world(path, tmp_path / "out" / "terrain").renderer.shadow_cells
+    assert load_world(tiny, out / "terrain").renderer.shadow_cells
+    pngs = sorted((out / "frames").glob("*.png"))
+    assert pngs
+    for png in pngs:
+        cells = cv2.imread(str(png), cv2.IMREAD_UNCHANGED).astype(int)
+        every = cv2.imread(str(tmp_path / "out" / "frames" / png.name), cv2.IMREAD_UNCHANGED).astype(int)
+        assert cells.std() > 0
+        assert np.mean(np.abs(cells - every) > 1) < 1e-3  # equal but for rounding and thin-shadow samples
