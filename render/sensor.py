@@ -20,6 +20,7 @@ References
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -173,11 +174,20 @@ def auto_exposure_s(radiance, params: SensorParams) -> float:
 
 
 def fixed_pattern(shape: tuple[int, int], params: SensorParams) -> tuple[np.ndarray, np.ndarray]:
-    """The camera's PRNU gain map (mean 1) and DSNU offset map (electrons), from `pattern_seed`."""
-    rng = np.random.default_rng([params.pattern_seed, 1288])
-    gain = 1.0 + params.prnu * rng.standard_normal(shape) if params.prnu > 0 else np.ones(shape)
-    offset = params.dsnu_e * rng.standard_normal(shape) if params.dsnu_e > 0 else np.zeros(shape)
-    return np.maximum(gain, 0.0), offset
+    """The camera's PRNU gain map (mean 1) and DSNU offset map (electrons), from `pattern_seed`.
+
+    Both read-only: a camera's pattern is drawn once and kept for its frames (~40 ms at 1024 x 1024).
+    """
+    return _pattern(tuple(int(n) for n in shape), params.prnu, params.dsnu_e, params.pattern_seed)
+
+
+@lru_cache(maxsize=4)
+def _pattern(shape, prnu, dsnu_e, pattern_seed):
+    rng = np.random.default_rng([pattern_seed, 1288])
+    gain = np.maximum(1.0 + prnu * rng.standard_normal(shape), 0.0) if prnu > 0 else np.ones(shape)
+    offset = dsnu_e * rng.standard_normal(shape) if dsnu_e > 0 else np.zeros(shape)
+    gain.flags.writeable = offset.flags.writeable = False
+    return gain, offset
 
 
 def expose(radiance, params: SensorParams, seed: int = 0) -> np.ndarray:

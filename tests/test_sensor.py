@@ -83,6 +83,10 @@ def test_fixed_pattern_noise_is_fixed_across_frames():
     p = _params(prnu=0.02, dsnu_e=5.0, pattern_seed=3)
     gain, offset = fixed_pattern((128, 128), p)
     assert gain.std() == pytest.approx(0.02, rel=0.05)
+    again = fixed_pattern((128, 128), SensorParams(**p.__dict__))
+    assert again[0] is gain and not gain.flags.writeable  # drawn once per camera, and safe to share
+    other = fixed_pattern((128, 128), SensorParams(**{**p.__dict__, "pattern_seed": 4}))[0]
+    assert np.corrcoef(other.ravel(), gain.ravel())[0, 1] < 0.1
     assert offset.std() == pytest.approx(5.0, rel=0.05)
     radiance = np.full((128, 128), _radiance_for_electrons(20000.0, p))
     frames = np.stack([expose(radiance, p, seed=s).astype(float) for s in range(6)])
