@@ -201,7 +201,10 @@ def register_integrator(variant: str) -> type:
                 j = dr.clip(mi.Int32(dr.floor((p.x - x0) / dx)), 0, cols - 1)
                 state = dr.gather(mi.UInt32, self.cells, mi.UInt32(i * cols + j), lit)
                 trace = lit & (state == UNDECIDED)
-                visible = lit & ((state == LIT) | (trace & ~scene.ray_test(shadow_ray, True, trace)))
+                # A symbolic branch rather than a mask: packets with no lane to trace skip Embree (~1 % of a frame).
+                blocked = dr.if_stmt((shadow_ray,), trace, lambda r: scene.ray_test(r, True, True),
+                                     lambda r: mi.Bool(False), mode="symbolic")
+                visible = lit & ((state == LIT) | (trace & ~blocked))
             return dr.select(visible, value * self.scale, 0.0)
 
         def aov_names(self):
