@@ -11,7 +11,7 @@ rays; shading is a few per cent. Hence one kernel per frame that traces, shades 
 and normal at the pixel centres (`Renderer._frame_pass`), a hit record with only what the Sun
 integrator reads (`surface_hit`) instead of Mitsuba's full surface interaction (~8 % of the frame),
 and, on a heightfield, shadow rays only in the cells that the vertices' own rays leave undecided
-(`render.shadows`: 1.5 s a frame instead of 2.0-2.1 s, ~5 % of it on the vertices' rays).
+(`render.shadows`: 1.5 s a frame instead of 1.9-2.1 s, ~5 % of it on the vertices' rays).
 """
 
 from __future__ import annotations
