@@ -172,7 +172,7 @@ def main():
           f"{dr.thread_count()} Dr.Jit threads on {os.cpu_count()} CPUs; "
           f"load average {load_before[0]:.1f} before, {load_after[0]:.1f} after")
     print(f"scene build: {t_build:.2f} s; first (compiling) frame: {t_first:.2f} s")
-    print(f"render {size}x{size} @ {spp} spp: {ours[0]:.2f} s/frame wall (target <= 1.5 s on LLVM), "
+    print(f"render {size}x{size} @ {spp} spp: {ours[0]:.3f} s/frame wall (target <= 1.5 s on LLVM), "
           f"{ours[1]:.2f} s CPU")
     print(f"the same with every sample's shadow ray traced (no heightfield_shape): {traced[0]:.2f} s/frame wall, "
           f"{traced[1]:.2f} s CPU; pixels that differ by more than 1e-5 of the peak: {differ} of {size * size}")
