@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from craternav.render import (Renderer, crater_id_mask, mitsuba_camera_to_world, select_variant, sun_direction)
+from craternav.render import (Renderer, backproject_depth, crater_id_mask, mitsuba_camera_to_world, select_variant,
+                               sun_direction)
 
 # -- Test scenes ------------------------------------------------------------------------------------------------
 
@@ -417,6 +418,12 @@ def test_cells_decided_by_vertices_render_the_frame_that_every_shadow_ray_gives(
         assert differ.mean() < 1e-3
         m, center = R.T @ np.linalg.inv(K), -R.T @ t
         i0, i1, j0, j1 = cells._view_block(m, center)
+        # Every surface point of the frame lies in a cell of the vertex block that was traced.
+        depth = cells.render(K, R, t, sun, seed=4).depth
+        x, y = backproject_depth(depth, K, R, t)[..., :2].reshape(-1, 2)[np.isfinite(depth).ravel()].T
+        rows, cols = np.floor((y - xs[0]) / (xs[1] - xs[0])), np.floor((x - xs[0]) / (xs[1] - xs[0]))
+        assert rows.min() >= i0 and rows.max() < i1 - 1 and cols.min() >= j0 and cols.max() < j1 - 1
+        assert (i1 - i0) * (j1 - j0) < 0.9 * z.size  # and the block is not the whole grid
         counts = np.bincount(cells._cell_states(sun, m, center)[i0:i1 - 1, j0:j1 - 1].ravel(), minlength=3)
         assert counts[LIT] > 2 * counts[UNDECIDED] and counts[DARK] > 0  # most cells decided
 
