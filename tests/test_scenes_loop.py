@@ -259,4 +259,6 @@ def test_every_shadow_ray_traced_gives_the_frames_of_the_cells(tiny, ran, tmp_pa
         cells = cv2.imread(str(png), cv2.IMREAD_UNCHANGED).astype(int)
         every = cv2.imread(str(tmp_path / "out" / "frames" / png.name), cv2.IMREAD_UNCHANGED).astype(int)
         assert cells.std() > 0
-        assert np.mean(np.abs(cells - every) > 1) < 1e-3  # equal but for rounding and thin-shadow samples
+        # Equal but for rounding: no thin-shadow sample differs in these frames (one that did would also redraw
+        # the shot noise of every pixel after it, as the Poisson draws take a varying count of random numbers).
+        assert np.mean(np.abs(cells - every) > 1) < 1e-3
