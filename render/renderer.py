@@ -81,6 +81,12 @@ def corner_normals(mesh):
     return tuple(mi.Float(np.ascontiguousarray(normals[faces[:, k], c])) for k in range(3) for c in range(3))
 
 
+def spawn_offset(p):
+    """Distance (m) that rays leaving surface points ``p`` start off the surface: Mitsuba's ``spawn_ray`` offset,
+    relative to the points' magnitude so that float rounding cannot put the origin behind the surface."""
+    return (1.0 + dr.max(dr.abs(p))) * mi.math.RayEpsilon
+
+
 def surface_hit(scene, ray, active=True, corners=None):
     """Where rays meet the scene's terrain mesh: validity, distance and unit shading normal.
 
@@ -186,11 +192,10 @@ def register_integrator(variant: str) -> type:
             wo = frame.to_local(to_sun)
             lit = active & (mi.Frame3f.cos_theta(wo) > 0) & (mi.Frame3f.cos_theta(si.wi) > 0)
             value = scene.shapes()[0].bsdf().eval(mi.BSDFContext(), si, wo, lit)
-            # Mitsuba's spawn_ray offset; along the shading normal, which is on the lit side of
-            # the triangle's plane wherever the two normals are less than 90 deg apart.
+            # Along the shading normal, which is on the lit side of the triangle's plane wherever the
+            # two normals are less than 90 deg apart.
             p = ray(t)
-            offset = (1.0 + dr.max(dr.abs(p))) * mi.math.RayEpsilon
-            shadow_ray = mi.Ray3f(p + n * offset, to_sun)
+            shadow_ray = mi.Ray3f(p + n * spawn_offset(p), to_sun)
             # coherent=True: the lanes of an 8-ray packet are samples of one pixel, nearly the
             # same shadow ray; Embree's coherent mode makes them ~30 % cheaper than incoherent.
             if self.cells is None:
@@ -477,7 +482,7 @@ class Renderer:
                  + np.minimum(np.arange(j0, j0 + qq), w - 1)[None, :])
         index = index.reshape(rr // 2, 2, qq // 4, 4).transpose(0, 2, 1, 3).ravel()
         p = self.scene.shapes()[0].vertex_position(mi.UInt32(index.astype(np.uint32)))
-        origin = mi.Point3f(p.x, p.y, p.z + (1.0 + dr.max(dr.abs(p))) * mi.math.RayEpsilon)
+        origin = mi.Point3f(p.x, p.y, p.z + spawn_offset(p))
         horizontal = np.hypot(sun[0], sun[1])
         azimuth = sun[:2] / horizontal if horizontal > 1e-12 else np.array([0.0, 1.0])
         elevation, half = math.asin(min(max(sun[2], -1.0), 1.0)), self.sun_half_angle_rad
