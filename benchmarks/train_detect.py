@@ -5,16 +5,18 @@ known) is labelled a crater when it matches, by the scenes room's rule (centre w
 semi-major axis within a factor 1.4), the projection of a crater whose rim is on the terrain: in a
 rendered run every crater of ``terrain/craters_all.csv`` that is neither destroyed nor erased (also the
 ones the catalogue leaves out as obscured: their rims are drawn), in a synthetic frame every drawn rim.
-The quadratic logistic verifier (nav.verifier) is fitted to those labels and written atomically.
+First the rim-size correction (from each candidate's nearest concentric rim) and the centre's shift along
+the sun (from its match) are fitted, then the quadratic logistic verifier (nav.verifier) to the labels of
+the corrected rims and the centre variance to their remaining errors; the model is written atomically.
 
 Usage (training frames are never the ones reported on)::
 
     craternav dataset SCENE.toml --out /tmp/train --frames 24
-    python benchmarks/train_detect.py /tmp/train [/tmp/train2 ...] [--synthetic 16] [--out nav/detect_verifier.npz]
+    python benchmarks/train_detect.py /tmp/train [/tmp/train2 ...] [--synthetic 48] [--out nav/detect_verifier.npz]
 
 The shipped model was trained with the defaults on two such runs of 24 frames, each a copy of
 scenes/dataset.toml with ``seed`` 5151 and 6262, ``altitude_range_m = [1700, 2300]`` and sun
-``elevation_deg = [12, 65]`` (64 frames with the 16 synthetic ones); it was scored on other runs
+``elevation_deg = [12, 65]`` (96 frames with the 48 synthetic ones); it was scored on other runs
 (another seed, and the default scene).
 """
 
@@ -29,10 +31,11 @@ from pathlib import Path
 import numpy as np
 
 from craternav.nav.conics import project_crater_ellipses
-from craternav.nav.detect import FEATURE_NAMES, DetectorParams, candidate_ellipses, image_sun_azimuth_deg, read_image
+from craternav.nav.detect import (FEATURE_NAMES, DetectorParams, candidate_ellipses, corrected_rims,
+                                  image_sun_azimuth_deg, read_image)
 from craternav.nav.synthetic import synthetic_frame
-from craternav.nav.verifier import (MODEL_PATH, Verifier, fit_log_variance, fit_logistic, fit_size_model, save_verifier,
-                                    standardisation)
+from craternav.nav.verifier import (MODEL_PATH, Verifier, fit_log_variance, fit_logistic, fit_ridge, quadratic_terms,
+                                    save_verifier, standardisation)
 
 # Candidates below this diameter (px) are left out: the targets score rims of 20 px and more.
 TRAIN_MIN_DIAMETER_PX = 16.0
@@ -96,8 +99,9 @@ def synthetic_training_frames(n: int, seed: int = 900):
 
 
 def collect(runs, n_synthetic: int, params: DetectorParams | None = None):
-    """Per training frame: the fitted candidate ellipses, their features and the frame's drawn rims."""
-    es, xs, rims = [], [], []
+    """Per training frame: the fitted candidate ellipses, their features, the frame's drawn rims and its
+    image sun azimuth (deg)."""
+    es, xs, rims, azs = [], [], [], []
     sources = [(name, img, az, drawn) for run in runs for name, img, az, _, drawn in rendered_frames(run)]
     sources += list(synthetic_training_frames(n_synthetic))
 
@@ -108,65 +112,82 @@ def collect(runs, n_synthetic: int, params: DetectorParams | None = None):
         es.append(e[keep])
         xs.append(f[keep])
         rims.append(drawn)
+        azs.append(az)
         print(f"  {name}: {int(keep.sum())} candidates", flush=True)
-    return es, xs, rims
+    return es, xs, rims, azs
 
 
-def labels(model: Verifier, es, xs, rims) -> np.ndarray:
-    """1 where a candidate, its size corrected by ``model``, matches a drawn rim."""
+def labels(model: Verifier, es, xs, rims, azs) -> np.ndarray:
+    """1 where a candidate, corrected by ``model``, matches a drawn rim."""
     out = []
-    for e, f, r in zip(es, xs, rims):
-        out.append(match_gate(corrected(model, e, f), r).any(axis=1))
+    for e, f, r, az in zip(es, xs, rims, azs):
+        out.append(match_gate(corrected(model, e, f, az), r).any(axis=1))
     return np.concatenate(out).astype(float)
 
 
-def corrected(model: Verifier, e: np.ndarray, f: np.ndarray) -> np.ndarray:
-    k = np.exp(np.clip(model.log_size_correction(f), np.log(0.8), np.log(2.5)))
-    e = e.copy()
-    e[:, 2:4] *= k[:, None]
-    return e
+def corrected(model: Verifier, e: np.ndarray, f: np.ndarray, az: float) -> np.ndarray:
+    """The candidates' rims after ``model``'s size correction and centre shift (nav.detect.corrected_rims)."""
+    return corrected_rims(e, np.zeros_like(e), f, az, model)[0]
 
 
-def fit(es, xs, rims, l2: float) -> Verifier:
-    """The size model from concentric candidates, then the verifier on the corrected sizes' matches."""
+def nearest_matches(model: Verifier, es, xs, rims, azs):
+    """Per candidate: the centre error ``c_rim - c`` (px) of its corrected rim to the nearest drawn rim that
+    it matches, NaN where it matches none."""
+    out = []
+    for e, f, r, az in zip(es, xs, rims, azs):
+        c = corrected(model, e, f, az)
+        gate = match_gate(c, r)
+        d = r[None, :, :2] - c[:, None, :2] if len(r) else np.zeros((len(e), 0, 2))
+        j = np.argmin(np.where(gate, np.sum(d * d, axis=2), np.inf), axis=1) if len(r) else np.zeros(len(e), int)
+        err = np.full((len(e), 2), np.nan)
+        has = gate.any(axis=1)
+        err[has] = d[np.arange(len(e)), j][has]
+        out.append(err)
+    return np.concatenate(out)
+
+
+def fit(es, xs, rims, azs, l2: float) -> Verifier:
+    """The size model from concentric candidates, the centre shift along the sun and the verifier on the
+    corrected rims' matches, and the centre variance after the shift."""
     x = np.concatenate(xs)
     mean, scale = standardisation(x)
+    zeros = np.zeros(len(quadratic_terms(x[:1])[0]))
     target = np.concatenate([size_targets(e, r) for e, r in zip(es, rims)])
     has = np.isfinite(target)
-    size_w, size_sd = fit_size_model(x[has], target[has], mean, scale, l2=l2)
-    probe = Verifier(mean, scale, np.zeros_like(size_w), FEATURE_NAMES, size_w, size_sd, np.zeros_like(size_w))
-    y = labels(probe, es, xs, rims)
-    w = fit_logistic(x, y, mean, scale, l2=l2)
-    # Centre errors of the matched candidates against their nearest matching rim.
-    sq = []
-    for e, f, r in zip(es, xs, rims):
-        gate = match_gate(corrected(probe, e, f), r)
-        d2 = np.sum((e[:, None, :2] - r[None, :, :2]) ** 2, axis=2) if len(r) else np.zeros((len(e), 0))
-        sq.append(np.where(gate.any(axis=1), np.min(np.where(gate, d2, np.inf), axis=1, initial=np.inf), np.nan))
-    sq = np.concatenate(sq)
-    has = np.isfinite(sq)
-    centre_w = fit_log_variance(x[has], sq[has], mean, scale, l2=l2)
-    return Verifier(mean, scale, w, FEATURE_NAMES, size_w, size_sd, centre_w)
+    size_w, size_sd = fit_ridge(x[has], target[has], mean, scale, l2=l2)
+    probe = Verifier(mean, scale, zeros, FEATURE_NAMES, size_w, size_sd, zeros, zeros)
+    err = nearest_matches(probe, es, xs, rims, azs)
+    sun = np.concatenate([np.column_stack([np.cos(np.radians(np.full(len(e), az))), np.sin(np.radians(np.full(len(e), az)))])
+                          for e, az in zip(es, azs)])
+    a = np.concatenate([e[:, 2] for e in es])
+    has = np.isfinite(err[:, 0])
+    shift_w, _ = fit_ridge(x[has], np.sum(err * sun, axis=1)[has] / a[has], mean, scale, l2=l2)
+    probe = Verifier(mean, scale, zeros, FEATURE_NAMES, size_w, size_sd, zeros, shift_w)
+    w = fit_logistic(x, labels(probe, es, xs, rims, azs), mean, scale, l2=l2)
+    err = nearest_matches(probe, es, xs, rims, azs)
+    has = np.isfinite(err[:, 0])
+    centre_w = fit_log_variance(x[has], np.sum(err[has] ** 2, axis=1), mean, scale, l2=l2)
+    return Verifier(mean, scale, w, FEATURE_NAMES, size_w, size_sd, centre_w, shift_w)
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", nargs="+", help="rendered run folders (frames/*.json, terrain/craters_all.csv)")
-    ap.add_argument("--synthetic", type=int, default=16, help="synthetic frames added to the training set")
+    ap.add_argument("--synthetic", type=int, default=48, help="synthetic frames added to the training set")
     ap.add_argument("--l2", type=float, default=3.0, help="ridge penalty of the three regressions")
     ap.add_argument("--out", default=str(MODEL_PATH))
     args = ap.parse_args(argv)
-    es, xs, rims = collect(args.runs, args.synthetic)
+    es, xs, rims, azs = collect(args.runs, args.synthetic)
     # Frames with an odd index validate the model fitted on the even ones, then all are used.
-    probe = fit(es[::2], xs[::2], rims[::2], args.l2)
+    probe = fit(es[::2], xs[::2], rims[::2], azs[::2], args.l2)
     p = probe.probability(np.concatenate(xs[1::2]))
-    yv = labels(probe, es[1::2], xs[1::2], rims[1::2])
+    yv = labels(probe, es[1::2], xs[1::2], rims[1::2], azs[1::2])
     for thr in (0.3, 0.5, 0.7):
         tp, fp = np.sum((p >= thr) & (yv == 1)), np.sum((p >= thr) & (yv == 0))
         print(f"validation at p >= {thr}: {tp / max(np.sum(yv == 1), 1):.3f} of true candidates kept, "
               f"precision {tp / max(tp + fp, 1):.3f}")
-    model = fit(es, xs, rims, args.l2)
-    y = labels(model, es, xs, rims)
+    model = fit(es, xs, rims, azs, args.l2)
+    y = labels(model, es, xs, rims, azs)
     save_verifier(args.out, model)
     print(f"{len(y)} candidates ({int(y.sum())} craters) from {len(es)} frames, rim size residual "
           f"{model.size_sd:.3f} (log) -> {args.out}")

@@ -22,12 +22,14 @@ opposite sign at the rims. The default detector
    :func:`mirror_symmetry_shift`),
 5. verifies every fitted candidate with a learned model (:mod:`craternav.nav.verifier`, trained on
    rendered frames by ``benchmarks/train_detect.py``) on its :data:`FEATURE_NAMES` (rim cover on the lit
-   and the shadowed side, edge contrast, fit residual and uncertainty, interior shading, rims nested
-   inside or outside): a crater probability (the ``score``), a correction of the rim size from the
-   shading edge out to the crest (a degraded rim's crest lies far outside its steepest wall) and the
-   centre's error variance, which raises the fit's sigmas where the rim departs from the shading model;
-   rejects candidates below ``min_score``, without rim evidence on both sides or whose interior does not
-   darken towards the Sun, and suppresses duplicates.
+   and the shadowed side, edge contrast, fit residual and uncertainty, interior shading, the profile of
+   the rim evidence from inside to outside the rim on either side): a crater probability (the
+   ``score``), a correction of the rim size from the shading edge out to the crest (a degraded rim's
+   crest lies far outside its steepest wall), a shift of the centre along the sun (the two arcs' edges
+   lie inside their crests by different amounts) and the centre's error variance, which raises the
+   fit's sigmas where the rim departs from the shading model; rejects candidates below ``min_score``,
+   without rim evidence on both sides or whose interior does not darken towards the Sun, and
+   suppresses duplicates.
 
 The candidate budget (``max_candidates``, strongest blob responses first) bounds the time; diameters
 from ``min_diameter_px`` = 16 px leave room for the scored >= 20 px rims' size errors.
@@ -56,6 +58,7 @@ import csv
 import math
 import os
 import uuid
+import warnings
 from dataclasses import dataclass
 
 import cv2
@@ -128,6 +131,9 @@ NMS_CENTRE_FRACTION = 0.5
 NMS_SIZE_RATIO = 2.0
 # Blurs run on the pyramid level where the local sigma is at least this (px): small kernels, fast.
 LOCAL_SIGMA_MIN = 1.25
+# Largest learned centre shift along the sun (fraction of the semi-major axis; the shifts measured on
+# rendered rims have a spread of 0.07).
+MAX_SUN_SHIFT = 0.2
 
 
 @dataclass(frozen=True, eq=False)
@@ -692,7 +698,7 @@ def _detect_illumination(img, sun_az, params, gradients=None) -> Detections:
     if len(e) == 0:
         return Detections.empty(sun_az)
     score = crater_probability(feats)
-    e, sig = corrected_rims(e, sig, feats)
+    e, sig = corrected_rims(e, sig, feats, sun_az)
     d_min, d_max = params.min_diameter_px, params.max_diameter_px or 0.9 * min(img.shape)
     h, wdt = img.shape
     # Hard gates the verifier is not asked to learn: a bowl darkens towards the Sun (a hill under the
@@ -783,20 +789,54 @@ def mirror_symmetry_shift(image, ellipses, sun_azimuth_deg: float) -> tuple[np.n
     return ((k - n_shift + frac) * MIRROR_STEP)[:, None] * L_p, sd
 
 
+#: Radii, as fractions of the fitted rim's, of the rim-evidence profile among the verification features.
+PROFILE_RADII = (0.45, 0.6, 0.75, 0.9, 1.05, 1.2, 1.35, 1.5, 1.7, 1.9)
+
 FEATURE_NAMES = (
     "rim_cover_sun", "rim_cover_anti", "log_rim_contrast", "shading_alignment", "log_blob_response",
     "axis_ratio", "log_semi_major", "log_fit_to_blob_size", "centre_shift_per_a", "log_centre_sigma_per_a",
     "log_rim_residual_per_a", "log_shading_amplitude", "heuristic_score", "rim_cover",
-    "log_inner_rim_evidence", "log_outer_rim_evidence", "crest_shift_per_a", "log_cross_sun_sigma_per_a",
-)
+    "crest_shift_per_a", "log_cross_sun_sigma_per_a",
+) + tuple(f"rim_evidence_{side}_{round(100 * r):03d}" for side in ("sun", "anti") for r in PROFILE_RADII)
 
 
-def _band_evidence(gx, gy, e, phi, sun, band, n_radii: int = 10) -> np.ndarray:
-    """Median over rays of the strongest rim evidence between ``band`` (fractions of the rim radius)."""
-    rho = _ellipse_radius(e, phi[None, :])
-    radii = rho[:, :, None] * np.linspace(band[0], band[1], n_radii)[None, None, :]
+def _evidence_profile(gx, gy, e, phi, su, sun, gnoise) -> np.ndarray:
+    """Rim evidence at :data:`PROFILE_RADII` x each rim's radius, in units of the edge noise and compressed
+    by arcsinh: the median over the sun-side rays, then over the anti-sun-side rays, of the points inside
+    the image (0 where there are none), (N, 2 x len(PROFILE_RADII)).
+
+    Where each side's evidence peaks, relative to the fit, tells a rim fitted to another crater's edge (a
+    smaller one inside, or a larger one's wall) and how far each arc's shading edge lies inside its crest,
+    which moves the centre along the sun.
+    """
+    radii = _ellipse_radius(e, phi[None, :])[:, :, None] * np.asarray(PROFILE_RADII)
     q = _rim_profiles(gx, gy, e[:, 0], e[:, 1], phi, radii, sun)
-    return np.median(q.max(axis=2), axis=1)
+    x = e[:, 0, None, None] + radii * np.cos(phi)[None, :, None]
+    y = e[:, 1, None, None] + radii * np.sin(phi)[None, :, None]
+    h, w = gx.shape
+    outside = (x < 0) | (x > w - 1) | (y < 0) | (y > h - 1)
+    q[outside] = np.nan
+    sides = [np.median(q[:, side], axis=1) for side in (su > 0, su < 0)]
+    cut = np.flatnonzero(outside.any(axis=(1, 2)))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN slices: no point of that radius inside
+        for med, side in zip(sides, (su > 0, su < 0)):
+            med[cut] = np.nanmedian(q[cut][:, side], axis=1)
+    return np.arcsinh(np.nan_to_num(np.concatenate(sides, axis=1) / gnoise))
+
+
+def _rays(n_rays: int, sun: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Ray directions (rad) of the rim search and their cosines to the sun, leaving out the rays within
+    ~15 deg of across the sun, where the shading says nothing about the rim."""
+    phi = np.arange(int(n_rays)) * (2 * np.pi / int(n_rays))
+    su = np.cos(phi) * sun[0] + np.sin(phi) * sun[1]
+    usable = np.abs(su) >= 0.25
+    return phi[usable], su[usable]
+
+
+def _gradient_noise(gx: np.ndarray, gy: np.ndarray) -> float:
+    """Edge noise level: rim evidence is compared with the typical gradient magnitude."""
+    return max(float(np.median(np.hypot(gx[::4, ::4], gy[::4, ::4]))), 1e-6)
 
 
 def _fit_candidates(img, sun_az, params, gradients=None):
@@ -808,18 +848,12 @@ def _fit_candidates(img, sun_az, params, gradients=None):
     cand = _candidates(img, gx, gy, sun, params)
     if len(cand) == 0:
         return none
-    n_rays = int(params.n_rays)
-    phi = np.arange(n_rays) * (2 * np.pi / n_rays)
-    su = np.cos(phi) * sun[0] + np.sin(phi) * sun[1]
-    usable = np.abs(su) >= 0.25
-    phi, su = phi[usable], su[usable]
-    # Edge noise level: rim evidence is compared with the typical gradient magnitude.
-    gsamp = np.hypot(gx[::4, ::4], gy[::4, ::4])
-    gnoise = max(float(np.median(gsamp)), 1e-6)
+    phi, su = _rays(params.n_rays, sun)
+    gnoise = _gradient_noise(gx, gy)
 
     # Pass 1: coarse rim search about the blob's radius (its scale estimate is good to ~15 %), a
     # direct fit, reweighted by the fit's residuals so that a neighbour's rim does not pull it away.
-    cx, cy, a0, resp = cand[:, 0], cand[:, 1], cand[:, 2], cand[:, 3]
+    cx, cy, a0 = cand[:, 0], cand[:, 1], cand[:, 2]
     rel = np.linspace(0.55, 1.6, 28)
     radii = a0[:, None, None] * rel[None, None, :]
     prior = np.exp(-0.5 * (np.log(rel) / 0.3) ** 2)
@@ -831,7 +865,7 @@ def _fit_candidates(img, sun_az, params, gradients=None):
     good = np.sum(w > 0, axis=1) >= 8
     if not np.any(good):
         return none
-    cx, cy, a0, resp, px, py, w = cx[good], cy[good], a0[good], resp[good], px[good], py[good], w[good]
+    cx, cy, a0, px, py, w = cx[good], cy[good], a0[good], px[good], py[good], w[good]
     nx, ny = (px - cx[:, None]) / a0[:, None], (py - cy[:, None]) / a0[:, None]
     wi = w
     for _ in range(3):
@@ -855,9 +889,20 @@ def _fit_candidates(img, sun_az, params, gradients=None):
     if not np.any(ok):
         return none
     e, px, py, w = e[ok], px[ok], py[ok], wi[ok]
-    cx, cy, a0, resp = cx[ok], cy[ok], a0[ok], resp[ok]
+    blobs = cand[good][ok]
     e, _, _, _ = _geometric_fit(e, px, py, w, iterations=3)
+    return _refine_rims(img, (gx, gy, smoothed), sun_az, params, e, blobs)
 
+
+def _refine_rims(img, gradients, sun_az, params, e, blobs):
+    """Pass 2 of the rim fit from starting ellipses ``e`` (N, 5) near the rim, with the blob candidates
+    ``blobs`` (N, 4: cx, cy, a0, response) they came from: the refined ellipses, their sigmas and
+    verification features (:data:`FEATURE_NAMES`)."""
+    gx, gy, smoothed = gradients
+    sun = np.array([math.cos(math.radians(sun_az)), math.sin(math.radians(sun_az))])
+    phi, su = _rays(params.n_rays, sun)
+    gnoise = _gradient_noise(gx, gy)
+    cx, cy, a0, resp = blobs.T
     # Pass 2: sub-pixel rim points along rays from the fitted centre, within a band about the fit.
     # The band reaches further out than in: the crest lies at or beyond the shading edge.
     half = np.maximum(2.0, 0.15 * e[:, 3])
@@ -877,7 +922,7 @@ def _fit_candidates(img, sun_az, params, gradients=None):
     cross_sd = np.sqrt(np.maximum(np.einsum("i,nij,j->n", perp, cov[:, :2, :2], perp), 0.0))
     # Neighbouring rim points share the gradient filter's support (~RIM_CORRELATION_PX along the rim):
     # count independent points, not rays, or the fit's covariance is too optimistic.
-    spacing = 2 * np.pi * np.sqrt(0.5 * (e[:, 2] ** 2 + e[:, 3] ** 2)) / n_rays
+    spacing = 2 * np.pi * np.sqrt(0.5 * (e[:, 2] ** 2 + e[:, 3] ** 2)) / params.n_rays
     inflate = np.sqrt(np.maximum(1.0, RIM_CORRELATION_PX / spacing)) * SIGMA_MODEL_FACTOR
     sig = np.sqrt(np.clip(np.diagonal(cov, axis1=1, axis2=2), 0.0, None)) * inflate[:, None]
     e, sig = _canonical(e, sig)
@@ -901,19 +946,14 @@ def _fit_candidates(img, sun_az, params, gradients=None):
     amplitude = np.abs(harmonic)
     alignment = np.real(harmonic * np.exp(-1j * math.radians(sun_az))) / np.maximum(amplitude, 1e-12)
     heuristic = np.minimum(cov_sun, cov_anti) * mean_contrast / (mean_contrast + 1.5) * np.clip(alignment, 0.0, 1.0)
-    # Another rim inside or just outside this one (a smaller crater fitted too large, a larger one too
-    # small): the strongest rim evidence there, relative to this rim's.
-    inner, outer = _band_evidence(gx, gy, e, phi, sun, (0.3, 0.8)), _band_evidence(gx, gy, e, phi, sun, (1.25, 1.8))
-    rim_q = np.maximum(np.median(np.where(hit, q_peak, 0.0), axis=1), 1e-6)
     a = np.maximum(e[:, 2], 1e-6)
     feats = np.column_stack([
         cov_sun, cov_anti, np.log1p(mean_contrast), alignment, np.log(np.maximum(resp, 1e-6)),
         e[:, 3] / a, np.log(a), np.log(a / a0), np.hypot(e[:, 0] - cx, e[:, 1] - cy) / a,
         np.log(np.maximum(np.hypot(sig[:, 0], sig[:, 1]), 1e-6) / a), np.log(np.maximum(res_rms, 1e-3) / a),
         np.log(np.maximum(amplitude, 1e-5)), heuristic, hit.mean(axis=1),
-        np.log(np.maximum(inner, 1e-6) / rim_q), np.log(np.maximum(outer, 1e-6) / rim_q),
         np.sum(np.where(hit, r_rim - r_peak, 0.0), axis=1) / n_hit / a,
-        np.log(np.maximum(cross_sd * inflate, 1e-6) / a),
+        np.log(np.maximum(cross_sd * inflate, 1e-6) / a), _evidence_profile(gx, gy, e, phi, su, sun, gnoise),
     ])
     feats = np.where(np.isfinite(feats), feats, 0.0)
     if params.mirror_symmetry:
@@ -941,16 +981,25 @@ def crater_probability(features: np.ndarray) -> np.ndarray:
     return _verifier().probability(features)
 
 
-def corrected_rims(e: np.ndarray, sig: np.ndarray, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Move fitted shading edges out to the rim crest with the shipped size model (``nav.verifier``).
+def corrected_rims(e: np.ndarray, sig: np.ndarray, features: np.ndarray, sun_azimuth_deg: float,
+                   model=None) -> tuple[np.ndarray, np.ndarray]:
+    """Move fitted shading edges out to the rim crest with the learned models (``nav.verifier``): the
+    shipped ones, or ``model`` (a ``Verifier``, as while training one).
 
-    Both semi-axes are scaled by the predicted ``a_rim / a_fitted`` (bounded to [0.8, 2.5]); the
-    regression's residual spread is added in quadrature to the axes' sigmas. Where the learned centre
-    error variance exceeds the fit's, every sigma grows by the same factor.
+    Both semi-axes are scaled by the predicted ``a_rim / a_fitted`` (bounded to [0.8, 2.5]), and the
+    centre is moved along the image's sun direction by the predicted shift (bounded to
+    ``MAX_SUN_SHIFT`` x the fitted semi-major axis): the lit and the shadowed arc lie inside the crest
+    by different amounts. The size regression's residual spread is added in quadrature to the axes'
+    sigmas. Where the learned centre error variance exceeds the fit's, every sigma grows by the same
+    factor.
     """
-    model = _verifier()
+    model = model or _verifier()
     k = np.exp(np.clip(model.log_size_correction(features), math.log(0.8), math.log(2.5)))
+    shift = np.clip(model.sun_shift(features), -MAX_SUN_SHIFT, MAX_SUN_SHIFT) * e[:, 2]
+    az = math.radians(sun_azimuth_deg)
     e, sig = e.copy(), sig.copy()
+    e[:, 0] += shift * math.cos(az)
+    e[:, 1] += shift * math.sin(az)
     e[:, 2:4] *= k[:, None]
     # The learned centre variance is the total (fit and rim-model error); the fit's own covariance is
     # a lower bound. The axes and tilt grow in proportion.

@@ -11,8 +11,10 @@ constant, linear and all second-order terms, fitted by Newton's method (iterativ
 squares) with an L2 penalty: deterministic, a few iterations. The fitted rim is the shading edge, the
 steepest brightness change; on a degraded crater the rounded crest (the catalogue's rim) lies well
 outside it. A ridge regression on the same terms predicts ``log(a_rim / a_fitted)``; its residual
-spread is part of the axes' uncertainty. A third regression predicts the log variance of the centre
-error, so that the reported sigmas hold on rendered rims as well as on sharp synthetic ones.
+spread is part of the axes' uncertainty. The lit and the shadowed arc lie inside the crest by
+different amounts, which moves the fitted centre along the sun: a second ridge regression predicts
+that shift. A third predicts the log variance of the centre error that remains, so that the reported
+sigmas hold on rendered rims as well as on sharp synthetic ones.
 
 References
 ----------
@@ -50,7 +52,10 @@ class Verifier:
     size_sd : float
         Residual standard deviation of that regression (log units).
     centre_weights : ndarray, same shape as ``weights``
-        Coefficients of the centre error's log variance (:func:`fit_log_variance`).
+        Coefficients of the centre error's log variance (:func:`fit_log_variance`), after the shift.
+    shift_weights : ndarray, same shape as ``weights``
+        Ridge coefficients of the centre's shift along the image's sun direction, ``(c_rim - c_fitted) . s``,
+        in units of the fitted semi-major axis.
     """
 
     mean: np.ndarray
@@ -60,14 +65,15 @@ class Verifier:
     size_weights: np.ndarray
     size_sd: float
     centre_weights: np.ndarray
+    shift_weights: np.ndarray
 
     def __post_init__(self):
         f = len(self.feature_names)
         n = 1 + f + f * (f + 1) // 2
         if np.shape(self.mean) != (f,) or np.shape(self.scale) != (f,) or np.shape(self.weights) != (n,) \
-                or np.shape(self.size_weights) != (n,) or np.shape(self.centre_weights) != (n,):
-            raise ValueError(f"mean, scale, weights, size_weights, centre_weights: expected shapes ({f},), ({f},), "
-                             f"and ({n},) for the weights")
+                or any(np.shape(w) != (n,) for w in (self.size_weights, self.centre_weights, self.shift_weights)):
+            raise ValueError(f"mean, scale, weights, size_weights, centre_weights, shift_weights: expected shapes "
+                             f"({f},), ({f},), and ({n},) for the weights")
         if not np.all(np.asarray(self.scale) > 0):
             raise ValueError("scale: expected positive feature scales")
         if not (np.isfinite(self.size_sd) and self.size_sd >= 0):
@@ -85,6 +91,11 @@ class Verifier:
         """Predicted ``log(a_rim / a_fitted)`` per candidate: how far the rim crest lies beyond the
         fitted shading edge (degraded rims are rounded, their crest well outside the steepest wall)."""
         return self._design(features) @ self.size_weights
+
+    def sun_shift(self, features: np.ndarray) -> np.ndarray:
+        """Predicted shift of each rim's centre along the image's sun direction, in units of its fitted
+        semi-major axis (positive towards the Sun)."""
+        return self._design(features) @ self.shift_weights
 
     def centre_variance(self, features: np.ndarray) -> np.ndarray:
         """Predicted variance (px^2) of each centre coordinate's error, learned from rendered frames:
@@ -109,12 +120,13 @@ def standardisation(features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return x.mean(axis=0), np.maximum(x.std(axis=0), 1e-6)
 
 
-def fit_size_model(features, log_ratio, mean, scale, *, l2: float = 1.0) -> tuple[np.ndarray, float]:
-    """Ridge regression of ``log(a_rim / a_fitted)`` on the quadratic terms; weights and residual SD."""
+def fit_ridge(features, target, mean, scale, *, l2: float = 1.0) -> tuple[np.ndarray, float]:
+    """Ridge regression of ``target`` (the size correction ``log(a_rim / a_fitted)``, the centre's shift
+    along the sun) on the quadratic terms; weights and residual SD."""
     X = quadratic_terms((np.asarray(features, dtype=float) - mean) / scale)
-    y = np.asarray(log_ratio, dtype=float).reshape(-1)
+    y = np.asarray(target, dtype=float).reshape(-1)
     if X.shape[0] != y.shape[0] or X.shape[0] < X.shape[1]:
-        raise ValueError(f"log_ratio: expected one value per feature row and at least {X.shape[1]} rows, "
+        raise ValueError(f"target: expected one value per feature row and at least {X.shape[1]} rows, "
                          f"got {y.shape[0]}")
     penalty = np.full(X.shape[1], float(l2))
     penalty[0] = 1e-6
@@ -130,7 +142,7 @@ def fit_log_variance(features, sq_error, mean, scale, *, l2: float = 1.0) -> np.
     one of ``log sigma^2``.
     """
     target = np.log(np.maximum(np.asarray(sq_error, dtype=float) / 2, 1e-6)) + np.euler_gamma
-    return fit_size_model(features, target, mean, scale, l2=l2)[0]
+    return fit_ridge(features, target, mean, scale, l2=l2)[0]
 
 
 def fit_logistic(features, labels, mean, scale, *, l2: float = 1.0, iterations: int = 30) -> np.ndarray:
@@ -171,7 +183,8 @@ def save_verifier(path, model: Verifier) -> None:
         with open(tmp, "wb") as fh:
             np.savez(fh, mean=model.mean, scale=model.scale, weights=model.weights,
                      feature_names=np.array(model.feature_names), size_weights=model.size_weights,
-                     size_sd=np.array(model.size_sd), centre_weights=model.centre_weights)
+                     size_sd=np.array(model.size_sd), centre_weights=model.centre_weights,
+                     shift_weights=model.shift_weights)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -190,10 +203,10 @@ def load_verifier(path=MODEL_PATH) -> Verifier:
     try:
         with np.load(os.fspath(path), allow_pickle=False) as z:
             return Verifier(z["mean"], z["scale"], z["weights"], tuple(str(n) for n in z["feature_names"]),
-                            z["size_weights"], float(z["size_sd"]), z["centre_weights"])
+                            z["size_weights"], float(z["size_sd"]), z["centre_weights"], z["shift_weights"])
     except (OSError, KeyError) as exc:
         raise ValueError(f"{path}: expected a verifier model (.npz with mean, scale, weights, feature_names, "
-                         f"size_weights, size_sd, centre_weights): {exc}") from None
+                         f"size_weights, size_sd, centre_weights, shift_weights): {exc}") from None
 
 
 @lru_cache(maxsize=1)

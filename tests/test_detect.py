@@ -266,15 +266,21 @@ def test_shipped_verifier_matches_the_detector_features():
 
 
 def test_candidates_features_and_verifier_agree_with_detect(frames):
-    from craternav.nav.detect import FEATURE_NAMES, candidate_ellipses, corrected_rims, crater_probability
+    from craternav.nav.detect import FEATURE_NAMES, MAX_SUN_SHIFT, candidate_ellipses, corrected_rims, crater_probability
 
     fr = frames[3]
     e, sig, f = candidate_ellipses(fr.image, fr.sun_azimuth_image_deg)
     assert f.shape == (len(e), len(FEATURE_NAMES)) and np.all(np.isfinite(f))
     p = crater_probability(f)
     assert np.all((p >= 0) & (p <= 1))
-    e2, sig2 = corrected_rims(e, sig, f)
-    np.testing.assert_array_equal(e2[:, :2], e[:, :2])
+    az = math.radians(fr.sun_azimuth_image_deg)
+    e2, sig2 = corrected_rims(e, sig, f, fr.sun_azimuth_image_deg)
+    # The learned shift moves centres along the sun only, by at most MAX_SUN_SHIFT semi-major axes.
+    move = e2[:, :2] - e[:, :2]
+    np.testing.assert_allclose(move @ [-math.sin(az), math.cos(az)], 0, atol=1e-9)
+    assert np.all(np.abs(move @ [math.cos(az), math.sin(az)]) <= MAX_SUN_SHIFT * e[:, 2] + 1e-9)
+    assert np.any(np.hypot(*move.T) > 0.05)
+    np.testing.assert_array_equal(e2[:, 4], e[:, 4])
     assert np.all(sig2[:, :2] >= sig[:, :2] - 1e-12)  # the learned error only adds to the fit's
     # Every detection is a verified, corrected candidate.
     det = detect_craters(fr.image, fr.sun_azimuth_image_deg)
@@ -344,7 +350,7 @@ def test_mirror_symmetry_shift_finds_the_axis_across_the_sun(ellipse, sun_local)
 
 
 def test_verifier_fit_separates_and_round_trips(tmp_path):
-    from craternav.nav.verifier import (Verifier, fit_log_variance, fit_logistic, fit_size_model, load_verifier,
+    from craternav.nav.verifier import (Verifier, fit_log_variance, fit_logistic, fit_ridge, load_verifier,
                                         save_verifier, standardisation)
 
     rng = np.random.default_rng(3)
@@ -353,20 +359,24 @@ def test_verifier_fit_separates_and_round_trips(tmp_path):
     mean, scale = standardisation(x)
     w = fit_logistic(x, y, mean, scale, l2=0.1)
     log_ratio = 0.3 * x[:, 2] + 0.05 * rng.normal(size=600)
-    size_w, size_sd = fit_size_model(x, log_ratio, mean, scale, l2=0.1)
+    size_w, size_sd = fit_ridge(x, log_ratio, mean, scale, l2=0.1)
+    shift = 0.05 * x[:, 1] * x[:, 2]
+    shift_w, _ = fit_ridge(x, shift, mean, scale, l2=0.1)
     sd = np.exp(0.5 * x[:, 0])  # error spread grows with feature 0
     d2 = np.sum((sd[:, None] * rng.normal(size=(600, 2))) ** 2, axis=1)
     centre_w = fit_log_variance(x, d2, mean, scale, l2=0.1)
-    model = Verifier(mean, scale, w, ("f0", "f1", "f2"), size_w, size_sd, centre_w)
+    model = Verifier(mean, scale, w, ("f0", "f1", "f2"), size_w, size_sd, centre_w, shift_w)
     assert np.mean((model.probability(x) >= 0.5) == (y == 1)) > 0.95
     assert size_sd == pytest.approx(0.05, rel=0.2)
     np.testing.assert_allclose(model.log_size_correction(x), log_ratio, atol=0.2)
+    np.testing.assert_allclose(model.sun_shift(x), shift, atol=0.01)  # a quadratic term, fitted exactly
     v = model.centre_variance(np.array([[-1.5, 0, 0], [1.5, 0, 0]]))
     assert v[1] / v[0] == pytest.approx(math.exp(3.0), rel=0.5)
     path = tmp_path / "m.npz"
     save_verifier(path, model)
     back = load_verifier(path)
     np.testing.assert_allclose(back.probability(x), model.probability(x))
+    np.testing.assert_allclose(back.sun_shift(x), model.sun_shift(x))
     assert back.feature_names == model.feature_names and back.size_sd == model.size_sd
     with pytest.raises(ValueError, match="labels"):
         fit_logistic(x, np.zeros(600), mean, scale)
