@@ -27,9 +27,8 @@ opposite sign at the rims. The default detector
    ``score``), a correction of the rim size from the shading edge out to the crest (a degraded rim's
    crest lies far outside its steepest wall), a shift of the centre along the sun (the two arcs' edges
    lie inside their crests by different amounts) and the centre's error variance, which raises the
-   fit's sigmas where the rim departs from the shading model; rejects candidates below ``min_score``,
-   without rim evidence on both sides or whose interior does not darken towards the Sun, and
-   suppresses duplicates.
+   fit's sigmas where the rim departs from the shading model; rejects candidates below ``min_score``
+   or whose interior does not darken towards the Sun, and suppresses duplicates.
 
 The candidate budget (``max_candidates``, strongest blob responses first) bounds the time; diameters
 from ``min_diameter_px`` = 16 px leave room for the scored >= 20 px rims' size errors.
@@ -121,10 +120,10 @@ MIRROR_STEP = 0.04
 #: (benchmarks/calibrate_mirror.py; the verifier's centre variance later calibrates the final sigmas).
 MIRROR_SIGMA_FACTOR = 0.36
 FIT_CROSS_SUN_SIGMA_FACTOR = 2.67
-# Hard gates before the verifier: the interior's shading must point to the Sun to within ~78 deg
-# (cos > 0.2), and the rim must be found on this fraction of the rays on each of the two sides.
+# Hard gate before the verifier: the interior's shading must point to the Sun to within ~78 deg (cos > 0.2).
+# (A gate on the rim cover of each side, 0.15, cost 0.024 of the recall on rendered frames for 0.002 of
+# precision: the verifier weighs the two covers itself.)
 GATE_ALIGNMENT = 0.2
-GATE_RIM_COVER = 0.15
 # Two detections are one crater when their centres are closer than this fraction of the larger
 # semi-major axis and their sizes differ by less than the ratio.
 NMS_CENTRE_FRACTION = 0.5
@@ -701,10 +700,9 @@ def _detect_illumination(img, sun_az, params, gradients=None) -> Detections:
     e, sig = corrected_rims(e, sig, feats, sun_az)
     d_min, d_max = params.min_diameter_px, params.max_diameter_px or 0.9 * min(img.shape)
     h, wdt = img.shape
-    # Hard gates the verifier is not asked to learn: a bowl darkens towards the Sun (a hill under the
-    # same light is the opposite), and the rim is seen on both the lit and the shadowed side.
+    # A hard gate the verifier is not asked to learn: a bowl darkens towards the Sun (a hill under the
+    # same light is the opposite).
     accept = (score >= params.min_score) & (feats[:, 3] > GATE_ALIGNMENT) \
-        & (np.minimum(feats[:, 0], feats[:, 1]) >= GATE_RIM_COVER) \
         & (e[:, 3] >= params.min_axis_ratio * e[:, 2]) \
         & (2 * e[:, 2] >= 0.8 * d_min) & (2 * e[:, 2] <= 1.2 * d_max) \
         & (e[:, 0] >= 0) & (e[:, 0] <= wdt - 1) & (e[:, 1] >= 0) & (e[:, 1] <= h - 1) \
