@@ -172,11 +172,12 @@ class NavSpec(_Spec):
     knows it from its attitude prior and ephemeris); ``"estimate"`` makes it find it in the image.
     ``prior = "truth"`` identifies with a pose prior drawn around the true pose with the given sigmas;
     ``"none"`` is lost in space. Identification uses the detections whose crater probability (`score`) is at
-    least ``identify_min_score``: the doubtful ones add more false triads than matches.
+    least ``identify_min_score``: the doubtful ones add more false triads than matches (with the shipped verifier,
+    lost in space on the default scene: 16 of 16 frames at 0.98 and 0.99, 13 of 16 at 0.95 and 0.97).
     """
 
     detector: Literal["illumination", "edge_drawing"] = "illumination"
-    identify_min_score: Annotated[float, Field(ge=0, le=1)] = 0.95
+    identify_min_score: Annotated[float, Field(ge=0, le=1)] = 0.98
     sun_azimuth: Literal["known", "estimate"] = "known"
     prior: Literal["none", "truth"] = "none"
     prior_position_sigma_m: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 50.0
