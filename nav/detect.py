@@ -323,8 +323,9 @@ def estimate_sun_azimuth(image, *, min_diameter_px: float = 12.0, max_diameter_p
        the DoG responses of ``-dI/du`` and ``-dI/dv``, shading structures respond along the sun axis. The
        axis is the direction of the ``|R|^2``-weighted mean doubled angle of ``(Rx, Ry)`` over the local
        maxima of ``|R|`` at all scales (a structure tensor of the blob responses).
-    2. Sign: the two opposite azimuths are tried on a reduced image; the one under which the detector
-       finds more lit/shadow pairs with rim evidence on both sides (sum of scores) wins. This is the
+    2. Sign: the two opposite azimuths are tried on a reduced image; the one under which the fitted rims
+       show more lit/shadow pairs wins (the sum over candidates of the rim cover on the weaker side times
+       the edge contrast times the alignment of the interior's shading with the sun). This is the
        bowl-not-hill assumption of cratered terrain.
     3. Refinement: in each crater found, the first angular harmonic of the brightness inside the rim
        points from the lit wall towards the shadow, i.e. towards the Sun; their score-weighted mean is
@@ -411,11 +412,12 @@ def _estimate_sun(img, params) -> float | None:
         return None
     best = None
     for az in (axis, axis + 180.0):
-        det = _detect_illumination(small, az, sp, gradients)
-        total = float(np.sum(det.score))
+        fitted = _fit_candidates(small, az, sp, gradients)
+        # Not the verifier's scores: it never sees a wrong sun in training, and under one it passes hills.
+        total = float(np.sum(fitted[2][:, FEATURE_NAMES.index("heuristic_score")]))
         if best is None or total > best[0]:
-            best = (total, az, det)
-    refined = _shading_azimuth(small, best[2])
+            best = (total, az, fitted)
+    refined = _shading_azimuth(small, _verified(small, best[1], sp, *best[2]))
     az = best[1] if refined is None else refined
     return float((az + 180.0) % 360.0 - 180.0)
 
@@ -693,7 +695,11 @@ def _detect_illumination(img, sun_az, params, gradients=None) -> Detections:
         sun_az = _estimate_sun(img, params)
         if sun_az is None:
             return Detections.empty(None)
-    e, sig, feats = _fit_candidates(img, sun_az, params, gradients)
+    return _verified(img, sun_az, params, *_fit_candidates(img, sun_az, params, gradients))
+
+
+def _verified(img, sun_az, params, e, sig, feats) -> Detections:
+    """The detections among fitted candidates: verified, corrected, gated and without duplicates."""
     if len(e) == 0:
         return Detections.empty(sun_az)
     score = crater_probability(feats)

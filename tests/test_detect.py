@@ -83,6 +83,15 @@ def test_sun_azimuth_is_estimated_and_detection_still_works(frames):
     assert recall >= 0.9 and precision >= 0.95
 
 
+def test_sun_sign_is_found_on_a_reduced_image():
+    # Frames over 400 px are reduced before the sun estimate; a sign chosen by the verifier's scores went
+    # wrong on this one (174 deg off), as the verifier never sees a wrong sun in training.
+    fr = synthetic_frame(512, n_craters=22, diameter_px=(14, 110), sun_elevation_deg=30, sun_azimuth_deg=160,
+                         tilt_deg=25, noise=0.015, seed=106)
+    diff = (estimate_sun_azimuth(fr.image) - fr.sun_azimuth_image_deg + 180) % 360 - 180
+    assert abs(diff) < 10
+
+
 def test_wrong_sun_side_finds_almost_nothing(frames):
     # Hills, not bowls, under the opposite sun: the lit/shadow pairing is what makes a crater.
     fr = frames[0]
