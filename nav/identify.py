@@ -87,7 +87,9 @@ class IdentifyParams:
     triad_neighbours : int
         Per detection, triads are formed with pairs of its this-many nearest detections at least as large.
     max_triad_detections : int
-        The largest this-many detections form triads (bounds the query time).
+        The largest this-many detections form triads (bounds the query time). Lost in space on the descent
+        scene (8000 to 500 m): 7 of 16 poses with 60, 12 with 150, 14 with 200 (the misses at 1000 and 500 m,
+        27 and 10 catalogue rims in view); the default scene's 16 of 16 take 67 ms a frame with 60, 90 with 200.
     max_descriptor_distance : float
         Largest accepted k-d tree distance between descriptors (arcsinh units, about a relative error).
     nndr : float
@@ -140,7 +142,7 @@ class IdentifyParams:
     alpha_each: float = 1e-4
     sigma_floor_px: float = 0.5
     triad_neighbours: int = 4
-    max_triad_detections: int = 60
+    max_triad_detections: int = 200
     max_descriptor_distance: float = 0.5
     nndr: float = 0.95
     max_hypotheses: int = 60
