@@ -26,7 +26,9 @@ run: install
 test: install
 	$(BIN)/python -m pytest -q
 
+# bench_detect scores the default run's rendered frames: render them first on a clean tree.
 bench: install
+	@test -f out/default/summary.json || $(MAKE) run
 	@set -e; for f in benchmarks/bench_*.py; do echo "== $$f"; $(BIN)/python $$f; done
 
 clean:
