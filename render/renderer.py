@@ -10,8 +10,8 @@ in Embree. Tracing every sample's shadow ray, ~55 % goes to the primary rays and
 rays; shading is a few per cent. Hence one kernel per frame that traces, shades and records the depth
 and normal at the pixel centres (`Renderer._frame_pass`), a hit record with only what the Sun
 integrator reads (`surface_hit`) instead of Mitsuba's full surface interaction (~8 % of the frame),
-and, on a heightfield, shadow rays only in the cells that the vertices' own rays leave undecided
-(`render.shadows`: 1.5 s a frame instead of 1.9-2.1 s, ~5 % of it on the vertices' rays).
+and, on a heightfield, shadow rays and Sun-disk samples only in the cells that the vertices' own rays
+leave undecided (`render.shadows`: 1.42 s a frame instead of 1.94 s, ~6 % of it on the vertices' rays).
 """
 
 from __future__ import annotations
@@ -56,17 +56,6 @@ class RenderResult:
     radiance: np.ndarray
     depth: np.ndarray
     normals: np.ndarray
-
-
-def sun_radiance_scale(irradiance_w_m2: float, half_angle_rad: float) -> float:
-    """Factor ``L_sun * Omega`` that turns one uniform cone sample of the Sun into its estimate.
-
-    A disk of uniform radiance L and angular radius a gives irradiance ``E = pi L sin^2 a`` on a
-    plane facing it; a uniform sample over its solid angle ``Omega = 2 pi (1 - cos a)`` is
-    weighted by ``L Omega = 2 E (1 - cos a) / sin^2 a = 2 E / (1 + cos a)``. a = 0 is the
-    directional (delta) Sun, weighted by E.
-    """
-    return 2.0 * irradiance_w_m2 / (1.0 + math.cos(half_angle_rad))
 
 
 def corner_normals(mesh):
@@ -141,11 +130,11 @@ def register_integrator(variant: str) -> type:
     class SunIntegrator(mi.SamplingIntegrator):
         """Direct illumination by the Sun, a uniform disk of half-angle a (a = 0: directional).
 
-        One Sun sample per camera sample, drawn uniformly over the disk's cone, with a shadow
-        ray: the Sun is the only light, and its cone is far narrower than any BSDF lobe, so
-        light sampling alone is the efficient estimator (no MIS needed). Sun direction, cone
-        and scale are opaque Dr.Jit variables set by `set_sun`. On a heightfield, `set_cells`
-        limits the shadow rays to the cells that the vertices' own rays leave undecided.
+        The Sun is the only light and its cone is far narrower than any BSDF lobe: each camera
+        sample evaluates the BSDF towards the disk's centre and samples its visibility with one
+        shadow ray to a uniform point of the cone (`radiance`); no MIS is needed. Sun direction,
+        cone and irradiance are opaque Dr.Jit variables set by `set_sun`. On a heightfield,
+        `set_cells` limits the shadow rays to the cells that the vertices' own rays leave undecided.
 
         References
         ----------
@@ -172,7 +161,8 @@ def register_integrator(variant: str) -> type:
             d = np.asarray(direction_w, dtype=float)
             self.sun_w = mi.Vector3f(*[dr.opaque(mi.Float, float(x)) for x in d])
             self.cos_cutoff = dr.opaque(mi.Float, math.cos(half_angle_rad))
-            self.scale = dr.opaque(mi.Float, sun_radiance_scale(irradiance_w_m2, half_angle_rad))
+            # The disk's irradiance: the BSDF is evaluated at its centre (`radiance`).
+            self.scale = dr.opaque(mi.Float, float(irradiance_w_m2))
 
         def sample(self, scene, sampler, ray, medium=None, active=True):
             valid, t, n = surface_hit(scene, ray, active, self.corners)
@@ -181,35 +171,45 @@ def register_integrator(variant: str) -> type:
         def radiance(self, scene, sampler, ray, t, n, active):
             """Sun-lit radiance leaving the hits (t, n) of ``ray`` towards its origin; 0 where not active.
 
-            One Sun sample and one shadow ray per lane; the BSDF is the mesh's, called directly
-            (one surface, so no virtual call).
+            The disk is a fraction of a degree across, so the BSDF and cosine are evaluated at its
+            centre, times its irradiance (the midpoint rule: first-order terms cancel over the symmetric
+            disk, leaving a relative error of order a^2 / 8, ~3e-6 for the Sun) and only its visibility is
+            sampled, by one shadow ray to a uniform point of the disk per lane. Where the vertices' rays
+            decided a cell (`set_cells`), its lanes skip the disk sample and the ray: only the packets
+            along shadows' edges draw them. The BSDF is the mesh's, called directly (one surface, so no
+            virtual call).
             """
             frame = mi.Frame3f(n)
-            sun_local = mi.warp.square_to_uniform_cone(sampler.next_2d(), self.cos_cutoff)
-            to_sun = mi.Frame3f(self.sun_w).to_world(sun_local)
             si = dr.zeros(mi.SurfaceInteraction3f)
             si.sh_frame, si.wi = frame, frame.to_local(-ray.d)
-            wo = frame.to_local(to_sun)
+            wo = frame.to_local(self.sun_w)
             lit = active & (mi.Frame3f.cos_theta(wo) > 0) & (mi.Frame3f.cos_theta(si.wi) > 0)
             value = scene.shapes()[0].bsdf().eval(mi.BSDFContext(), si, wo, lit)
+            # Drawn for every lane in either mode, so that the sampler's sequence, and the frame, is the same.
+            u = sampler.next_2d()
             # Along the shading normal, which is on the lit side of the triangle's plane wherever the
             # two normals are less than 90 deg apart.
             p = ray(t)
-            shadow_ray = mi.Ray3f(p + n * spawn_offset(p), to_sun)
-            # coherent=True: the lanes of an 8-ray packet are samples of one pixel, nearly the
-            # same shadow ray; Embree's coherent mode makes them ~30 % cheaper than incoherent.
+            origin = p + n * spawn_offset(p)
+
+            def blocked(origin, u):
+                to_sun = mi.Frame3f(self.sun_w).to_world(mi.warp.square_to_uniform_cone(u, self.cos_cutoff))
+                # coherent=True: the lanes of an 8-ray packet are samples of one pixel, nearly the
+                # same shadow ray; Embree's coherent mode makes them ~30 % cheaper than incoherent.
+                return scene.ray_test(mi.Ray3f(origin, to_sun), True, True)
+
             if self.cells is None:
-                visible = lit & ~scene.ray_test(shadow_ray, True, lit)
+                visible = lit & ~blocked(origin, u)
             else:
                 x0, dx, y0, dy, rows, cols = self.cell_grid
                 i = dr.clip(mi.Int32(dr.floor((p.y - y0) / dy)), 0, rows - 1)
                 j = dr.clip(mi.Int32(dr.floor((p.x - x0) / dx)), 0, cols - 1)
                 state = dr.gather(mi.UInt32, self.cells, mi.UInt32(i * cols + j), lit)
                 trace = lit & (state == UNDECIDED)
-                # A symbolic branch rather than a mask: packets with no lane to trace skip Embree (~1 % of a frame).
-                blocked = dr.if_stmt((shadow_ray,), trace, lambda r: scene.ray_test(r, True, True),
-                                     lambda r: mi.Bool(False), mode="symbolic")
-                visible = lit & ((state == LIT) | (trace & ~blocked))
+                # A symbolic branch rather than a mask: packets with no lane to trace skip the disk sample
+                # and Embree (~5 % of a frame).
+                hidden = dr.if_stmt((origin, u), trace, blocked, lambda origin, u: mi.Bool(False), mode="symbolic")
+                visible = lit & ((state == LIT) | (trace & ~hidden))
             return dr.select(visible, value * self.scale, 0.0)
 
         def aov_names(self):
@@ -272,7 +272,7 @@ class Renderer:
     width, height : int
         Image size in pixels.
     spp : int
-        Samples per pixel (each with its own Sun sample and shadow ray).
+        Samples per pixel (each with its own Sun-disk sample and shadow ray where a cell needs them).
     bsdf : {"lambert", "lunar_lambert", "hapke"}
         Photometric law of the surface.
     bsdf_params : dict, optional

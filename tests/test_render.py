@@ -284,7 +284,7 @@ def test_flat_plane_radiance_matches_law(law, sun_model):
         origin, dirs, norm = pixel_rays(K, R, t, 32, 24)
         to_viewer = -dirs
         want = 1000.0 * reflectance(sun[2], to_viewer[:, 2], to_viewer @ sun).reshape(24, 32)
-        # Pixel-footprint and Sun-disk sampling noise: ~0.1 % RMS per pixel, unbiased over the image.
+        # Pixel-footprint sampling noise: ~0.1 % RMS per pixel, unbiased over the image.
         np.testing.assert_allclose(result.radiance, want, rtol=5e-3)
         assert abs(np.mean(result.radiance / want) - 1) < 5e-4
         np.testing.assert_allclose(result.normals.reshape(-1, 3), np.tile([0, 0, 1.0], (24 * 32, 1)), atol=1e-6)
