@@ -1196,8 +1196,13 @@ def write_detections_csv(path, detections: Detections) -> None:
     if not isinstance(detections, Detections):
         raise ValueError(f"detections: expected a Detections, got {type(detections).__name__}")
     path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    if os.path.isdir(path):
+        raise ValueError(f"path: expected a file name, got the folder {path!r}")
+    if not os.path.isdir(folder):
+        raise ValueError(f"path: expected a file in an existing folder, {folder!r} does not exist")
     # A fresh name opened exclusively: the file gets the umask's mode, not mkstemp's 0600.
-    tmp = os.path.join(os.path.dirname(os.path.abspath(path)), f".detections-{os.getpid()}-{uuid.uuid4().hex}.csv.tmp")
+    tmp = os.path.join(folder, f".detections-{os.getpid()}-{uuid.uuid4().hex}.csv.tmp")
     try:
         with open(tmp, "x", newline="") as fh:
             wr = csv.writer(fh)
@@ -1205,9 +1210,12 @@ def write_detections_csv(path, detections: Detections) -> None:
             for e, s, c in zip(detections.ellipses, detections.sigma, detections.score):
                 wr.writerow([repr(float(v)) for v in (*e, *s, c)])
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(exc, OSError):
+            # Name the file asked for, not the temporary one.
+            raise OSError(f"{path}: cannot write the detections ({exc.strerror or exc})") from exc
         raise
 
 

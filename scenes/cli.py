@@ -99,6 +99,8 @@ def _cmd_detect(args) -> int:
     detections = detect_craters(image, sun_azimuth_deg=args.sun_azimuth, method=args.method)
     if args.rim_scale != 1.0:
         detections = rescale_rims(detections, args.rim_scale)
+    # As the other commands' --out folders: created where missing.
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     write_detections_csv(args.out, detections)
     print(f"{len(detections.ellipses)} craters -> {args.out}")
     return 0

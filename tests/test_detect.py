@@ -234,6 +234,24 @@ def test_detections_csv_round_trip(tmp_path, frames):
     assert not list(tmp_path.glob(".detections-*"))
 
 
+def test_detections_csv_write_errors_name_the_path(tmp_path):
+    det = Detections.empty(None)
+    with pytest.raises(ValueError, match="no_folder' does not exist"):
+        write_detections_csv(tmp_path / "no_folder" / "d.csv", det)
+    with pytest.raises(ValueError, match="got the folder"):
+        write_detections_csv(tmp_path, det)
+
+
+def test_detections_csv_failed_write_names_the_file_and_leaves_nothing(tmp_path, monkeypatch):
+    def refuse(src, dst):
+        raise PermissionError(13, "Permission denied", dst)
+
+    monkeypatch.setattr(os, "replace", refuse)
+    with pytest.raises(OSError, match=r"d\.csv: cannot write the detections \(Permission denied\)"):
+        write_detections_csv(tmp_path / "d.csv", Detections.empty(None))
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_detections_csv_errors(tmp_path):
     p = tmp_path / "bad.csv"
     p.write_text("x,y,a,b\n1,2,3,4\n")

@@ -210,7 +210,8 @@ def test_cli_detect_rim_scale(tmp_path):
     fr = synthetic_frame(256, n_craters=8, diameter_px=(20, 60), sun_elevation_deg=30, sun_azimuth_deg=40, seed=1)
     cv2.imwrite(str(tmp_path / "f.png"), (fr.image * 65535).astype(np.uint16))
     args = ["detect", str(tmp_path / "f.png"), "--sun-azimuth", str(fr.sun_azimuth_image_deg)]
-    assert main([*args, "--out", str(tmp_path / "a.csv")]) == 0
+    assert main([*args, "--out", str(tmp_path / "new" / "a.csv")]) == 0  # the folder is created
+    (tmp_path / "new" / "a.csv").rename(tmp_path / "a.csv")
     assert main([*args, "--out", str(tmp_path / "b.csv"), "--rim-scale", "0.8"]) == 0
     a, b = read_detections_csv(tmp_path / "a.csv"), read_detections_csv(tmp_path / "b.csv")
     assert len(a) >= 4
