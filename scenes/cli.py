@@ -72,8 +72,11 @@ def _cmd_run(args) -> int:
                         progress=not args.quiet)
     band = summary["sun_elevation_15_60"]
     rate = band["pose_rate"]
+    failed = summary["failed_frames"]
+    # A frame that failed (its error is in results.csv) is not a frame without a pose: say so.
+    failures = f", {failed} failed (their errors: {Path(args.out) / 'results.csv'})" if failed else ""
     print(f"{summary['frames']} frames, pose in {0 if rate is None else rate:.0%} of those at sun elevation 15-60 deg, "
-          f"{summary['all']['wrong_poses']} wrong poses; report: {summary.get('report')}")
+          f"{summary['all']['wrong_poses']} wrong poses{failures}; report: {summary.get('report')}")
     return 0
 
 

@@ -1,10 +1,10 @@
 """Scene files: one TOML file declares a whole study, validated on load.
 
 A scene has the sections ``[terrain]``, ``[camera]``, ``[trajectory]``, ``[sun]``, ``[render]``, ``[sensor]``,
-``[nav]`` (with ``[nav.map]``) and ``[run]``. ``[terrain]`` and ``[sensor]`` are handed to the parameter
-dataclasses of their rooms (`craternav.terrain.TerrainParams`, `craternav.render.SensorParams`), which validate
-their own values; everything else is checked here. Every error is one line naming the file, the key and what was
-expected::
+``[nav]`` (with ``[nav.map]``) and ``[run]``. ``[terrain]``, ``[sensor]`` and ``[render]``'s law are handed to
+the parameter dataclasses of their rooms (`craternav.terrain.TerrainParams`, `craternav.render.SensorParams`,
+`craternav.render.make_bsdf_params`), which validate their own values; everything else is checked here. Every
+error is one line naming the file, the key and what was expected::
 
     scenes/bad.toml: [sun.elevation_deg] expected a number in [-90, 90], got 'high'
 """
@@ -252,7 +252,7 @@ def build_params(cls: type, table: dict[str, Any], source: str, section: str) ->
 
 def parse_scene(data: dict[str, Any], source: str = "<scene>", path: Path | None = None) -> Scene:
     """Validate a scene mapping (the parsed TOML) and build each room's parameters."""
-    from craternav.render import SensorParams
+    from craternav.render import SensorParams, make_bsdf_params
     from craternav.terrain import TerrainParams
 
     if not isinstance(data, dict):
@@ -263,6 +263,10 @@ def parse_scene(data: dict[str, Any], source: str = "<scene>", path: Path | None
         raise SceneError(_format_validation_error(source, exc)) from None
     terrain = build_params(TerrainParams, model.terrain, source, "terrain")
     sensor = build_params(SensorParams, model.sensor, source, "sensor")
+    try:
+        make_bsdf_params(model.render.bsdf, model.render.bsdf_params)
+    except (TypeError, ValueError) as exc:
+        raise SceneError(f"{source}: [render] {exc}") from None
     return Scene(path=path or Path(source), model=model, terrain=terrain, sensor=sensor)
 
 

@@ -66,6 +66,16 @@ def test_room_validation_is_prefixed_with_file_and_section():
         parse_scene({"terrain": {"spacing_m": -2.0}}, "my.toml")
 
 
+@pytest.mark.parametrize("render, match", [
+    ({"bsdf": "phong"}, r"\[render\] bsdf: expected one of .*got 'phong'"),
+    ({"bsdf": "hapke", "bsdf_params": {"foo": 1.0}}, r"\[render\] bsdf_params: expected keys among .*got 'foo'"),
+    ({"bsdf": "hapke", "bsdf_params": {"w": 3.0}}, r"\[render\] w: expected a number in \(0, 1\], got 3.0"),
+])
+def test_photometric_law_is_checked_on_load_not_at_the_first_frame(render, match):
+    with pytest.raises(SceneError, match=r"^my\.toml: " + match):
+        parse_scene({"render": render}, "my.toml")
+
+
 def test_unreadable_files(tmp_path):
     with pytest.raises(SceneError, match="no such scene file"):
         load_scene(tmp_path / "missing.toml")

@@ -161,12 +161,14 @@ def test_dataset_redoes_a_frame_whose_json_is_missing(tiny, tmp_path):
     assert cv2.imread(str(tmp_path / "frames" / "000001.png"), cv2.IMREAD_UNCHANGED).shape == (128, 128)
 
 
-def test_failed_frame_is_recorded_and_the_run_goes_on(tmp_path):
+def test_failed_frame_is_recorded_and_the_run_goes_on(tmp_path, capsys):
     scene = tmp_path / "sky.toml"
     scene.write_text(TINY.replace('{ position_m = [10.0, 5.0, 280.0], attitude_deg = [2.0, 1.0, 5.0] }',
                                   '{ position_m = [10.0, 5.0, 280.0], attitude_deg = [180.0, 0.0, 0.0] }'))
-    summary = run_scene(scene, tmp_path / "out", progress=False, report=False)
+    assert main(["run", str(scene), "--out", str(tmp_path / "out"), "--quiet"]) == 0
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert summary["frames"] == 4 and summary["failed_frames"] == 2
+    assert "2 failed (their errors: " in capsys.readouterr().out  # not just "no pose"
     assert sorted(p.stem for p in (tmp_path / "out" / "frames").glob("??????.json")) == ["000000", "000001"]
     assert "error" in (tmp_path / "out" / "results.csv").read_text()
 
