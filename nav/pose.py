@@ -115,8 +115,17 @@ def _det3(M) -> float:
     return a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
 
 
+def _numbers(x, name: str) -> np.ndarray:
+    """``x`` as a float array; a ValueError naming the argument where it is not a regular array of numbers."""
+    try:
+        return np.asarray(x, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name}: expected an array of numbers, got {type(x).__name__} "
+                         f"({str(exc).split('.')[0]})") from None
+
+
 def _check_K(K) -> np.ndarray:
-    K = np.asarray(K, dtype=float)
+    K = _numbers(K, "K")
     if K.shape != (3, 3) or not all(map(math.isfinite, K.ravel().tolist())):
         raise ValueError(f"K: expected a finite 3x3 matrix, got shape {K.shape}")
     k22 = float(K[2, 2])
@@ -130,7 +139,7 @@ def _check_K(K) -> np.ndarray:
 
 def _image_ellipses(image_conics) -> np.ndarray:
     """(N, 5) ellipse parameters from (N, 3, 3) image conics or (N, 5) ellipses."""
-    A = np.asarray(image_conics, dtype=float)
+    A = _numbers(image_conics, "image_conics")
     if A.ndim == 2 and A.shape[1] == 5:
         if not np.all(np.isfinite(A)):
             raise ValueError("image_conics: expected finite values, got NaN or inf")
@@ -156,7 +165,7 @@ def _check_count(n: int, m: int):
 
 def _plane_circles(plane_conics) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Rims on z = 0 from (N, 3, 3) plane conics: centres (N, 3), normals (N, 3), radii (N,)."""
-    C = np.asarray(plane_conics, dtype=float)
+    C = _numbers(plane_conics, "craters")
     if not np.all(np.isfinite(C)):
         raise ValueError("craters: expected finite values, got NaN or inf")
     bad = np.flatnonzero(~np.atleast_1d(is_real_ellipse(C)))
@@ -174,14 +183,17 @@ def _crater_arrays(craters) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Rims (centres, unit normals, radii) from a Catalogue, a sequence of Crater or of 3x3 plane conics."""
     if isinstance(craters, Catalogue):
         return np.array(craters.centers), np.array(craters.normals), np.array(craters.radii)
-    items = list(craters) if not isinstance(craters, np.ndarray) else craters
+    expected = "craters: expected a Catalogue, a sequence of Crater, or (N, 3, 3) plane conics on z = 0"
+    try:
+        items = list(craters) if not isinstance(craters, np.ndarray) else craters
+    except TypeError:
+        raise ValueError(f"{expected}, got {type(craters).__name__}") from None
     if len(items) and all(isinstance(c, Crater) for c in items):
         return (
             np.array([c.center for c in items]),
             np.array([c.normal for c in items]),
             np.array([c.radius for c in items]),
         )
-    expected = "craters: expected a Catalogue, a sequence of Crater, or (N, 3, 3) plane conics on z = 0"
     try:
         arr = np.asarray(items, dtype=float)
     except (TypeError, ValueError):
@@ -394,8 +406,8 @@ def solve_linear(image_conics, plane_conics, K) -> PoseEstimate:
         Bad input (CONTRACT.md); :class:`DegenerateGeometryError` when the null space is not one-dimensional.
     """
     K = _check_K(K)
-    A = np.asarray(image_conics, dtype=float)
-    C = np.asarray(plane_conics, dtype=float)
+    A = _numbers(image_conics, "image_conics")
+    C = _numbers(plane_conics, "plane_conics")
     if A.ndim != 3 or A.shape[1:] != (3, 3):
         raise ValueError(f"image_conics: expected an (N, 3, 3) array of conics, got shape {A.shape}")
     if C.ndim != 3 or C.shape[1:] != (3, 3):

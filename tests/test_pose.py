@@ -264,6 +264,13 @@ def test_bad_inputs_raise_value_errors(solver):
         call(A, C, np.zeros((3, 3)))
     with pytest.raises(ValueError, match="K"):
         call(A, C, np.eye(2))
+    # Not numbers, or not one regular array: the argument is named, not numpy's conversion.
+    with pytest.raises(ValueError, match="^image_conics: expected an array of numbers"):
+        call([A[0], A[1][:2], A[2], A[3]], C, K)
+    with pytest.raises(ValueError, match="^K: expected an array of numbers"):
+        call(A, C, "K")
+    with pytest.raises(ValueError, match="^(craters|plane_conics): expected"):
+        call(A, [["a"] * 3] * 4, K)
 
 
 def test_solve_linear_reports_the_first_bad_input():
@@ -294,6 +301,8 @@ def test_estimate_pose_rejects_bad_sigma_and_craters():
         estimate_pose(e, cat, K, sigma=-np.ones(5))
     with pytest.raises(ValueError, match="craters"):
         estimate_pose(e, "not craters", K)
+    with pytest.raises(ValueError, match="^craters: expected .*, got NoneType"):
+        estimate_pose(e, None, K)
     ellipse_rim = ellipse_to_conic(np.c_[cat.centers[:, :2], cat.radii * 1.5, cat.radii, np.zeros(4)])
     with pytest.raises(ValueError, match="circular"):
         estimate_pose(e, ellipse_rim, K)
