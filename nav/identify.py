@@ -1052,7 +1052,10 @@ def identify(detections: Detections, catalogue, K, prior=None, seed: int = 0, *,
         index = CatalogueIndex(catalogue)
     elif not isinstance(index, CatalogueIndex):
         raise ValueError(f"index: expected a CatalogueIndex, got {type(index).__name__}")
-    K = np.asarray(K, dtype=float)
+    try:
+        K = np.asarray(K, dtype=float)
+    except (TypeError, ValueError):
+        K = np.zeros(0)
     if K.shape != (3, 3) or not np.all(np.isfinite(K)) or abs(np.linalg.det(K)) < 1e-12:
         raise ValueError("K: expected a finite, non-singular 3x3 matrix")
     K = K / K[2, 2]

@@ -156,6 +156,8 @@ def test_bad_input_raises(index):
         identify(np.zeros((6, 5)), index, K)
     with pytest.raises(ValueError, match="K"):
         identify(det, index, np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="^K: expected a finite"):
+        identify(det, index, "K")
     with pytest.raises(ValueError, match="prior"):
         identify(det, index, K, prior=(np.eye(3), np.zeros(3), None))
     with pytest.raises(ValueError, match="prior"):
