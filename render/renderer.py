@@ -192,14 +192,14 @@ def register_integrator(variant: str) -> type:
             p = ray(t)
             origin = p + n * spawn_offset(p)
 
-            def blocked(origin, u):
+            def blocked(origin, u, traced=True):
                 to_sun = mi.Frame3f(self.sun_w).to_world(mi.warp.square_to_uniform_cone(u, self.cos_cutoff))
                 # coherent=True: the lanes of an 8-ray packet are samples of one pixel, nearly the
                 # same shadow ray; Embree's coherent mode makes them ~30 % cheaper than incoherent.
-                return scene.ray_test(mi.Ray3f(origin, to_sun), True, True)
+                return scene.ray_test(mi.Ray3f(origin, to_sun), True, traced)
 
             if self.cells is None:
-                visible = lit & ~blocked(origin, u)
+                visible = lit & ~blocked(origin, u, lit)
             else:
                 x0, dx, y0, dy, rows, cols = self.cell_grid
                 i = dr.clip(mi.Int32(dr.floor((p.y - y0) / dy)), 0, rows - 1)
