@@ -28,6 +28,8 @@ from craternav.nav.verifier import MODEL_PATH, default_verifier  # noqa: E402
 from test_detect import score  # noqa: E402
 from train_detect import main as train_main, match_gate, rendered_frames  # noqa: E402
 
+#: Diameter bands (px) of the rendered frames' recall and precision.
+BANDS_PX = (20.0, 30.0, 45.0, 70.0, np.inf)
 CASES = [(15, 30, 0), (25, 120, 15), (40, 210, 0), (60, 300, 20), (20, 250, 10), (50, 80, 0), (30, 160, 25), (45, 340, 5)]
 
 
@@ -113,6 +115,8 @@ def rendered(run_dir: Path):
         return
     print(f"rendered frames in {run_dir} (D >= 20 px, sun azimuth known):")
     recs, precs, precs_all, errs, zs, ms = [], [], [], [], [], []
+    # Counts per diameter band: true rims, those found; detections, those on a drawn rim.
+    bands = np.zeros((4, len(BANDS_PX) - 1), int)
     for name, img, az, truth, drawn in frames:
         det, dt = _timed(lambda: detect_craters(img, az), repeats=1)
         e = det.ellipses
@@ -122,7 +126,10 @@ def rendered(run_dir: Path):
         recs.append(mt[big_t].mean())
         precs.append(mf[big_f].mean())
         _, ja = _match(drawn, e)
-        precs_all.append(np.isin(np.arange(len(e)), ja)[big_f].mean())
+        on_drawn = np.isin(np.arange(len(e)), ja)
+        precs_all.append(on_drawn[big_f].mean())
+        for row, d in enumerate((truth[:, 2], truth[mt, 2], e[:, 2], e[on_drawn, 2])):
+            bands[row] += np.histogram(2 * d, BANDS_PX)[0]
         sel = big_t[it]
         errs.append(np.hypot(*(e[jf_, :2] - truth[it, :2]).T)[sel])
         zs.append(((e[jf_, :2] - truth[it, :2]) / det.sigma[jf_, :2])[sel])
@@ -130,10 +137,13 @@ def rendered(run_dir: Path):
         print(f"  {name}: recall {recs[-1]:.2f}, precision {precs[-1]:.2f} (against all drawn rims "
               f"{precs_all[-1]:.2f}), {dt:.0f} ms")
     err, z = np.concatenate(errs), np.concatenate(zs)
-    print(f"  mean: recall {np.mean(recs):.3f}, precision {np.mean(precs):.3f} "
-          f"(all drawn rims {np.mean(precs_all):.3f}), "
+    print(f"  mean: recall {np.mean(recs):.3f}, precision against the frame truth {np.mean(precs):.3f} (it leaves out "
+          f"the rims flagged obscured; against all drawn rims {np.mean(precs_all):.3f}), "
           f"centre RMS {np.sqrt(np.mean(err ** 2)):.2f} px, centre error / sigma RMS {np.sqrt(np.mean(z ** 2)):.2f} "
           f"(1 = calibrated), {np.median(ms):.0f} ms/frame")
+    print("  by rim diameter (px): " + ", ".join(
+        f"{lo:.0f}-{hi:.0f}: recall {t_found / max(t_all, 1):.2f} of {t_all}, precision {d_ok / max(d_all, 1):.2f} of {d_all}"
+        for lo, hi, t_all, t_found, d_all, d_ok in zip(BANDS_PX[:-1], BANDS_PX[1:], *bands)).replace("-inf", "+"))
     print("  targets: recall >= 0.9, precision >= 0.95 (against all drawn rims), centre RMS <= 1 px, <= 200 ms")
 
 
