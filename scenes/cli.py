@@ -117,8 +117,18 @@ def _cmd_study(args) -> int:
     return 0
 
 
+def _version() -> str:
+    import importlib.metadata as md
+
+    try:
+        return md.version("craternav")
+    except md.PackageNotFoundError:
+        return "unknown (not installed)"
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="craternav", description="Rendered-terrain crater navigation simulator.")
+    p.add_argument("--version", action="version", version=f"craternav {_version()}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     def scene_cmd(name, help_, fn, frames=False, parallel=False):

@@ -182,6 +182,13 @@ def test_dask_local_cluster_gives_the_same_frames(tiny, ran, tmp_path):
         assert (tmp_path / "frames" / k).read_bytes() == (out / "frames" / k).read_bytes()
 
 
+def test_cli_version(capsys):
+    import importlib.metadata as md
+
+    assert main(["--version"]) == 0
+    assert capsys.readouterr().out.strip() == f"craternav {md.version('craternav')}"
+
+
 def test_cli_errors_are_one_line(tmp_path, capsys):
     bad = tmp_path / "bad.toml"
     bad.write_text("[sun]\nelevation_deg = 200\n")
