@@ -895,17 +895,17 @@ def _fit_candidates(img, sun_az, params, gradients=None):
     e, px, py, w = e[ok], px[ok], py[ok], wi[ok]
     blobs = cand[good][ok]
     e, _, _, _ = _geometric_fit(e, px, py, w, iterations=3)
-    return _refine_rims(img, (gx, gy, smoothed), sun_az, params, e, blobs)
+    return _refine_rims(img, (gx, gy, smoothed), sun_az, params, e, blobs, (phi, su), gnoise)
 
 
-def _refine_rims(img, gradients, sun_az, params, e, blobs):
+def _refine_rims(img, gradients, sun_az, params, e, blobs, rays, gnoise):
     """Pass 2 of the rim fit from starting ellipses ``e`` (N, 5) near the rim, with the blob candidates
-    ``blobs`` (N, 4: cx, cy, a0, response) they came from: the refined ellipses, their sigmas and
-    verification features (:data:`FEATURE_NAMES`)."""
+    ``blobs`` (N, 4: cx, cy, a0, response) they came from, the search's ``rays`` (:func:`_rays`) and the
+    edge noise ``gnoise`` (:func:`_gradient_noise`): the refined ellipses, their sigmas and verification
+    features (:data:`FEATURE_NAMES`)."""
     gx, gy, smoothed = gradients
     sun = np.array([math.cos(math.radians(sun_az)), math.sin(math.radians(sun_az))])
-    phi, su = _rays(params.n_rays, sun)
-    gnoise = _gradient_noise(gx, gy)
+    phi, su = rays
     cx, cy, a0, resp = blobs.T
     # Pass 2: sub-pixel rim points along rays from the fitted centre, within a band about the fit.
     # The band reaches further out than in: the crest lies at or beyond the shading edge.
