@@ -414,12 +414,13 @@ def test_cells_decided_by_vertices_render_the_frame_that_every_shadow_ray_gives(
         assert np.mean(reference == 0) > 0.02  # shadows to decide
         # Equal but for the rounding of two kernels and the few samples in shadows too thin to reach a
         # vertex (render.shadows): 2-3 of these 4800 pixels, on 5 m cells under a grazing Sun.
-        differ = np.abs(cells.render(K, R, t, sun, seed=4).radiance - reference) > 1e-5 * reference.max()
+        frame = cells.render(K, R, t, sun, seed=4)
+        differ = np.abs(frame.radiance - reference) > 1e-5 * reference.max()
         assert differ.mean() < 1e-3
         m, center = R.T @ np.linalg.inv(K), -R.T @ t
         i0, i1, j0, j1 = cells._view_block(m, center)
         # Every surface point of the frame lies in a cell of the vertex block that was traced.
-        depth = cells.render(K, R, t, sun, seed=4).depth
+        depth = frame.depth
         x, y = backproject_depth(depth, K, R, t)[..., :2].reshape(-1, 2)[np.isfinite(depth).ravel()].T
         rows, cols = np.floor((y - xs[0]) / (xs[1] - xs[0])), np.floor((x - xs[0]) / (xs[1] - xs[0]))
         assert rows.min() >= i0 and rows.max() < i1 - 1 and cols.min() >= j0 and cols.max() < j1 - 1
