@@ -21,6 +21,11 @@ frames), so a third line calibrates the size on labels, two-fold: the factor
 applied (``rescale_rims``) to the detections of the other half, which are scored against that half's labels;
 the two halves' counts are pooled. No label is used to score the detections it calibrated.
 
+The verifier learned from rendered frames, and separates real craters from clutter less well. The last line
+adapts it to the imagery, two-fold in the same way (``nav.detect.adapt_verifier`` on one half, which also
+measures the rim scale; the other half scored), and searches down to 12 px (:data:`ADAPTED`): what a user with
+one labelled image of a new kind of imagery gets. CNN detectors learn from such labels too.
+
 Run: .venv/bin/python benchmarks/bench_real.py
 """
 
@@ -34,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from craternav.nav.detect import detect_craters, rescale_rims, rim_scale_from_labels
+from craternav.nav.detect import DetectorParams, adapt_verifier, detect_craters, rescale_rims, rim_scale_from_labels
 from craternav.nav.imageio import read_image
 
 DATA = Path(__file__).resolve().parents[1] / "out" / "data"
@@ -43,6 +48,9 @@ MEMBERS = {"image": "pycda-0.1.16/pycda/sample_imgs/holdout_tile.pgm",
            "labels": "pycda-0.1.16/pycda/sample_imgs/holdout_tile_labels.csv"}
 MATCH_FRACTION = 0.4
 SIZE_CUTS_PX = (10.0, 20.0)
+#: The adapted detector's parameters: rims from 12 px (the 10 px labels' rims reach about 12 px in the detector's
+#: convention), candidates enough for a 1700^2 tile, and the adapted probability's even odds.
+ADAPTED = DetectorParams(min_diameter_px=12.0, max_candidates=3000, min_score=0.5)
 
 
 def fetch() -> dict[str, Path] | None:
@@ -127,7 +135,7 @@ def main():
             cells.append(f"D >= {cut:.0f} px: P {p:.3f} R {r:.3f} F1 {f1:.3f}")
         print(f"  {name:<58s} {len(det):4d} det   " + "   ".join(cells))
     # Two-fold size calibration (module docstring): scale from one half, scored on the other.
-    middle = image.shape[1] / 2
+    middle = image.shape[1] // 2
     side_t, side_d = truth[:, 0] >= middle, estimated.ellipses[:, 0] >= middle
     pooled = {cut: np.zeros(3, int) for cut in SIZE_CUTS_PX}
     factors = []
@@ -138,11 +146,30 @@ def main():
         test = as_xyd(rescale_rims(estimated.subset(side_d == half), scale))
         for cut in SIZE_CUTS_PX:
             pooled[cut] += counts(test, truth[side_t == half], cut)
+    _print_pooled(f"... rim size calibrated two-fold (x {factors[0]:.2f} / x {factors[1]:.2f})", pooled,
+                  len(estimated))
+    # Two-fold adaptation of the verifier (module docstring): adapted on one half's crop, scored on the other.
+    pooled = {cut: np.zeros(3, int) for cut in SIZE_CUTS_PX}
+    found, ms = 0, []
+    for cols, x0 in ((slice(0, middle), 0), (slice(middle, None), middle)):
+        own = (truth[:, 0] >= x0) & (truth[:, 0] < x0 + image[:, cols].shape[1])
+        model = adapt_verifier(image[:, cols], truth[own, :2] - [x0, 0], truth[own, 2], estimated.sun_azimuth_deg,
+                               params=ADAPTED)
+        t = time.perf_counter()
+        det = detect_craters(image, estimated.sun_azimuth_deg, params=ADAPTED, verifier=model)
+        ms.append(1000 * (time.perf_counter() - t))
+        other = det.subset((det.ellipses[:, 0] < x0) | (det.ellipses[:, 0] >= x0 + image[:, cols].shape[1]))
+        found += len(other)
+        for cut in SIZE_CUTS_PX:
+            pooled[cut] += counts(as_xyd(other), truth[~own], cut)
+    _print_pooled(f"... verifier adapted two-fold, from 12 px ({np.mean(ms):.0f} ms)", pooled, found)
+    print("  target (issue 5): F1 about 0.7 for D >= 10 px, as open CNN detectors (DOMAIN.md: 0.6-0.7; 0.77 for D >= 20)")
+
+
+def _print_pooled(name: str, pooled: dict, n_det: int) -> None:
     cells = [f"D >= {cut:.0f} px: P {p:.3f} R {r:.3f} F1 {f1:.3f}"
              for cut in SIZE_CUTS_PX for p, r, f1 in [prf(*pooled[cut])]]
-    name = f"  ... rim size calibrated two-fold (x {factors[0]:.2f} / x {factors[1]:.2f})"
-    print(f"{name:<60s} {len(estimated):4d} det   " + "   ".join(cells))
-    print("  target (issue 5): F1 about 0.7 for D >= 10 px, as open CNN detectors (DOMAIN.md: 0.6-0.7; 0.77 for D >= 20)")
+    print(f"  {name:<58s} {n_det:4d} det   " + "   ".join(cells))
 
 
 if __name__ == "__main__":

@@ -67,7 +67,7 @@ from scipy.spatial import cKDTree
 from .conics import conic_to_ellipse, is_real_ellipse
 from .imageio import as_gray_float, read_image
 from .types import wrap_angle
-from .verifier import default_verifier
+from .verifier import Verifier, default_verifier, load_verifier, recalibrated
 
 __all__ = [
     "Detections",
@@ -79,6 +79,7 @@ __all__ = [
     "crater_probability",
     "corrected_rims",
     "rim_scale_from_labels",
+    "adapt_verifier",
     "rescale_rims",
     "mirror_symmetry_shift",
     "FEATURE_NAMES",
@@ -394,7 +395,7 @@ def _shading_azimuth(img, det: "Detections") -> float | None:
     return math.degrees(math.atan2(total.imag, total.real))
 
 
-def _estimate_sun(img, params) -> float | None:
+def _estimate_sun(img, params, model=None) -> float | None:
     small = img
     while min(small.shape) > SUN_ESTIMATE_MAX_PX:
         small = cv2.pyrDown(small)
@@ -417,7 +418,7 @@ def _estimate_sun(img, params) -> float | None:
         total = float(np.sum(fitted[2][:, FEATURE_NAMES.index("heuristic_score")]))
         if best is None or total > best[0]:
             best = (total, az, fitted)
-    refined = _shading_azimuth(small, _verified(small, best[1], sp, *best[2]))
+    refined = _shading_azimuth(small, _verified(small, best[1], sp, *best[2], model))
     az = best[1] if refined is None else refined
     return float((az + 180.0) % 360.0 - 180.0)
 
@@ -690,29 +691,35 @@ def _greedy_nms(centres, sizes, centre_frac, size_ratio, limit=None) -> np.ndarr
     return np.array(keep, dtype=int)
 
 
-def _detect_illumination(img, sun_az, params, gradients=None) -> Detections:
+def _detect_illumination(img, sun_az, params, model=None) -> Detections:
     if sun_az is None:
-        sun_az = _estimate_sun(img, params)
+        sun_az = _estimate_sun(img, params, model)
         if sun_az is None:
             return Detections.empty(None)
-    return _verified(img, sun_az, params, *_fit_candidates(img, sun_az, params, gradients))
+    return _verified(img, sun_az, params, *_fit_candidates(img, sun_az, params), model)
 
 
-def _verified(img, sun_az, params, e, sig, feats) -> Detections:
-    """The detections among fitted candidates: verified, corrected, gated and without duplicates."""
-    if len(e) == 0:
-        return Detections.empty(sun_az)
-    score = crater_probability(feats)
-    e, sig = corrected_rims(e, sig, feats, sun_az)
-    d_min, d_max = params.min_diameter_px, params.max_diameter_px or 0.9 * min(img.shape)
-    h, wdt = img.shape
-    # A hard gate the verifier is not asked to learn: a bowl darkens towards the Sun (a hill under the
-    # same light is the opposite).
-    accept = (score >= params.min_score) & (feats[:, 3] > GATE_ALIGNMENT) \
-        & (e[:, 3] >= params.min_axis_ratio * e[:, 2]) \
+def _gated(shape, params, e, sig, feats) -> np.ndarray:
+    """Corrected candidates that pass the hard gates: a real rim inside the image and the size range, of
+    an axis ratio from ``min_axis_ratio``, with an interior that darkens towards the Sun (a bowl; a hill
+    under the same light is the opposite, and the verifier is not asked to learn that)."""
+    d_min, d_max = params.min_diameter_px, params.max_diameter_px or 0.9 * min(shape)
+    h, wdt = shape
+    return (feats[:, 3] > GATE_ALIGNMENT) & (e[:, 3] >= params.min_axis_ratio * e[:, 2]) \
         & (2 * e[:, 2] >= 0.8 * d_min) & (2 * e[:, 2] <= 1.2 * d_max) \
         & (e[:, 0] >= 0) & (e[:, 0] <= wdt - 1) & (e[:, 1] >= 0) & (e[:, 1] <= h - 1) \
         & np.all(np.isfinite(sig), axis=1)
+
+
+def _verified(img, sun_az, params, e, sig, feats, model=None) -> Detections:
+    """The detections among fitted candidates: verified (by ``model``, else the shipped verifier),
+    corrected, gated and without duplicates."""
+    if len(e) == 0:
+        return Detections.empty(sun_az)
+    model = _checked_verifier(model)
+    score = model.probability(feats)
+    e, sig = corrected_rims(e, sig, feats, sun_az, model)
+    accept = (score >= params.min_score) & _gated(img.shape, params, e, sig, feats)
     e, sig, score = e[accept], sig[accept], score[accept]
     order = np.argsort(-score)
     e, sig, score = e[order], sig[order], score[order]
@@ -971,18 +978,27 @@ def _refine_rims(img, gradients, sun_az, params, e, blobs, rays, gnoise):
     return e, sig, feats
 
 
-def _verifier():
-    model = default_verifier()
+def _checked_verifier(model=None) -> Verifier:
+    """``model`` (a Verifier, or the path of one saved by ``nav.verifier.save_verifier``), else the
+    shipped one, checked to be a model of :data:`FEATURE_NAMES`."""
+    if model is None:
+        model, name = default_verifier(), "nav/detect_verifier.npz"
+    elif isinstance(model, Verifier):
+        name = "verifier"
+    elif isinstance(model, (str, os.PathLike)):
+        model, name = load_verifier(model), os.fspath(model)
+    else:
+        raise ValueError(f"verifier: expected a Verifier, the path of one, or None, got {type(model).__name__}")
     if model.feature_names != FEATURE_NAMES:
-        raise ValueError(f"nav/detect_verifier.npz: expected a model of features {FEATURE_NAMES}, "
+        raise ValueError(f"{name}: expected a model of features {FEATURE_NAMES}, "
                          f"got {model.feature_names}: retrain it with benchmarks/train_detect.py")
     return model
 
 
-def crater_probability(features: np.ndarray) -> np.ndarray:
+def crater_probability(features: np.ndarray, model=None) -> np.ndarray:
     """Verifier probability that each fitted candidate (rows of :data:`FEATURE_NAMES` features) is a
-    crater rim, from the shipped model (``nav.verifier``, trained by ``benchmarks/train_detect.py``)."""
-    return _verifier().probability(features)
+    crater rim, from ``model`` or the shipped one (``nav.verifier``, trained by ``benchmarks/train_detect.py``)."""
+    return _checked_verifier(model).probability(features)
 
 
 def corrected_rims(e: np.ndarray, sig: np.ndarray, features: np.ndarray, sun_azimuth_deg: float,
@@ -995,10 +1011,10 @@ def corrected_rims(e: np.ndarray, sig: np.ndarray, features: np.ndarray, sun_azi
     ``MAX_SUN_SHIFT`` x the fitted semi-major axis): the lit and the shadowed arc lie inside the crest
     by different amounts. The size regression's residual spread is added in quadrature to the axes'
     sigmas. Where the learned centre error variance exceeds the fit's, every sigma grows by the same
-    factor.
+    factor. An adapted model's ``rim_scale`` (:func:`adapt_verifier`) multiplies the axes last.
     """
-    model = model or _verifier()
-    k = np.exp(np.clip(model.log_size_correction(features), math.log(0.8), math.log(2.5)))
+    model = _checked_verifier(model)
+    k = np.exp(np.clip(model.log_size_correction(features), math.log(0.8), math.log(2.5))) * model.rim_scale
     shift = np.clip(model.sun_shift(features), -MAX_SUN_SHIFT, MAX_SUN_SHIFT) * e[:, 2]
     az = math.radians(sun_azimuth_deg)
     e, sig = e.copy(), sig.copy()
@@ -1090,7 +1106,7 @@ def _detect_edge_drawing(img, sun_az, params) -> Detections:
 
 
 def detect_craters(image, sun_azimuth_deg: float | None = None, *, method: str = "illumination",
-                   params: DetectorParams | None = None, **overrides) -> Detections:
+                   params: DetectorParams | None = None, verifier=None, **overrides) -> Detections:
     """Detect crater rims in a grayscale image.
 
     Parameters
@@ -1103,6 +1119,9 @@ def detect_craters(image, sun_azimuth_deg: float | None = None, *, method: str =
     method : {"illumination", "edge_drawing"}
         The illumination-aware detector (default) or the seed's Edge Drawing baseline.
     params : DetectorParams, optional
+    verifier : Verifier or path, optional
+        The illumination detector's learned stage: the shipped model (trained on rendered frames) when
+        None; one adapted to other imagery by :func:`adapt_verifier`, or the ``.npz`` it was saved to.
     **overrides
         Fields of :class:`DetectorParams` (e.g. ``min_diameter_px=20``), applied over ``params``.
 
@@ -1134,10 +1153,10 @@ def detect_craters(image, sun_azimuth_deg: float | None = None, *, method: str =
         return Detections.empty(sun_azimuth_deg)
     if method == "edge_drawing":
         return _detect_edge_drawing(img, sun_azimuth_deg, params)
-    return _detect_illumination(img, sun_azimuth_deg, params)
+    return _detect_illumination(img, sun_azimuth_deg, params, _checked_verifier(verifier))
 
 
-# --------------------------------------------------------------------------- size calibration
+# --------------------------------------------------------------------------- adaptation to other imagery
 
 
 def rim_scale_from_labels(detections: Detections, centres_xy, diameters, max_offset: float = 0.3) -> float:
@@ -1176,6 +1195,87 @@ def rim_scale_from_labels(detections: Detections, centres_xy, diameters, max_off
     if not near.any():
         return float("nan")
     return float(np.median(d[near] / (e[j[near], 2] + e[j[near], 3])))
+
+
+def adapt_verifier(image, centres_xy, diameters, sun_azimuth_deg: float | None = None, *,
+                   params: DetectorParams | None = None, verifier=None, l2: float = 10.0,
+                   match_fraction: float = 0.4) -> Verifier:
+    """The detector's verifier adapted to a kind of imagery from one image whose craters are labelled.
+
+    The shipped verifier learned from rendered frames; real imagery shades, blurs and degrades craters
+    otherwise, and labels may draw rims to another convention. Every rim candidate of the image that
+    passes the hard gates is labelled a crater when its ``(x, y, D)``, after the labels' rim scale
+    (:func:`rim_scale_from_labels`, over the candidates the model accepts), lies within
+    ``match_fraction`` x ``D'`` of a label's ``(x', y', D')`` (PyCDA's matching rule), and
+    ``nav.verifier.recalibrated`` refits the model's probability to those labels.
+
+    Label every crater of the size range in the image: an unlabelled crater teaches the model that
+    craters like it are not ones. Score the adapted model on other images, or another part of the
+    image (benchmarks/bench_real.py adapts on one half of a tile and scores the other).
+
+    Parameters
+    ----------
+    image : array_like, shape (H, W)
+    centres_xy : array_like, shape (M, 2)
+        Labelled crater centres (px).
+    diameters : array_like, shape (M,)
+        Labelled diameters (px).
+    sun_azimuth_deg : float or None
+        As in :func:`detect_craters` (None: estimated).
+    params : DetectorParams, optional
+        The parameters the model will detect with (the candidates come from them).
+    verifier : Verifier or path, optional
+        The model to adapt; the shipped one when None.
+    l2 : float
+        Ridge penalty of the features' linear correction (``nav.verifier.recalibrated``).
+    match_fraction : float
+        The matching rule's distance, as a fraction of the label's diameter.
+
+    Returns
+    -------
+    Verifier
+        For :func:`detect_craters`' ``verifier`` (save it with ``nav.verifier.save_verifier``). Its
+        probability is calibrated on these labels: ``min_score`` 0.5 is the even-odds threshold.
+
+    Raises
+    ------
+    ValueError
+        Bad labels; an image without shading to estimate the sun from; no label with a candidate the model
+        accepts centred on it, or no candidate that is (or is not) a labelled crater.
+    """
+    c = np.asarray(centres_xy, dtype=float).reshape(-1, 2)
+    d = np.asarray(diameters, dtype=float).reshape(-1)
+    if len(d) == 0 or len(c) != len(d) or not (np.all(np.isfinite(c)) and np.all(np.isfinite(d)) and np.all(d > 0)):
+        raise ValueError(f"centres_xy, diameters: expected (M, 2) and (M,) finite values with M >= 1 and "
+                         f"diameters > 0, got shapes {c.shape} and {d.shape}")
+    if not (math.isfinite(match_fraction) and match_fraction > 0):
+        raise ValueError(f"match_fraction: expected a number > 0, got {match_fraction!r}")
+    params = params or DetectorParams()
+    model = _checked_verifier(verifier)
+    img = _normalise(image)
+    if img is None:
+        raise ValueError("image: expected an image with contrast, got an empty or constant one")
+    sun_az = _estimate_sun(img, params, model) if sun_azimuth_deg is None else float(sun_azimuth_deg)
+    if sun_az is None:
+        raise ValueError("image: no crater shading to estimate the sun azimuth from; give sun_azimuth_deg")
+    e, sig, feats = _fit_candidates(img, sun_az, params)
+    e, sig = corrected_rims(e, sig, feats, sun_az, model)
+    gate = _gated(img.shape, params, e, sig, feats)
+    e, sig, feats = e[gate], sig[gate], feats[gate]
+    score = model.probability(feats)
+    scale = rim_scale_from_labels(Detections(e, sig, score).subset(score >= params.min_score), c, d)
+    if not math.isfinite(scale):
+        raise ValueError("centres_xy: no labelled crater has a detection centred on it (do the labels "
+                         "use this image's pixel coordinates?)")
+    found = np.column_stack([e[:, :2], scale * (e[:, 2] + e[:, 3])])
+    labels = np.zeros(len(e))
+    for lo in range(0, len(d), 256):  # a bounded (candidates x labels) block at a time
+        dist = np.linalg.norm(found[None, :, :] - np.column_stack([c, d])[lo:lo + 256, None, :], axis=2)
+        labels = np.maximum(labels, np.any(dist <= match_fraction * d[lo:lo + 256, None], axis=0))
+    if labels.all() or not labels.any():
+        raise ValueError(f"centres_xy, diameters: expected labels that match some candidates but not all, "
+                         f"got {int(labels.sum())} of {len(labels)} matched")
+    return recalibrated(model, feats, labels, l2=l2, rim_scale=scale)
 
 
 def rescale_rims(detections: Detections, scale: float) -> Detections:

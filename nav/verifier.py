@@ -16,10 +16,16 @@ different amounts, which moves the fitted centre along the sun: a second ridge r
 that shift. A third predicts the log variance of the centre error that remains, so that the reported
 sigmas hold on rendered rims as well as on sharp synthetic ones.
 
+Real imagery is not rendered imagery: :func:`recalibrated` adapts a model to another kind of image from
+labelled craters (Platt scaling of its logit with a linear correction in the features, and the labels'
+rim scale), which ``nav.detect.adapt_verifier`` prepares from a labelled image.
+
 References
 ----------
 .. [1] C. M. Bishop, "Pattern Recognition and Machine Learning", Springer 2006, sec. 4.3.2-4.3.3
        (logistic regression, iteratively reweighted least squares).
+.. [2] J. Platt, "Probabilistic outputs for support vector machines and comparisons to regularized
+       likelihood methods", in Advances in Large Margin Classifiers, MIT Press 1999.
 """
 
 from __future__ import annotations
@@ -56,6 +62,9 @@ class Verifier:
     shift_weights : ndarray, same shape as ``weights``
         Ridge coefficients of the centre's shift along the image's sun direction, ``(c_rim - c_fitted) . s``,
         in units of the fitted semi-major axis.
+    rim_scale : float
+        Factor on both corrected semi-axes: the rim convention of the labels a model was adapted to,
+        relative to that of its training frames (1 for a model trained on rendered frames).
     """
 
     mean: np.ndarray
@@ -66,6 +75,7 @@ class Verifier:
     size_sd: float
     centre_weights: np.ndarray
     shift_weights: np.ndarray
+    rim_scale: float = 1.0
 
     def __post_init__(self):
         f = len(self.feature_names)
@@ -78,14 +88,20 @@ class Verifier:
             raise ValueError("scale: expected positive feature scales")
         if not (np.isfinite(self.size_sd) and self.size_sd >= 0):
             raise ValueError(f"size_sd: expected a non-negative number, got {self.size_sd!r}")
+        if not (np.isfinite(self.rim_scale) and self.rim_scale > 0):
+            raise ValueError(f"rim_scale: expected a number > 0, got {self.rim_scale!r}")
 
     def _design(self, features: np.ndarray) -> np.ndarray:
         x = np.asarray(features, dtype=float).reshape(-1, len(self.feature_names))
         return quadratic_terms((x - self.mean) / self.scale)
 
+    def logit(self, features: np.ndarray) -> np.ndarray:
+        """Log-odds of a crater for each row of ``features`` (N, F)."""
+        return self._design(features) @ self.weights
+
     def probability(self, features: np.ndarray) -> np.ndarray:
         """Crater probability of each row of ``features`` (N, F)."""
-        return _sigmoid(self._design(features) @ self.weights)
+        return _sigmoid(self.logit(features))
 
     def log_size_correction(self, features: np.ndarray) -> np.ndarray:
         """Predicted ``log(a_rim / a_fitted)`` per candidate: how far the rim crest lies beyond the
@@ -152,6 +168,13 @@ def fit_logistic(features, labels, mean, scale, *, l2: float = 1.0, iterations: 
     log-likelihood).
     """
     X = quadratic_terms((np.asarray(features, dtype=float) - mean) / scale)
+    penalty = np.full(X.shape[1], float(l2))
+    penalty[0] = 1e-6
+    return _penalised_logistic(X, labels, penalty, l2, iterations)
+
+
+def _penalised_logistic(X, labels, penalty, l2, iterations: int = 30) -> np.ndarray:
+    """Weights of the logistic regression of ``labels`` on the design ``X``, ridge ``penalty`` per column."""
     y = np.asarray(labels, dtype=float).reshape(-1)
     if X.shape[0] != y.shape[0]:
         raise ValueError(f"labels: expected one label per feature row, got {y.shape[0]} for {X.shape[0]}")
@@ -159,8 +182,6 @@ def fit_logistic(features, labels, mean, scale, *, l2: float = 1.0, iterations: 
         raise ValueError("labels: expected both classes present")
     if not l2 > 0:
         raise ValueError(f"l2: expected a number > 0, got {l2!r}")
-    penalty = np.full(X.shape[1], float(l2))
-    penalty[0] = 1e-6
     w = np.zeros(X.shape[1])
     for _ in range(iterations):
         p = _sigmoid(X @ w)
@@ -171,6 +192,45 @@ def fit_logistic(features, labels, mean, scale, *, l2: float = 1.0, iterations: 
         if np.max(np.abs(step)) < 1e-7:
             break
     return w
+
+
+def recalibrated(model: Verifier, features, labels, *, l2: float = 10.0, rim_scale: float = 1.0) -> Verifier:
+    """``model`` adapted to another kind of imagery from labelled candidates.
+
+    Platt scaling [2]_ of the model's logit ``t`` with a linear correction in its standardised features
+    ``z``: ``p' = sigmoid(c0 + c1 t + v . z)``, fitted by penalised Newton iterations (``l2`` on ``v``
+    only, so that with few labels the model stays the old one rescaled). Both ``t`` and ``z`` are terms of
+    the quadratic design, so the result is again a :class:`Verifier`: weights ``c1 w + (c0, v, 0, ...)``,
+    with the size, shift and centre models kept and ``rim_scale`` multiplied in.
+
+    Parameters
+    ----------
+    model : Verifier
+    features : ndarray, shape (N, F)
+        Candidates of the new imagery (``nav.detect.candidate_ellipses``).
+    labels : ndarray, shape (N,)
+        1 where a candidate is a labelled crater, else 0; both must occur.
+    l2 : float
+        Ridge penalty on ``v`` (units of one candidate's log-likelihood).
+    rim_scale : float
+        The labels' rim size relative to the model's corrected rims.
+
+    Returns
+    -------
+    Verifier
+    """
+    x = np.asarray(features, dtype=float).reshape(-1, len(model.feature_names))
+    f = x.shape[1]
+    z = (x - model.mean) / model.scale
+    X = np.column_stack([np.ones(len(x)), model.logit(x), z])
+    penalty = np.full(X.shape[1], float(l2))
+    penalty[:2] = 1e-6
+    c = _penalised_logistic(X, labels, penalty, l2)
+    weights = c[1] * np.asarray(model.weights, dtype=float)
+    weights[0] += c[0]
+    weights[1:1 + f] += c[2:]
+    return Verifier(model.mean, model.scale, weights, model.feature_names, model.size_weights, model.size_sd,
+                    model.centre_weights, model.shift_weights, model.rim_scale * float(rim_scale))
 
 
 def save_verifier(path, model: Verifier) -> None:
@@ -184,7 +244,7 @@ def save_verifier(path, model: Verifier) -> None:
             np.savez(fh, mean=model.mean, scale=model.scale, weights=model.weights,
                      feature_names=np.array(model.feature_names), size_weights=model.size_weights,
                      size_sd=np.array(model.size_sd), centre_weights=model.centre_weights,
-                     shift_weights=model.shift_weights)
+                     shift_weights=model.shift_weights, rim_scale=np.array(model.rim_scale))
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -202,11 +262,14 @@ def load_verifier(path=MODEL_PATH) -> Verifier:
     """
     try:
         with np.load(os.fspath(path), allow_pickle=False) as z:
+            # Optional: 1 where absent, as in the shipped model.
+            rim_scale = float(z["rim_scale"]) if "rim_scale" in z.files else 1.0
             return Verifier(z["mean"], z["scale"], z["weights"], tuple(str(n) for n in z["feature_names"]),
-                            z["size_weights"], float(z["size_sd"]), z["centre_weights"], z["shift_weights"])
+                            z["size_weights"], float(z["size_sd"]), z["centre_weights"], z["shift_weights"],
+                            rim_scale)
     except (OSError, KeyError) as exc:
         raise ValueError(f"{path}: expected a verifier model (.npz with mean, scale, weights, feature_names, "
-                         f"size_weights, size_sd, centre_weights, shift_weights): {exc}") from None
+                         f"size_weights, size_sd, centre_weights, shift_weights[, rim_scale]): {exc}") from None
 
 
 @lru_cache(maxsize=1)

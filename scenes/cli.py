@@ -99,7 +99,9 @@ def _cmd_detect(args) -> int:
     from craternav.nav.detect import detect_craters, read_image, rescale_rims, write_detections_csv
 
     image = read_image(args.image)
-    detections = detect_craters(image, sun_azimuth_deg=args.sun_azimuth, method=args.method)
+    given = {k: v for k, v in (("min_diameter_px", args.min_diameter), ("min_score", args.min_score)) if v is not None}
+    detections = detect_craters(image, sun_azimuth_deg=args.sun_azimuth, method=args.method, verifier=args.verifier,
+                                **given)
     if args.rim_scale != 1.0:
         detections = rescale_rims(detections, args.rim_scale)
     # As the other commands' --out folders: created where missing.
@@ -166,6 +168,13 @@ def _parser() -> argparse.ArgumentParser:
     det.add_argument("--rim-scale", type=_positive_float, default=1.0, metavar="FACTOR",
                      help="multiply the rims' semi-axes by this (a size calibration from labelled craters: "
                           "nav.detect.rim_scale_from_labels)")
+    det.add_argument("--verifier", type=Path, metavar="MODEL.npz",
+                     help="a verifier adapted to this kind of imagery (nav.detect.adapt_verifier) instead of the "
+                          "shipped one")
+    det.add_argument("--min-diameter", type=_positive_float, metavar="PX",
+                     help="smallest rim diameter searched for (default 16)")
+    det.add_argument("--min-score", type=_finite_float, metavar="P",
+                     help="smallest verifier probability accepted, 0-1 (default 0.7; 0.5 for an adapted verifier)")
     det.set_defaults(fn=_cmd_detect)
 
     st = sub.add_parser("study", help="numerical studies")

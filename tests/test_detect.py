@@ -9,6 +9,7 @@ from scipy.optimize import linear_sum_assignment
 
 from craternav.nav.detect import (
     Detections,
+    adapt_verifier,
     DetectorParams,
     detect_craters,
     estimate_sun_azimuth,
@@ -431,3 +432,81 @@ def test_rim_size_calibration_recovers_a_labelling_scale(frames):
         rescale_rims(det, 0.0)
     with pytest.raises(ValueError, match="diameters"):
         rim_scale_from_labels(det, centres, -diameters)
+
+
+def test_recalibration_fits_the_logit_and_folds_into_the_quadratic_model(tmp_path):
+    """Labels drawn from sigmoid(1 + 2 t + 1.5 z0) of a model's logit t: Platt scaling with the linear term
+    recovers those coefficients, folded into the quadratic weights (and the model round-trips)."""
+    from craternav.nav.verifier import Verifier, load_verifier, recalibrated, save_verifier
+
+    rng = np.random.default_rng(5)
+    x = rng.normal(size=(4000, 3))
+    base = Verifier(np.zeros(3), np.ones(3), rng.normal(scale=0.5, size=10), ("f0", "f1", "f2"),
+                    np.zeros(10), 0.1, np.zeros(10), np.zeros(10))
+    t = base.logit(x)
+    y = (rng.random(4000) < 1 / (1 + np.exp(-(1.0 + 2.0 * t + 1.5 * x[:, 0])))).astype(float)
+    new = recalibrated(base, x, y, l2=1.0, rim_scale=0.8)
+    # Terms 4.. of the design are the quadratic ones, which only the logit's factor c1 scales.
+    c1 = new.weights[4] / base.weights[4]
+    extra = new.weights - c1 * base.weights  # (c0, v, 0, ...)
+    assert c1 == pytest.approx(2.0, abs=0.25)
+    assert extra[0] == pytest.approx(1.0, abs=0.25) and extra[1] == pytest.approx(1.5, abs=0.25)
+    np.testing.assert_allclose(extra[2:4], 0, atol=0.25)
+    np.testing.assert_allclose(extra[4:], 0, atol=1e-9)
+    assert new.rim_scale == pytest.approx(0.8) and new.feature_names == base.feature_names
+    ll = [np.mean(y * np.log(m.probability(x)) + (1 - y) * np.log(1 - m.probability(x))) for m in (base, new)]
+    assert ll[1] > ll[0] + 0.05
+    save_verifier(tmp_path / "m.npz", new)
+    back = load_verifier(tmp_path / "m.npz")
+    assert back.rim_scale == pytest.approx(0.8)
+    np.testing.assert_allclose(back.probability(x), new.probability(x))
+    with pytest.raises(ValueError, match="labels"):
+        recalibrated(base, x, np.ones(4000))
+    with pytest.raises(ValueError, match="rim_scale"):
+        recalibrated(base, x, y, rim_scale=0.0)
+
+
+def test_adapted_verifier_learns_the_labels_rim_scale_and_detects_with_it(frames, tmp_path):
+    """Labels drawn 20 % smaller than the rims of one frame: the adapted verifier's rim scale is 0.8 of the
+    shipped model's, and on another frame its rims come out 0.8 x as large, as many of them found, through
+    the model itself or the file it was saved to."""
+    from craternav.nav.verifier import save_verifier
+
+    fr, other = frames[0], frames[1]
+    centres, diameters = fr.ellipses[:, :2], fr.ellipses[:, 2] + fr.ellipses[:, 3]
+    unbiased = rim_scale_from_labels(detect_craters(fr.image, fr.sun_azimuth_image_deg), centres, diameters)
+    model = adapt_verifier(fr.image, centres, 0.8 * diameters, fr.sun_azimuth_image_deg)
+    assert model.rim_scale == pytest.approx(0.8 * unbiased, rel=0.03)
+    # The estimated sun of the same image gives the same model.
+    assert adapt_verifier(fr.image, centres, 0.8 * diameters).rim_scale == pytest.approx(model.rim_scale, rel=0.02)
+    shipped = detect_craters(other.image, other.sun_azimuth_image_deg)
+    labels = other.ellipses.copy()
+    labels[:, 2:4] *= 0.8
+    recall_shipped = score(shipped.ellipses, other.ellipses, 384)[0]
+    bias_shipped = rim_scale_from_labels(shipped, other.ellipses[:, :2], other.ellipses[:, 2] + other.ellipses[:, 3])
+    save_verifier(tmp_path / "adapted.npz", model)
+    for verifier in (model, tmp_path / "adapted.npz"):
+        adapted = detect_craters(other.image, other.sun_azimuth_image_deg, verifier=verifier, min_score=0.5)
+        recall, precision, _ = score(adapted.ellipses, labels, 384, d_min=16.0)  # the same craters, at 0.8 x
+        assert recall >= recall_shipped - 0.1 and precision >= 0.85
+        # Against the labels' convention the adapted rims are as unbiased as the shipped ones against the truth.
+        bias = rim_scale_from_labels(adapted, labels[:, :2], labels[:, 2] + labels[:, 3])
+        assert bias == pytest.approx(bias_shipped / unbiased, rel=0.03)
+
+
+def test_adapt_verifier_rejects_bad_labels_and_images(frames):
+    fr = frames[0]
+    centres, diameters = fr.ellipses[:, :2], fr.ellipses[:, 2] + fr.ellipses[:, 3]
+    az = fr.sun_azimuth_image_deg
+    with pytest.raises(ValueError, match="centres_xy, diameters"):
+        adapt_verifier(fr.image, centres, diameters[:-1], az)
+    with pytest.raises(ValueError, match="centres_xy, diameters"):
+        adapt_verifier(fr.image, np.zeros((0, 2)), np.zeros(0), az)
+    with pytest.raises(ValueError, match="no labelled crater"):
+        adapt_verifier(fr.image, centres + 5000.0, diameters, az)
+    with pytest.raises(ValueError, match="constant"):
+        adapt_verifier(np.ones((64, 64)), centres, diameters, az)
+    with pytest.raises(ValueError, match="verifier"):
+        adapt_verifier(fr.image, centres, diameters, az, verifier=42)
+    with pytest.raises(ValueError, match="match_fraction"):
+        adapt_verifier(fr.image, centres, diameters, az, match_fraction=0.0)
