@@ -131,19 +131,22 @@ def rendered(run_dir: Path):
         for row, d in enumerate((truth[:, 2], truth[mt, 2], e[:, 2], e[on_drawn, 2])):
             bands[row] += np.histogram(2 * d, BANDS_PX)[0]
         sel = big_t[it]
-        errs.append(np.hypot(*(e[jf_, :2] - truth[it, :2]).T)[sel])
+        errs.append(np.column_stack([np.hypot(*(e[jf_, :2] - truth[it, :2]).T), 2 * truth[it, 2]])[sel])
         zs.append(((e[jf_, :2] - truth[it, :2]) / det.sigma[jf_, :2])[sel])
         ms.append(dt)
         print(f"  {name}: recall {recs[-1]:.2f}, precision {precs[-1]:.2f} (against all drawn rims "
               f"{precs_all[-1]:.2f}), {dt:.0f} ms")
-    err, z = np.concatenate(errs), np.concatenate(zs)
+    (err, d_err), z = np.concatenate(errs).T, np.concatenate(zs)
+    band_of = np.digitize(d_err, BANDS_PX) - 1
+    rms = [np.sqrt(np.mean(err[band_of == k] ** 2)) if np.any(band_of == k) else np.nan for k in range(len(BANDS_PX) - 1)]
     print(f"  mean: recall {np.mean(recs):.3f}, precision against the frame truth {np.mean(precs):.3f} (it leaves out "
           f"the rims flagged obscured; against all drawn rims {np.mean(precs_all):.3f}), "
           f"centre RMS {np.sqrt(np.mean(err ** 2)):.2f} px, centre error / sigma RMS {np.sqrt(np.mean(z ** 2)):.2f} "
           f"(1 = calibrated), {np.median(ms):.0f} ms/frame")
     print("  by rim diameter (px): " + ", ".join(
-        f"{lo:.0f}-{hi:.0f}: recall {t_found / max(t_all, 1):.2f} of {t_all}, precision {d_ok / max(d_all, 1):.2f} of {d_all}"
-        for lo, hi, t_all, t_found, d_all, d_ok in zip(BANDS_PX[:-1], BANDS_PX[1:], *bands)).replace("-inf", "+"))
+        f"{lo:.0f}-{hi:.0f}: recall {t_found / max(t_all, 1):.2f} of {t_all}, precision {d_ok / max(d_all, 1):.2f} of "
+        f"{d_all}, centre RMS {r:.2f} px"
+        for lo, hi, t_all, t_found, d_all, d_ok, r in zip(BANDS_PX[:-1], BANDS_PX[1:], *bands, rms)).replace("-inf", "+"))
     print("  targets: recall >= 0.9, precision >= 0.95 (against all drawn rims), centre RMS <= 1 px, <= 200 ms")
 
 

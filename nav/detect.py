@@ -31,7 +31,10 @@ opposite sign at the rims. The default detector
    or whose interior does not darken towards the Sun, and suppresses duplicates.
 
 The candidate budget (``max_candidates``, strongest blob responses first) bounds the time; diameters
-from ``min_diameter_px`` = 16 px leave room for the scored >= 20 px rims' size errors.
+from ``min_diameter_px`` = 16 px leave room for the scored >= 20 px rims' size errors. Rims larger than
+``coarse_above_px`` (96 px) are searched by the same steps on the image reduced four-fold, with a twentieth
+of the budget: there they have the sizes the verifier learned, and (on synthetic frames) their centres
+come out better than from a search on the full image.
 
 ``method="edge_drawing"`` is the seed's baseline (Gao et al. 2015): denoise, multi-scale Edge Drawing and
 its least-squares ellipse detector, merging (smoothing) of repeated detections.
@@ -58,7 +61,7 @@ import math
 import os
 import uuid
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -131,6 +134,9 @@ NMS_CENTRE_FRACTION = 0.5
 NMS_SIZE_RATIO = 2.0
 # Blurs run on the pyramid level where the local sigma is at least this (px): small kernels, fast.
 LOCAL_SIGMA_MIN = 1.25
+#: Reduction of the image on which the largest rims are searched (DetectorParams.coarse_above_px); a pyramid
+#: level of cv2.pyrDown, so a power of two.
+COARSE_FACTOR = 4
 # Largest learned centre shift along the sun (fraction of the semi-major axis; the shifts measured on
 # rendered rims have a spread of 0.07).
 MAX_SUN_SHIFT = 0.2
@@ -217,6 +223,11 @@ class DetectorParams:
     max_candidates : int
         Strongest blob candidates kept for rim fitting (bounds the time on cluttered images: 600 keep a
         1024 x 1024 rendered frame under 200 ms on two cores).
+    coarse_above_px : float or None
+        Rims of a larger diameter (px) are searched on the image reduced :data:`COARSE_FACTOR`-fold, with a
+        twentieth of the candidates, where their size is one the verifier learned (95 % of its training rims are
+        of 16-70 px: a 330 px bowl on the full image scores 0.03-0.18, on the reduced one 0.8-0.97). None:
+        every size on the full image.
     mirror_symmetry : bool
         Blend each centre across the sun with its mirror-symmetry estimate (:func:`mirror_symmetry_shift`).
     """
@@ -229,6 +240,7 @@ class DetectorParams:
     smoothing_px: float = 1.0
     n_rays: int = 64
     max_candidates: int = 600
+    coarse_above_px: float | None = 96.0
     mirror_symmetry: bool = True
 
     def __post_init__(self):
@@ -248,6 +260,10 @@ class DetectorParams:
             raise ValueError(f"n_rays: expected an integer >= 16, got {self.n_rays!r}")
         if int(self.max_candidates) != self.max_candidates or self.max_candidates < 1:
             raise ValueError(f"max_candidates: expected a positive integer, got {self.max_candidates!r}")
+        if self.coarse_above_px is not None and not (math.isfinite(self.coarse_above_px)
+                                                     and self.coarse_above_px >= 16 * COARSE_FACTOR):
+            raise ValueError(f"coarse_above_px: expected None or a number >= {16 * COARSE_FACTOR}, "
+                             f"got {self.coarse_above_px!r}")
         if not isinstance(self.mirror_symmetry, (bool, np.bool_)):
             raise ValueError(f"mirror_symmetry: expected True or False, got {self.mirror_symmetry!r}")
 
@@ -500,14 +516,20 @@ def _conics_to_ellipses(conics: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _ellipse_radius(e: np.ndarray, phi: np.ndarray) -> np.ndarray:
     """Distance from the centre to the ellipse along image directions ``phi`` (rad); e is (N, 5)."""
-    psi = phi - e[:, 4:5]
+    return _radius_along(e, np.cos(phi), np.sin(phi))
+
+
+def _radius_along(e: np.ndarray, ux: np.ndarray, uy: np.ndarray) -> np.ndarray:
+    """:func:`_ellipse_radius` along unit directions ``(ux, uy)``, without the angles' trigonometry."""
+    ct, st = np.cos(e[:, 4:5]), np.sin(e[:, 4:5])
     a, b = e[:, 2:3], e[:, 3:4]
-    return a * b / np.sqrt((b * np.cos(psi)) ** 2 + (a * np.sin(psi)) ** 2)
+    return a * b / np.sqrt((b * (ux * ct + uy * st)) ** 2 + (a * (uy * ct - ux * st)) ** 2)
 
 
 def _radial_residuals(e: np.ndarray, px: np.ndarray, py: np.ndarray) -> np.ndarray:
     dx, dy = px - e[:, 0:1], py - e[:, 1:2]
-    return np.hypot(dx, dy) - _ellipse_radius(e, np.arctan2(dy, dx))
+    d = np.maximum(np.hypot(dx, dy), 1e-12)
+    return d - _radius_along(e, dx / d, dy / d)
 
 
 def _radial_jacobian(e: np.ndarray, px, py) -> tuple[np.ndarray, np.ndarray]:
@@ -515,9 +537,10 @@ def _radial_jacobian(e: np.ndarray, px, py) -> tuple[np.ndarray, np.ndarray]:
     dx, dy = px - e[:, 0:1], py - e[:, 1:2]
     d2 = np.maximum(dx * dx + dy * dy, 1e-12)
     d = np.sqrt(d2)
-    psi = np.arctan2(dy, dx) - e[:, 4:5]
+    # cos and sin of the point's angle from the major axis, psi, from the rotated offset.
+    ct, st = np.cos(e[:, 4:5]), np.sin(e[:, 4:5])
+    c, s = (dx * ct + dy * st) / d, (dy * ct - dx * st) / d
     a, b = e[:, 2:3], e[:, 3:4]
-    c, s = np.cos(psi), np.sin(psi)
     S2 = (b * c) ** 2 + (a * s) ** 2
     S = np.sqrt(S2)
     S3 = S2 * S
@@ -696,7 +719,52 @@ def _detect_illumination(img, sun_az, params, model=None) -> Detections:
         sun_az = _estimate_sun(img, params, model)
         if sun_az is None:
             return Detections.empty(None)
-    return _verified(img, sun_az, params, *_fit_candidates(img, sun_az, params), model)
+    parts = [_enlarged(_verified(im, sun_az, p, *_fit_candidates(im, sun_az, p), model), f)
+             for f, im, p in _passes(img, params)]
+    det = _joined(parts, float(sun_az))
+    if len(parts) == 1:
+        return det
+    # A rim near the passes' boundary can be found by both.
+    order = np.argsort(-det.score, kind="stable")
+    return det.subset(order[_greedy_nms(det.ellipses[order, :2], det.ellipses[order, 2],
+                                        centre_frac=NMS_CENTRE_FRACTION, size_ratio=NMS_SIZE_RATIO)])
+
+
+def _joined(parts, sun_az: float | None = None) -> Detections:
+    """The detections of several passes as one."""
+    if not parts:
+        return Detections.empty(sun_az)
+    return Detections(*(np.concatenate([getattr(d, k) for d in parts]) for k in ("ellipses", "sigma", "score")),
+                      sun_az)
+
+
+def _passes(img, params):
+    """The rim searches: (factor f, the image reduced f-fold, the parameters there) for the full image up to
+    ``coarse_above_px`` and the image reduced :data:`COARSE_FACTOR`-fold above it."""
+    d_max = params.max_diameter_px or 0.9 * min(img.shape)
+    split = params.coarse_above_px
+    if split is None or d_max <= split:
+        return [(1, img, params)]
+    out = [(1, img, replace(params, max_diameter_px=split))] if params.min_diameter_px < split else []
+    small, f = img, COARSE_FACTOR
+    for _ in range(int(math.log2(f))):
+        small = cv2.pyrDown(small)
+    coarse = replace(params, min_diameter_px=max(params.min_diameter_px, split) / f, max_diameter_px=d_max / f,
+                     max_candidates=max(1, params.max_candidates // 20))
+    if min(small.shape) >= 2 * coarse.min_diameter_px:
+        out.append((f, small, coarse))
+    return out
+
+
+def _enlarged(det: Detections, f: int) -> Detections:
+    """Detections on an image reduced ``f``-fold by pyrDown, in the full image's pixels."""
+    if f == 1:
+        return det
+    # pyrDown keeps the even pixels of the blurred image: x_full = f x, as the blob octaves' coordinates.
+    e, sig = det.ellipses.copy(), det.sigma.copy()
+    e[:, :4] *= f
+    sig[:, :4] *= f
+    return Detections(e, sig, det.score, det.sun_azimuth_deg)
 
 
 def _gated(shape, params, e, sig, feats) -> np.ndarray:
@@ -1035,7 +1103,9 @@ def candidate_ellipses(image, sun_azimuth_deg: float, params: DetectorParams | N
     """Every fitted rim candidate before verification, with its verification features.
 
     For training and studying the verifier (``benchmarks/train_detect.py``); :func:`detect_craters`
-    is this followed by :func:`crater_probability`, the gates and the suppression of duplicates.
+    is this followed by :func:`crater_probability`, the gates and the suppression of duplicates. With
+    ``coarse_above_px`` set, detect_craters searches rims above it on the image reduced
+    :data:`COARSE_FACTOR`-fold; these are the candidates of a search of every size on ``image``.
 
     Returns
     -------
@@ -1245,7 +1315,8 @@ def adapt_verifier(image, centres_xy, diameters, sun_azimuth_deg: float | None =
     """
     c = np.asarray(centres_xy, dtype=float).reshape(-1, 2)
     d = np.asarray(diameters, dtype=float).reshape(-1)
-    if len(d) == 0 or len(c) != len(d) or not (np.all(np.isfinite(c)) and np.all(np.isfinite(d)) and np.all(d > 0)):
+    if len(d) == 0 or len(c) != len(d) or not (np.all(np.isfinite(c)) and np.all(np.isfinite(d))
+                                               and np.all(d > 0)):
         raise ValueError(f"centres_xy, diameters: expected (M, 2) and (M,) finite values with M >= 1 and "
                          f"diameters > 0, got shapes {c.shape} and {d.shape}")
     if not (math.isfinite(match_fraction) and match_fraction > 0):
@@ -1258,12 +1329,17 @@ def adapt_verifier(image, centres_xy, diameters, sun_azimuth_deg: float | None =
     sun_az = _estimate_sun(img, params, model) if sun_azimuth_deg is None else float(sun_azimuth_deg)
     if sun_az is None:
         raise ValueError("image: no crater shading to estimate the sun azimuth from; give sun_azimuth_deg")
-    e, sig, feats = _fit_candidates(img, sun_az, params)
-    e, sig = corrected_rims(e, sig, feats, sun_az, model)
-    gate = _gated(img.shape, params, e, sig, feats)
-    e, sig, feats = e[gate], sig[gate], feats[gate]
-    score = model.probability(feats)
-    scale = rim_scale_from_labels(Detections(e, sig, score).subset(score >= params.min_score), c, d)
+    parts, feats = [], []
+    for f, im, p in _passes(img, params):
+        e, sig, x = _fit_candidates(im, sun_az, p)
+        e, sig = corrected_rims(e, sig, x, sun_az, model)
+        gate = _gated(im.shape, p, e, sig, x)
+        parts.append(_enlarged(Detections(e[gate], sig[gate], model.probability(x[gate])), f))
+        feats.append(x[gate])
+    det = _joined(parts)
+    feats = np.concatenate(feats) if feats else np.zeros((0, len(FEATURE_NAMES)))
+    e = det.ellipses
+    scale = rim_scale_from_labels(det.subset(det.score >= params.min_score), c, d)
     if not math.isfinite(scale):
         raise ValueError("centres_xy: no labelled crater has a detection centred on it (do the labels "
                          "use this image's pixel coordinates?)")

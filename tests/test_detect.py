@@ -510,3 +510,23 @@ def test_adapt_verifier_rejects_bad_labels_and_images(frames):
         adapt_verifier(fr.image, centres, diameters, az, verifier=42)
     with pytest.raises(ValueError, match="match_fraction"):
         adapt_verifier(fr.image, centres, diameters, az, match_fraction=0.0)
+
+
+def test_large_rims_are_found_on_the_reduced_image_in_full_image_pixels():
+    """Rims of 110-260 px: the coarse pass (the image reduced 4-fold) finds them all, with centres in the full
+    image's pixels to within 1 px RMS, better than a search of every size on the full image; a search from
+    above coarse_above_px has only that pass, and an image too small for it gives no detections."""
+    fr = synthetic_frame(768, n_craters=10, diameter_px=(110, 260), sun_elevation_deg=35, sun_azimuth_deg=70,
+                         noise=0.015, seed=1)
+    az = fr.sun_azimuth_image_deg
+    recall, precision, err = score(detect_craters(fr.image, az).ellipses, fr.ellipses, 768)
+    assert recall >= 0.9 and precision >= 0.9
+    rms = math.sqrt(np.mean(err**2))
+    assert rms < 1.0
+    _, _, err_full = score(detect_craters(fr.image, az, coarse_above_px=None).ellipses, fr.ellipses, 768)
+    assert math.sqrt(np.mean(err_full**2)) > rms
+    only = detect_craters(fr.image, az, min_diameter_px=100)
+    assert score(only.ellipses, fr.ellipses, 768)[0] >= 0.9 and np.all(2 * only.ellipses[:, 2] >= 80)
+    assert len(detect_craters(fr.image[:300, :300], az, min_diameter_px=200)) == 0
+    with pytest.raises(ValueError, match="coarse_above_px"):
+        DetectorParams(coarse_above_px=32.0)
