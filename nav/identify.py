@@ -533,7 +533,8 @@ def _verify(det: Detections, sig: np.ndarray, index: CatalogueIndex, K, d_idx, c
     fit's cost grows with their number); every match, used in the fit or not, is then tested against its
     prediction, whose uncertainty includes the solved pose's covariance. Failing matches that took no
     part in the fit are dropped without solving again (the pose does not depend on them); otherwise the
-    failing matches are dropped and the pose solved again, up to ``params.max_verifications`` solves.
+    failing matches are dropped and the pose solved again, up to ``params.max_verifications`` solves. Where
+    every match passes and only their sum fails, the pose is first solved again from more of them.
 
     Returns (pose or None, d_idx, c_idx, chi2_each or None, reason).
     """
@@ -585,6 +586,12 @@ def _verify(det: Detections, sig: np.ndarray, index: CatalogueIndex, K, d_idx, c
             return pose, d_idx, c_idx, c2, f"verified {len(d_idx)} matches, chi2 {float(np.sum(c2)):.1f} <= {gate_total:.1f}"
         reason = (f"chi-square test failed: worst ellipse {float(np.max(c2)):.1f} (gate {gate_each:.1f}), "
                   f"sum {total:.1f} (gate {gate_total:.1f}) over {len(d_idx)} matches")
+        if np.all(c2 <= gate_each) and len(d_idx) > len(sub) and m_fit < 5 * params.max_pose_craters:
+            # Every match passes but the sum does not: a pose from a few of many matches predicts the rest
+            # less well than its linearised covariance says. Solve from more of them and test again.
+            m_fit = 5 * params.max_pose_craters
+            initial = (pose.R, pose.t)
+            continue
         # Drop every failing match (or the worst, if the sum alone failed) and solve again.
         drop = c2 > gate_each if np.any(c2 > gate_each) else c2 == np.max(c2)
         d_idx, c_idx = d_idx[~drop], c_idx[~drop]

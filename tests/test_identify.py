@@ -263,6 +263,23 @@ def test_right_triads_ranked_low_by_votes_are_found_by_local_support(frame2):
         _check_right_or_none(votes_only, R, t)
 
 
+def test_sum_test_failing_alone_solves_from_more_matches():
+    """Frame 12 of ``craternav run scenes/descent.toml`` (2000 m, sun 30 deg elevation): its 286 detections with
+    score >= 0.98 and the map's 1102 craters within 2400 m of the nadir point (of 3870). The pose solved from 12
+    of 119 matches passed every match's gate but not their sum (793 against 701): it predicts the other 107 less
+    well than its linearised covariance says. Solved from 60, the same matches give a sum of 457 and the right
+    pose."""
+    f = np.load(Path(__file__).parent / "data" / "identify_descent_frame12.npz")
+    index = CatalogueIndex(Catalogue(f["cat_ids"], f["cat_centers"], f["cat_normals"], f["cat_radii"]))
+    det = Detections(f["ellipses"], f["sigma"], f["score"])
+    R, t = f["R_cw"], f["t_cw"]
+    res = identify(det, index, f["K"], seed=0)
+    assert res.ok and res.mode == "lost_in_space", res.reason
+    assert len(res.detection_index) >= 100
+    _check_right_or_none(res, R, t)
+    assert np.linalg.norm(res.pose.position - (-R.T @ t)) < 0.002 * 2000.0
+
+
 def test_verified_pose_is_refined_from_all_its_matches(frame2):
     """The verification fits 12 matches; the verified pose is then refined from up to 60 of the 100+ it explains:
     on this frame 0.28 deg attitude error from the 12 alone, 0.05 deg after refining."""
