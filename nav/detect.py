@@ -88,6 +88,7 @@ __all__ = [
     "FEATURE_NAMES",
     "write_detections_csv",
     "read_detections_csv",
+    "read_labels_csv",
     "read_image",
     "METHODS",
 ]
@@ -1427,3 +1428,40 @@ def read_detections_csv(path) -> Detections:
         return Detections(e, sig, vals[:, 10])
     except ValueError as exc:
         raise ValueError(f"{path}: {exc}") from None
+
+
+def read_labels_csv(path) -> tuple[np.ndarray, np.ndarray]:
+    """Read labelled craters (for :func:`adapt_verifier`): a CSV with columns ``x``, ``y`` (centre, px) and
+    ``diameter`` (px); other columns are ignored.
+
+    Returns
+    -------
+    centres_xy : ndarray, shape (M, 2)
+    diameters : ndarray, shape (M,)
+
+    Raises
+    ------
+    ValueError
+        Naming the file and the missing column, or the row and column of a value that is not a finite
+        number (a diameter must be > 0).
+    """
+    path = os.fspath(path)
+    with open(path, newline="") as fh:
+        reader = csv.DictReader(fh)
+        header = [h.strip() for h in (reader.fieldnames or [])]
+        missing = [c for c in ("x", "y", "diameter") if c not in header]
+        if missing:
+            raise ValueError(f"{path}: expected columns x,y,diameter, missing {','.join(missing)}")
+        reader.fieldnames = header
+        rows = list(reader)
+    vals = np.empty((len(rows), 3))
+    for i, row in enumerate(rows):
+        for j, col in enumerate(("x", "y", "diameter")):
+            try:
+                vals[i, j] = float(row[col])
+            except (TypeError, ValueError):
+                vals[i, j] = np.nan
+            if not math.isfinite(vals[i, j]) or (col == "diameter" and vals[i, j] <= 0):
+                raise ValueError(f"{path}: row {i + 2}, column {col}: expected a finite number"
+                                 f"{' > 0' if col == 'diameter' else ''}, got {row[col]!r}")
+    return vals[:, :2], vals[:, 2]

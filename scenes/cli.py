@@ -1,4 +1,4 @@
-"""The ``craternav`` command: terrain, render, detect, run, report, dataset and study.
+"""The ``craternav`` command: terrain, render, detect, adapt, run, report, dataset and study.
 
 Every command prints one clear line and exits with status 2 on bad input, never a traceback.
 """
@@ -95,19 +95,49 @@ def _cmd_dataset(args) -> int:
     return 0
 
 
+def _detector_overrides(args) -> dict:
+    """The DetectorParams fields given on the command line (--min-diameter, --min-score)."""
+    given = (("min_diameter_px", args.min_diameter), ("min_score", getattr(args, "min_score", None)))
+    return {k: v for k, v in given if v is not None}
+
+
+def _detector_options(parser, min_score: bool = True) -> None:
+    parser.add_argument("--sun-azimuth", type=_finite_float, metavar="DEG",
+                        help="image direction towards the Sun, deg from +u towards +v; estimated when left out")
+    parser.add_argument("--min-diameter", type=_positive_float, metavar="PX",
+                        help="smallest rim diameter searched for (default 16)")
+    if min_score:
+        parser.add_argument("--min-score", type=_finite_float, metavar="P",
+                            help="smallest verifier probability accepted, 0-1 (default 0.7; 0.5 for an adapted "
+                                 "verifier)")
+
+
 def _cmd_detect(args) -> int:
     from craternav.nav.detect import detect_craters, read_image, rescale_rims, write_detections_csv
 
     image = read_image(args.image)
-    given = {k: v for k, v in (("min_diameter_px", args.min_diameter), ("min_score", args.min_score)) if v is not None}
     detections = detect_craters(image, sun_azimuth_deg=args.sun_azimuth, method=args.method, verifier=args.verifier,
-                                **given)
+                                **_detector_overrides(args))
     if args.rim_scale != 1.0:
         detections = rescale_rims(detections, args.rim_scale)
     # As the other commands' --out folders: created where missing.
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     write_detections_csv(args.out, detections)
     print(f"{len(detections.ellipses)} craters -> {args.out}")
+    return 0
+
+
+def _cmd_adapt(args) -> int:
+    from craternav.nav.detect import DetectorParams, adapt_verifier, read_image, read_labels_csv
+    from craternav.nav.verifier import save_verifier
+
+    image = read_image(args.image)
+    centres, diameters = read_labels_csv(args.labels)
+    model = adapt_verifier(image, centres, diameters, args.sun_azimuth, params=DetectorParams(**_detector_overrides(args)))
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    save_verifier(args.out, model)
+    print(f"verifier adapted to {len(diameters)} labelled craters (rim scale x {model.rim_scale:.3f}) -> {args.out}; "
+          f"use it with craternav detect --verifier {args.out} --min-score 0.5")
     return 0
 
 
@@ -162,8 +192,7 @@ def _parser() -> argparse.ArgumentParser:
     det = sub.add_parser("detect", help="find craters in a grayscale image")
     det.add_argument("image", type=Path, metavar="IMAGE")
     det.add_argument("--out", type=Path, required=True, metavar="FILE.csv")
-    det.add_argument("--sun-azimuth", type=_finite_float, metavar="DEG",
-                     help="image direction towards the Sun, deg from +u towards +v; estimated when left out")
+    _detector_options(det)
     det.add_argument("--method", choices=["illumination", "edge_drawing"], default="illumination")
     det.add_argument("--rim-scale", type=_positive_float, default=1.0, metavar="FACTOR",
                      help="multiply the rims' semi-axes by this (a size calibration from labelled craters: "
@@ -171,11 +200,14 @@ def _parser() -> argparse.ArgumentParser:
     det.add_argument("--verifier", type=Path, metavar="MODEL.npz",
                      help="a verifier adapted to this kind of imagery (nav.detect.adapt_verifier) instead of the "
                           "shipped one")
-    det.add_argument("--min-diameter", type=_positive_float, metavar="PX",
-                     help="smallest rim diameter searched for (default 16)")
-    det.add_argument("--min-score", type=_finite_float, metavar="P",
-                     help="smallest verifier probability accepted, 0-1 (default 0.7; 0.5 for an adapted verifier)")
     det.set_defaults(fn=_cmd_detect)
+
+    ad = sub.add_parser("adapt", help="adapt the detector's verifier to a kind of imagery from one labelled image")
+    ad.add_argument("image", type=Path, metavar="IMAGE")
+    ad.add_argument("labels", type=Path, metavar="LABELS.csv", help="every crater of the image: columns x,y,diameter (px)")
+    ad.add_argument("--out", type=Path, required=True, metavar="MODEL.npz")
+    _detector_options(ad, min_score=False)  # give detect the same --min-diameter
+    ad.set_defaults(fn=_cmd_adapt)
 
     st = sub.add_parser("study", help="numerical studies")
     st_sub = st.add_subparsers(dest="study", required=True, metavar="STUDY")

@@ -16,6 +16,7 @@ from craternav.nav.detect import (
     image_sun_azimuth_deg,
     mirror_symmetry_shift,
     read_detections_csv,
+    read_labels_csv,
     rescale_rims,
     rim_scale_from_labels,
     write_detections_csv,
@@ -530,3 +531,16 @@ def test_large_rims_are_found_on_the_reduced_image_in_full_image_pixels():
     assert len(detect_craters(fr.image[:300, :300], az, min_diameter_px=200)) == 0
     with pytest.raises(ValueError, match="coarse_above_px"):
         DetectorParams(coarse_above_px=32.0)
+
+
+def test_labels_csv_reads_and_names_bad_values(tmp_path):
+    good = tmp_path / "labels.csv"
+    good.write_text("id,x,y,diameter\n7,10.5,20,12\n8,30,40.25,8\n")
+    centres, diameters = read_labels_csv(good)
+    np.testing.assert_array_equal(centres, [[10.5, 20], [30, 40.25]])
+    np.testing.assert_array_equal(diameters, [12, 8])
+    for text, match in (("x,y\n1,2\n", "missing diameter"), ("x,y,diameter\n1,2,0\n", "row 2, column diameter"),
+                        ("x,y,diameter\n1,2,3\n1,nan,3\n", "row 3, column y")):
+        (tmp_path / "bad.csv").write_text(text)
+        with pytest.raises(ValueError, match=match):
+            read_labels_csv(tmp_path / "bad.csv")

@@ -229,20 +229,23 @@ def test_cli_detect_rim_scale(tmp_path):
     assert main([*args, "--out", str(tmp_path / "c.csv"), "--rim-scale", "-1"]) == 2
 
 
-def test_cli_detect_with_an_adapted_verifier(tmp_path, capsys):
+def test_cli_adapt_then_detect_with_the_adapted_verifier(tmp_path, capsys):
     from craternav.nav.detect import DetectorParams, adapt_verifier, detect_craters, read_detections_csv
     from craternav.nav.synthetic import synthetic_frame
-    from craternav.nav.verifier import save_verifier
 
     fr = synthetic_frame(256, n_craters=8, diameter_px=(20, 60), sun_elevation_deg=30, sun_azimuth_deg=40, seed=1)
     image = (fr.image * 65535).astype(np.uint16)
     cv2.imwrite(str(tmp_path / "f.png"), image)
     az = fr.sun_azimuth_image_deg
-    model = adapt_verifier(image, fr.ellipses[:, :2], 1.6 * fr.ellipses[:, 2], az,
-                           params=DetectorParams(min_diameter_px=14))
-    save_verifier(tmp_path / "m.npz", model)
-    args = ["detect", str(tmp_path / "f.png"), "--sun-azimuth", str(az), "--out", str(tmp_path / "a.csv")]
-    assert main([*args, "--verifier", str(tmp_path / "m.npz"), "--min-score", "0.5", "--min-diameter", "14"]) == 0
+    labels = np.column_stack([fr.ellipses[:, :2], 1.6 * fr.ellipses[:, 2]])
+    np.savetxt(tmp_path / "labels.csv", labels, delimiter=",", header="x,y,diameter", comments="")
+    sun = ["--sun-azimuth", str(az), "--min-diameter", "14"]
+    assert main(["adapt", str(tmp_path / "f.png"), str(tmp_path / "labels.csv"), "--out", str(tmp_path / "m" / "m.npz"),
+                 *sun]) == 0
+    assert "rim scale" in capsys.readouterr().out
+    args = ["detect", str(tmp_path / "f.png"), *sun, "--out", str(tmp_path / "a.csv")]
+    assert main([*args, "--verifier", str(tmp_path / "m" / "m.npz"), "--min-score", "0.5"]) == 0
+    model = adapt_verifier(image, labels[:, :2], labels[:, 2], az, params=DetectorParams(min_diameter_px=14))
     want = detect_craters(image, az, verifier=model, min_score=0.5, min_diameter_px=14)
     got = read_detections_csv(tmp_path / "a.csv")
     assert len(got) == len(want) >= 4
@@ -252,6 +255,10 @@ def test_cli_detect_with_an_adapted_verifier(tmp_path, capsys):
     assert "none.npz" in capsys.readouterr().err
     assert main([*args, "--min-score", "2"]) == 2
     assert "min_score" in capsys.readouterr().err
+    (tmp_path / "bad.csv").write_text("x,y\n1,2\n")
+    assert main(["adapt", str(tmp_path / "f.png"), str(tmp_path / "bad.csv"), "--out", str(tmp_path / "n.npz")]) == 2
+    err = capsys.readouterr().err
+    assert "bad.csv" in err and "diameter" in err and not (tmp_path / "n.npz").exists()
 
 
 def test_local_processes_give_the_same_frames(tiny, ran, tmp_path):
