@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import csv
 import os
 from dataclasses import dataclass
 
 import numpy as np
 
 from .conics import plane_conics, project_crater_ellipses
+from .csvfile import read_rows
 from .types import Crater
 
 __all__ = ["Catalogue", "read_catalogue_csv", "REQUIRED_COLUMNS"]
@@ -109,14 +109,7 @@ def read_catalogue_csv(path) -> Catalogue:
         non-positive diameter, a zero normal, duplicate ids.
     """
     path = os.fspath(path)
-    with open(path, newline="") as fh:
-        reader = csv.DictReader(fh)
-        header = [h.strip() for h in (reader.fieldnames or [])]
-        missing = [c for c in REQUIRED_COLUMNS if c not in header]
-        if missing:
-            raise ValueError(f"{path}: expected columns {','.join(REQUIRED_COLUMNS)}, missing {','.join(missing)}")
-        reader.fieldnames = header
-        rows = list(reader)
+    rows = read_rows(path, REQUIRED_COLUMNS)
     values = np.empty((len(rows), 7))
     for i, row in enumerate(rows):
         for j, col in enumerate(REQUIRED_COLUMNS[1:]):

@@ -68,6 +68,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .conics import conic_to_ellipse, is_real_ellipse
+from .csvfile import read_rows
 from .imageio import as_gray_float, read_image
 from .types import wrap_angle
 from .verifier import Verifier, default_verifier, load_verifier, recalibrated
@@ -1406,14 +1407,7 @@ def read_detections_csv(path) -> Detections:
         Naming the file and the missing column or the bad value.
     """
     path = os.fspath(path)
-    with open(path, newline="") as fh:
-        reader = csv.DictReader(fh)
-        header = [h.strip() for h in (reader.fieldnames or [])]
-        missing = [c for c in CSV_COLUMNS[:5] if c not in header]
-        if missing:
-            raise ValueError(f"{path}: expected columns x,y,a,b,theta, missing {','.join(missing)}")
-        reader.fieldnames = header
-        rows = list(reader)
+    rows = read_rows(path, CSV_COLUMNS[:5])
     defaults = dict(zip(CSV_COLUMNS[5:], (1.0, 1.0, 1.0, 1.0, 0.1, 1.0)))
     vals = np.empty((len(rows), len(CSV_COLUMNS)))
     for i, row in enumerate(rows):
@@ -1446,14 +1440,7 @@ def read_labels_csv(path) -> tuple[np.ndarray, np.ndarray]:
         number (a diameter must be > 0).
     """
     path = os.fspath(path)
-    with open(path, newline="") as fh:
-        reader = csv.DictReader(fh)
-        header = [h.strip() for h in (reader.fieldnames or [])]
-        missing = [c for c in ("x", "y", "diameter") if c not in header]
-        if missing:
-            raise ValueError(f"{path}: expected columns x,y,diameter, missing {','.join(missing)}")
-        reader.fieldnames = header
-        rows = list(reader)
+    rows = read_rows(path, ("x", "y", "diameter"))
     vals = np.empty((len(rows), 3))
     for i, row in enumerate(rows):
         for j, col in enumerate(("x", "y", "diameter")):
