@@ -1209,13 +1209,7 @@ def detect_craters(image, sun_azimuth_deg: float | None = None, *, method: str =
     """
     if method not in METHODS:
         raise ValueError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
-    if sun_azimuth_deg is not None:
-        try:
-            sun_azimuth_deg = float(sun_azimuth_deg)
-        except (TypeError, ValueError):
-            raise ValueError(f"sun_azimuth_deg: expected a finite angle in degrees or None, got {sun_azimuth_deg!r}") from None
-        if not math.isfinite(sun_azimuth_deg):
-            raise ValueError(f"sun_azimuth_deg: expected a finite angle in degrees or None, got {sun_azimuth_deg!r}")
+    sun_azimuth_deg = _checked_azimuth(sun_azimuth_deg)
     if params is None:
         params = DetectorParams(**overrides)
     elif overrides:
@@ -1226,6 +1220,19 @@ def detect_craters(image, sun_azimuth_deg: float | None = None, *, method: str =
     if method == "edge_drawing":
         return _detect_edge_drawing(img, sun_azimuth_deg, params)
     return _detect_illumination(img, sun_azimuth_deg, params, _checked_verifier(verifier))
+
+
+def _checked_azimuth(sun_azimuth_deg) -> float | None:
+    """The sun azimuth argument as a float (None stays None), or a ValueError naming it."""
+    if sun_azimuth_deg is None:
+        return None
+    try:
+        value = float(sun_azimuth_deg)
+    except (TypeError, ValueError):
+        value = math.nan
+    if not math.isfinite(value):
+        raise ValueError(f"sun_azimuth_deg: expected a finite angle in degrees or None, got {sun_azimuth_deg!r}")
+    return value
 
 
 # --------------------------------------------------------------------------- adaptation to other imagery
@@ -1328,7 +1335,8 @@ def adapt_verifier(image, centres_xy, diameters, sun_azimuth_deg: float | None =
     img = _normalise(image)
     if img is None:
         raise ValueError("image: expected an image with contrast, got an empty or constant one")
-    sun_az = _estimate_sun(img, params, model) if sun_azimuth_deg is None else float(sun_azimuth_deg)
+    sun_az = _checked_azimuth(sun_azimuth_deg)
+    sun_az = _estimate_sun(img, params, model) if sun_az is None else sun_az
     if sun_az is None:
         raise ValueError("image: no crater shading to estimate the sun azimuth from; give sun_azimuth_deg")
     parts, feats = [], []

@@ -199,9 +199,9 @@ def recalibrated(model: Verifier, features, labels, *, l2: float = 10.0, rim_sca
 
     Platt scaling [2]_ of the model's logit ``t`` with a linear correction in its standardised features
     ``z``: ``p' = sigmoid(c0 + c1 t + v . z)``, fitted by penalised Newton iterations (``l2`` on ``v``
-    only, so that with few labels the model stays the old one rescaled). Both ``t`` and ``z`` are terms of
-    the quadratic design, so the result is again a :class:`Verifier`: weights ``c1 w + (c0, v, 0, ...)``,
-    with the size, shift and centre models kept and ``rim_scale`` multiplied in.
+    only, so that with few labels the model stays the old one rescaled). ``t`` is linear in the quadratic
+    design's terms and ``z`` is its linear part, so the result is again a :class:`Verifier`: weights
+    ``c1 w + (c0, v, 0, ...)``, with the size, shift and centre models kept and ``rim_scale`` multiplied in.
 
     Parameters
     ----------

@@ -511,6 +511,8 @@ def test_adapt_verifier_rejects_bad_labels_and_images(frames):
         adapt_verifier(fr.image, centres, diameters, az, verifier=42)
     with pytest.raises(ValueError, match="match_fraction"):
         adapt_verifier(fr.image, centres, diameters, az, match_fraction=0.0)
+    with pytest.raises(ValueError, match="sun_azimuth_deg"):
+        adapt_verifier(fr.image, centres, diameters, float("nan"))
 
 
 def test_large_rims_are_found_on_the_reduced_image_in_full_image_pixels():
