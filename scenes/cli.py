@@ -136,8 +136,9 @@ def _cmd_adapt(args) -> int:
     model = adapt_verifier(image, centres, diameters, args.sun_azimuth, params=DetectorParams(**_detector_overrides(args)))
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     save_verifier(args.out, model)
+    same = f" --min-diameter {args.min_diameter:g}" if args.min_diameter is not None else ""
     print(f"verifier adapted to {len(diameters)} labelled craters (rim scale x {model.rim_scale:.3f}) -> {args.out}; "
-          f"use it with craternav detect --verifier {args.out} --min-score 0.5")
+          f"use it with craternav detect --verifier {args.out} --min-score 0.5{same}")
     return 0
 
 

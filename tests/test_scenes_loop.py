@@ -242,7 +242,7 @@ def test_cli_adapt_then_detect_with_the_adapted_verifier(tmp_path, capsys):
     sun = ["--sun-azimuth", str(az), "--min-diameter", "14"]
     assert main(["adapt", str(tmp_path / "f.png"), str(tmp_path / "labels.csv"), "--out", str(tmp_path / "m" / "m.npz"),
                  *sun]) == 0
-    assert "rim scale" in capsys.readouterr().out
+    assert "--min-score 0.5 --min-diameter 14" in capsys.readouterr().out
     args = ["detect", str(tmp_path / "f.png"), *sun, "--out", str(tmp_path / "a.csv")]
     assert main([*args, "--verifier", str(tmp_path / "m" / "m.npz"), "--min-score", "0.5"]) == 0
     model = adapt_verifier(image, labels[:, :2], labels[:, 2], az, params=DetectorParams(min_diameter_px=14))
