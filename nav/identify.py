@@ -722,23 +722,26 @@ def _prior_parts(prior):
     return R, t, 0.5 * (cov + cov.T)
 
 
-def _identify_prior(det, sig, index, K, prior, params):
-    R, t, P = _prior_parts(prior)
+def _prior_pairs(det, sig, index, K, R, t, P, params, min_semi_major: float = 0.0):
+    """Detection/catalogue pairs at the pose (R, t) of covariance P: every rim predicted in the image of
+    semi-major axis >= ``min_semi_major`` (and half the smallest detection), gated by the 4-D chi-square of
+    centre and axes against detection plus prediction covariance, assigned one to one by Gaussian angle.
+    ``(d_idx, c_idx, reason)``; the indices are None (and ``reason`` says why) where there are none."""
     cat = index.catalogue
     size = _image_size(K, params)
     rows = _in_view(index, K, R, t, size)
     if len(rows) == 0:
-        return _failure("no_hypothesis", "no catalogue crater lies in view of the prior pose", "prior")
+        return None, None, "no catalogue crater lies in view of the prior pose"
     E0, S_all, ok = _predict_with_cov(cat, rows, K, R, t, P)
     w, h = size
     ok &= (E0[:, 0] >= -E0[:, 2]) & (E0[:, 0] <= w - 1 + E0[:, 2]) & (E0[:, 1] >= -E0[:, 2]) & (E0[:, 1] <= h - 1 + E0[:, 2])
     if not np.any(ok):
-        return _failure("no_hypothesis", "no catalogue rim projects into the image at the prior pose", "prior")
+        return None, None, "no catalogue rim projects into the image at the prior pose"
     # Drop rims below half the smallest detection: no detector reports them, and they are most rims.
-    ok &= E0[:, 2] >= 0.5 * float(det.ellipses[:, 2].min())
+    ok &= E0[:, 2] >= max(0.5 * float(det.ellipses[:, 2].min()), min_semi_major)
     rows, E0, S_pred = rows[ok], E0[ok], S_all[ok][:, :4, :4]
     if len(rows) == 0:
-        return _failure("no_hypothesis", "no detectable catalogue rim projects into the image at the prior pose", "prior")
+        return None, None, "no detectable catalogue rim projects into the image at the prior pose"
     m = det.ellipses
     gate = chi2.ppf(1.0 - params.prior_alpha, 4)
     # Candidate pairs by centre distance first (the gate's centre extent), then the full 4-D test.
@@ -747,7 +750,7 @@ def _identify_prior(det, sig, index, K, prior, params):
     cj = np.repeat(np.arange(len(rows)), [len(v) for v in near])
     di = np.fromiter((j for v in near for j in v), dtype=int, count=len(cj))
     if len(di) == 0:
-        return _failure("no_hypothesis", "no detection falls within the prior's predicted rims", "prior")
+        return None, None, "no detection falls within the prior's predicted rims"
     S = S_pred[cj] + np.eye(4) * (sig[di, :4] ** 2)[:, None, :]
     Sinv = np.linalg.inv(S)
     # Both axis readings of a detection; the gate uses the closer one.
@@ -756,17 +759,50 @@ def _identify_prior(det, sig, index, K, prior, params):
     q = np.minimum(np.einsum("ni,nij,nj->n", dlt, Sinv, dlt), np.einsum("ni,nij,nj->n", dlt_sw, Sinv, dlt_sw))
     keep = q <= gate
     if not np.any(keep):
-        return _failure("no_hypothesis", "no detection falls within the prior's predicted rims", "prior")
+        return None, None, "no detection falls within the prior's predicted rims"
     di, cj = di[keep], cj[keep]
     cost = np.full((len(m), len(rows)), 1e6)
     cost[di, cj] = _gaussian_angle(m[di], E0[cj])
     di, ci = linear_sum_assignment(cost)
     keep = cost[di, ci] < 1e6
-    d_idx, c_idx = di[keep], rows[ci[keep]]
+    return di[keep], rows[ci[keep]], ""
+
+
+def _identify_prior(det, sig, index, K, prior, params):
+    """Matches at the prior pose, verified; coarse to fine where that fails.
+
+    A loose prior gates each small rim with several detections (small craters are dense), and a pose solved
+    from such pairs can settle on a few consistent wrong ones, which the guards then refuse. The large rims
+    are few and distinct: where the first attempt fails, the pairs of rims of at least ``params.big_rim_px``
+    (and twice the smallest detection) are verified alone, and all rims are matched again at the pose they
+    give, whose covariance is far tighter than the prior's.
+    """
+    R, t, P = _prior_parts(prior)
+    d_idx, c_idx, reason = _prior_pairs(det, sig, index, K, R, t, P, params)
+    if d_idx is None:
+        return _failure("no_hypothesis", reason, "prior")
     if len(d_idx) < params.min_matches_prior:
         return _failure("too_few_detections", f"{len(d_idx)} detections pass the prior gate, fewer than "
                         f"{params.min_matches_prior}", "prior")
-    pose, d_idx, c_idx, c2, reason = _verify(det, sig, index, K, d_idx, c_idx, params, initial=(R, t),
+    result = _verified_prior(det, sig, index, K, d_idx, c_idx, (R, t), params)
+    if result.ok:
+        return result
+    big = max(params.big_rim_px, 2.0 * float(det.ellipses[:, 2].min()))
+    d_b, c_b, _ = _prior_pairs(det, sig, index, K, R, t, P, params, min_semi_major=big)
+    if d_b is None or not params.min_matches_prior <= len(d_b) < len(d_idx):
+        return result
+    coarse = _verify(det, sig, index, K, d_b, c_b, params, initial=(R, t), min_matches=params.min_matches_prior)[0]
+    if coarse is None or coarse.covariance is None:
+        return result
+    d_f, c_f, _ = _prior_pairs(det, sig, index, K, coarse.R, coarse.t, coarse.covariance, params)
+    if d_f is None or len(d_f) < params.min_matches_prior:
+        return result
+    fine = _verified_prior(det, sig, index, K, d_f, c_f, (coarse.R, coarse.t), params)
+    return fine if fine.ok else result
+
+
+def _verified_prior(det, sig, index, K, d_idx, c_idx, initial, params) -> Identification:
+    pose, d_idx, c_idx, c2, reason = _verify(det, sig, index, K, d_idx, c_idx, params, initial=initial,
                                               min_matches=params.min_matches_prior)
     if pose is None:
         return _failure("verification_failed", reason, "prior")

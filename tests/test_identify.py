@@ -11,6 +11,7 @@ from craternav.nav.detect import Detections
 from craternav.nav.identify import (
     CatalogueIndex,
     IdentifyParams,
+    PosePrior,
     ellipse_chi2,
     gaussian_angle_distance,
     identify,
@@ -169,7 +170,6 @@ def test_bad_input_raises(index):
 
 
 def test_pose_prior_from_sigmas(index):
-    from craternav.nav.identify import PosePrior
 
     _, R, t, pos = next(_views(1, seed=8))
     det, truth = synthetic_detections(index.catalogue, K, R, t, sigma_px=0.5, seed=3)
@@ -263,21 +263,40 @@ def test_right_triads_ranked_low_by_votes_are_found_by_local_support(frame2):
         _check_right_or_none(votes_only, R, t)
 
 
-def test_sum_test_failing_alone_solves_from_more_matches():
-    """Frame 12 of ``craternav run scenes/descent.toml`` (2000 m, sun 30 deg elevation): its 286 detections with
-    score >= 0.98 and the map's 1102 craters within 2400 m of the nadir point (of 3870). The pose solved from 12
-    of 119 matches passed every match's gate but not their sum (793 against 701): it predicts the other 107 less
-    well than its linearised covariance says. Solved from 60, the same matches give a sum of 457 and the right
-    pose."""
-    f = np.load(Path(__file__).parent / "data" / "identify_descent_frame12.npz")
+def _descent_frame(n):
+    """A frame of ``craternav run scenes/descent.toml``: the index of the map's craters around the nadir point,
+    the detections with score >= 0.98 (what the loop identifies with), K and the true R_cw, t_cw."""
+    f = np.load(Path(__file__).parent / "data" / f"identify_descent_frame{n}.npz")
     index = CatalogueIndex(Catalogue(f["cat_ids"], f["cat_centers"], f["cat_normals"], f["cat_radii"]))
-    det = Detections(f["ellipses"], f["sigma"], f["score"])
-    R, t = f["R_cw"], f["t_cw"]
-    res = identify(det, index, f["K"], seed=0)
+    return index, Detections(f["ellipses"], f["sigma"], f["score"]), f["K"], f["R_cw"], f["t_cw"]
+
+
+def test_sum_test_failing_alone_solves_from_more_matches():
+    """Frame 12 (2000 m, sun 30 deg elevation): 286 detections, the map's 1102 craters within 2400 m of the
+    nadir point (of 3870). The pose solved from 12 of 119 matches passed every match's gate but not their sum
+    (793 against 701): it predicts the other 107 less well than its linearised covariance says. Solved from
+    60, the same matches give a sum of 457 and the right pose."""
+    index, det, K, R, t = _descent_frame(12)
+    res = identify(det, index, K, seed=0)
     assert res.ok and res.mode == "lost_in_space", res.reason
     assert len(res.detection_index) >= 100
     _check_right_or_none(res, R, t)
     assert np.linalg.norm(res.pose.position - (-R.T @ t)) < 0.002 * 2000.0
+
+
+def test_loose_prior_matches_the_large_rims_first():
+    """Frame 9 (3500 m): 258 detections, the map's 1481 craters within 2800 m of the nadir point. With the true
+    pose as a prior of 35 m (1 % of the altitude) and 0.2 deg, 195 pairs pass the prior's gate, half of them
+    small rims paired with the wrong detection; the pose solved from them settled on 7 consistent matches 512 m
+    off, which the large-rim guard refused. The pairs of large rims alone give the pose at which every rim
+    is matched again: the right pose, from 124 matches."""
+    index, det, K, R, t = _descent_frame(9)
+    prior = PosePrior(R_cw=R, t_cw=t, position_sigma_m=35.0, attitude_sigma_rad=np.radians(0.2))
+    res = identify(det, index, K, prior=prior, fallback_lost_in_space=False)
+    assert res.ok and res.mode == "prior", res.reason
+    assert len(res.detection_index) >= 100
+    _check_right_or_none(res, R, t)
+    assert np.linalg.norm(res.pose.position - (-R.T @ t)) < 0.002 * 3500.0
 
 
 def test_verified_pose_is_refined_from_all_its_matches(frame2):
