@@ -124,6 +124,8 @@ class IdentifyParams:
         (That pose was the right hypothesis grown from a least-squares pose dragged by two wrong matches;
         growth now re-poses robustly, and that frame gets the right pose from 121 matches:
         tests/test_identify.py.)
+        The same large rims are the coarse step of identification with a prior, where matching every rim
+        at once fails.
     gate_px : float
         Centre gate (px) for growing a hypothesis from its PnP pose, together with ``gate_rel`` x a.
     gate_rel : float
