@@ -88,8 +88,9 @@ class IdentifyParams:
         Per detection, triads are formed with pairs of its this-many nearest detections at least as large.
     max_triad_detections : int
         The largest this-many detections form triads (bounds the query time). Lost in space on the descent
-        scene (8000 to 500 m): 7 of 16 poses with 60, 12 with 150, 14 with 200 (the misses at 1000 and 500 m,
-        27 and 10 catalogue rims in view); the default scene's 16 of 16 take 67 ms a frame with 60, 90 with 200.
+        scene (8000 to 500 m): 6 of 16 poses with 60, 13 with 150 and with 200 (no pose at 3500 m, nor at 1000
+        and 500 m, with 27 and 10 catalogue rims in view); the default scene's 16 of 16 take 67 ms a frame
+        with 60, 90 with 200.
     max_descriptor_distance : float
         Largest accepted k-d tree distance between descriptors (arcsinh units, about a relative error).
     nndr : float
