@@ -566,6 +566,9 @@ def _verify(det: Detections, sig: np.ndarray, index: CatalogueIndex, K, d_idx, c
             d_idx, c_idx, c2 = d_idx[~bad], c_idx[~bad], c2[~bad]
         total = float(np.sum(c2))
         gate_total = chi2.ppf(1.0 - params.alpha, 5 * len(d_idx) - 6)
+        # Solving again from more of the matches is the remedy of a pose that is consistent but too uncertain,
+        # or that passes every match but not their sum; once.
+        can_widen = len(d_idx) > len(sub) and m_fit < 5 * params.max_pose_craters
         if np.all(c2 <= gate_each) and total <= gate_total:
             # Consistent is not enough: a weak geometry fits the ellipses with a loose pose; the pose's own
             # covariance must bound its error (the gates sit 5 sigma inside a 1 deg / 3 % wrong pose).
@@ -574,7 +577,7 @@ def _verify(det: Detections, sig: np.ndarray, index: CatalogueIndex, K, d_idx, c
             sig_a = math.degrees(math.sqrt(max(np.linalg.eigvalsh(P[3:, 3:]).max(), 0.0)))
             if pose.covariance is None or sig_p > params.max_position_sigma_frac * rng \
                     or sig_a > params.max_attitude_sigma_deg:
-                if len(d_idx) > len(sub) and m_fit < 5 * params.max_pose_craters:
+                if can_widen:
                     # More consistent matches than the fit used: solve from more of them and test again.
                     m_fit = 5 * params.max_pose_craters
                     initial = (pose.R, pose.t)
@@ -589,7 +592,7 @@ def _verify(det: Detections, sig: np.ndarray, index: CatalogueIndex, K, d_idx, c
             return pose, d_idx, c_idx, c2, f"verified {len(d_idx)} matches, chi2 {float(np.sum(c2)):.1f} <= {gate_total:.1f}"
         reason = (f"chi-square test failed: worst ellipse {float(np.max(c2)):.1f} (gate {gate_each:.1f}), "
                   f"sum {total:.1f} (gate {gate_total:.1f}) over {len(d_idx)} matches")
-        if np.all(c2 <= gate_each) and len(d_idx) > len(sub) and m_fit < 5 * params.max_pose_craters:
+        if can_widen and np.all(c2 <= gate_each):
             # Every match passes but the sum does not: a pose from a few of many matches predicts the rest
             # less well than its linearised covariance says. Solve from more of them and test again.
             m_fit = 5 * params.max_pose_craters
