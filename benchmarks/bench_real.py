@@ -151,14 +151,14 @@ def main():
     # Two-fold adaptation of the verifier (module docstring): adapted on one half's crop, scored on the other.
     pooled = {cut: np.zeros(3, int) for cut in SIZE_CUTS_PX}
     found, ms = 0, []
-    for cols, x0 in ((slice(0, middle), 0), (slice(middle, None), middle)):
-        own = (truth[:, 0] >= x0) & (truth[:, 0] < x0 + image[:, cols].shape[1])
-        model = adapt_verifier(image[:, cols], truth[own, :2] - [x0, 0], truth[own, 2], estimated.sun_azimuth_deg,
+    for x0, x1 in ((0, middle), (middle, image.shape[1])):
+        own = (truth[:, 0] >= x0) & (truth[:, 0] < x1)
+        model = adapt_verifier(image[:, x0:x1], truth[own, :2] - [x0, 0], truth[own, 2], estimated.sun_azimuth_deg,
                                params=ADAPTED)
         t = time.perf_counter()
         det = detect_craters(image, estimated.sun_azimuth_deg, params=ADAPTED, verifier=model)
         ms.append(1000 * (time.perf_counter() - t))
-        other = det.subset((det.ellipses[:, 0] < x0) | (det.ellipses[:, 0] >= x0 + image[:, cols].shape[1]))
+        other = det.subset((det.ellipses[:, 0] < x0) | (det.ellipses[:, 0] >= x1))
         found += len(other)
         for cut in SIZE_CUTS_PX:
             pooled[cut] += counts(as_xyd(other), truth[~own], cut)

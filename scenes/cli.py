@@ -97,7 +97,7 @@ def _cmd_dataset(args) -> int:
 
 def _detector_overrides(args) -> dict:
     """The DetectorParams fields given on the command line (--min-diameter, --min-score)."""
-    given = (("min_diameter_px", args.min_diameter), ("min_score", getattr(args, "min_score", None)))
+    given = (("min_diameter_px", args.min_diameter), ("min_score", args.min_score))
     return {k: v for k, v in given if v is not None}
 
 
@@ -208,7 +208,7 @@ def _parser() -> argparse.ArgumentParser:
     ad.add_argument("labels", type=Path, metavar="LABELS.csv", help="every crater of the image: columns x,y,diameter (px)")
     ad.add_argument("--out", type=Path, required=True, metavar="MODEL.npz")
     _detector_options(ad, min_score=False)  # give detect the same --min-diameter
-    ad.set_defaults(fn=_cmd_adapt)
+    ad.set_defaults(fn=_cmd_adapt, min_score=None)
 
     st = sub.add_parser("study", help="numerical studies")
     st_sub = st.add_subparsers(dest="study", required=True, metavar="STUDY")
