@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .types import wrap_angle
+from .types import intrinsic_matrix, wrap_angle
 
 __all__ = [
     "ellipse_to_conic",
@@ -267,11 +267,9 @@ def rim_plane_bases(normals) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _check_pose_inputs(K, R_cw, t_cw):
-    K = np.asarray(K, dtype=float)
+    K = intrinsic_matrix(K)
     R = np.asarray(R_cw, dtype=float)
     t = np.asarray(t_cw, dtype=float)
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or abs(np.linalg.det(K)) < 1e-12:
-        raise ValueError(f"K: expected a finite, non-singular 3x3 matrix, got {K.tolist()}")
     if R.shape != (3, 3) or not np.all(np.isfinite(R)) or not np.allclose(R @ R.T, np.eye(3), atol=1e-6):
         raise ValueError("R_cw: expected a 3x3 rotation matrix")
     if t.size != 3 or not np.all(np.isfinite(t)):

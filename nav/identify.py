@@ -51,7 +51,7 @@ from .crlb import perturbed_poses
 from .detect import Detections
 from .invariants import cyclic_rotations, ordered_triads, triad_descriptors
 from .pose import PoseEstimate, estimate_pose, solve_pnp_centres
-from .types import wrap_angle
+from .types import intrinsic_matrix, wrap_angle
 
 __all__ = [
     "PosePrior",
@@ -1101,13 +1101,7 @@ def identify(detections: Detections, catalogue, K, prior=None, seed: int = 0, *,
         index = CatalogueIndex(catalogue)
     elif not isinstance(index, CatalogueIndex):
         raise ValueError(f"index: expected a CatalogueIndex, got {type(index).__name__}")
-    try:
-        K = np.asarray(K, dtype=float)
-    except (TypeError, ValueError):
-        K = np.zeros(0)
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or abs(np.linalg.det(K)) < 1e-12:
-        raise ValueError("K: expected a finite, non-singular 3x3 matrix")
-    K = K / K[2, 2]
+    K = intrinsic_matrix(K)
     if params is None:
         params = IdentifyParams(**overrides)
     elif overrides:

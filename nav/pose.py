@@ -41,7 +41,7 @@ from .conics import (
     rim_plane_bases,
 )
 from .crlb import ellipse_jacobian, invert_fisher
-from .types import Crater, DegenerateGeometryError
+from .types import Crater, DegenerateGeometryError, det3, intrinsic_matrix
 
 __all__ = [
     "PoseEstimate",
@@ -109,12 +109,6 @@ class PoseEstimate:
 # ---------------------------------------------------------------------------------------------- inputs
 
 
-def _det3(M) -> float:
-    """Determinant of one 3x3 matrix, in scalar arithmetic (np.linalg.det costs more in call overhead)."""
-    (a, b, c), (d, e, f), (g, h, i) = M.tolist()
-    return a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
-
-
 def _numbers(x, name: str) -> np.ndarray:
     """``x`` as a float array; a ValueError naming the argument where it is not a regular array of numbers."""
     try:
@@ -122,19 +116,6 @@ def _numbers(x, name: str) -> np.ndarray:
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{name}: expected an array of numbers, got {type(x).__name__} "
                          f"({str(exc).split('.')[0]})") from None
-
-
-def _check_K(K) -> np.ndarray:
-    K = _numbers(K, "K")
-    if K.shape != (3, 3) or not all(map(math.isfinite, K.ravel().tolist())):
-        raise ValueError(f"K: expected a finite 3x3 matrix, got shape {K.shape}")
-    k22 = float(K[2, 2])
-    if abs(k22) < 1e-12:
-        raise ValueError("K: expected a non-singular intrinsic matrix, got a singular one")
-    K = K / k22
-    if abs(_det3(K)) < 1e-9:
-        raise ValueError("K: expected a non-singular intrinsic matrix, got a singular one")
-    return K
 
 
 def _image_ellipses(image_conics) -> np.ndarray:
@@ -231,7 +212,7 @@ def _orthonormalise(M: np.ndarray) -> np.ndarray:
     """The rotation nearest to M in the Frobenius norm (polar factor via SVD, det +1)."""
     U, _, Vt = np.linalg.svd(M)
     R = U @ Vt
-    if _det3(R) < 0:
+    if det3(R) < 0:
         R -= 2.0 * np.outer(U[:, 2], Vt[2])  # U diag(1, 1, -1) Vt
     return R
 
@@ -405,7 +386,7 @@ def solve_linear(image_conics, plane_conics, K) -> PoseEstimate:
     ValueError
         Bad input (CONTRACT.md); :class:`DegenerateGeometryError` when the null space is not one-dimensional.
     """
-    K = _check_K(K)
+    K = intrinsic_matrix(K)
     A = _numbers(image_conics, "image_conics")
     C = _numbers(plane_conics, "plane_conics")
     if A.ndim != 3 or A.shape[1:] != (3, 3):
@@ -481,7 +462,7 @@ def solve_pnp_centres(image_conics, craters, K) -> PoseEstimate:
     craters : Catalogue, sequence of Crater, or (N, 3, 3) plane conics on z = 0
     K : array_like, shape (3, 3)
     """
-    K = _check_K(K)
+    K = intrinsic_matrix(K)
     e = _image_ellipses(image_conics)
     c, _, r = _crater_arrays(craters)
     _check_count(len(e), len(c))
@@ -796,7 +777,7 @@ def estimate_pose(
     """
     if refine_only and initial is None:
         raise ValueError("initial: expected a pose (R_cw, t_cw) with refine_only=True, got None")
-    K = _check_K(K)
+    K = intrinsic_matrix(K)
     e = _image_ellipses(image_conics)
     c, n, r = _crater_arrays(craters)
     _check_count(len(e), len(c))

@@ -12,12 +12,42 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Ellipse", "Crater", "Camera", "DegenerateGeometryError", "wrap_angle"]
+__all__ = ["Ellipse", "Crater", "Camera", "DegenerateGeometryError", "wrap_angle", "intrinsic_matrix"]
 
 
 def wrap_angle(theta):
     """Wrap an ellipse tilt (period pi) into ``[-pi/2, pi/2)``; works on scalars and arrays."""
     return np.mod(np.asarray(theta, dtype=float) + np.pi / 2, np.pi) - np.pi / 2
+
+
+def intrinsic_matrix(K) -> np.ndarray:
+    """``K`` as a float 3x3 pinhole intrinsic matrix scaled to ``K[2, 2] = 1`` (a new array; a conic or a
+    projection is the same up to scale).
+
+    Raises
+    ------
+    ValueError
+        Naming ``K``, where it is not a finite, non-singular 3x3 matrix of numbers.
+    """
+    try:
+        M = np.asarray(K, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"K: expected a finite, non-singular 3x3 matrix of numbers, got {type(K).__name__}") from None
+    if M.shape != (3, 3):
+        raise ValueError(f"K: expected a finite, non-singular 3x3 matrix, got shape {M.shape}")
+    # Scalar checks: the pose solvers call this per frame, where numpy's per-call overhead would dominate.
+    if not all(map(math.isfinite, M.ravel().tolist())):
+        raise ValueError("K: expected a finite, non-singular 3x3 matrix, got NaN or inf")
+    k22 = float(M[2, 2])
+    if abs(k22) < 1e-12 or abs(det3(M) / k22**3) < 1e-9:
+        raise ValueError("K: expected a finite, non-singular 3x3 matrix, got a singular one")
+    return M / k22
+
+
+def det3(M) -> float:
+    """Determinant of one 3x3 matrix, in scalar arithmetic (np.linalg.det costs more in call overhead)."""
+    (a, b, c), (d, e, f), (g, h, i) = np.asarray(M).tolist()
+    return a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
 
 
 def _finite_vector(name: str, value, length: int) -> np.ndarray:
@@ -117,12 +147,7 @@ class Camera:
     height: int
 
     def __post_init__(self):
-        K = np.array(self.K, dtype=float)
-        if K.shape != (3, 3) or not np.all(np.isfinite(K)):
-            raise ValueError(f"K: expected a finite 3x3 matrix, got shape {K.shape}")
-        if abs(np.linalg.det(K)) < 1e-12 or abs(K[2, 2]) < 1e-12:
-            raise ValueError("K: expected a non-singular intrinsic matrix, got a singular one")
-        K = K / K[2, 2]
+        K = intrinsic_matrix(self.K)
         K.setflags(write=False)
         object.__setattr__(self, "K", K)
         for name in ("width", "height"):

@@ -23,7 +23,7 @@ from craternav.nav.conics import (
     rim_plane_bases,
 )
 from craternav.nav.crlb import ellipse_jacobian, perturbed_poses, so3_exp
-from craternav.nav.types import Camera, Crater, Ellipse, wrap_angle
+from craternav.nav.types import Camera, Crater, Ellipse, intrinsic_matrix, wrap_angle
 
 from table1 import K, P_TABLE1, R_TABLE1
 
@@ -237,6 +237,25 @@ def test_value_types_validate_and_canonicalise():
         Crater(1, [0, 0, 0], [0, 0, 1], 0)
     with pytest.raises(ValueError, match="normal"):
         Crater(1, [0, 0, 0], [0, 0, 0], 1)
+
+
+def test_intrinsic_matrix_is_scaled_and_bad_ones_are_named():
+    # One check serves the camera, the pose solvers, identification and the projections.
+    M = intrinsic_matrix((2.5 * K).tolist())
+    np.testing.assert_allclose(M, K / K[2, 2])
+    assert M[2, 2] == 1.0
+    with pytest.raises(ValueError, match=r"^K: expected a finite, non-singular 3x3 matrix, got shape \(2, 2\)$"):
+        intrinsic_matrix(np.eye(2))
+    with pytest.raises(ValueError, match="^K: .*got NaN or inf$"):
+        intrinsic_matrix(np.where(np.eye(3) > 0, np.nan, 0.0))
+    singular = K.copy()
+    singular[1] = singular[0]
+    with pytest.raises(ValueError, match="^K: .*got a singular one$"):
+        intrinsic_matrix(singular)
+    with pytest.raises(ValueError, match="^K: .*got a singular one$"):
+        intrinsic_matrix(np.diag([1.0, 1.0, 0.0]))
+    with pytest.raises(ValueError, match="^K: expected a finite, non-singular 3x3 matrix of numbers, got dict$"):
+        intrinsic_matrix({"f": 1})
 
 
 def test_read_catalogue_csv(tmp_path):

@@ -267,7 +267,7 @@ def test_bad_inputs_raise_value_errors(solver):
     # Not numbers, or not one regular array: the argument is named, not numpy's conversion.
     with pytest.raises(ValueError, match="^image_conics: expected an array of numbers"):
         call([A[0], A[1][:2], A[2], A[3]], C, K)
-    with pytest.raises(ValueError, match="^K: expected an array of numbers"):
+    with pytest.raises(ValueError, match="^K: expected a finite, non-singular 3x3 matrix of numbers, got str"):
         call(A, C, "K")
     with pytest.raises(ValueError, match="^(craters|plane_conics): expected"):
         call(A, [["a"] * 3] * 4, K)
