@@ -23,6 +23,7 @@ __all__ = [
     "conic_to_ellipse",
     "normalize_conic",
     "is_real_ellipse",
+    "shrunk_shapes",
     "plane_conics",
     "rims_seen_from_above",
     "rim_plane_bases",
@@ -79,6 +80,36 @@ def ellipse_to_conic(x, y=None, a=None, b=None, theta=None) -> np.ndarray:
     out[..., :2, 2] = out[..., 2, :2] = m
     out[..., 2, 2] = -np.einsum("...i,...i->...", m, e[..., :2]) - 1.0  # c^T M c - 1
     return out
+
+
+def shrunk_shapes(ellipses, weight: float) -> np.ndarray:
+    """Ellipses (N, 5) with their shapes drawn towards the set's median shape; centres and ``sqrt(a b)`` kept.
+
+    A shape is taken by its log-Euclidean coordinates ``c = log(a / b) (cos 2 theta, sin 2 theta)`` (the
+    matrix log of the ellipse's unit-determinant shape matrix): each becomes ``m + weight (c - m)``, ``m``
+    their median. ``weight`` 1 leaves the ellipses as they are, 0 gives them all the median shape.
+
+    Shrinkage of this kind is the posterior mean of a shape measured with noise of variance ``s^2`` about a
+    common one of spread ``tau^2``, with ``weight = tau^2 / (tau^2 + s^2)`` [1]_: the rims of one view share
+    the shape their projection gives, and a detector measures each rim's shape far less well than its centre.
+
+    References
+    ----------
+    .. [1] B. Efron, C. Morris, "Stein's estimation rule and its competitors: an empirical Bayes approach",
+           JASA 68(341):117-130, 1973.
+    """
+    e = np.array(ellipses, dtype=float).reshape(-1, 5)
+    if len(e) == 0:
+        return e
+    log_ratio = np.log(e[:, 2] / e[:, 3])
+    c = np.column_stack([log_ratio * np.cos(2 * e[:, 4]), log_ratio * np.sin(2 * e[:, 4])])
+    m = np.median(c, axis=0)
+    c = m + float(weight) * (c - m)
+    half = 0.5 * np.hypot(c[:, 0], c[:, 1])
+    size = np.sqrt(e[:, 2] * e[:, 3])
+    e[:, 2], e[:, 3] = size * np.exp(half), size * np.exp(-half)
+    e[:, 4] = wrap_angle(0.5 * np.arctan2(c[:, 1], c[:, 0]))
+    return e
 
 
 def _as_conics(A, name: str = "conic") -> np.ndarray:

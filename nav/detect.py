@@ -262,6 +262,9 @@ class DetectorParams:
             raise ValueError(f"n_rays: expected an integer >= 16, got {self.n_rays!r}")
         if int(self.max_candidates) != self.max_candidates or self.max_candidates < 1:
             raise ValueError(f"max_candidates: expected a positive integer, got {self.max_candidates!r}")
+        # 600.0 is accepted, and then counts and slices as 600.
+        object.__setattr__(self, "n_rays", int(self.n_rays))
+        object.__setattr__(self, "max_candidates", int(self.max_candidates))
         if self.coarse_above_px is not None and not (math.isfinite(self.coarse_above_px)
                                                      and self.coarse_above_px >= 16 * COARSE_FACTOR):
             raise ValueError(f"coarse_above_px: expected None or a number >= {16 * COARSE_FACTOR}, "

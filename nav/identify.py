@@ -8,7 +8,8 @@ Two entry points, one verification:
   ellipse distance and assigned one-to-one (``scipy.optimize.linear_sum_assignment``).
 - Lost in space: projective invariants of crater triads (:mod:`craternav.nav.invariants`) in a k-d tree
   built once per catalogue (:class:`CatalogueIndex`); image triads query it with the nearest-neighbour
-  distance ratio; hypotheses are ranked by how many other triad matches vote for the same
+  distance ratio (their descriptors from the detections with each shape drawn towards the frame's median,
+  as a detector measures shapes less well than centres); hypotheses are ranked by how many other triad matches vote for the same
   correspondences and, where the best voted few do not settle the frame, by how many detections they
   explain around their triad (an affine check of all hypotheses at once); each is posed from its three
   centres (PnP) and grown into the largest consistent set of detections (RANSAC-style): grown, re-posed
@@ -46,7 +47,7 @@ from scipy.spatial import cKDTree
 from scipy.stats import chi2, poisson
 
 from .catalogue import Catalogue
-from .conics import ellipse_to_conic, rim_ellipses, rim_plane_bases, rims_seen_from_above
+from .conics import ellipse_to_conic, rim_ellipses, rim_plane_bases, rims_seen_from_above, shrunk_shapes
 from .crlb import perturbed_poses
 from .detect import Detections
 from .invariants import cyclic_rotations, ordered_triads, triad_descriptors
@@ -88,11 +89,18 @@ class IdentifyParams:
         Per detection, triads are formed with pairs of its this-many nearest detections at least as large.
     max_triad_detections : int
         The largest this-many detections form triads (bounds the query time). Lost in space on the descent
-        scene (8000 to 500 m): 6 of 16 poses with 60, 13 with 150 and with 200 (no pose at 3500 m, nor at 1000
-        and 500 m, with 27 and 10 catalogue rims in view); the default scene's 16 of 16 take 67 ms a frame
-        with 60, 90 with 200.
+        scene (8000 to 500 m): 8 of 16 poses with 60, 14 with 150 and with 200 (no pose at 1000 and 500 m,
+        with 27 and 10 catalogue rims in view); the default scene's 16 of 16 take 68 ms a frame with 60, 88
+        with 200.
     max_descriptor_distance : float
         Largest accepted k-d tree distance between descriptors (arcsinh units, about a relative error).
+    descriptor_shape_weight : float
+        How much of each detection's own shape its triads' descriptors keep, the rest being the frame's
+        median shape (:func:`craternav.nav.conics.shrunk_shapes`; verification uses the detections as they
+        are). A detector's axes are off by ~10 % each where its centres are off by 3-4 % of the rim, and the
+        invariants feel the shapes: in the descent scene's frames from 4500 to 8000 m, 35-56 % of the right
+        triads' descriptors lay beyond ``max_descriptor_distance`` of their catalogue triads as detected,
+        12-28 % with 0.3. Lost in space on that scene: 14 of 16 poses with 0.3 (and with 0), 13 with 1.
     nndr : float
         Nearest-neighbour distance ratio: a triad match is kept when the best distance is below this
         fraction of the second best [2]_.
@@ -147,6 +155,7 @@ class IdentifyParams:
     triad_neighbours: int = 4
     max_triad_detections: int = 200
     max_descriptor_distance: float = 0.5
+    descriptor_shape_weight: float = 0.3
     nndr: float = 0.95
     max_hypotheses: int = 60
     vote_first_hypotheses: int = 3
@@ -171,6 +180,7 @@ class IdentifyParams:
             v = getattr(self, name)
             if int(v) != v or v < 1:
                 raise ValueError(f"{name}: expected a positive integer, got {v!r}")
+            object.__setattr__(self, name, int(v))  # 60.0 is accepted, and then counts and slices as 60
         if self.min_matches < 4 or self.min_matches_prior < 3:
             raise ValueError("min_matches, min_matches_prior: expected >= 4 and >= 3 (a pose needs 3 rims)")
         for name in ("alpha", "alpha_each", "prior_alpha", "chance_alpha"):
@@ -182,6 +192,8 @@ class IdentifyParams:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name}: expected a finite number >= 0, got {v!r}")
+        if not 0 <= self.descriptor_shape_weight <= 1:
+            raise ValueError(f"descriptor_shape_weight: expected a value in [0, 1], got {self.descriptor_shape_weight!r}")
         if not 0 < self.nndr <= 1:
             raise ValueError(f"nndr: expected a value in (0, 1], got {self.nndr!r}")
         if self.image_size is not None and (len(self.image_size) != 2 or min(self.image_size) < 1):
@@ -995,7 +1007,7 @@ def _identify_lost(det, sig, index, K, params, seed):
     triads = ordered_triads(e[:, :2], _image_triads(e, params.triad_neighbours), -1.0)
     if len(triads) == 0:
         return _failure("no_hypothesis", "no non-collinear detection triads", "lost_in_space")
-    conics = ellipse_to_conic(e)
+    conics = ellipse_to_conic(shrunk_shapes(e, params.descriptor_shape_weight))
     rot = cyclic_rotations(triads).reshape(-1, 3)
     desc = triad_descriptors(conics, rot)
     finite = np.all(np.isfinite(desc), axis=1)

@@ -10,6 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from craternav.nav.catalogue import Catalogue, read_catalogue_csv
 from craternav.nav.conics import (
+    shrunk_shapes,
     conic_to_ellipse,
     ellipse_to_conic,
     is_real_ellipse,
@@ -257,6 +258,31 @@ def test_intrinsic_matrix_is_scaled_and_bad_ones_are_named():
     with pytest.raises(ValueError, match="^K: expected a finite, non-singular 3x3 matrix of numbers, got dict$"):
         intrinsic_matrix({"f": 1})
 
+
+
+def test_shrunk_shapes_draw_shapes_to_their_median_and_keep_centres_and_sizes():
+    rng = np.random.default_rng(3)
+    n = 40
+    e = np.column_stack([rng.uniform(0, 500, (n, 2)), rng.uniform(10, 30, n), np.zeros(n), rng.uniform(-1.5, 1.5, n)])
+    e[:, 3] = e[:, 2] * rng.uniform(0.6, 0.99, n)
+    same = shrunk_shapes(e, 1.0)
+    np.testing.assert_allclose(same[:, :4], e[:, :4], rtol=1e-12)
+    np.testing.assert_allclose(np.cos(2 * (same[:, 4] - e[:, 4])), 1.0, atol=1e-12)
+    for w in (0.0, 0.3):
+        out = shrunk_shapes(e, w)
+        np.testing.assert_array_equal(out[:, :2], e[:, :2])
+        np.testing.assert_allclose(out[:, 2] * out[:, 3], e[:, 2] * e[:, 3], rtol=1e-12)
+        assert np.all(out[:, 2] >= out[:, 3]) and np.all((out[:, 4] >= -np.pi / 2) & (out[:, 4] < np.pi / 2))
+    # Weight 0: every ellipse takes one shape (the median), and that shape is one of a near-circular set's.
+    flat = shrunk_shapes(e, 0.0)
+    ratio = flat[:, 2] / flat[:, 3]
+    np.testing.assert_allclose(ratio, ratio[0], rtol=1e-12)
+    assert 1.0 < ratio[0] < 1 / 0.6
+    # A set that already shares one shape keeps it, whatever the weight.
+    one = e.copy()
+    one[:, 3], one[:, 4] = 0.8 * one[:, 2], 0.4
+    np.testing.assert_allclose(shrunk_shapes(one, 0.3), one, rtol=1e-12, atol=1e-12)
+    assert shrunk_shapes(np.zeros((0, 5)), 0.3).shape == (0, 5)
 
 def test_read_catalogue_csv(tmp_path):
     path = tmp_path / "craters.csv"

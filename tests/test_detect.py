@@ -191,6 +191,11 @@ def test_bad_parameters_raise():
         DetectorParams(mirror_symmetry="yes")
     with pytest.raises(TypeError):
         detect_craters(img, no_such_parameter=3)
+    with pytest.raises(ValueError, match="max_candidates"):
+        DetectorParams(max_candidates=600.5)
+    # A whole number given as a float (a TOML or JSON value) is the integer.
+    whole = DetectorParams(max_candidates=600.0, n_rays=64.0)
+    assert whole == DetectorParams() and type(whole.max_candidates) is int and type(whole.n_rays) is int
 
 
 def test_unreadable_files_raise_a_clear_error(tmp_path):

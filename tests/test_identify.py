@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from craternav.nav.catalogue import Catalogue
+from craternav.nav.conics import ellipse_to_conic, shrunk_shapes
 from craternav.nav.crlb import rotation_angle
 from craternav.nav.detect import Detections
 from craternav.nav.identify import (
@@ -16,6 +17,7 @@ from craternav.nav.identify import (
     gaussian_angle_distance,
     identify,
 )
+from craternav.nav.invariants import triad_descriptors
 from craternav.nav.pose import PoseEstimate
 from craternav.nav.synthetic import nadir_pose, synthetic_catalogue, synthetic_detections
 
@@ -56,6 +58,27 @@ def test_lost_in_space_identifies_noisy_frames(index):
     assert eligible >= 15
     assert correct >= 0.95 * eligible
 
+
+
+def test_shrunk_shapes_bring_the_right_triads_descriptors_within_reach(index):
+    """A detector measures each rim's axes far less well than its centre (~10 % each). With the axes of
+    synthetic detections off by 15 %, a third of the right triads' descriptors lie within the k-d tree's
+    distance of their catalogue triads; with the shapes drawn towards the frame's median, as identify
+    forms its descriptors, more than half."""
+    weight, reach = IdentifyParams().descriptor_shape_weight, IdentifyParams().max_descriptor_distance
+    for k, R, t, pos in _views(3, seed=4):
+        det, truth = synthetic_detections(index.catalogue, K, R, t, sigma_px=0.5, seed=k)
+        e = det.ellipses.copy()
+        e[:, 2:4] *= np.exp(np.random.default_rng(k).normal(0, 0.15, (len(e), 2)))
+        row = {int(c): i for i, c in enumerate(truth) if c >= 0}
+        seen = np.array([all(int(c) in row for c in tri) for tri in index.triads])
+        image_triads = np.array([[row[int(c)] for c in tri] for tri in index.triads[seen]])
+        within = {}
+        for w in (1.0, weight):
+            d = triad_descriptors(ellipse_to_conic(shrunk_shapes(e, w)), image_triads) - index.descriptors[seen]
+            within[w] = np.mean(np.linalg.norm(d, axis=1) <= reach)
+        assert len(image_triads) > 500
+        assert within[1.0] < 0.45 and within[weight] > 0.5 and within[weight] > within[1.0] + 0.15, within
 
 def test_no_wrong_pose_with_thirty_percent_false_detections(index):
     accepted = 0
@@ -165,6 +188,11 @@ def test_bad_input_raises(index):
         identify(det, index, K, prior="nadir")
     with pytest.raises(ValueError, match="min_matches"):
         IdentifyParams(min_matches=2)
+    whole = IdentifyParams(max_triad_detections=200.0)
+    assert whole == IdentifyParams() and type(whole.max_triad_detections) is int
+    assert identify(det, index, K, max_triad_detections=60.0).reason  # a float that is whole counts and slices
+    with pytest.raises(ValueError, match=r"^descriptor_shape_weight: expected a value in \[0, 1\], got 1.5$"):
+        identify(det, index, K, descriptor_shape_weight=1.5)
     with pytest.raises(ValueError, match="catalogue"):
         CatalogueIndex(Catalogue(np.arange(2), np.zeros((2, 3)), np.tile([0, 0, 1.0], (2, 1)), np.ones(2)))
 
