@@ -9,12 +9,12 @@ Two entry points, one verification:
 - Lost in space: projective invariants of crater triads (:mod:`craternav.nav.invariants`) in a k-d tree
   built once per catalogue (:class:`CatalogueIndex`); image triads query it with the nearest-neighbour
   distance ratio (their descriptors from the detections with each shape drawn towards the frame's median,
-  as a detector measures shapes less well than centres); hypotheses are ranked by how many other triad matches vote for the same
-  correspondences and, where the best voted few do not settle the frame, by how many detections they
-  explain around their triad (an affine check of all hypotheses at once); each is posed from its three
-  centres (PnP) and grown into the largest consistent set of detections (RANSAC-style): grown, re-posed
-  from what it explains (robustly, so that a wrong match or two cannot tilt the pose) and grown again
-  until the set stops growing.
+  as a detector measures shapes less well than centres); hypotheses are ranked by how many other triad
+  matches vote for the same correspondences and, where the best voted few do not settle the frame, by how
+  many detections they explain around their triad (an affine check of all hypotheses at once); each is
+  posed from its three centres (PnP) and grown into the largest consistent set of detections
+  (RANSAC-style): grown, re-posed from what it explains (robustly, so that a wrong match or two cannot tilt
+  the pose) and grown again until the set stops growing.
 
 Every identification is verified with :func:`craternav.nav.pose.estimate_pose` and a chi-square test of
 every matched ellipse's residual against its uncertainty, and of their sum; then three guards against a
@@ -193,7 +193,8 @@ class IdentifyParams:
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name}: expected a finite number >= 0, got {v!r}")
         if not 0 <= self.descriptor_shape_weight <= 1:
-            raise ValueError(f"descriptor_shape_weight: expected a value in [0, 1], got {self.descriptor_shape_weight!r}")
+            raise ValueError(f"descriptor_shape_weight: expected a value in [0, 1], "
+                             f"got {self.descriptor_shape_weight!r}")
         if not 0 < self.nndr <= 1:
             raise ValueError(f"nndr: expected a value in (0, 1], got {self.nndr!r}")
         if self.image_size is not None and (len(self.image_size) != 2 or min(self.image_size) < 1):
