@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .conics import plane_conics, project_crater_ellipses
-from .csvfile import read_rows
+from .csvfile import numbers, read_rows
 from .types import Crater
 
 __all__ = ["Catalogue", "read_catalogue_csv", "REQUIRED_COLUMNS"]
@@ -110,13 +110,7 @@ def read_catalogue_csv(path) -> Catalogue:
     """
     path = os.fspath(path)
     rows = read_rows(path, REQUIRED_COLUMNS)
-    values = np.empty((len(rows), 7))
-    for i, row in enumerate(rows):
-        for j, col in enumerate(REQUIRED_COLUMNS[1:]):
-            try:
-                values[i, j] = float(row[col])
-            except (TypeError, ValueError):
-                raise ValueError(f"{path}: row {i + 2}, column {col}: expected a number, got {row[col]!r}") from None
+    values = numbers(path, rows, REQUIRED_COLUMNS[1:])
     raw_ids = [(row["id"] or "").strip() for row in rows]
     try:
         ids = np.array([int(s) for s in raw_ids], dtype=np.int64)

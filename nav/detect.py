@@ -68,7 +68,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .conics import conic_to_ellipse, is_real_ellipse
-from .csvfile import read_rows
+from .csvfile import numbers, read_rows
 from .imageio import as_gray_float, read_image
 from .types import wrap_angle
 from .verifier import Verifier, default_verifier, load_verifier, recalibrated
@@ -1419,15 +1419,7 @@ def read_detections_csv(path) -> Detections:
     """
     path = os.fspath(path)
     rows = read_rows(path, CSV_COLUMNS[:5])
-    defaults = dict(zip(CSV_COLUMNS[5:], (1.0, 1.0, 1.0, 1.0, 0.1, 1.0)))
-    vals = np.empty((len(rows), len(CSV_COLUMNS)))
-    for i, row in enumerate(rows):
-        for j, col in enumerate(CSV_COLUMNS):
-            raw = row.get(col)
-            try:
-                vals[i, j] = float(raw) if raw not in (None, "") or col not in defaults else defaults[col]
-            except (TypeError, ValueError):
-                raise ValueError(f"{path}: row {i + 2}, column {col}: expected a number, got {raw!r}") from None
+    vals = numbers(path, rows, CSV_COLUMNS, defaults=dict(zip(CSV_COLUMNS[5:], (1.0, 1.0, 1.0, 1.0, 0.1, 1.0))))
     e, sig = _canonical(vals[:, :5], vals[:, 5:10])
     try:
         return Detections(e, sig, vals[:, 10])
@@ -1451,15 +1443,12 @@ def read_labels_csv(path) -> tuple[np.ndarray, np.ndarray]:
         number (a diameter must be > 0).
     """
     path = os.fspath(path)
-    rows = read_rows(path, ("x", "y", "diameter"))
-    vals = np.empty((len(rows), 3))
-    for i, row in enumerate(rows):
-        for j, col in enumerate(("x", "y", "diameter")):
-            try:
-                vals[i, j] = float(row[col])
-            except (TypeError, ValueError):
-                vals[i, j] = np.nan
-            if not math.isfinite(vals[i, j]) or (col == "diameter" and vals[i, j] <= 0):
-                raise ValueError(f"{path}: row {i + 2}, column {col}: expected a finite number"
-                                 f"{' > 0' if col == 'diameter' else ''}, got {row[col]!r}")
+    columns = ("x", "y", "diameter")
+    rows = read_rows(path, columns)
+    vals = numbers(path, rows, columns)
+    bad = ~np.isfinite(vals) | ((vals <= 0) & (np.arange(3) == 2))
+    if bad.any():
+        i, j = np.argwhere(bad)[0]
+        raise ValueError(f"{path}: row {i + 2}, column {columns[j]}: expected a finite number"
+                         f"{' > 0' if j == 2 else ''}, got {rows[i][columns[j]]!r}")
     return vals[:, :2], vals[:, 2]
