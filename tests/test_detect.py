@@ -547,7 +547,8 @@ def test_labels_csv_reads_and_names_bad_values(tmp_path):
     np.testing.assert_array_equal(centres, [[10.5, 20], [30, 40.25]])
     np.testing.assert_array_equal(diameters, [12, 8])
     for text, match in (("x,y\n1,2\n", "missing diameter"), ("x,y,diameter\n1,2,0\n", "row 2, column diameter"),
-                        ("x,y,diameter\n1,2,3\n1,nan,3\n", "row 3, column y")):
+                        ("x,y,diameter\n1,2,3\n1,nan,3\n", "row 3, column y"),
+                        ("x,y,diameter\n1,abc,3\n", "row 2, column y: expected a number, got 'abc'")):
         (tmp_path / "bad.csv").write_text(text)
         with pytest.raises(ValueError, match=match):
             read_labels_csv(tmp_path / "bad.csv")
