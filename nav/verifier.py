@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+import zipfile
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -258,7 +259,7 @@ def load_verifier(path=MODEL_PATH) -> Verifier:
     Raises
     ------
     ValueError
-        The file is missing or not a verifier model.
+        The file is missing, unreadable or not a verifier model.
     """
     try:
         with np.load(os.fspath(path), allow_pickle=False) as z:
@@ -267,7 +268,9 @@ def load_verifier(path=MODEL_PATH) -> Verifier:
             return Verifier(z["mean"], z["scale"], z["weights"], tuple(str(n) for n in z["feature_names"]),
                             z["size_weights"], float(z["size_sd"]), z["centre_weights"], z["shift_weights"],
                             rim_scale)
-    except (OSError, KeyError) as exc:
+    # np.load raises EOFError on an empty file, BadZipFile on a damaged .npz and ValueError on any other file
+    # (it will not unpickle); arrays of the wrong shapes raise TypeError or the Verifier's ValueError.
+    except (OSError, KeyError, EOFError, TypeError, ValueError, zipfile.BadZipFile) as exc:
         raise ValueError(f"{path}: expected a verifier model (.npz with mean, scale, weights, feature_names, "
                          f"size_weights, size_sd, centre_weights, shift_weights[, rim_scale]): {exc}") from None
 

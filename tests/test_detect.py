@@ -416,6 +416,16 @@ def test_verifier_fit_separates_and_round_trips(tmp_path):
         fit_logistic(x, np.zeros(600), mean, scale)
     with pytest.raises(ValueError, match="verifier model"):
         load_verifier(tmp_path / "missing.npz")
+    # Not an .npz at all: empty, a damaged zip, a text file, a model of the wrong shapes.
+    (tmp_path / "empty.npz").write_bytes(b"")
+    (tmp_path / "damaged.npz").write_bytes(b"PK\x03\x04junk")
+    (tmp_path / "text.npz").write_text("x,y\n1,2\n")
+    np.savez(tmp_path / "shapes.npz", **{k: np.zeros(2) for k in ("mean", "scale", "weights", "size_weights",
+                                                                 "size_sd", "centre_weights", "shift_weights")},
+             feature_names=np.array(["a", "b"]))
+    for name in ("empty", "damaged", "text", "shapes"):
+        with pytest.raises(ValueError, match=f"{name}.npz: expected a verifier model"):
+            load_verifier(tmp_path / f"{name}.npz")
 
 
 def test_rim_size_calibration_recovers_a_labelling_scale(frames):
