@@ -7,8 +7,9 @@ sun elevations 15-60 deg, azimuths all round, nadir and tilted views. Scored for
 (``CRATERNAV_FRAMES``, folders joined by ``os.pathsep``, or ``out/default``: ``frames/*.json`` +
 ``terrain/craters_all.csv``), are scored with the scenes room's matching rule against the frame truth,
 and their precision also against every drawn rim that is not destroyed or erased (the frame truth leaves
-out rims flagged "obscured"). With ``CRATERNAV_TRAIN_FRAMES`` (rendered runs, never the scored ones) the
-shipped verifier nav/detect_verifier.npz is retrained first (benchmarks/train_detect.py).
+out rims flagged "obscured"); the false rims are counted by what lies under them (:func:`false_rim_causes`).
+With ``CRATERNAV_TRAIN_FRAMES`` (rendered runs, never the scored ones) the shipped verifier
+nav/detect_verifier.npz is retrained first (benchmarks/train_detect.py).
 """
 
 from __future__ import annotations
@@ -117,7 +118,9 @@ def rendered(run_dir: Path):
     recs, precs, precs_all, errs, zs, ms = [], [], [], [], [], []
     # Counts per diameter band: true rims, those found; detections, those on a drawn rim.
     bands = np.zeros((4, len(BANDS_PX) - 1), int)
-    for name, img, az, truth, drawn in frames:
+    causes = dict.fromkeys(FALSE_RIM_CAUSES, 0)
+    for frame in frames:
+        name, img, az, truth, drawn = frame[:5]
         det, dt = _timed(lambda: detect_craters(img, az), repeats=1)
         e = det.ellipses
         it, jf_ = _match(truth, e)
@@ -128,6 +131,8 @@ def rendered(run_dir: Path):
         _, ja = _match(drawn, e)
         on_drawn = np.isin(np.arange(len(e)), ja)
         precs_all.append(on_drawn[big_f].mean())
+        for k, v in false_rim_causes(e[big_f & ~on_drawn], frame).items():
+            causes[k] += v
         for row, d in enumerate((truth[:, 2], truth[mt, 2], e[:, 2], e[on_drawn, 2])):
             bands[row] += np.histogram(2 * d, BANDS_PX)[0]
         sel = big_t[it]
@@ -147,7 +152,34 @@ def rendered(run_dir: Path):
         f"{lo:.0f}-{hi:.0f}: recall {t_found / max(t_all, 1):.2f} of {t_all}, precision {d_ok / max(d_all, 1):.2f} of "
         f"{d_all}, centre RMS {r:.2f} px"
         for lo, hi, t_all, t_found, d_all, d_ok, r in zip(BANDS_PX[:-1], BANDS_PX[1:], *bands, rms)).replace("-inf", "+"))
+    print(f"  false rims (D >= 20 px, on no drawn rim): {sum(causes.values())}, by what lies under them: "
+          + "; ".join(f"{k} {v}" for k, v in causes.items()))
     print("  targets: recall >= 0.9, precision >= 0.95 (against all drawn rims), centre RMS <= 1 px, <= 200 ms")
+
+
+#: Where a false rim lies, in the order tested. Obscured rims are drawn, but the DEM disagrees with their catalogue
+#: geometry (terrain.catalogue.rim_visible).
+FALSE_RIM_CAUSES = ("obscured rim, wrong size", "obscured rim, off centre", "surviving rim, wrong size",
+                    "surviving rim, off centre", "destroyed or erased rim", "no rim")
+
+
+def false_rim_causes(false, frame) -> dict[str, int]:
+    """How many of the ``false`` rims (matching no drawn rim) lie concentric with a drawn rim (centre within
+    0.25 a) but of the wrong size, within 0.6 a of a drawn rim of the right size (within 1.4 x), on the rim of
+    a destroyed or erased crater (the matching gate), or on none; keys :data:`FALSE_RIM_CAUSES`."""
+    out = dict.fromkeys(FALSE_RIM_CAUSES, 0)
+    drawn = frame.drawn
+    for f in false:
+        d = np.hypot(*(drawn[:, :2] - f[:2]).T) / drawn[:, 2]
+        same_size = np.abs(np.log(f[2] / drawn[:, 2])) < np.log(1.4)
+        for how, near in (("wrong size", d <= 0.25), ("off centre", (d <= 0.6) & same_size)):
+            if near.any():
+                nearest = np.flatnonzero(near)[np.argmin(d[near])]
+                out[f"{'obscured' if frame.drawn_obscured[nearest] else 'surviving'} rim, {how}"] += 1
+                break
+        else:
+            out["destroyed or erased rim" if match_gate(f[None], frame.destroyed).any() else "no rim"] += 1
+    return out
 
 
 if __name__ == "__main__":

@@ -31,7 +31,7 @@ def cross_sun_errors(runs):
     """Per matched candidate: (fit error, mirror error, fit sigma, mirror sigma / factor) across the sun (px)."""
     rows = []
     for run in runs:
-        for _, img, az, truth, _ in rendered_frames(run):
+        for _, img, az, truth, *_ in rendered_frames(run):
             e, sigma, _ = candidate_ellipses(img, az, DetectorParams(mirror_symmetry=False))
             # The detector's own denoising (nav.detect), as its blend sees the image.
             blurred = detect._gradients(detect._normalise(img), DetectorParams().smoothing_px)[2]

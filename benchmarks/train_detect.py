@@ -27,6 +27,7 @@ import csv
 import glob
 import json
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -41,26 +42,42 @@ from craternav.nav.verifier import (MODEL_PATH, Verifier, fit_log_variance, fit_
 TRAIN_MIN_DIAMETER_PX = 16.0
 
 
+class RenderedFrame(NamedTuple):
+    """One frame of a rendered run, with its rims in pixels (rows of ``x, y, a, b, theta``)."""
+
+    name: str
+    image: np.ndarray
+    sun_azimuth_deg: float  # in the image
+    truth: np.ndarray  # the frame JSON's craters: surviving rims
+    drawn: np.ndarray  # every rim on the terrain (not destroyed or erased), also those the catalogue leaves out
+    drawn_obscured: np.ndarray  # per drawn rim: flagged obscured (the DEM disagrees with its catalogue geometry)
+    destroyed: np.ndarray  # the rims of destroyed or erased craters
+
+
 def rendered_frames(run_dir):
-    """Yield (name, image, sun azimuth in the image (deg), frame truth ellipses, all drawn rims) per frame."""
+    """Yield a :class:`RenderedFrame` per frame of a run; without ``terrain/craters_all.csv`` the drawn rims are
+    the frame truth and there are no destroyed ones."""
     run_dir = Path(run_dir)
     rims = None
     cat = run_dir / "terrain" / "craters_all.csv"
     if cat.exists():
         with open(cat, newline="") as fh:
-            rows = [r for r in csv.DictReader(fh) if r.get("destroyed", "0") == "0" and r.get("erased", "0") == "0"]
+            rows = list(csv.DictReader(fh))
         rims = tuple(np.array([[float(r[k]) for k in keys] for r in rows]).reshape(-1, len(keys))
                      for keys in (("x", "y", "z"), ("nx", "ny", "nz"), ("diameter",)))
+        flag = {k: np.array([r.get(k, "0") != "0" for r in rows], bool) for k in ("destroyed", "erased", "obscured")}
+        live = ~flag["destroyed"] & ~flag["erased"]
     for jf in sorted(glob.glob(str(run_dir / "frames" / "*.json"))):
         meta = json.loads(Path(jf).read_text())
         K, R, t = (np.array(meta[k], dtype=float) for k in ("K", "R_cw", "t_cw"))
         truth = np.array([c["ellipse"] for c in meta["craters"]], dtype=float).reshape(-1, 5)
         az = image_sun_azimuth_deg(meta["sun_direction_w"], K, R, t, -R.T @ t * [1, 1, 0])
-        drawn = truth
+        drawn, obscured, destroyed = truth, np.zeros(len(truth), bool), np.zeros((0, 5))
         if rims is not None:
             E, ok = project_crater_ellipses(rims[0], rims[1], rims[2][:, 0] / 2, K, R, t)
-            drawn = E[ok]
-        yield Path(jf).stem, read_image(Path(jf).parent / meta["image"]), az, truth, drawn
+            drawn, obscured, destroyed = E[ok & live], flag["obscured"][ok & live], E[ok & ~live]
+        yield RenderedFrame(Path(jf).stem, read_image(Path(jf).parent / meta["image"]), az, truth, drawn, obscured,
+                            destroyed)
 
 
 def match_gate(found: np.ndarray, rims: np.ndarray, centre_frac=0.25, size_ratio=1.4) -> np.ndarray:
@@ -102,7 +119,7 @@ def collect(runs, n_synthetic: int, params: DetectorParams | None = None):
     """Per training frame: the fitted candidate ellipses, their features, the frame's drawn rims and its
     image sun azimuth (deg)."""
     es, xs, rims, azs = [], [], [], []
-    sources = [(name, img, az, drawn) for run in runs for name, img, az, _, drawn in rendered_frames(run)]
+    sources = [(f.name, f.image, f.sun_azimuth_deg, f.drawn) for run in runs for f in rendered_frames(run)]
     sources += list(synthetic_training_frames(n_synthetic))
 
     for name, img, az, drawn in sources:
