@@ -117,12 +117,14 @@ def _random_spec(model, index: int) -> FrameSpec:
 
 
 def visible_craters(ids, centers, normals, radii, K, R_cw, t_cw, width, height, depth,
-                    min_diameter_px: float = 0.0, occlusion_tol: float = 0.02):
+                    min_diameter_px: float = 0.0, occlusion_tol: float = 0.02, whole_rim: bool = True):
     """Catalogue craters whose whole rim is in the frame and not hidden by terrain.
 
     Returns ``(ids, ellipses (N, 5))``. A rim counts as visible when its projected ellipse lies inside the image,
     its major axis is at least ``min_diameter_px`` long, and at least 3/4 of 16 points along the 3D rim agree with
-    the rendered z-depth to ``occlusion_tol`` relative.
+    the rendered z-depth to ``occlusion_tol`` relative. With ``whole_rim=False`` a rim cut by the border counts
+    too (the rims a detector may find, for scoring precision): its ellipse need only reach into the image, and
+    3/4 of the rim points inside the image, at least 4 of the 16, must agree with the depth.
     """
     from craternav.nav.conics import project_crater_ellipses
 
@@ -134,7 +136,10 @@ def visible_craters(ids, centers, normals, radii, K, R_cw, t_cw, width, height, 
     x, y, a, b, th = ell.T
     half_w = np.sqrt((a * np.cos(th)) ** 2 + (b * np.sin(th)) ** 2)
     half_h = np.sqrt((a * np.sin(th)) ** 2 + (b * np.cos(th)) ** 2)
-    inside = ok & (x - half_w >= 0) & (x + half_w <= width - 1) & (y - half_h >= 0) & (y + half_h <= height - 1)
+    if whole_rim:
+        inside = ok & (x - half_w >= 0) & (x + half_w <= width - 1) & (y - half_h >= 0) & (y + half_h <= height - 1)
+    else:
+        inside = ok & (x + half_w >= 0) & (x - half_w <= width - 1) & (y + half_h >= 0) & (y - half_h <= height - 1)
     inside &= 2 * a >= min_diameter_px
     idx = np.flatnonzero(inside)
     if len(idx) == 0:
@@ -150,9 +155,11 @@ def visible_craters(ids, centers, normals, radii, K, R_cw, t_cw, width, height, 
            * (np.cos(phi)[None, :, None] * e1[:, None, :] + np.sin(phi)[None, :, None] * e2[:, None, :]))
     pc = pts @ R_cw.T + t_cw
     uvw = pc @ K.T
-    u = np.clip(np.rint(uvw[..., 0] / uvw[..., 2]).astype(int), 0, width - 1)
-    v = np.clip(np.rint(uvw[..., 1] / uvw[..., 2]).astype(int), 0, height - 1)
-    seen = depth[v, u]
-    agree = np.abs(seen - pc[..., 2]) <= occlusion_tol * pc[..., 2]
-    keep = np.mean(np.where(np.isfinite(seen), agree, False), axis=1) >= 0.75
+    u, v = np.rint(uvw[..., 0] / uvw[..., 2]).astype(int), np.rint(uvw[..., 1] / uvw[..., 2]).astype(int)
+    on_image = (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    seen = depth[np.clip(v, 0, height - 1), np.clip(u, 0, width - 1)]
+    agree = np.where(np.isfinite(seen) & on_image, np.abs(seen - pc[..., 2]) <= occlusion_tol * pc[..., 2], False)
+    # Every point of a whole rim is on the image: the test is then 3/4 of all 16.
+    n_on = on_image.sum(axis=1)
+    keep = (agree.sum(axis=1) >= 0.75 * n_on) & (n_on >= 4)
     return ids[idx[keep]], ell[idx[keep]]

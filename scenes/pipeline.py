@@ -143,7 +143,7 @@ def render_frame(world: World, spec: FrameSpec, with_mask: bool = False) -> dict
                            cat.radii) if with_mask else None)
     real = world.on_dem
     _, real_ellipses = visible_craters(real.ids, real.centers, real.normals, real.radii, world.K, spec.R_cw,
-                                       spec.t_cw, width, height, result.depth)
+                                       spec.t_cw, width, height, result.depth, whole_rim=False)
     return {
         "image": image, "depth": result.depth, "normals": result.normals, "mask": mask,
         "sun_direction_w": sun_w, "truth_ids": ids, "truth_ellipses": ellipses, "real_ellipses": real_ellipses,
@@ -215,7 +215,8 @@ def score_frame(spec: FrameSpec, truth_ids, truth_ellipses, nav: dict | None, mi
 
     Recall counts the visible catalogue rims of at least ``min_diameter_px`` that a detection matches;
     precision counts the detections of at least that size that match a visible rim of ``real_ellipses`` (every
-    crater on the DEM, also those the catalogue leaves out as obscured; the catalogue's own when not given).
+    crater on the DEM, also those the catalogue leaves out as obscured and those cut by the frame's border; the
+    catalogue's own when not given).
     """
     from craternav.nav.crlb import rotation_angle
 

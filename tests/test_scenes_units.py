@@ -43,6 +43,11 @@ def test_visible_craters_inside_frame_and_unoccluded():
     ids2, _ = visible_craters(np.array([1, 2, 3, 4]), centers, normals, radii, K, R, t, 1024, 1024, hidden,
                               min_diameter_px=20)
     assert list(ids2) == [1]
+    # Rims cut by the border count when only part of them need be in the frame; one beyond it never does.
+    far = np.vstack([centers, [[3000, 0, 0.0]]])
+    args = (np.array([1, 2, 3, 4, 5]), far, np.tile([0, 0, 1.0], (5, 1)), np.append(radii, 50.0), K, R, t, 1024, 1024)
+    assert list(visible_craters(*args, depth, min_diameter_px=20, whole_rim=False)[0]) == [1, 2, 4]
+    assert list(visible_craters(*args, hidden, min_diameter_px=20, whole_rim=False)[0]) == [1, 2]
 
 
 def test_match_ellipses_one_to_one_with_gates():
