@@ -157,8 +157,8 @@ def rendered(run_dir: Path):
     print("  targets: recall >= 0.9, precision >= 0.95 (against all drawn rims), centre RMS <= 1 px, <= 200 ms")
 
 
-#: Where a false rim lies, in the order tested. Obscured rims are drawn, but the DEM disagrees with their catalogue
-#: geometry (terrain.catalogue.rim_visible).
+#: Where a false rim lies, in the order tested. Obscured rims are drawn, but the DEM's rim or depth disagrees with
+#: their catalogue's (terrain.catalogue.rim_visible).
 FALSE_RIM_CAUSES = ("obscured rim, wrong size", "obscured rim, off centre", "surviving rim, wrong size",
                     "surviving rim, off centre", "destroyed or erased rim", "no rim")
 

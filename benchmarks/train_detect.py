@@ -50,7 +50,7 @@ class RenderedFrame(NamedTuple):
     sun_azimuth_deg: float  # in the image
     truth: np.ndarray  # the frame JSON's craters: surviving rims
     drawn: np.ndarray  # every rim on the terrain (not destroyed or erased), also those the catalogue leaves out
-    drawn_obscured: np.ndarray  # per drawn rim: flagged obscured (the DEM disagrees with its catalogue geometry)
+    drawn_obscured: np.ndarray  # per drawn rim: flagged obscured (the DEM's rim or depth disagrees with the catalogue)
     destroyed: np.ndarray  # the rims of destroyed or erased craters
 
 
