@@ -133,6 +133,8 @@ def _cmd_adapt(args) -> int:
 
     image = read_image(args.image)
     centres, diameters = read_labels_csv(args.labels)
+    if len(diameters) == 0:
+        raise ValueError(f"{args.labels}: expected at least one labelled crater (a row of x,y,diameter), got none")
     model = adapt_verifier(image, centres, diameters, args.sun_azimuth, params=DetectorParams(**_detector_overrides(args)))
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     save_verifier(args.out, model)

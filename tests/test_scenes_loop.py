@@ -259,6 +259,9 @@ def test_cli_adapt_then_detect_with_the_adapted_verifier(tmp_path, capsys):
     assert main(["adapt", str(tmp_path / "f.png"), str(tmp_path / "bad.csv"), "--out", str(tmp_path / "n.npz")]) == 2
     err = capsys.readouterr().err
     assert "bad.csv" in err and "diameter" in err and not (tmp_path / "n.npz").exists()
+    (tmp_path / "none.csv").write_text("x,y,diameter\n")
+    assert main(["adapt", str(tmp_path / "f.png"), str(tmp_path / "none.csv"), "--out", str(tmp_path / "n.npz")]) == 2
+    assert "none.csv: expected at least one labelled crater" in capsys.readouterr().err
 
 
 def test_local_processes_give_the_same_frames(tiny, ran, tmp_path):
