@@ -98,7 +98,7 @@ def test_normalize_conic_has_unit_determinant(t):
     A = ellipse_to_conic(*_params(t))
     N = normalize_conic(A)
     e = _params(t)
-    # det(A) carries the same cancellation as the form at the centre (a 1 x 0.06 px ellipse 1600 px out: 1.4e-6).
+    # det(A) carries the same cancellation as the form at the centre (a 1 x 0.06 px ellipse 1650 px out: 1.4e-6).
     assert np.linalg.det(N) == pytest.approx(1.0, rel=_rtol(e))
     assert np.allclose(conic_to_ellipse(N)[:4], e[:4], rtol=_rtol(e), atol=1e-9 * max(1.0, abs(e[0]), abs(e[1])))
 
