@@ -30,11 +30,13 @@ opposite sign at the rims. The default detector
    fit's sigmas where the rim departs from the shading model; rejects candidates below ``min_score``
    or whose interior does not darken towards the Sun, and suppresses duplicates.
 
-The candidate budget (``max_candidates``, strongest blob responses first) bounds the time; diameters
-from ``min_diameter_px`` = 16 px leave room for the scored >= 20 px rims' size errors. Rims larger than
-``coarse_above_px`` (96 px) are searched by the same steps on the image reduced four-fold, with a twentieth
-of the budget: there they have the sizes the verifier learned, and (on synthetic frames) their centres
-come out better than from a search on the full image.
+The candidate budget (``max_candidates``) bounds the time. Blobs are ranked by their response over the square
+root of its local RMS (``rank_window``), so that faint craters on smooth ground are not crowded out by the
+texture of rough ground. Diameters from ``min_diameter_px`` = 16 px leave room for the scored >= 20 px rims'
+size errors. Rims larger than ``coarse_above_px`` (96 px) are searched by the same steps on the image reduced
+four-fold, with a twentieth of the budget and blobs ranked by response alone: there they have the sizes the
+verifier learned, and (on synthetic frames) their centres come out better than from a search on the full
+image.
 
 ``method="edge_drawing"`` is the seed's baseline (Gao et al. 2015): denoise, multi-scale Edge Drawing and
 its least-squares ellipse detector, merging (smoothing) of repeated detections.
@@ -223,8 +225,14 @@ class DetectorParams:
     n_rays : int
         Rays per candidate along which the rim is searched.
     max_candidates : int
-        Strongest blob candidates kept for rim fitting (bounds the time on cluttered images: 600 keep a
+        Best-ranked blob candidates kept for rim fitting (bounds the time on cluttered images: 600 keep a
         1024 x 1024 rendered frame under 200 ms on two cores).
+    rank_window : float or None
+        Blob candidates are ranked by their response over the square root of the response's local RMS, in a
+        square window this many of the blob's DoG sigmas across: a faint crater on smooth ground then ranks
+        above texture of the same strength on rough ground. None: by response alone, as the search on the
+        reduced image always does (its few candidates are the few large rims, whose surroundings are the
+        whole reduced image).
     coarse_above_px : float or None
         Rims of a larger diameter (px) are searched on the image reduced :data:`COARSE_FACTOR`-fold, with a
         twentieth of the candidates, where their size is one the verifier learned (95 % of its training rims are
@@ -242,6 +250,7 @@ class DetectorParams:
     smoothing_px: float = 1.0
     n_rays: int = 64
     max_candidates: int = 600
+    rank_window: float | None = 24.0
     coarse_above_px: float | None = 96.0
     mirror_symmetry: bool = True
 
@@ -262,6 +271,8 @@ class DetectorParams:
             raise ValueError(f"n_rays: expected an integer >= 16, got {self.n_rays!r}")
         if int(self.max_candidates) != self.max_candidates or self.max_candidates < 1:
             raise ValueError(f"max_candidates: expected a positive integer, got {self.max_candidates!r}")
+        if self.rank_window is not None and not (math.isfinite(self.rank_window) and self.rank_window >= 3):
+            raise ValueError(f"rank_window: expected None or a number >= 3, got {self.rank_window!r}")
         # 600.0 is accepted, and then counts and slices as 600.
         object.__setattr__(self, "n_rays", int(self.n_rays))
         object.__setattr__(self, "max_candidates", int(self.max_candidates))
@@ -427,7 +438,7 @@ def _estimate_sun(img, params, model=None) -> float | None:
                            "max_diameter_px": None if params.max_diameter_px is None
                            else max(params.max_diameter_px / f, 9.0),
                            "max_candidates": min(params.max_candidates, SUN_CANDIDATES),
-                           "n_rays": min(params.n_rays, SUN_RAYS), "mirror_symmetry": False})
+                           "n_rays": min(params.n_rays, SUN_RAYS), "mirror_symmetry": False, "rank_window": None})
     gradients = _gradients(small, sp.smoothing_px)
     axis = _sun_axis(*gradients[:2], sp, small.shape)
     if axis is None:
@@ -661,7 +672,8 @@ def _rim_profiles(gx, gy, cx, cy, phi, radii, sun):
 
 
 def _candidates(img, gx, gy, sun, params):
-    """Blob candidates (cx, cy, a0, response) from the DoG scale space of -dI/ds, non-max suppressed."""
+    """Blob candidates (cx, cy, a0, response) from the DoG scale space of -dI/ds, non-max suppressed, best
+    ranked first (``params.rank_window``)."""
     D = -(gx * np.float32(sun[0]) + gy * np.float32(sun[1]))
     scales = _scales(params, img.shape)
     pyr = _pyramid(D, int(math.log2(scales[-1] / LOCAL_SIGMA_MIN)) + 1)
@@ -671,7 +683,12 @@ def _candidates(img, gx, gy, sun, params):
         f = 2.0**octave
         ii, jj = _local_maxima(dog, params.response_threshold, 1, max(1, int(round(0.6 * sigma / f))))
         if len(ii):
-            found.append(np.column_stack([jj * f, ii * f, np.full(len(ii), a0), dog[ii, jj]]))
+            rank = dog[ii, jj]
+            if params.rank_window is not None:
+                k = max(3, int(round(params.rank_window * sigma / f)) | 1)
+                mean_square = cv2.boxFilter(dog * dog, -1, (k, k))[ii, jj]
+                rank = rank / np.maximum(mean_square, 1e-24) ** 0.25
+            found.append(np.column_stack([jj * f, ii * f, np.full(len(ii), a0), dog[ii, jj], rank]))
     if not found:
         return np.zeros((0, 4))
     cand = np.concatenate(found)
@@ -680,15 +697,15 @@ def _candidates(img, gx, gy, sun, params):
     inside = (cand[:, 0] > -0.3 * cand[:, 2]) & (cand[:, 0] < w - 1 + 0.3 * cand[:, 2]) \
         & (cand[:, 1] > -0.3 * cand[:, 2]) & (cand[:, 1] < h - 1 + 0.3 * cand[:, 2])
     cand = cand[inside]
+    # Of two overlapping blobs the stronger is the crater's scale; the budget then goes to the best ranked.
     cand = cand[np.argsort(-cand[:, 3])][: 4 * params.max_candidates]
-    keep = _greedy_nms(cand[:, :2], cand[:, 2], centre_frac=0.5, size_ratio=1.6, limit=params.max_candidates)
-    return cand[keep]
+    cand = cand[_greedy_nms(cand[:, :2], cand[:, 2], centre_frac=0.5, size_ratio=1.6)]
+    return cand[np.argsort(-cand[:, 4], kind="stable")][: params.max_candidates, :4]
 
 
-def _greedy_nms(centres, sizes, centre_frac, size_ratio, limit=None) -> np.ndarray:
+def _greedy_nms(centres, sizes, centre_frac, size_ratio) -> np.ndarray:
     """Indices kept by greedy suppression (inputs sorted best first): a later item is dropped when its
-    centre lies within centre_frac x the larger size of a kept one and the sizes differ by < size_ratio.
-    Stops after ``limit`` kept items."""
+    centre lies within centre_frac x the larger size of a kept one and the sizes differ by < size_ratio."""
     n = len(sizes)
     if n == 0:
         return np.zeros(0, dtype=int)
@@ -713,8 +730,6 @@ def _greedy_nms(centres, sizes, centre_frac, size_ratio, limit=None) -> np.ndarr
         if not alive[i]:
             continue
         keep.append(i)
-        if limit is not None and len(keep) >= limit:
-            break
         alive[jj[start[i]:start[i + 1]]] = False
     return np.array(keep, dtype=int)
 
@@ -745,7 +760,8 @@ def _joined(parts, sun_az: float | None = None) -> Detections:
 
 def _passes(img, params):
     """The rim searches: (factor f, the image reduced f-fold, the parameters there) for the full image up to
-    ``coarse_above_px`` and the image reduced :data:`COARSE_FACTOR`-fold above it."""
+    ``coarse_above_px`` and the image reduced :data:`COARSE_FACTOR`-fold above it (a twentieth of the
+    candidates, ranked by response alone)."""
     d_max = params.max_diameter_px or 0.9 * min(img.shape)
     split = params.coarse_above_px
     if split is None or d_max <= split:
@@ -755,7 +771,7 @@ def _passes(img, params):
     for _ in range(int(math.log2(f))):
         small = cv2.pyrDown(small)
     coarse = replace(params, min_diameter_px=max(params.min_diameter_px, split) / f, max_diameter_px=d_max / f,
-                     max_candidates=max(1, params.max_candidates // 20))
+                     max_candidates=max(1, params.max_candidates // 20), rank_window=None)
     if min(small.shape) >= 2 * coarse.min_diameter_px:
         out.append((f, small, coarse))
     return out
@@ -1020,8 +1036,11 @@ def _refine_rims(img, gradients, sun_az, params, e, blobs, rays, gnoise):
     # Crater evidence: rim found on both the lit (anti-sun) and the shadowed (sun) side.
     tol = np.maximum(1.0, 0.1 * e[:, 2:3])
     hit = (np.abs(res) < tol) & (contrast > 2.0)
-    cov_sun = hit[:, su > 0].mean(axis=1)
-    cov_anti = hit[:, su < 0].mean(axis=1)
+    # A rim cut by the image border is not missing beyond it: cover counts the rays whose rim lies inside.
+    h, w = img.shape
+    inside = (px >= 0) & (px <= w - 1) & (py >= 0) & (py <= h - 1)
+    cov_sun, cov_anti, cov_all = (np.sum(hit & inside & side, axis=1) / np.maximum(np.sum(inside & side, axis=1), 1)
+                                  for side in (su > 0, su < 0, np.ones_like(su, bool)))
     n_hit = np.maximum(np.sum(hit, axis=1), 1)
     mean_contrast = np.sum(np.where(hit, contrast, 0.0), axis=1) / n_hit
     res_rms = np.sqrt(np.sum(np.where(hit, res * res, 0.0), axis=1) / n_hit)
@@ -1035,7 +1054,7 @@ def _refine_rims(img, gradients, sun_az, params, e, blobs, rays, gnoise):
         cov_sun, cov_anti, np.log1p(mean_contrast), alignment, np.log(np.maximum(resp, 1e-6)),
         e[:, 3] / a, np.log(a), np.log(a / a0), np.hypot(e[:, 0] - cx, e[:, 1] - cy) / a,
         np.log(np.maximum(np.hypot(sig[:, 0], sig[:, 1]), 1e-6) / a), np.log(np.maximum(res_rms, 1e-3) / a),
-        np.log(np.maximum(amplitude, 1e-5)), heuristic, hit.mean(axis=1),
+        np.log(np.maximum(amplitude, 1e-5)), heuristic, cov_all,
         np.sum(np.where(hit, r_rim - r_peak, 0.0), axis=1) / n_hit / a,
         np.log(np.maximum(cross_sd * inflate, 1e-6) / a), _evidence_profile(gx, gy, e, phi, su, sun, gnoise),
     ])
