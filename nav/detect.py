@@ -214,8 +214,8 @@ class DetectorParams:
         Largest; None means 0.9 x the smaller image side.
     min_score : float
         Detections with a lower score, the learned verifier's crater probability, are rejected (0-1). On its
-        held-out training frames the shipped verifier keeps 0.90 of the true candidates at a precision
-        of 0.94 with 0.7, 0.94 at 0.92 with 0.5 (which also passes false rims on flat relief).
+        held-out training frames the shipped verifier keeps 0.91 of the true candidates at a precision
+        of 0.945 with 0.7, 0.95 at 0.925 with 0.5 (which also passes false rims on flat relief).
     min_axis_ratio : float
         Smallest accepted b / a (a crater seen at up to ~70 deg off its rim normal).
     response_threshold : float

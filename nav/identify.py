@@ -89,9 +89,9 @@ class IdentifyParams:
         Per detection, triads are formed with pairs of its this-many nearest detections at least as large.
     max_triad_detections : int
         The largest this-many detections form triads (bounds the query time). Lost in space on the descent
-        scene (8000 to 500 m): 8 of 16 poses with 60, 14 with 150 and with 200 (no pose at 1000 and 500 m,
-        with 27 and 10 catalogue rims in view); the default scene's 16 of 16 take 68 ms a frame with 60, 88
-        with 200.
+        scene (8000 to 500 m): 8 of 16 poses with 60, 13 with 200 (no pose at 2500, 1000 and 500 m; at 1000
+        and 500 m only 27 and 10 catalogue rims are in view); the default scene's 16 of 16 take 68 ms a frame
+        with 60, 88 with 200.
     max_descriptor_distance : float
         Largest accepted k-d tree distance between descriptors (arcsinh units, about a relative error).
     descriptor_shape_weight : float
@@ -100,7 +100,8 @@ class IdentifyParams:
         are). A detector's axes are off by ~10 % each where its centres are off by 3-4 % of the rim, and the
         invariants feel the shapes: in the descent scene's frames from 4500 to 8000 m, 35-56 % of the right
         triads' descriptors lay beyond ``max_descriptor_distance`` of their catalogue triads as detected,
-        12-28 % with 0.3. Lost in space on that scene: 14 of 16 poses with 0.3 (and with 0), 13 with 1.
+        12-28 % with 0.3. Lost in space on that scene: 14 of 16 poses with 0.3 (and with 0), 13 with 1; with
+        the detector's blobs ranked by local contrast (``DetectorParams.rank_window``), 13 with each.
     nndr : float
         Nearest-neighbour distance ratio: a triad match is kept when the best distance is below this
         fraction of the second best [2]_.
