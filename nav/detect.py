@@ -495,6 +495,12 @@ def _sample(field: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return out.reshape(shape)
 
 
+def _in_image(x, y, shape) -> np.ndarray:
+    """Whether the points (x, y) (px, any shape) lie on an image of ``shape`` (rows, columns)."""
+    h, w = shape
+    return (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
+
+
 def _fit_conics(px: np.ndarray, py: np.ndarray, w: np.ndarray) -> np.ndarray:
     """Weighted direct least-squares ellipse fits, batched: conics (N, 3, 3) in the given coordinates.
 
@@ -793,10 +799,8 @@ def _gated(shape, params, e, sig, feats) -> np.ndarray:
     an axis ratio from ``min_axis_ratio``, with an interior that darkens towards the Sun (a bowl; a hill
     under the same light is the opposite, and the verifier is not asked to learn that)."""
     d_min, d_max = params.min_diameter_px, params.max_diameter_px or 0.9 * min(shape)
-    h, wdt = shape
     return (feats[:, 3] > GATE_ALIGNMENT) & (e[:, 3] >= params.min_axis_ratio * e[:, 2]) \
-        & (2 * e[:, 2] >= 0.8 * d_min) & (2 * e[:, 2] <= 1.2 * d_max) \
-        & (e[:, 0] >= 0) & (e[:, 0] <= wdt - 1) & (e[:, 1] >= 0) & (e[:, 1] <= h - 1) \
+        & (2 * e[:, 2] >= 0.8 * d_min) & (2 * e[:, 2] <= 1.2 * d_max) & _in_image(e[:, 0], e[:, 1], shape) \
         & np.all(np.isfinite(sig), axis=1)
 
 
@@ -913,8 +917,7 @@ def _evidence_profile(gx, gy, e, phi, su, sun, gnoise) -> np.ndarray:
     q = _rim_profiles(gx, gy, e[:, 0], e[:, 1], phi, radii, sun)
     x = e[:, 0, None, None] + radii * np.cos(phi)[None, :, None]
     y = e[:, 1, None, None] + radii * np.sin(phi)[None, :, None]
-    h, w = gx.shape
-    outside = (x < 0) | (x > w - 1) | (y < 0) | (y > h - 1)
+    outside = ~_in_image(x, y, gx.shape)
     q[outside] = np.nan
     sides = [np.median(q[:, side], axis=1) for side in (su > 0, su < 0)]
     cut = np.flatnonzero(outside.any(axis=(1, 2)))
@@ -1037,8 +1040,7 @@ def _refine_rims(img, gradients, sun_az, params, e, blobs, rays, gnoise):
     tol = np.maximum(1.0, 0.1 * e[:, 2:3])
     hit = (np.abs(res) < tol) & (contrast > 2.0)
     # A rim cut by the image border is not missing beyond it: cover counts the rays whose rim lies inside.
-    h, w = img.shape
-    inside = (px >= 0) & (px <= w - 1) & (py >= 0) & (py <= h - 1)
+    inside = _in_image(px, py, img.shape)
     cov_sun, cov_anti, cov_all = (np.sum(hit & inside & side, axis=1) / np.maximum(np.sum(inside & side, axis=1), 1)
                                   for side in (su > 0, su < 0, np.ones_like(su, bool)))
     n_hit = np.maximum(np.sum(hit, axis=1), 1)

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Ellipse", "Crater", "Camera", "DegenerateGeometryError", "wrap_angle", "intrinsic_matrix"]
+__all__ = ["Ellipse", "Crater", "Camera", "DegenerateGeometryError", "wrap_angle", "intrinsic_matrix", "det3"]
 
 
 def wrap_angle(theta):

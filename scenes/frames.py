@@ -136,10 +136,10 @@ def visible_craters(ids, centers, normals, radii, K, R_cw, t_cw, width, height, 
     x, y, a, b, th = ell.T
     half_w = np.sqrt((a * np.cos(th)) ** 2 + (b * np.sin(th)) ** 2)
     half_h = np.sqrt((a * np.sin(th)) ** 2 + (b * np.cos(th)) ** 2)
-    if whole_rim:
-        inside = ok & (x - half_w >= 0) & (x + half_w <= width - 1) & (y - half_h >= 0) & (y + half_h <= height - 1)
-    else:
-        inside = ok & (x + half_w >= 0) & (x - half_w <= width - 1) & (y + half_h >= 0) & (y - half_h <= height - 1)
+    # The ellipse's bounding box inside the image (whole rims) or reaching into it.
+    s = 1.0 if whole_rim else -1.0
+    inside = ok & (x - s * half_w >= 0) & (x + s * half_w <= width - 1) & (y - s * half_h >= 0) \
+        & (y + s * half_h <= height - 1)
     inside &= 2 * a >= min_diameter_px
     idx = np.flatnonzero(inside)
     if len(idx) == 0:
