@@ -87,11 +87,14 @@ class IdentifyParams:
         not perfect.
     triad_neighbours : int
         Per detection, triads are formed with pairs of its this-many nearest detections at least as large.
+        Lost in space on the descent scene: 13 of 16 poses with 4, 14 with 5 (and with 6); the k-d tree
+        query grows with the triads, 1.7 times from 4 to 5 (bench_identify's frames: 1130 -> 1860
+        descriptors, 19 -> 32 ms on one thread).
     max_triad_detections : int
         The largest this-many detections form triads (bounds the query time). Lost in space on the descent
-        scene (8000 to 500 m): 8 of 16 poses with 60, 13 with 200 (no pose at 2500, 1000 and 500 m; at 1000
-        and 500 m only 27 and 10 catalogue rims are in view); the default scene's 16 of 16 take 68 ms a frame
-        with 60, 88 with 200.
+        scene (8000 to 500 m): 8 of 16 poses with 60, 14 with 200 (no pose at 1000 and 500 m, where only 27
+        and 10 catalogue rims are in view); the default scene's 16 of 16 take 72 ms a frame with 60, 85
+        with 200.
     max_descriptor_distance : float
         Largest accepted k-d tree distance between descriptors (arcsinh units, about a relative error).
     descriptor_shape_weight : float
@@ -100,8 +103,7 @@ class IdentifyParams:
         are). A detector's axes are off by ~10 % each where its centres are off by 3-4 % of the rim, and the
         invariants feel the shapes: in the descent scene's frames from 4500 to 8000 m, 35-56 % of the right
         triads' descriptors lay beyond ``max_descriptor_distance`` of their catalogue triads as detected,
-        12-28 % with 0.3. Lost in space on that scene: 14 of 16 poses with 0.3 (and with 0), 13 with 1; with
-        the detector's blobs ranked by local contrast (``DetectorParams.rank_window``), 13 with each.
+        12-28 % with 0.3. Lost in space on that scene: 14 of 16 poses with 0, 0.3 and 1.
     nndr : float
         Nearest-neighbour distance ratio: a triad match is kept when the best distance is below this
         fraction of the second best [2]_.
@@ -146,6 +148,10 @@ class IdentifyParams:
         With a prior that fails verification, try lost in space before giving up.
     image_size : (int, int) or None
         (width, height) px; None means ``2 K[0, 2] + 1`` by ``2 K[1, 2] + 1``.
+    workers : int
+        Threads of the descriptor k-d tree query, the largest single cost of a lost-in-space frame
+        (``scipy.spatial.cKDTree.query``; -1: every CPU). Each query is independent, so the matches do
+        not depend on it.
     """
 
     min_matches: int = 5
@@ -153,7 +159,7 @@ class IdentifyParams:
     alpha: float = 1e-3
     alpha_each: float = 1e-4
     sigma_floor_px: float = 0.5
-    triad_neighbours: int = 4
+    triad_neighbours: int = 5
     max_triad_detections: int = 200
     max_descriptor_distance: float = 0.5
     descriptor_shape_weight: float = 0.3
@@ -173,6 +179,7 @@ class IdentifyParams:
     prior_alpha: float = 1e-4
     fallback_lost_in_space: bool = True
     image_size: tuple[int, int] | None = None
+    workers: int = -1
 
     def __post_init__(self):
         for name in ("min_matches", "min_matches_prior", "triad_neighbours", "max_triad_detections",
@@ -198,6 +205,9 @@ class IdentifyParams:
                              f"got {self.descriptor_shape_weight!r}")
         if not 0 < self.nndr <= 1:
             raise ValueError(f"nndr: expected a value in (0, 1], got {self.nndr!r}")
+        if int(self.workers) != self.workers or not (self.workers == -1 or self.workers >= 1):
+            raise ValueError(f"workers: expected -1 (every CPU) or a positive integer, got {self.workers!r}")
+        object.__setattr__(self, "workers", int(self.workers))
         if self.image_size is not None and (len(self.image_size) != 2 or min(self.image_size) < 1):
             raise ValueError(f"image_size: expected (width, height) in pixels, got {self.image_size!r}")
 
@@ -1018,7 +1028,7 @@ def _identify_lost(det, sig, index, K, params, seed):
     # that far passes the ratio test whenever the first passes the distance test), so the search stops
     # there: the same matches, found faster where an image triad has no counterpart.
     bound = params.max_descriptor_distance / params.nndr * (1.0 + 1e-9) + 1e-12
-    dist, j = index.tree.query(desc, k=2, distance_upper_bound=bound)
+    dist, j = index.tree.query(desc, k=2, distance_upper_bound=bound, workers=params.workers)
     good = (dist[:, 0] <= params.max_descriptor_distance) & (dist[:, 0] < params.nndr * dist[:, 1])
     if not np.any(good):
         return _failure("no_hypothesis", "no triad matched the catalogue index (distance and ratio tests)",

@@ -48,9 +48,21 @@ def adjugate(M: np.ndarray) -> np.ndarray:
 
 def pair_invariant(A_i: np.ndarray, A_j: np.ndarray) -> np.ndarray:
     """``I_ij = Tr(A_i^-1 A_j)`` of det-normalised conics (..., 3, 3) [1]_."""
-    Ai = normalize_conic(A_i)
-    Aj = normalize_conic(A_j)
-    return np.trace(np.linalg.solve(Ai, Aj), axis1=-2, axis2=-1)
+    return _trace_of_product(np.linalg.inv(normalize_conic(A_i)), normalize_conic(A_j))
+
+
+def _trace_of_product(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
+    """``Tr(X Y)`` of stacks of 3x3 matrices (..., 3, 3), without forming the product."""
+    return np.einsum("...ij,...ji->...", X, Y)
+
+
+def _invariants(A: tuple, A_inv: tuple) -> np.ndarray:
+    """The seven invariants (..., 7) from three det-normalised conics A = (A_i, A_j, A_k) and their inverses."""
+    (Ai, Aj, Ak), (Bi, Bj, Bk) = A, A_inv
+    I_ijk = _trace_of_product(adjugate(Aj + Ak) - adjugate(Aj - Ak), Ai)
+    return np.stack([_trace_of_product(Bi, Aj), _trace_of_product(Bj, Ai), _trace_of_product(Bj, Ak),
+                     _trace_of_product(Bk, Aj), _trace_of_product(Bk, Ai), _trace_of_product(Bi, Ak), I_ijk],
+                    axis=-1)
 
 
 def triad_invariants(A_i, A_j, A_k) -> np.ndarray:
@@ -61,22 +73,23 @@ def triad_invariants(A_i, A_j, A_k) -> np.ndarray:
     to the mixed discriminant of the three conics (the adjugate is quadratic, so the bracket is twice its
     polarisation), symmetric in them: it does not depend on the order.
     """
-    Ai, Aj, Ak = (normalize_conic(A) for A in (A_i, A_j, A_k))
-
-    def tr(X, Y):
-        return np.trace(np.linalg.solve(X, Y), axis1=-2, axis2=-1)
-
-    I_ijk = np.trace((adjugate(Aj + Ak) - adjugate(Aj - Ak)) @ Ai, axis1=-2, axis2=-1)
-    return np.stack([tr(Ai, Aj), tr(Aj, Ai), tr(Aj, Ak), tr(Ak, Aj), tr(Ak, Ai), tr(Ai, Ak), I_ijk], axis=-1)
+    A = tuple(normalize_conic(X) for X in (A_i, A_j, A_k))
+    return _invariants(A, tuple(np.linalg.inv(X) for X in A))
 
 
 def triad_descriptors(conics: np.ndarray, triads: np.ndarray) -> np.ndarray:
-    """k-d tree descriptors ``arcsinh(invariants)`` (T, 7) of index triads (T, 3) into conics (N, 3, 3)."""
+    """k-d tree descriptors ``arcsinh(invariants)`` (T, 7) of index triads (T, 3) into conics (N, 3, 3).
+
+    Each conic is normalised and inverted once, however many triads it is in (a frame's triads and their
+    rotations use each detection some 30 times).
+    """
     triads = np.asarray(triads, dtype=int).reshape(-1, 3)
     if len(triads) == 0:
         return np.zeros((0, DESCRIPTOR_SIZE))
-    C = np.asarray(conics, dtype=float)
-    return np.arcsinh(triad_invariants(C[triads[:, 0]], C[triads[:, 1]], C[triads[:, 2]]))
+    C = normalize_conic(np.asarray(conics, dtype=float))
+    C_inv = np.linalg.inv(C)
+    return np.arcsinh(_invariants(tuple(C[triads[:, m]] for m in range(3)),
+                                  tuple(C_inv[triads[:, m]] for m in range(3))))
 
 
 def cyclic_rotations(triads: np.ndarray) -> np.ndarray:

@@ -173,8 +173,8 @@ class NavSpec(_Spec):
     ``prior = "truth"`` identifies with a pose prior drawn around the true pose with the given sigmas;
     ``"none"`` is lost in space. Identification uses the detections whose crater probability (`score`) is at
     least ``identify_min_score``: the doubtful ones add more false triads than matches (with the shipped verifier,
-    lost in space on the descent scene: 13 of 16 poses at 0.95 and 0.98, 14 at 0.99; the default scene's 16 of 16
-    at 0.98).
+    lost in space on the descent scene: 14 of 16 poses at 0.95, 0.98 and 0.99; the default scene's 16 of 16 at
+    0.98).
     """
 
     detector: Literal["illumination", "edge_drawing"] = "illumination"

@@ -155,6 +155,16 @@ def test_catalogue_or_index_give_the_same_answer():
     np.testing.assert_array_equal(a.catalogue_ids, b.catalogue_ids)
 
 
+def test_query_threads_do_not_change_the_answer(index):
+    k, R, t, pos = next(_views(1, seed=5))
+    det, _ = synthetic_detections(index.catalogue, K, R, t, sigma_px=0.5, false_fraction=0.3, seed=7)
+    one, two = (identify(det, index, K, workers=w) for w in (1, 2))
+    assert one.ok and not _is_wrong(one, R, pos)
+    np.testing.assert_array_equal(one.detection_index, two.detection_index)
+    np.testing.assert_array_equal(one.catalogue_index, two.catalogue_index)
+    np.testing.assert_array_equal(one.pose.t, two.pose.t)
+
+
 def test_gaussian_angle_distance_properties():
     e = np.array([[100.0, 100, 20, 15, 0.3], [130, 90, 25, 20, -0.4], [600, 600, 20, 15, 0.3]])
     D = gaussian_angle_distance(e, e)
@@ -188,6 +198,9 @@ def test_bad_input_raises(index):
         identify(det, index, K, prior="nadir")
     with pytest.raises(ValueError, match="min_matches"):
         IdentifyParams(min_matches=2)
+    for bad in (0, -2, 1.5):
+        with pytest.raises(ValueError, match=r"^workers: expected -1 \(every CPU\) or a positive integer"):
+            IdentifyParams(workers=bad)
     whole = IdentifyParams(max_triad_detections=200.0)
     assert whole == IdentifyParams() and type(whole.max_triad_detections) is int
     assert identify(det, index, K, max_triad_detections=60.0).reason  # a float that is whole counts and slices

@@ -92,6 +92,19 @@ def test_cyclic_rotation_shifts_the_pairs_and_keeps_the_triad_term():
     assert not np.allclose(d[1][:6], d[0][:6])
 
 
+def test_descriptors_of_shared_conics_are_the_invariants_of_each_triad():
+    rng = np.random.default_rng(4)
+    A = plane_conics(rng.uniform(-200, 200, (6, 2)), rng.uniform(10, 40, 6))
+    triads = np.array([[0, 1, 2], [2, 0, 5], [3, 4, 1], [5, 4, 3]])
+    N = A / np.cbrt(np.linalg.det(A))[:, None, None]
+    i, j, k = triads.T
+    direct = np.trace(np.linalg.solve(N[i], N[j]), axis1=1, axis2=2)  # Tr(A_i^-1 A_j), the definition
+    d = triad_descriptors(A, triads)
+    np.testing.assert_allclose(np.sinh(d[:, 0]), direct, rtol=1e-10)
+    np.testing.assert_allclose(d, np.arcsinh(triad_invariants(A[i], A[j], A[k])), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(pair_invariant(A[i], A[j]), direct, rtol=1e-10)
+
+
 def test_ordering_drops_collinear_triads_and_flips_to_one_handedness():
     p = np.array([[0.0, 0], [10, 0], [20, 0.1], [0, 10]])
     out = ordered_triads(p, np.array([[0, 1, 2], [0, 3, 1], [0, 1, 3]]), +1.0)
