@@ -50,7 +50,7 @@ from .catalogue import Catalogue
 from .conics import ellipse_to_conic, rim_ellipses, rim_plane_bases, rims_seen_from_above, shrunk_shapes
 from .crlb import perturbed_poses
 from .detect import Detections
-from .invariants import cyclic_rotations, ordered_triads, triad_descriptors
+from .invariants import DESCRIPTOR_SIZE, cyclic_descriptors, cyclic_rotations, ordered_triads, triad_descriptors
 from .pose import PoseEstimate, estimate_pose, solve_pnp_centres
 from .types import intrinsic_matrix, wrap_angle
 
@@ -88,8 +88,7 @@ class IdentifyParams:
     triad_neighbours : int
         Per detection, triads are formed with pairs of its this-many nearest detections at least as large.
         Lost in space on the descent scene: 13 of 16 poses with 4, 14 with 5 (and with 6); the k-d tree
-        query grows with the triads, 1.7 times from 4 to 5 (bench_identify's frames: 1130 -> 1860
-        descriptors, 19 -> 32 ms on one thread).
+        queries grow with the triads, 1.7 times from 4 to 5.
     max_triad_detections : int
         The largest this-many detections form triads (bounds the query time). Lost in space on the descent
         scene (8000 to 500 m): 8 of 16 poses with 60, 14 with 200 (no pose at 1000 and 500 m, where only 27
@@ -149,7 +148,7 @@ class IdentifyParams:
     image_size : (int, int) or None
         (width, height) px; None means ``2 K[0, 2] + 1`` by ``2 K[1, 2] + 1``.
     workers : int
-        Threads of the descriptor k-d tree query, the largest single cost of a lost-in-space frame
+        Threads of the descriptor k-d tree query, some 40 % of a lost-in-space frame's time on one thread
         (``scipy.spatial.cKDTree.query``; -1: every CPU). Each query is independent, so the matches do
         not depend on it.
     """
@@ -371,8 +370,10 @@ class CatalogueIndex:
 
     Attributes
     ----------
-    catalogue, triads (T, 3), descriptors (T, 7), tree (cKDTree over descriptors), xy_tree (over centres),
+    catalogue, triads (3 T, 3), descriptors (3 T, 7): the T triads in each of their three cyclic orders
+    (``cyclic_rotations``, order-major), tree (cKDTree over descriptors), xy_tree (over centres),
     neighbours (N, neighbours): each crater's nearest craters of at least min_size_ratio its radius (-1: none).
+    ``len(index)`` is T.
     """
 
     def __init__(self, catalogue: Catalogue, *, neighbours: int = 12, min_size_ratio: float = 0.7):
@@ -392,15 +393,18 @@ class CatalogueIndex:
         self.max_radius = float(r.max())
         nbr = _larger_neighbours(xy, r, int(neighbours), float(min_size_ratio))
         self.neighbours = nbr
-        triads = _triads_from_neighbours(nbr)
-        self.triads = ordered_triads(xy, triads, +1.0)
-        self.descriptors = triad_descriptors(self.conics, self.triads)
-        finite = np.all(np.isfinite(self.descriptors), axis=1)
-        self.triads, self.descriptors = self.triads[finite], self.descriptors[finite]
+        triads = ordered_triads(xy, _triads_from_neighbours(nbr), +1.0)
+        desc = triad_descriptors(self.conics, triads)
+        finite = np.all(np.isfinite(desc), axis=1)
+        # Every triad in its three cyclic orders, so that a frame's triads are looked up once each, in the
+        # order they were formed: a third of the queries, against a tree three times larger, take 64 % of
+        # the time (bench_identify's frames, 36 -> 23 ms on one thread).
+        self.triads = cyclic_rotations(triads[finite]).reshape(-1, 3)
+        self.descriptors = cyclic_descriptors(desc[finite]).reshape(-1, DESCRIPTOR_SIZE)
         self.tree = cKDTree(self.descriptors)
 
     def __len__(self) -> int:
-        return int(len(self.triads))
+        return int(len(self.triads)) // 3
 
 
 def _larger_neighbours(xy: np.ndarray, r: np.ndarray, k: int, ratio: float) -> np.ndarray:
@@ -1008,6 +1012,30 @@ def _shared_pairs(d1, c1, d2, c2) -> int:
     return len(set(zip(d1.tolist(), c1.tolist())) & set(zip(d2.tolist(), c2.tolist())))
 
 
+def _nearest_in_each_order(dist: np.ndarray, order: np.ndarray, params) -> np.ndarray:
+    """Which k-d tree neighbours (Q, k) pass the distance and ratio tests (``max_descriptor_distance`` and
+    ``nndr``), given the cyclic ``order`` (0-2) of each neighbour's index entry: per query and order, the
+    nearest entry against the second nearest of that order.
+
+    A frame's triad in one order against the index's triads in order q is the triad in order -q against
+    the index as formed, so this is the test of each order queried on its own. Where the k neighbours
+    hold fewer than two of an order, the k-th distance bounds the second from below (infinite when every
+    neighbour within the search bound is among them).
+    """
+    rows = np.arange(len(dist))
+    good = np.zeros(dist.shape, bool)
+    for q in range(3):
+        of_q = (order == q) & np.isfinite(dist)
+        first = np.argmax(of_q, axis=1)
+        later = of_q.copy()
+        later[rows, first] = False
+        d1 = dist[rows, first]
+        d2 = np.where(later.any(axis=1), dist[rows, np.argmax(later, axis=1)], dist[:, -1])
+        ok = of_q.any(axis=1) & (d1 <= params.max_descriptor_distance) & (d1 < params.nndr * d2)
+        good[rows[ok], first[ok]] = True
+    return good
+
+
 def _identify_lost(det, sig, index, K, params, seed):
     cat = index.catalogue
     n = len(det)
@@ -1020,22 +1048,23 @@ def _identify_lost(det, sig, index, K, params, seed):
     if len(triads) == 0:
         return _failure("no_hypothesis", "no non-collinear detection triads", "lost_in_space")
     conics = ellipse_to_conic(shrunk_shapes(e, params.descriptor_shape_weight))
-    rot = cyclic_rotations(triads).reshape(-1, 3)
-    desc = triad_descriptors(conics, rot)
+    desc = triad_descriptors(conics, triads)
     finite = np.all(np.isfinite(desc), axis=1)
-    rot, desc = rot[finite], desc[finite]
+    triads, desc = triads[finite], desc[finite]
     # Neighbours beyond max_descriptor_distance / nndr cannot change either test (a second neighbour
     # that far passes the ratio test whenever the first passes the distance test), so the search stops
     # there: the same matches, found faster where an image triad has no counterpart.
     bound = params.max_descriptor_distance / params.nndr * (1.0 + 1e-9) + 1e-12
-    dist, j = index.tree.query(desc, k=2, distance_upper_bound=bound, workers=params.workers)
-    good = (dist[:, 0] <= params.max_descriptor_distance) & (dist[:, 0] < params.nndr * dist[:, 1])
+    # Four neighbours: room for the nearest triad in all three orders and one more.
+    dist, j = index.tree.query(desc, k=4, distance_upper_bound=bound, workers=params.workers)
+    good = _nearest_in_each_order(dist, j // len(index), params)
     if not np.any(good):
         return _failure("no_hypothesis", "no triad matched the catalogue index (distance and ratio tests)",
                         "lost_in_space")
-    hyp_img = use[rot[good]]
-    hyp_cat = index.triads[j[good, 0]]
-    hyp_dist = dist[good, 0]
+    row, col = np.nonzero(good)
+    hyp_img = use[triads[row]]
+    hyp_cat = index.triads[j[row, col]]
+    hyp_dist = dist[row, col]
     # Votes: a correspondence (detection, crater) supported by several triad matches is likelier right.
     pairs = np.stack([hyp_img.ravel(), hyp_cat.ravel()], 1)
     uniq, inv, counts = np.unique(pairs, axis=0, return_inverse=True, return_counts=True)

@@ -32,6 +32,7 @@ __all__ = [
     "triad_descriptors",
     "ordered_triads",
     "cyclic_rotations",
+    "cyclic_descriptors",
     "DESCRIPTOR_SIZE",
 ]
 
@@ -96,6 +97,13 @@ def cyclic_rotations(triads: np.ndarray) -> np.ndarray:
     """The three cyclic orders ``(i, j, k), (j, k, i), (k, i, j)`` of triads (T, 3): shape (3, T, 3)."""
     t = np.asarray(triads, dtype=int).reshape(-1, 3)
     return np.stack([t, t[:, [1, 2, 0]], t[:, [2, 0, 1]]])
+
+
+def cyclic_descriptors(descriptors: np.ndarray) -> np.ndarray:
+    """The descriptors (3, T, 7) of ``cyclic_rotations(triads)`` from those (T, 7) of ``triads``: each cyclic
+    shift of the rims shifts the six pair terms by two places and keeps the triad term (:func:`triad_invariants`)."""
+    d = np.asarray(descriptors, dtype=float).reshape(-1, DESCRIPTOR_SIZE)
+    return np.stack([d, d[:, [2, 3, 4, 5, 0, 1, 6]], d[:, [4, 5, 0, 1, 2, 3, 6]]])
 
 
 def ordered_triads(points: np.ndarray, triads: np.ndarray, clockwise_sign: float,

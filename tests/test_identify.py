@@ -165,6 +165,24 @@ def test_query_threads_do_not_change_the_answer(index):
     np.testing.assert_array_equal(one.pose.t, two.pose.t)
 
 
+def test_ratio_test_is_taken_within_each_cyclic_order():
+    """The index holds every triad in its three orders: a frame triad's nearest entry of an order is tested
+    against the second nearest of that order only, as if each order were queried on its own."""
+    from craternav.nav.identify import _nearest_in_each_order
+
+    p = IdentifyParams()
+    inf = np.inf
+    dist = np.array([[0.10, 0.12, 0.30, inf],     # order 0 of one triad, order 1 of it, order 0 of another
+                     [0.20, 0.205, 0.40, 0.45],   # two triads in order 0, nearly as near: ambiguous;
+                                                  # order 1 alone, against the k-th distance
+                     [0.60, inf, inf, inf],       # beyond max_descriptor_distance
+                     [0.10, 0.20, 0.30, 0.31]])   # orders 2, 0, 1, 1: two of order 1, too close
+    order = np.array([[0, 1, 0, 3], [0, 0, 1, 2], [0, 3, 3, 3], [2, 0, 1, 1]])
+    good = _nearest_in_each_order(dist, order, p)
+    np.testing.assert_array_equal(good, [[True, True, False, False], [False, False, True, False],
+                                         [False, False, False, False], [True, True, False, False]])
+
+
 def test_gaussian_angle_distance_properties():
     e = np.array([[100.0, 100, 20, 15, 0.3], [130, 90, 25, 20, -0.4], [600, 600, 20, 15, 0.3]])
     D = gaussian_angle_distance(e, e)

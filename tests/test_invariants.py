@@ -8,6 +8,7 @@ from hypothesis import strategies as st
 from craternav.nav.conics import ellipse_to_conic, plane_conics, project_crater_ellipses, rims_seen_from_above
 from craternav.nav.invariants import (
     adjugate,
+    cyclic_descriptors,
     cyclic_rotations,
     ordered_triads,
     pair_invariant,
@@ -103,6 +104,15 @@ def test_descriptors_of_shared_conics_are_the_invariants_of_each_triad():
     np.testing.assert_allclose(np.sinh(d[:, 0]), direct, rtol=1e-10)
     np.testing.assert_allclose(d, np.arcsinh(triad_invariants(A[i], A[j], A[k])), rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(pair_invariant(A[i], A[j]), direct, rtol=1e-10)
+
+
+def test_cyclic_descriptors_are_those_of_the_rotated_triads():
+    rng = np.random.default_rng(5)
+    A = plane_conics(rng.uniform(-200, 200, (6, 2)), rng.uniform(10, 40, 6))
+    triads = np.array([[0, 1, 2], [2, 0, 5], [3, 4, 1]])
+    np.testing.assert_allclose(cyclic_descriptors(triad_descriptors(A, triads)),
+                               triad_descriptors(A, cyclic_rotations(triads).reshape(-1, 3)).reshape(3, -1, 7),
+                               rtol=1e-10, atol=1e-12)
 
 
 def test_ordering_drops_collinear_triads_and_flips_to_one_handedness():
