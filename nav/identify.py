@@ -1047,6 +1047,8 @@ def _identify_lost(det, sig, index, K, params, seed):
     triads = ordered_triads(e[:, :2], _image_triads(e, params.triad_neighbours), -1.0)
     if len(triads) == 0:
         return _failure("no_hypothesis", "no non-collinear detection triads", "lost_in_space")
+    if len(index) == 0:
+        return _failure("no_hypothesis", "the catalogue has no non-collinear crater triads", "lost_in_space")
     conics = ellipse_to_conic(shrunk_shapes(e, params.descriptor_shape_weight))
     desc = triad_descriptors(conics, triads)
     finite = np.all(np.isfinite(desc), axis=1)

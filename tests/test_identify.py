@@ -143,6 +143,18 @@ def test_too_few_detections(index):
     assert res.status == "too_few_detections"
 
 
+def test_catalogue_without_triads_gives_no_hypothesis():
+    line = Catalogue(np.arange(3), np.array([[0.0, 0, 0], [500, 0, 0], [1000, 0, 0]]), np.tile([0, 0, 1.0], (3, 1)),
+                     np.array([10.0, 30.0, 100.0]))
+    index = CatalogueIndex(line)
+    assert len(index) == 0
+    det = Detections(np.array([[100.0, 100, 20, 18, 0], [300, 120, 25, 20, 0.3], [200, 400, 30, 28, 1.0],
+                               [600, 600, 22, 20, 0], [800, 300, 40, 35, 0.2], [500, 900, 26, 25, 0]]),
+                     np.full((6, 5), 0.5), np.ones(6))
+    res = identify(det, index, K)
+    assert res.status == "no_hypothesis" and res.reason == "the catalogue has no non-collinear crater triads"
+
+
 def test_catalogue_or_index_give_the_same_answer():
     cat = synthetic_catalogue(400, half_extent_m=5000.0, seed=3)
     R, _ = nadir_pose(6000.0, 10.0, 30.0)
