@@ -398,7 +398,8 @@ class CatalogueIndex:
         finite = np.all(np.isfinite(desc), axis=1)
         # Every triad in its three cyclic orders, so that a frame's triads are looked up once each, in the
         # order they were formed: a third of the queries, against a tree three times larger, take 64 % of
-        # the time (bench_identify's frames, 36 -> 23 ms on one thread).
+        # the time (bench_identify's frames, 36 -> 23 ms on one thread), for three times the memory (73 MB
+        # of descriptors for 10,000 craters).
         self.triads = cyclic_rotations(triads[finite]).reshape(-1, 3)
         self.descriptors = cyclic_descriptors(desc[finite]).reshape(-1, DESCRIPTOR_SIZE)
         self.tree = cKDTree(self.descriptors)
