@@ -85,9 +85,10 @@ def main():
           f"median {np.median(r['ms']):.0f} ms, 95th percentile {np.percentile(r['ms'], 95):.0f} ms "
           f"(CPU median {np.median(r['cpu_ms']):.0f} ms)")
 
-    r = run(index, 100, seed=3, prior=True)
-    print(f"with a pose prior (1 % of altitude, 0.2 deg): correct {r['correct']}/{r['eligible']}, wrong {r['wrong']}, "
-          f"median {np.median(r['ms']):.0f} ms")
+    for false_fraction in (0.0, 0.3):
+        r = run(index, 100, seed=3, false_fraction=false_fraction, prior=True)
+        print(f"with a pose prior (1 % of altitude, 0.2 deg), {100 * false_fraction:.0f} % false detections: correct "
+              f"{r['correct']}/{r['eligible']}, wrong {r['wrong']}, median {np.median(r['ms']):.0f} ms")
 
 
 if __name__ == "__main__":

@@ -757,10 +757,11 @@ def _prior_parts(prior):
     return R, t, 0.5 * (cov + cov.T)
 
 
-def _prior_pairs(det, sig, index, K, R, t, P, params, min_semi_major: float = 0.0):
+def _prior_pairs(det, sig, index, K, R, t, P, params, min_semi_major: float = 0.0, common_shift: bool = False):
     """Detection/catalogue pairs at the pose (R, t) of covariance P: every rim predicted in the image of
     semi-major axis >= ``min_semi_major`` (and half the smallest detection), gated by the 4-D chi-square of
-    centre and axes against detection plus prediction covariance, assigned one to one by Gaussian angle.
+    centre and axes against detection plus prediction covariance, with ``common_shift`` only those near the
+    image offset most of them agree on, assigned one to one by Gaussian angle.
     ``(d_idx, c_idx, reason)``; the indices are None (and ``reason`` says why) where there are none."""
     cat = index.catalogue
     size = _image_size(K, params)
@@ -796,6 +797,15 @@ def _prior_pairs(det, sig, index, K, R, t, P, params, min_semi_major: float = 0.
     if not np.any(keep):
         return None, None, "no detection falls within the prior's predicted rims"
     di, cj = di[keep], cj[keep]
+    if common_shift:
+        # A prior's error moves the predicted rims nearly together: the right pairs share one image offset,
+        # the wrong ones scatter. Keep the pairs near the offset that most pairs agree on, within twice the
+        # growth gate (a camera off along its axis or rolled moves rims at the image's edge a few px more).
+        off = m[di, :2] - E0[cj, :2]
+        radius = 2.0 * (params.gate_px + params.gate_rel * E0[cj, 2])
+        votes = cKDTree(off).query_ball_point(off, float(np.median(radius)), return_length=True)
+        near = np.hypot(*(off - off[int(np.argmax(votes))]).T) <= radius
+        di, cj = di[near], cj[near]
     cost = np.full((len(m), len(rows)), 1e6)
     cost[di, cj] = _gaussian_angle(m[di], E0[cj])
     di, ci = linear_sum_assignment(cost)
@@ -804,13 +814,18 @@ def _prior_pairs(det, sig, index, K, R, t, P, params, min_semi_major: float = 0.
 
 
 def _identify_prior(det, sig, index, K, prior, params):
-    """Matches at the prior pose, verified; coarse to fine where that fails.
+    """Matches at the prior pose, verified; robustly from the pairs that agree on one image offset, then
+    coarse to fine, where that fails.
 
     A loose prior gates each small rim with several detections (small craters are dense), and a pose solved
-    from such pairs can settle on a few consistent wrong ones, which the guards then refuse. The large rims
-    are few and distinct: where the first attempt fails, the pairs of rims of at least ``params.big_rim_px``
-    (and twice the smallest detection) are verified alone, and all rims are matched again at the pose they
-    give, whose covariance is far tighter than the prior's.
+    from such pairs can settle on a few consistent wrong ones, which the guards then refuse. Where the
+    detections hold many rims the map does not (a rendered frame's small and degraded craters), most gated
+    pairs are wrong. But a prior's error moves all predicted rims by nearly the same image offset: the pairs
+    near the offset most pairs agree on are mostly right, and the pose from their centres by RANSAC is grown
+    as a lost-in-space hypothesis is (:func:`_grow_converged`) and verified the same way. The large rims are
+    few and distinct: where that fails too, the pairs of rims of at least ``params.big_rim_px`` (and twice the
+    smallest detection) are verified alone, and all rims are matched again at the pose they give, whose
+    covariance is far tighter than the prior's.
     """
     R, t, P = _prior_parts(prior)
     d_idx, c_idx, reason = _prior_pairs(det, sig, index, K, R, t, P, params)
@@ -822,18 +837,43 @@ def _identify_prior(det, sig, index, K, prior, params):
     result = _verified_prior(det, sig, index, K, d_idx, c_idx, (R, t), params)
     if result.ok:
         return result
+    grown = _grown_prior(det, sig, index, K, R, t, P, params)
+    if grown is not None and grown.ok:
+        return grown
+    fine = _coarse_to_fine_prior(det, sig, index, K, R, t, P, len(d_idx), params)
+    return fine if fine is not None and fine.ok else result
+
+
+def _grown_prior(det, sig, index, K, R, t, P, params):
+    """The pairs at the prior pose that agree on one image offset, posed by RANSAC on their centres, grown
+    and verified (:func:`_identify_prior`); None where there are too few or no pose."""
+    d_idx, c_idx, _ = _prior_pairs(det, sig, index, K, R, t, P, params, common_shift=True)
+    if d_idx is None or len(d_idx) < params.min_matches_prior:
+        return None
+    robust = _robust_centre_pose(det, index.catalogue, K, d_idx, c_idx, params.gate_px)
+    if robust is None:
+        return None
+    d_g, c_g, rt = _grow_converged(det, index, K, *robust, _image_size(K, params), params,
+                                   cKDTree(det.ellipses[:, :2]))
+    if len(d_g) < params.min_matches_prior:
+        return None
+    return _verified_prior(det, sig, index, K, d_g, c_g, rt, params)
+
+
+def _coarse_to_fine_prior(det, sig, index, K, R, t, P, n_pairs, params):
+    """The large rims' pairs at the prior pose verified alone, then all rims matched at the pose they give
+    (:func:`_identify_prior`); None where there are too few or no fewer than all ``n_pairs``."""
     big = max(params.big_rim_px, 2.0 * float(det.ellipses[:, 2].min()))
     d_b, c_b, _ = _prior_pairs(det, sig, index, K, R, t, P, params, min_semi_major=big)
-    if d_b is None or not params.min_matches_prior <= len(d_b) < len(d_idx):
-        return result
+    if d_b is None or not params.min_matches_prior <= len(d_b) < n_pairs:
+        return None
     coarse = _verify(det, sig, index, K, d_b, c_b, params, initial=(R, t), min_matches=params.min_matches_prior)[0]
     if coarse is None or coarse.covariance is None:
-        return result
+        return None
     d_f, c_f, _ = _prior_pairs(det, sig, index, K, coarse.R, coarse.t, coarse.covariance, params)
     if d_f is None or len(d_f) < params.min_matches_prior:
-        return result
-    fine = _verified_prior(det, sig, index, K, d_f, c_f, (coarse.R, coarse.t), params)
-    return fine if fine.ok else result
+        return None
+    return _verified_prior(det, sig, index, K, d_f, c_f, (coarse.R, coarse.t), params)
 
 
 def _verified_prior(det, sig, index, K, d_idx, c_idx, initial, params) -> Identification:

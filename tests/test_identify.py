@@ -383,3 +383,22 @@ def test_verified_pose_is_refined_from_all_its_matches(frame2):
             errors[m] = (np.linalg.norm(res.pose.position - pos), np.degrees(rotation_angle(res.pose.R, R)))
         assert errors[60][0] < 0.0025 * pos[2] and errors[60][1] < 0.08
         assert errors[60][0] < 0.5 * errors[12][0] and errors[60][1] < 0.5 * errors[12][1]
+
+
+def test_rendered_frame_with_a_prior_is_identified_in_prior_mode(frame2):
+    """With a prior 30 m and 0.3 deg off (18 and 6.5 px in this 2000 m frame), most detection/rim pairs
+    the prior gates are wrong: the frame holds many rims the map does not. Verifying them all, or the
+    large rims' alone, used to fail (then lost in space found the pose); the pairs that agree on one image
+    offset give it in prior mode."""
+    from craternav.nav.crlb import perturbed_poses
+
+    index, K, R, t, seed, cases = frame2
+    det, truth_ids = cases["a"]
+    delta = np.r_[np.array([21.0, -18.0, 10.0]), np.radians([0.2, -0.2, 0.1])]
+    R0, p0 = perturbed_poses(R, -R.T @ t, delta)
+    prior = PosePrior(R_cw=R0, t_cw=-R0 @ p0, position_sigma_m=30.0, attitude_sigma_rad=np.radians(0.3))
+    res = identify(det, index, K, prior=prior, seed=seed, fallback_lost_in_space=False)
+    _check_right_or_none(res, R, t)
+    assert res.ok and res.mode == "prior", res.reason
+    assert len(res.detection_index) >= 100
+    assert np.mean(truth_ids[res.detection_index] == res.catalogue_ids) >= 0.95
