@@ -5,10 +5,13 @@ Two entry points, one verification:
 - With a pose prior (the previous frame, an uncertain initial state): the catalogue's rims are predicted
   in the image with the prior pose, their uncertainty propagated from the prior's 6x6 covariance; pairs
   that pass a chi-square gate on the predicted centre and axes are scored with the Gaussian-angle
-  ellipse distance and assigned one-to-one (``scipy.optimize.linear_sum_assignment``).
+  ellipse distance and assigned one-to-one (``scipy.optimize.linear_sum_assignment``). Where the
+  detections hold many rims the map does not, most such pairs are wrong; then the pairs that agree on one
+  image offset (a prior's error moves every predicted rim nearly alike) are posed by RANSAC [3]_ on their
+  centres and grown as a lost-in-space hypothesis is.
 - Lost in space: projective invariants of crater triads (:mod:`craternav.nav.invariants`) in a k-d tree
-  built once per catalogue (:class:`CatalogueIndex`); image triads query it with the nearest-neighbour
-  distance ratio (their descriptors from the detections with each shape drawn towards the frame's median,
+  built once per catalogue (:class:`CatalogueIndex`, every triad in its three cyclic orders); image triads
+  query it with the nearest-neighbour distance ratio (their descriptors from the detections with each shape drawn towards the frame's median,
   as a detector measures shapes less well than centres); hypotheses are ranked by how many other triad
   matches vote for the same correspondences and, where the best voted few do not settle the frame, by how
   many detections they explain around their triad (an affine check of all hypotheses at once); each is
