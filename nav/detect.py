@@ -63,7 +63,9 @@ import math
 import os
 import uuid
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -112,6 +114,9 @@ SIGMA_MODEL_FACTOR = 1.5
 RIM_FILTER_HALF_WIDTH = 1.4
 # Fraction of the edge's intrinsic outer half-width by which the crest lies beyond the edge.
 CREST_SHIFT_FRACTION = 0.5
+# Threads fitting the rim candidates (_fit_candidates). On 2 cores the default scene's 1024^2 frames take a median
+# 154 ms with 2 against 193 ms with 1; 4 took longer than 1 (the interpreter is shared between them).
+FIT_THREADS = 2
 # Blob candidates tried, and rays per candidate, under each sun sign when the azimuth is estimated.
 SUN_CANDIDATES = 80
 SUN_RAYS = 32
@@ -944,15 +949,38 @@ def _gradient_noise(gx: np.ndarray, gy: np.ndarray) -> float:
 
 def _fit_candidates(img, sun_az, params, gradients=None):
     """Rim ellipses, their sigmas and verification features (:data:`FEATURE_NAMES`) of every blob
-    candidate whose rim could be fitted: arrays (N, 5), (N, 5), (N, len(FEATURE_NAMES))."""
-    none = np.zeros((0, 5)), np.zeros((0, 5)), np.zeros((0, len(FEATURE_NAMES)))
-    gx, gy, smoothed = _gradients(img, params.smoothing_px) if gradients is None else gradients
+    candidate whose rim could be fitted: arrays (N, 5), (N, 5), (N, len(FEATURE_NAMES)).
+
+    Each candidate's fit depends on it alone, so the candidates are fitted in :data:`FIT_THREADS` parts at
+    once (numpy and OpenCV release the interpreter for their array work) and the parts joined in order:
+    the same result, sooner.
+    """
+    gradients = _gradients(img, params.smoothing_px) if gradients is None else gradients
+    gx, gy, _ = gradients
     sun = np.array([math.cos(math.radians(sun_az)), math.sin(math.radians(sun_az))])
     cand = _candidates(img, gx, gy, sun, params)
+    rays = _rays(params.n_rays, sun)
+    gnoise = _gradient_noise(gx, gy)
+    parts = np.array_split(np.arange(len(cand)), max(1, min(FIT_THREADS, len(cand) // 64)))
+    if len(parts) == 1:
+        return _fit_blobs(img, gradients, sun_az, params, cand, rays, gnoise)
+    fits = _fit_pool().map(lambda rows: _fit_blobs(img, gradients, sun_az, params, cand[rows], rays, gnoise), parts)
+    return tuple(np.concatenate(arrays) for arrays in zip(*fits))
+
+
+@lru_cache(maxsize=1)
+def _fit_pool() -> ThreadPoolExecutor:
+    return ThreadPoolExecutor(FIT_THREADS, thread_name_prefix="craternav-detect")
+
+
+def _fit_blobs(img, gradients, sun_az, params, cand, rays, gnoise):
+    """:func:`_fit_candidates` for the blob candidates ``cand`` (N, 4) of :func:`_candidates`."""
+    none = np.zeros((0, 5)), np.zeros((0, 5)), np.zeros((0, len(FEATURE_NAMES)))
     if len(cand) == 0:
         return none
-    phi, su = _rays(params.n_rays, sun)
-    gnoise = _gradient_noise(gx, gy)
+    gx, gy, _ = gradients
+    sun = np.array([math.cos(math.radians(sun_az)), math.sin(math.radians(sun_az))])
+    phi, su = rays
 
     # Pass 1: coarse rim search about the blob's radius (its scale estimate is good to ~15 %), a
     # direct fit, reweighted by the fit's residuals so that a neighbour's rim does not pull it away.
@@ -994,7 +1022,7 @@ def _fit_candidates(img, sun_az, params, gradients=None):
     e, px, py, w = e[ok], px[ok], py[ok], wi[ok]
     blobs = cand[good][ok]
     e, _, _, _ = _geometric_fit(e, px, py, w, iterations=3)
-    return _refine_rims(img, (gx, gy, smoothed), sun_az, params, e, blobs, (phi, su), gnoise)
+    return _refine_rims(img, gradients, sun_az, params, e, blobs, rays, gnoise)
 
 
 def _refine_rims(img, gradients, sun_az, params, e, blobs, rays, gnoise):

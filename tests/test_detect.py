@@ -562,3 +562,22 @@ def test_labels_csv_reads_and_names_bad_values(tmp_path):
         (tmp_path / "bad.csv").write_text(text)
         with pytest.raises(ValueError, match=match):
             read_labels_csv(tmp_path / "bad.csv")
+
+
+def test_candidates_fitted_in_parts_are_fitted_as_in_one(frames, monkeypatch):
+    """The rim fits run in parts on threads (``FIT_THREADS``); each candidate's fit is its own, so any split
+    gives the same candidates, in the same order."""
+    import craternav.nav.detect as detect
+
+    fr = frames[1]
+    fit_blobs, calls = detect._fit_blobs, []
+    monkeypatch.setattr(detect, "_fit_blobs", lambda *args: calls.append(len(args[4])) or fit_blobs(*args))
+    fits = {}
+    for threads in (1, 2):
+        monkeypatch.setattr(detect, "FIT_THREADS", threads)
+        calls.clear()
+        fits[threads] = detect.candidate_ellipses(fr.image, fr.sun_azimuth_image_deg)
+        assert len(calls) == threads and min(calls) > 0
+    assert len(fits[1][0]) > 20
+    for one, parts in zip(fits[1], fits[2]):
+        np.testing.assert_array_equal(one, parts)
