@@ -132,19 +132,25 @@ def _dataset_process(scene, out):
                             stderr=subprocess.PIPE)
 
 
+def _finished(proc) -> tuple[int, str]:
+    """Wait for a dataset process; its exit status and its stderr (the pipe read and closed)."""
+    _, err = proc.communicate(timeout=120)
+    return proc.returncode, err.decode()
+
+
 def test_dataset_killed_and_rerun_equals_an_uninterrupted_run(tiny_random, tmp_path):
     whole, part = tmp_path / "whole", tmp_path / "part"
-    assert _dataset_process(tiny_random, whole).wait(timeout=120) == 0
+    assert _finished(_dataset_process(tiny_random, whole))[0] == 0
     run = _dataset_process(tiny_random, part)
     deadline = time.monotonic() + 120
     while not (part / "frames" / "000000.json").exists() and time.monotonic() < deadline:
         time.sleep(0.01)
     run.kill()                                      # mid-run, wherever it is
-    run.wait()
+    _finished(run)
     assert len(list((part / "frames").glob("??????.json"))) < KILLED_FRAMES
     (part / "frames" / ".000002.png.x.tmp").write_bytes(b"partial")   # as a kill mid-write leaves it
-    rerun = _dataset_process(tiny_random, part)
-    assert rerun.wait(timeout=120) == 0, rerun.stderr.read().decode()
+    code, err = _finished(_dataset_process(tiny_random, part))
+    assert code == 0, err
     assert _frame_bytes(part) == _frame_bytes(whole)
     assert json.loads((part / "index.json").read_text()) == json.loads((whole / "index.json").read_text())
     index = json.loads((whole / "index.json").read_text())
