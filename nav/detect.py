@@ -973,6 +973,10 @@ def _fit_pool() -> ThreadPoolExecutor:
     return ThreadPoolExecutor(FIT_THREADS, thread_name_prefix="craternav-detect")
 
 
+# A forked child inherits the pool but not its threads: it would wait on them forever. It makes its own.
+os.register_at_fork(after_in_child=_fit_pool.cache_clear)
+
+
 def _fit_blobs(img, gradients, sun_az, params, cand, rays, gnoise):
     """:func:`_fit_candidates` for the blob candidates ``cand`` (N, 4) of :func:`_candidates`."""
     none = np.zeros((0, 5)), np.zeros((0, 5)), np.zeros((0, len(FEATURE_NAMES)))

@@ -581,3 +581,18 @@ def test_candidates_fitted_in_parts_are_fitted_as_in_one(frames, monkeypatch):
     assert len(fits[1][0]) > 20
     for one, parts in zip(fits[1], fits[2]):
         np.testing.assert_array_equal(one, parts)
+
+
+def _detections_in_child(frame):
+    return len(detect_craters(frame.image, frame.sun_azimuth_image_deg))
+
+
+def test_a_forked_process_detects_after_its_parent_did(frames):
+    """A child forked after the parent's threaded rim fits inherits their pool but not its threads; it must
+    make its own, not wait on them forever."""
+    import multiprocessing
+
+    fr = frames[1]
+    n = len(detect_craters(fr.image, fr.sun_azimuth_image_deg))
+    with multiprocessing.get_context("fork").Pool(1) as pool:
+        assert pool.apply_async(_detections_in_child, (fr,)).get(timeout=20) == n
