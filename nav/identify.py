@@ -760,25 +760,34 @@ def _prior_parts(prior):
     return R, t, 0.5 * (cov + cov.T)
 
 
-def _prior_pairs(det, sig, index, K, R, t, P, params, min_semi_major: float = 0.0, common_shift: bool = False):
-    """Detection/catalogue pairs at the pose (R, t) of covariance P: every rim predicted in the image of
-    semi-major axis >= ``min_semi_major`` (and half the smallest detection), gated by the 4-D chi-square of
-    centre and axes against detection plus prediction covariance, with ``common_shift`` only those near the
-    image offset most of them agree on, assigned one to one by Gaussian angle.
-    ``(d_idx, c_idx, reason)``; the indices are None (and ``reason`` says why) where there are none."""
-    cat = index.catalogue
+def _prior_predictions(index, K, R, t, P, params):
+    """The rims predicted in the image at the pose (R, t) of covariance P: ``(rows, E, S, reason)`` with their
+    catalogue rows, ellipses (n, 5) and the covariances (n, 4, 4) of centre and axes; None (and ``reason``
+    says why) where there are none."""
     size = _image_size(K, params)
     rows = _in_view(index, K, R, t, size)
     if len(rows) == 0:
-        return None, None, "no catalogue crater lies in view of the prior pose"
-    E0, S_all, ok = _predict_with_cov(cat, rows, K, R, t, P)
+        return None, None, None, "no catalogue crater lies in view of the prior pose"
+    E0, S_all, ok = _predict_with_cov(index.catalogue, rows, K, R, t, P)
     w, h = size
     ok &= (E0[:, 0] >= -E0[:, 2]) & (E0[:, 0] <= w - 1 + E0[:, 2]) & (E0[:, 1] >= -E0[:, 2]) & (E0[:, 1] <= h - 1 + E0[:, 2])
     if not np.any(ok):
-        return None, None, "no catalogue rim projects into the image at the prior pose"
+        return None, None, None, "no catalogue rim projects into the image at the prior pose"
+    return rows[ok], E0[ok], S_all[ok][:, :4, :4], ""
+
+
+def _prior_pairs(det, sig, predictions, params, min_semi_major: float = 0.0, common_shift: bool = False):
+    """Detection/catalogue pairs among ``predictions`` (:func:`_prior_predictions`): every rim of semi-major
+    axis >= ``min_semi_major`` (and half the smallest detection), gated by the 4-D chi-square of centre and
+    axes against detection plus prediction covariance, with ``common_shift`` only those near the image
+    offset most of them agree on, assigned one to one by Gaussian angle.
+    ``(d_idx, c_idx, reason)``; the indices are None (and ``reason`` says why) where there are none."""
+    rows, E0, S_pred, reason = predictions
+    if rows is None:
+        return None, None, reason
     # Drop rims below half the smallest detection: no detector reports them, and they are most rims.
-    ok &= E0[:, 2] >= max(0.5 * float(det.ellipses[:, 2].min()), min_semi_major)
-    rows, E0, S_pred = rows[ok], E0[ok], S_all[ok][:, :4, :4]
+    ok = E0[:, 2] >= max(0.5 * float(det.ellipses[:, 2].min()), min_semi_major)
+    rows, E0, S_pred = rows[ok], E0[ok], S_pred[ok]
     if len(rows) == 0:
         return None, None, "no detectable catalogue rim projects into the image at the prior pose"
     m = det.ellipses
@@ -831,7 +840,8 @@ def _identify_prior(det, sig, index, K, prior, params):
     covariance is far tighter than the prior's.
     """
     R, t, P = _prior_parts(prior)
-    d_idx, c_idx, reason = _prior_pairs(det, sig, index, K, R, t, P, params)
+    predicted = _prior_predictions(index, K, R, t, P, params)
+    d_idx, c_idx, reason = _prior_pairs(det, sig, predicted, params)
     if d_idx is None:
         return _failure("no_hypothesis", reason, "prior")
     if len(d_idx) < params.min_matches_prior:
@@ -840,17 +850,17 @@ def _identify_prior(det, sig, index, K, prior, params):
     result = _verified_prior(det, sig, index, K, d_idx, c_idx, (R, t), params)
     if result.ok:
         return result
-    grown = _grown_prior(det, sig, index, K, R, t, P, params)
+    grown = _grown_prior(det, sig, index, K, predicted, params)
     if grown is not None and grown.ok:
         return grown
-    fine = _coarse_to_fine_prior(det, sig, index, K, R, t, P, len(d_idx), params)
+    fine = _coarse_to_fine_prior(det, sig, index, K, R, t, predicted, len(d_idx), params)
     return fine if fine is not None and fine.ok else result
 
 
-def _grown_prior(det, sig, index, K, R, t, P, params):
-    """The pairs at the prior pose that agree on one image offset, posed by RANSAC on their centres, grown
-    and verified (:func:`_identify_prior`); None where there are too few or no pose."""
-    d_idx, c_idx, _ = _prior_pairs(det, sig, index, K, R, t, P, params, common_shift=True)
+def _grown_prior(det, sig, index, K, predicted, params):
+    """The pairs among the rims ``predicted`` at the prior pose that agree on one image offset, posed by RANSAC
+    on their centres, grown and verified (:func:`_identify_prior`); None where there are too few or no pose."""
+    d_idx, c_idx, _ = _prior_pairs(det, sig, predicted, params, common_shift=True)
     if d_idx is None or len(d_idx) < params.min_matches_prior:
         return None
     robust = _robust_centre_pose(det, index.catalogue, K, d_idx, c_idx, params.gate_px)
@@ -863,17 +873,19 @@ def _grown_prior(det, sig, index, K, R, t, P, params):
     return _verified_prior(det, sig, index, K, d_g, c_g, rt, params)
 
 
-def _coarse_to_fine_prior(det, sig, index, K, R, t, P, n_pairs, params):
-    """The large rims' pairs at the prior pose verified alone, then all rims matched at the pose they give
-    (:func:`_identify_prior`); None where there are too few or no fewer than all ``n_pairs``."""
+def _coarse_to_fine_prior(det, sig, index, K, R, t, predicted, n_pairs, params):
+    """The large rims' pairs among those ``predicted`` at the prior pose (R, t) verified alone, then all rims
+    matched at the pose they give (:func:`_identify_prior`); None where there are too few or no fewer than all
+    ``n_pairs``."""
     big = max(params.big_rim_px, 2.0 * float(det.ellipses[:, 2].min()))
-    d_b, c_b, _ = _prior_pairs(det, sig, index, K, R, t, P, params, min_semi_major=big)
+    d_b, c_b, _ = _prior_pairs(det, sig, predicted, params, min_semi_major=big)
     if d_b is None or not params.min_matches_prior <= len(d_b) < n_pairs:
         return None
     coarse = _verify(det, sig, index, K, d_b, c_b, params, initial=(R, t), min_matches=params.min_matches_prior)[0]
     if coarse is None or coarse.covariance is None:
         return None
-    d_f, c_f, _ = _prior_pairs(det, sig, index, K, coarse.R, coarse.t, coarse.covariance, params)
+    d_f, c_f, _ = _prior_pairs(det, sig, _prior_predictions(index, K, coarse.R, coarse.t, coarse.covariance, params),
+                               params)
     if d_f is None or len(d_f) < params.min_matches_prior:
         return None
     return _verified_prior(det, sig, index, K, d_f, c_f, (coarse.R, coarse.t), params)
