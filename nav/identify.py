@@ -11,13 +11,13 @@ Two entry points, one verification:
   centres and grown as a lost-in-space hypothesis is.
 - Lost in space: projective invariants of crater triads (:mod:`craternav.nav.invariants`) in a k-d tree
   built once per catalogue (:class:`CatalogueIndex`, every triad in its three cyclic orders); image triads
-  query it with the nearest-neighbour distance ratio (their descriptors from the detections with each shape drawn towards the frame's median,
-  as a detector measures shapes less well than centres); hypotheses are ranked by how many other triad
-  matches vote for the same correspondences and, where the best voted few do not settle the frame, by how
-  many detections they explain around their triad (an affine check of all hypotheses at once); each is
-  posed from its three centres (PnP) and grown into the largest consistent set of detections
-  (RANSAC-style): grown, re-posed from what it explains (robustly, so that a wrong match or two cannot tilt
-  the pose) and grown again until the set stops growing.
+  query it with the nearest-neighbour distance ratio (their descriptors from the detections with each shape
+  drawn towards the frame's median, as a detector measures shapes less well than centres); hypotheses are
+  ranked by how many other triad matches vote for the same correspondences and, where the best voted few do
+  not settle the frame, by how many detections they explain around their triad (an affine check of all
+  hypotheses at once); each is posed from its three centres (PnP) and grown into the largest consistent
+  set of detections (RANSAC-style): grown, re-posed from what it explains (robustly, so that a wrong match
+  or two cannot tilt the pose) and grown again until the set stops growing.
 
 Every identification is verified with :func:`craternav.nav.pose.estimate_pose` and a chi-square test of
 every matched ellipse's residual against its uncertainty, and of their sum; then three guards against a
