@@ -62,7 +62,6 @@ import csv
 import math
 import os
 import uuid
-import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from functools import lru_cache
@@ -926,10 +925,12 @@ def _evidence_profile(gx, gy, e, phi, su, sun, gnoise) -> np.ndarray:
     q[outside] = np.nan
     sides = [np.median(q[:, side], axis=1) for side in (su > 0, su < 0)]
     cut = np.flatnonzero(outside.any(axis=(1, 2)))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN slices: no point of that radius inside
-        for med, side in zip(sides, (su > 0, su < 0)):
-            med[cut] = np.nanmedian(q[cut][:, side], axis=1)
+    for med, side in zip(sides, (su > 0, su < 0)):
+        # A radius with no point inside the image has no evidence (0 below). Those slices are left out of
+        # the NaN median rather than its warning silenced: the warning filters are global to all threads.
+        part = q[cut][:, side]
+        seen = np.isfinite(part).any(axis=1)
+        med[cut] = np.where(seen, np.nanmedian(np.where(seen[:, None, :], part, 0.0), axis=1), np.nan)
     return np.arcsinh(np.nan_to_num(np.concatenate(sides, axis=1) / gnoise))
 
 

@@ -596,3 +596,23 @@ def test_a_forked_process_detects_after_its_parent_did(frames):
     n = len(detect_craters(fr.image, fr.sun_azimuth_image_deg))
     with multiprocessing.get_context("fork").Pool(1) as pool:
         assert pool.apply_async(_detections_in_child, (fr,)).get(timeout=20) == n
+
+
+def test_rims_cut_by_the_border_are_fitted_without_warnings_or_touching_the_filters(monkeypatch):
+    """Rims cut by the border leave profile radii with no point inside the image. The fits run on threads,
+    and the warning filters are global to all of them: the detector must not silence warnings by changing the
+    filters (two threads doing that at once can leave them changed), and it has nothing to warn about."""
+    import warnings
+
+    fr = synthetic_frame(768, n_craters=10, diameter_px=(110, 260), sun_elevation_deg=35, sun_azimuth_deg=70,
+                         noise=0.015, seed=1)
+    cut = fr.image[100:-100, 150:]  # through several large rims
+    used = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for name in ("catch_warnings", "simplefilter", "filterwarnings"):
+            original = getattr(warnings, name)
+            monkeypatch.setattr(warnings, name, lambda *a, _f=original, _n=name, **k: used.append(_n) or _f(*a, **k))
+        found = len(detect_craters(cut, fr.sun_azimuth_image_deg))
+        monkeypatch.undo()
+    assert found > 0 and used == []
