@@ -962,6 +962,7 @@ def _fit_candidates(img, sun_az, params, gradients=None):
     cand = _candidates(img, gx, gy, sun, params)
     rays = _rays(params.n_rays, sun)
     gnoise = _gradient_noise(gx, gy)
+    # A part of fewer than 64 candidates is not worth handing to a thread (the sun estimate's 80 stay whole).
     parts = np.array_split(np.arange(len(cand)), max(1, min(FIT_THREADS, len(cand) // 64)))
     if len(parts) == 1:
         return _fit_blobs(img, gradients, sun_az, params, cand, rays, gnoise)

@@ -174,7 +174,7 @@ class NavSpec(_Spec):
     ``"none"`` is lost in space. Identification uses the detections whose crater probability (`score`) is at
     least ``identify_min_score``: the doubtful ones add more false triads than matches (with the shipped verifier,
     lost in space on the descent scene: 14 of 16 poses at 0.95, 0.98 and 0.99; the default scene's 16 of 16 at
-    0.98).
+    each of them).
     """
 
     detector: Literal["illumination", "edge_drawing"] = "illumination"
