@@ -171,7 +171,9 @@ class NavSpec(_Spec):
     ``sun_azimuth = "known"`` hands the detector the image-plane sun direction from the frame's attitude (a lander
     knows it from its attitude prior and ephemeris); ``"estimate"`` makes it find it in the image.
     ``prior = "truth"`` identifies with a pose prior drawn around the true pose with the given sigmas;
-    ``"none"`` is lost in space. Identification uses the detections whose crater probability (`score`) is at
+    ``"previous"`` tracks: each frame's prior is the last accepted estimate, carried to the frame by the true motion
+    (dead reckoning) with an error of the given sigmas, and the frames are navigated in order in one process
+    (lost in space until the first pose); ``"none"`` is lost in space. Identification uses the detections whose crater probability (`score`) is at
     least ``identify_min_score``: the doubtful ones add more false triads than matches (with the shipped verifier,
     lost in space on the descent scene: 14 of 16 poses at 0.95, 0.98 and 0.99; the default scene's 16 of 16 at
     each of them).
@@ -180,7 +182,7 @@ class NavSpec(_Spec):
     detector: Literal["illumination", "edge_drawing"] = "illumination"
     identify_min_score: Annotated[float, Field(ge=0, le=1)] = 0.98
     sun_azimuth: Literal["known", "estimate"] = "known"
-    prior: Literal["none", "truth"] = "none"
+    prior: Literal["none", "truth", "previous"] = "none"
     prior_position_sigma_m: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 50.0
     prior_attitude_sigma_deg: Annotated[float, Field(gt=0, le=30)] = 1.0
     min_truth_diameter_px: Annotated[float, Field(ge=0)] = 20.0

@@ -151,21 +151,44 @@ def render_frame(world: World, spec: FrameSpec, with_mask: bool = False) -> dict
     }
 
 
-def _pose_prior(spec: FrameSpec, nav_spec, seed: int):
-    """A prior around the true pose, as an upstream filter would hand it over (for ``prior = "truth"``)."""
+def _pose_prior(spec: FrameSpec, nav_spec, seed: int, previous=None):
+    """The frame's pose prior, as an upstream filter would hand it over; None for lost in space.
+
+    ``prior = "truth"``: drawn around the true pose with the configured sigmas. ``prior = "previous"``: the last
+    accepted estimate ``previous = (FrameSpec, PoseEstimate)`` carried to this frame by the true motion between
+    the two, as dead reckoning gives it, with an error drawn from the configured sigmas on top; its covariance is
+    the estimate's, turned with the camera, plus those sigmas squared. None before the first accepted pose.
+    """
     from craternav.nav.crlb import perturbed_poses
     from craternav.nav.identify import PosePrior
 
+    if nav_spec.prior == "none" or (nav_spec.prior == "previous" and previous is None):
+        return None
+    sig_p, sig_a = nav_spec.prior_position_sigma_m, math.radians(nav_spec.prior_attitude_sigma_deg)
+    cov = np.diag([sig_p**2] * 3 + [sig_a**2] * 3)
+    R_c, p_c = spec.R_cw, spec.position
+    if nav_spec.prior == "previous":
+        last, estimate = previous
+        # The attitude error is a rotation of the camera frame (R_true = exp([w]_x) R): the motion turns it too.
+        dR = spec.R_cw @ last.R_cw.T
+        R_c, p_c = dR @ estimate.R, estimate.position + (spec.position - last.position)
+        if estimate.covariance is not None:
+            turn = np.zeros((6, 6))
+            turn[:3, :3], turn[3:, 3:] = np.eye(3), dR
+            cov = cov + turn @ estimate.covariance @ turn.T
     rng = np.random.default_rng([seed, 3])
-    sig_a = math.radians(nav_spec.prior_attitude_sigma_deg)
-    delta = np.concatenate([rng.normal(0, nav_spec.prior_position_sigma_m, 3), rng.normal(0, sig_a, 3)])
-    R, position = perturbed_poses(spec.R_cw, spec.position, delta)
-    return PosePrior(R_cw=R, t_cw=-R @ position, position_sigma_m=nav_spec.prior_position_sigma_m,
-                     attitude_sigma_rad=sig_a)
+    delta = np.concatenate([rng.normal(0, sig_p, 3), rng.normal(0, sig_a, 3)])
+    R, position = perturbed_poses(R_c, p_c, delta)
+    return PosePrior(R_cw=R, t_cw=-R @ position, covariance=cov)
 
 
-def navigate_frame(world: World, spec: FrameSpec, image: np.ndarray, sun_direction_w: np.ndarray) -> dict:
-    """Detect craters in the image, identify them against the map and estimate the pose."""
+def navigate_frame(world: World, spec: FrameSpec, image: np.ndarray, sun_direction_w: np.ndarray,
+                   previous=None) -> dict:
+    """Detect craters in the image, identify them against the map and estimate the pose.
+
+    ``previous``: the last frame with an accepted pose and its estimate, ``(FrameSpec, PoseEstimate)``, for
+    ``prior = "previous"``.
+    """
     from craternav.nav.detect import detect_craters, image_sun_azimuth_deg
     from craternav.nav.identify import CatalogueIndex, identify
 
@@ -179,7 +202,7 @@ def navigate_frame(world: World, spec: FrameSpec, image: np.ndarray, sun_directi
     t1 = time.perf_counter()
     if world.index is None:
         world.index = CatalogueIndex(world.nav_map)
-    prior = _pose_prior(spec, nav, spec.seed) if nav.prior == "truth" else None
+    prior = _pose_prior(spec, nav, spec.seed, previous)
     confident = np.flatnonzero(detections.score >= nav.identify_min_score)
     ident = identify(detections.subset(confident), world.index, world.K, prior=prior, seed=spec.seed)
     # Identification numbers the detections it was given: map its matches back to the full list.

@@ -2,7 +2,9 @@
 
 Frames are independent: each carries its own seed (`frames.frame_seed`), so the files of frame k are the same
 however many workers there are, in whatever order they finish, and whether or not a run was interrupted.
-A worker loads the scene's `World` once and keeps it for every frame it is given.
+A worker loads the scene's `World` once and keeps it for every frame it is given. The one exception is tracking
+(``[nav] prior = "previous"``): each frame needs its predecessors' estimates, so the frames run in order, in this
+process (`Tracker`).
 """
 
 from __future__ import annotations
@@ -23,12 +25,15 @@ from .io import write_json
 from .pipeline import load_world, navigate_frame, prepare_terrain, render_frame, score_frame, write_frame, \
     write_results
 
-__all__ = ["run_scene", "frame_task", "map_frames", "summarise"]
+__all__ = ["run_scene", "frame_task", "map_frames", "summarise", "Tracker"]
 
 
 def frame_task(spec: FrameSpec, scene_path: str, terrain_dir: str, navigate: bool, with_mask: bool = False,
-               threads: int | None = None):
-    """Work on one frame in whichever process runs it; never raises (a failure is returned as text)."""
+               threads: int | None = None, previous=None):
+    """Work on one frame in whichever process runs it; never raises (a failure is returned as text).
+
+    ``previous``: the last frame with an accepted pose and its estimate, for tracking (`Tracker`).
+    """
     try:
         if threads:
             import drjit as dr
@@ -37,10 +42,29 @@ def frame_task(spec: FrameSpec, scene_path: str, terrain_dir: str, navigate: boo
         world = load_world(scene_path, terrain_dir)
         t0 = time.perf_counter()
         rendered = render_frame(world, spec, with_mask)
-        nav = navigate_frame(world, spec, rendered["image"], rendered["sun_direction_w"]) if navigate else None
+        nav = (navigate_frame(world, spec, rendered["image"], rendered["sun_direction_w"], previous)
+               if navigate else None)
         return spec, rendered, nav, time.perf_counter() - t0, None
     except Exception as exc:  # one bad frame is recorded, and the run goes on
         return spec, None, None, 0.0, f"{exc.__class__.__name__}: {exc}\n{traceback.format_exc(limit=3)}"
+
+
+class Tracker:
+    """A frame task for tracking: hands each frame the last accepted estimate, ``(FrameSpec, PoseEstimate)``.
+
+    The frames must come in order, one at a time (`map_frames` with one worker).
+    """
+
+    def __init__(self, task: Callable = frame_task):
+        self.task = task
+        self.previous = None
+
+    def __call__(self, spec, *args):
+        result = self.task(spec, *args, previous=self.previous)
+        nav = result[2]
+        if nav is not None and nav["identification"].pose is not None:
+            self.previous = (spec, nav["identification"].pose)
+        return result
 
 
 def map_frames(task: Callable, specs: list[FrameSpec], args: tuple, *, workers: int = 1,
@@ -148,13 +172,17 @@ def run_scene(scene_path: str | Path, out_dir: str | Path, *, frames: int | None
     out_dir = Path(out_dir)
     specs = frame_specs(scene.model, frames)
     terrain_dir = out_dir / "terrain"
+    workers = workers or scene.model.run.workers
+    tracking = navigate and scene.model.nav.prior == "previous"
+    if tracking and (workers > 1 or scheduler):
+        raise ValueError(f'{scene.path}: [nav] prior = "previous" navigates the frames in order: expected one '
+                         f"worker and no scheduler, got {workers} workers" + (f" on {scheduler}" if scheduler else ""))
     t0 = time.perf_counter()
     prepare_terrain(scene, terrain_dir)
-    workers = workers or scene.model.run.workers
     rows, errors = [], []
     K = scene.model.camera.K()
-    results = map_frames(frame_task, specs, (str(scene.path), str(terrain_dir), navigate, False),
-                         workers=workers, scheduler=scheduler)
+    results = map_frames(Tracker() if tracking else frame_task, specs,
+                         (str(scene.path), str(terrain_dir), navigate, False), workers=workers, scheduler=scheduler)
     for spec, rendered, nav, seconds, error in tqdm(results, total=len(specs), desc=scene.name, unit="frame",
                                                     disable=not progress):
         if error is not None:

@@ -179,6 +179,17 @@ def test_failed_frame_is_recorded_and_the_run_goes_on(tmp_path, capsys):
     assert "error" in (tmp_path / "out" / "results.csv").read_text()
 
 
+def test_tracking_runs_in_order_and_refuses_parallel_workers(tmp_path, capsys):
+    scene = tmp_path / "track.toml"
+    scene.write_text(TINY.replace("[nav]\n", '[nav]\nprior = "previous"\n'))
+    assert main(["run", str(scene), "--out", str(tmp_path / "par"), "--workers", "2", "--quiet"]) != 0
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and 'prior = "previous"' in err and "2 workers" in err
+    assert not (tmp_path / "par").exists()
+    summary = run_scene(scene, tmp_path / "seq", progress=False, report=False)
+    assert summary["frames"] == 4 and summary["failed_frames"] == 0
+
+
 def test_dask_local_cluster_gives_the_same_frames(tiny, ran, tmp_path):
     distributed = pytest.importorskip("dask.distributed")
     with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cl:

@@ -153,4 +153,56 @@ def test_pose_prior_is_drawn_around_the_truth_with_its_sigmas():
     angles = np.degrees([rotation_angle(p.R_cw, R) for p in priors])
     assert np.std(offsets) == pytest.approx(20.0, rel=0.1) and np.abs(offsets.mean(0)).max() < 3.0
     assert np.sqrt(np.mean(angles ** 2)) == pytest.approx(0.5 * np.sqrt(3), rel=0.1)
-    assert priors[0].position_sigma_m == 20.0
+    assert np.allclose(np.diag(priors[0].covariance), [20.0**2] * 3 + [np.radians(0.5) ** 2] * 3)
+
+
+def test_previous_prior_carries_the_last_estimate_by_the_true_motion():
+    from craternav.nav.crlb import rotation_angle, so3_exp
+    from craternav.nav.pose import PoseEstimate
+    from craternav.scenes.config import NavSpec
+    from craternav.scenes.frames import FrameSpec
+    from craternav.scenes.pipeline import _pose_prior
+
+    R0, R1 = attitude_to_R_cw(2.0, -1.0, 30.0), attitude_to_R_cw(-3.0, 4.0, 80.0)
+    p0, p1 = np.array([100.0, -50.0, 2000.0]), np.array([60.0, 10.0, 1500.0])
+    last, spec = FrameSpec(0, R0, -R0 @ p0, 45.0, 30.0, 1), FrameSpec(1, R1, -R1 @ p1, 45.0, 30.0, 2)
+    # The last estimate is 7 m east of the truth and turned 0.3 deg about the camera's own x axis.
+    err_w = np.radians([0.3, 0.0, 0.0])
+    R_est, p_est = so3_exp(err_w).T @ R0, p0 + [7.0, 0.0, 0.0]
+    cov = np.diag([4.0, 4.0, 9.0, 1e-6, 2e-6, 3e-6])
+    estimate = PoseEstimate(R=R_est, t=-R_est @ p_est, covariance=cov)
+    tight = NavSpec(prior="previous", prior_position_sigma_m=1e-6, prior_attitude_sigma_deg=1e-6)
+    prior = _pose_prior(spec, tight, 5, (last, estimate))
+    # Carried by the true motion, the prior keeps the estimate's errors: 7 m east, and the same camera-frame
+    # turn, which the motion rotates with the camera.
+    assert np.allclose(-prior.R_cw.T @ prior.t_cw, p1 + [7.0, 0.0, 0.0], atol=1e-3)
+    dR = R1 @ R0.T
+    assert rotation_angle(so3_exp(dR @ err_w) @ prior.R_cw, R1) < 1e-6
+    assert np.allclose(prior.covariance[:3, :3], cov[:3, :3], atol=1e-9)
+    assert np.allclose(prior.covariance[3:, 3:], dR @ cov[3:, 3:] @ dR.T, atol=1e-9)
+    assert _pose_prior(spec, tight, 5, None) is None
+    # Dead reckoning's own error, drawn from the configured sigmas, lies on top and widens the covariance.
+    loose = NavSpec(prior="previous", prior_position_sigma_m=20.0, prior_attitude_sigma_deg=0.5)
+    offsets = np.array([-q.R_cw.T @ q.t_cw - p1 - [7.0, 0, 0]
+                        for q in (_pose_prior(spec, loose, s, (last, estimate)) for s in range(300))])
+    assert np.std(offsets) == pytest.approx(20.0, rel=0.15)
+    assert np.allclose(np.diag(_pose_prior(spec, loose, 5, (last, estimate)).covariance)[:3], 400.0 + np.diag(cov)[:3])
+
+
+def test_tracker_hands_each_frame_the_last_accepted_estimate():
+    from types import SimpleNamespace
+
+    from craternav.scenes.runner import Tracker
+
+    seen = []
+
+    def task(spec, *args, previous=None):
+        seen.append(previous)
+        pose = None if spec in (1, 3) else f"pose{spec}"
+        return spec, {}, {"identification": SimpleNamespace(pose=pose)}, 0.0, None
+
+    tracker = Tracker(task)
+    for spec in range(5):
+        tracker(spec, "scene", "terrain", True, False)
+    # Frames 1 and 3 have no pose: the frames after them get the last pose before.
+    assert seen == [None, (0, "pose0"), (0, "pose0"), (2, "pose2"), (2, "pose2")]
