@@ -173,10 +173,10 @@ class NavSpec(_Spec):
     ``prior = "truth"`` identifies with a pose prior drawn around the true pose with the given sigmas;
     ``"previous"`` tracks: each frame's prior is the last accepted estimate, carried to the frame by the true motion
     (dead reckoning) with an error of the given sigmas, and the frames are navigated in order in one process
-    (lost in space until the first pose); ``"none"`` is lost in space. Identification uses the detections whose crater probability (`score`) is at
-    least ``identify_min_score``: the doubtful ones add more false triads than matches (with the shipped verifier,
-    lost in space on the descent scene: 14 of 16 poses at 0.95, 0.98 and 0.99; the default scene's 16 of 16 at
-    each of them).
+    (lost in space until the first pose); ``"none"`` is lost in space. Identification uses the detections whose
+    crater probability (`score`) is at least ``identify_min_score``: the doubtful ones add more false triads than
+    matches (with the shipped verifier, lost in space on the descent scene: 14 of 16 poses at 0.95, 0.98 and 0.99;
+    the default scene's 16 of 16 at each of them).
     """
 
     detector: Literal["illumination", "edge_drawing"] = "illumination"

@@ -175,8 +175,9 @@ def run_scene(scene_path: str | Path, out_dir: str | Path, *, frames: int | None
     workers = workers or scene.model.run.workers
     tracking = navigate and scene.model.nav.prior == "previous"
     if tracking and (workers > 1 or scheduler):
-        raise ValueError(f'{scene.path}: [nav] prior = "previous" navigates the frames in order: expected one '
-                         f"worker and no scheduler, got {workers} workers" + (f" on {scheduler}" if scheduler else ""))
+        raise ValueError(f'{scene.path}: [nav] prior = "previous" navigates the frames in order, in one process: '
+                         f"expected 1 worker and no scheduler, got {workers} workers"
+                         + (f" and the scheduler {scheduler}" if scheduler else ""))
     t0 = time.perf_counter()
     prepare_terrain(scene, terrain_dir)
     rows, errors = [], []
