@@ -41,7 +41,7 @@ References
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -150,6 +150,10 @@ class IdentifyParams:
         With a prior that fails verification, try lost in space before giving up.
     image_size : (int, int) or None
         (width, height) px; None means ``2 K[0, 2] + 1`` by ``2 K[1, 2] + 1``.
+    min_score : float
+        Detections whose crater probability (``Detections.score``) is below this take no part; the matches
+        still number the detections as given. The doubtful ones add more false triads than matches: the
+        loop uses 0.98 with the shipped verifier (``[nav] identify_min_score``).
     workers : int
         Threads of the descriptor k-d tree query, some 40 % of a lost-in-space frame's time on one thread
         (``scipy.spatial.cKDTree.query``; -1: every CPU). Each query is independent, so the matches do
@@ -181,6 +185,7 @@ class IdentifyParams:
     prior_alpha: float = 1e-4
     fallback_lost_in_space: bool = True
     image_size: tuple[int, int] | None = None
+    min_score: float = 0.0
     workers: int = -1
 
     def __post_init__(self):
@@ -205,6 +210,8 @@ class IdentifyParams:
         if not 0 <= self.descriptor_shape_weight <= 1:
             raise ValueError(f"descriptor_shape_weight: expected a value in [0, 1], "
                              f"got {self.descriptor_shape_weight!r}")
+        if not 0 <= self.min_score <= 1:
+            raise ValueError(f"min_score: expected a value in [0, 1], got {self.min_score!r}")
         if not 0 < self.nndr <= 1:
             raise ValueError(f"nndr: expected a value in (0, 1], got {self.nndr!r}")
         if int(self.workers) != self.workers or not (self.workers == -1 or self.workers >= 1):
@@ -1217,6 +1224,10 @@ def identify(detections: Detections, catalogue, K, prior=None, seed: int = 0, *,
         params = IdentifyParams(**overrides)
     elif overrides:
         params = IdentifyParams(**{**params.__dict__, **overrides})
+    if params.min_score > 0:
+        keep = np.flatnonzero(detections.score >= params.min_score)
+        result = identify(detections.subset(keep), index, K, prior, seed, params=replace(params, min_score=0.0))
+        return replace(result, detection_index=keep[result.detection_index])
     sig = _effective_sigma(detections, params.sigma_floor_px)
     if prior is not None:
         result = _identify_prior(detections, sig, index, K, prior, params)

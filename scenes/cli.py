@@ -1,4 +1,4 @@
-"""The ``craternav`` command: terrain, render, detect, adapt, run, report, dataset and study.
+"""The ``craternav`` command: terrain, render, detect, adapt, navigate, run, report, dataset and study.
 
 Every command prints one clear line and exits with status 2 on bad input, never a traceback.
 """
@@ -144,6 +144,86 @@ def _cmd_adapt(args) -> int:
     return 0
 
 
+def _json_matrix(path: Path, obj: dict, key: str, shape: tuple[int, ...]):
+    """``obj[key]`` as a finite float array of ``shape``, or a ValueError naming the file, key and shape."""
+    import numpy as np
+
+    try:
+        value = np.array(obj[key], dtype=float)
+    except KeyError:
+        raise ValueError(f"{path}: expected the key {key!r}, which is missing") from None
+    except (TypeError, ValueError):
+        value = None
+    if value is None or value.shape != shape or not np.all(np.isfinite(value)):
+        raise ValueError(f"{path}: key {key!r}: expected a finite {' x '.join(map(str, shape))} array of numbers, "
+                         f"got {obj[key]!r:.60}")
+    return value
+
+
+def _read_json_object(path: Path) -> dict:
+    import json
+
+    try:
+        obj = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(obj, dict):
+        raise ValueError(f"{path}: expected a JSON object, got {type(obj).__name__}")
+    return obj
+
+
+def _cmd_navigate(args) -> int:
+    import math
+
+    from craternav.nav.catalogue import read_catalogue_csv
+    from craternav.nav.detect import detect_craters, read_image
+    from craternav.nav.identify import PosePrior, identify
+    from craternav.nav.types import Camera
+
+    from .io import write_json
+
+    image = read_image(args.image)
+    catalogue = read_catalogue_csv(args.catalogue)
+    if args.camera is not None:
+        K = _json_matrix(args.camera, _read_json_object(args.camera), "K", (3, 3))
+    else:
+        K = Camera.from_fov(image.shape[1], image.shape[0], args.fov_deg).K
+    prior = None
+    if args.prior is not None:
+        obj = _read_json_object(args.prior)
+        R, t = _json_matrix(args.prior, obj, "R_cw", (3, 3)), _json_matrix(args.prior, obj, "t_cw", (3,))
+        if obj.get("covariance") is not None:
+            prior = PosePrior(R_cw=R, t_cw=t, covariance=_json_matrix(args.prior, obj, "covariance", (6, 6)))
+        else:
+            prior = PosePrior(R_cw=R, t_cw=t, position_sigma_m=args.prior_position_sigma,
+                              attitude_sigma_rad=math.radians(args.prior_attitude_sigma))
+    detections = detect_craters(image, sun_azimuth_deg=args.sun_azimuth, verifier=args.verifier,
+                                **_detector_overrides(args))
+    min_score = args.identify_min_score
+    if min_score is None:
+        from .config import NavSpec
+
+        min_score = NavSpec.model_fields["identify_min_score"].default
+    ident = identify(detections, catalogue, K, prior=prior, min_score=min_score,
+                     image_size=(image.shape[1], image.shape[0]))
+    pose = ident.pose
+    write_json(args.out, {
+        "image": str(args.image), "catalogue": str(args.catalogue), "K": K, "status": ident.status,
+        "reason": ident.reason, "mode": ident.mode,
+        "R_cw": None if pose is None else pose.R, "t_cw": None if pose is None else pose.t,
+        "position": None if pose is None else pose.position, "covariance": None if pose is None else pose.covariance,
+        "detections": len(detections.ellipses),
+        "craters": [{"id": cid, "detection": d, "ellipse": detections.ellipses[d]} for d, cid in ident.matches.items()],
+    })
+    if pose is None:
+        print(f"no pose: {ident.reason} -> {args.out}")
+        return 1
+    x, y, z = pose.position
+    print(f"pose from {len(ident.matches)} of {len(detections.ellipses)} detected craters "
+          f"({ident.mode.replace('_', ' ')}): position ({x:.1f}, {y:.1f}, {z:.1f}) m -> {args.out}")
+    return 0
+
+
 def _cmd_study(args) -> int:
     from .montecarlo import run_study
 
@@ -211,6 +291,32 @@ def _parser() -> argparse.ArgumentParser:
     ad.add_argument("--out", type=Path, required=True, metavar="MODEL.npz")
     _detector_options(ad, min_score=False)  # give detect the same --min-diameter
     ad.set_defaults(fn=_cmd_adapt, min_score=None)
+
+    nv = sub.add_parser("navigate", help="detect, identify and pose one image against a crater catalogue",
+                        description="Detect the craters of IMAGE, identify them in CRATERS.csv and solve the "
+                                    "camera pose; writes POSE.json. Exit status 1: no pose could be verified.")
+    nv.add_argument("image", type=Path, metavar="IMAGE")
+    nv.add_argument("--catalogue", type=Path, required=True, metavar="CRATERS.csv",
+                    help="columns id,x,y,z,diameter,nx,ny,nz (world metres; rim centre and rim-plane normal)")
+    cam = nv.add_mutually_exclusive_group(required=True)
+    cam.add_argument("--camera", type=Path, metavar="FILE.json", help="a JSON object with the intrinsics K (3x3 px), "
+                                                                       "as a rendered frame's JSON has")
+    cam.add_argument("--fov-deg", type=_positive_float, metavar="DEG",
+                     help="horizontal field of view: square pixels, principal point at the image centre")
+    nv.add_argument("--out", type=Path, required=True, metavar="POSE.json")
+    nv.add_argument("--prior", type=Path, metavar="FILE.json",
+                    help="a pose prior: R_cw, t_cw and optionally its 6x6 covariance (a POSE.json this command "
+                         "wrote, or a frame JSON); lost in space when left out")
+    nv.add_argument("--prior-position-sigma", type=_positive_float, default=50.0, metavar="M",
+                    help="the prior's 1-sigma position error where it has no covariance (default 50)")
+    nv.add_argument("--prior-attitude-sigma", type=_positive_float, default=1.0, metavar="DEG",
+                    help="the prior's 1-sigma attitude error where it has no covariance (default 1)")
+    nv.add_argument("--identify-min-score", type=_number(float, lambda v: 0 <= v <= 1, "a value in [0, 1]"),
+                    metavar="P", help="smallest crater probability of the detections identification uses "
+                                      "(default: the loop's, [nav] identify_min_score)")
+    _detector_options(nv)
+    nv.add_argument("--verifier", type=Path, metavar="MODEL.npz", help="an adapted verifier, as for detect")
+    nv.set_defaults(fn=_cmd_navigate)
 
     st = sub.add_parser("study", help="numerical studies")
     st_sub = st.add_subparsers(dest="study", required=True, metavar="STUDY")

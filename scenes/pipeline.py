@@ -203,10 +203,7 @@ def navigate_frame(world: World, spec: FrameSpec, image: np.ndarray, sun_directi
     if world.index is None:
         world.index = CatalogueIndex(world.nav_map)
     prior = _pose_prior(spec, nav, spec.seed, previous)
-    confident = np.flatnonzero(detections.score >= nav.identify_min_score)
-    ident = identify(detections.subset(confident), world.index, world.K, prior=prior, seed=spec.seed)
-    # Identification numbers the detections it was given: map its matches back to the full list.
-    ident = dataclasses.replace(ident, detection_index=confident[ident.detection_index])
+    ident = identify(detections, world.index, world.K, prior=prior, seed=spec.seed, min_score=nav.identify_min_score)
     t2 = time.perf_counter()
     return {"detections": detections, "identification": ident,
             "t_detect_s": t1 - t0, "t_identify_s": t2 - t1}

@@ -177,6 +177,25 @@ def test_query_threads_do_not_change_the_answer(index):
     np.testing.assert_array_equal(one.pose.t, two.pose.t)
 
 
+def test_min_score_leaves_doubtful_detections_out_and_numbers_all_of_them(index):
+    k, R, t, pos = next(_views(1, seed=6, alt=(4000.0, 6000.0)))
+    det, truth = synthetic_detections(index.catalogue, K, R, t, sigma_px=0.5, false_fraction=0.3, seed=8)
+    # The false detections are the doubtful ones, and a third of the true ones too.
+    rng = np.random.default_rng(0)
+    doubtful = (truth < 0) | (rng.random(len(truth)) < 0.33)
+    det = Detections(det.ellipses, det.sigma, np.where(doubtful, 0.5, 0.99))
+    res = identify(det, index, K, seed=1, min_score=0.98)
+    assert res.ok and not _is_wrong(res, R, pos)
+    assert not doubtful[res.detection_index].any()
+    assert np.all(truth[res.detection_index] == res.catalogue_index)
+    kept = np.flatnonzero(~doubtful)
+    alone = identify(det.subset(kept), index, K, seed=1)
+    np.testing.assert_array_equal(res.detection_index, kept[alone.detection_index])
+    np.testing.assert_array_equal(res.pose.t, alone.pose.t)
+    with pytest.raises(ValueError, match="min_score"):
+        IdentifyParams(min_score=1.5)
+
+
 def test_ratio_test_is_taken_within_each_cyclic_order():
     """The index holds every triad in its three orders: a frame triad's nearest entry of an order is tested
     against the second nearest of that order only, as if each order were queried on its own."""

@@ -229,6 +229,57 @@ def test_cli_terrain_and_detect(tiny, tmp_path, capsys):
     assert (tmp_path / "d.csv").read_text().splitlines()[0].startswith("x,y,a,b,theta")
 
 
+def _write_catalogue(path, frame, scramble_m=0.0):
+    """The frame's craters as a craters.csv (ids from 100), each moved at random by up to ``scramble_m``."""
+    moves = np.random.default_rng(0).uniform(-scramble_m, scramble_m, (len(frame.radii), 2))
+    with open(path, "w") as fh:
+        fh.write("id,x,y,z,diameter,nx,ny,nz\n")
+        for i, (c, n, r, m) in enumerate(zip(frame.centers, frame.normals, frame.radii, moves)):
+            fh.write(f"{100 + i},{c[0] + m[0]},{c[1] + m[1]},{c[2]},{2 * r},{n[0]},{n[1]},{n[2]}\n")
+
+
+def test_cli_navigate_poses_an_image_against_a_catalogue(tmp_path, capsys):
+    from craternav.nav.crlb import rotation_angle
+    from craternav.nav.synthetic import synthetic_frame
+
+    fr = synthetic_frame(512, n_craters=40, diameter_px=(16, 100), sun_elevation_deg=30, sun_azimuth_deg=100,
+                         tilt_deg=8, altitude_m=1500, seed=4)
+    cv2.imwrite(str(tmp_path / "f.png"), (fr.image * 65535).astype(np.uint16))
+    _write_catalogue(tmp_path / "craters.csv", fr)
+    (tmp_path / "camera.json").write_text(json.dumps({"K": fr.K.tolist()}))
+    base = ["navigate", str(tmp_path / "f.png"), "--catalogue", str(tmp_path / "craters.csv")]
+    assert main([*base, "--camera", str(tmp_path / "camera.json"), "--out", str(tmp_path / "pose.json")]) == 0
+    pose = json.loads((tmp_path / "pose.json").read_text())
+    true_position = -fr.R_cw.T @ fr.t_cw
+    assert pose["mode"] == "lost_in_space" and len(pose["craters"]) >= 20
+    assert np.linalg.norm(np.array(pose["position"]) - true_position) < 0.005 * 1500
+    assert np.degrees(rotation_angle(np.array(pose["R_cw"]), fr.R_cw)) < 0.1
+    # The detections it matched are the catalogue's craters where they lie in the image.
+    ids = {c["id"]: np.array(c["ellipse"]) for c in pose["craters"]}
+    for cid, e in ids.items():
+        assert np.hypot(*(e[:2] - fr.ellipses[cid - 100, :2])) < 0.25 * fr.ellipses[cid - 100, 2]
+    # Its output is a prior for the next: with it, the same frame is identified in prior mode.
+    assert main([*base, "--fov-deg", "45", "--prior", str(tmp_path / "pose.json"),
+                 "--out", str(tmp_path / "again.json")]) == 0
+    again = json.loads((tmp_path / "again.json").read_text())
+    assert again["mode"] == "prior" and len(again["craters"]) >= 20
+    # A catalogue that does not hold this view gives no pose (exit status 1), never a wrong one.
+    _write_catalogue(tmp_path / "elsewhere.csv", fr, scramble_m=300.0)
+    capsys.readouterr()
+    assert main(["navigate", str(tmp_path / "f.png"), "--catalogue", str(tmp_path / "elsewhere.csv"),
+                 "--fov-deg", "45", "--out", str(tmp_path / "none.json")]) == 1
+    assert capsys.readouterr().out.startswith("no pose: ")
+    assert json.loads((tmp_path / "none.json").read_text())["R_cw"] is None
+    # Bad camera or prior files: one line naming the file and key, and nothing written.
+    (tmp_path / "nok.json").write_text(json.dumps({"k": 1}))
+    for extra, words in ((["--camera", str(tmp_path / "nok.json")], ("nok.json", "'K'")),
+                         (["--fov-deg", "45", "--prior", str(tmp_path / "none.json")], ("none.json", "'R_cw'"))):
+        assert main([*base, *extra, "--out", str(tmp_path / "bad.json")]) == 2
+        err = capsys.readouterr().err.strip()
+        assert "\n" not in err and all(w in err for w in words)
+    assert not (tmp_path / "bad.json").exists()
+
+
 def test_cli_detect_rim_scale(tmp_path):
     from craternav.nav.detect import read_detections_csv
     from craternav.nav.synthetic import synthetic_frame
