@@ -62,6 +62,7 @@ import csv
 import math
 import os
 import uuid
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from functools import lru_cache
@@ -229,8 +230,12 @@ class DetectorParams:
     n_rays : int
         Rays per candidate along which the rim is searched.
     max_candidates : int
-        Best-ranked blob candidates kept for rim fitting (bounds the time on cluttered images: 600 keep a
-        1024 x 1024 rendered frame under 200 ms on two cores).
+        Best-ranked blob candidates kept for rim fitting, in the whole image (bounds the time on cluttered
+        images: 600 keep a 1024 x 1024 rendered frame under 200 ms on two cores). It acts as a rank threshold
+        too: on the real Mars tile of ``benchmarks/bench_real.py`` (1700 x 1700 px) F1 is 0.51 / 0.56 / 0.58 /
+        0.54 / 0.47 / 0.41 with 300 / 450 / 600 / 900 / 1200 / 1654 (a frame's density) candidates, the
+        shipped verifier accepting more of the extra ones falsely than rightly. A larger image keeps fewer per
+        area: :func:`detect_craters` warns where that loses craters.
     rank_window : float or None
         Blob candidates are ranked by their response over the square root of the response's local RMS, in a
         square window this many of the blob's DoG sigmas across: a faint crater on smooth ground then ranks
@@ -286,6 +291,10 @@ class DetectorParams:
                              f"got {self.coarse_above_px!r}")
         if not isinstance(self.mirror_symmetry, (bool, np.bool_)):
             raise ValueError(f"mirror_symmetry: expected True or False, got {self.mirror_symmetry!r}")
+
+
+#: The image area (px) that the default candidate budget suits: one 1024 x 1024 frame.
+BUDGET_FRAME_PX = 1024 * 1024
 
 
 # --------------------------------------------------------------------------- image preparation
@@ -1264,6 +1273,13 @@ def detect_craters(image, sun_azimuth_deg: float | None = None, *, method: str =
     ------
     ValueError
         The image is not a 2-D numeric array with finite values, or a parameter is invalid.
+
+    Warns
+    -----
+    RuntimeWarning
+        An image of more than two frames' area (:data:`BUDGET_FRAME_PX`) with fewer candidates than a frame's
+        density: the budget is the image's, and the craters ranked beyond it are lost (a 4096 x 4096 mosaic of
+        1280 craters gives about 600 detections with the default 600).
     """
     if method not in METHODS:
         raise ValueError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
@@ -1277,6 +1293,13 @@ def detect_craters(image, sun_azimuth_deg: float | None = None, *, method: str =
         return Detections.empty(sun_azimuth_deg)
     if method == "edge_drawing":
         return _detect_edge_drawing(img, sun_azimuth_deg, params)
+    frames = img.size / BUDGET_FRAME_PX
+    if frames > 2 and params.max_candidates < frames * DetectorParams.max_candidates:
+        h, w = img.shape
+        warnings.warn(f"detect_craters: max_candidates {params.max_candidates} for a {w} x {h} image: the budget "
+                      f"is the whole image's, and {DetectorParams.max_candidates} suit a 1024 x 1024 frame; about "
+                      f"{math.ceil(frames * DetectorParams.max_candidates)} keep a frame's density (more time, and "
+                      f"the verifier's doubtful candidates with it), or detect in tiles", RuntimeWarning, stacklevel=2)
     return _detect_illumination(img, sun_azimuth_deg, params, _checked_verifier(verifier))
 
 

@@ -96,9 +96,25 @@ def _cmd_dataset(args) -> int:
 
 
 def _detector_overrides(args) -> dict:
-    """The DetectorParams fields given on the command line (--min-diameter, --min-score)."""
-    given = (("min_diameter_px", args.min_diameter), ("min_score", args.min_score))
+    """The DetectorParams fields given on the command line (--min-diameter, --min-score, --max-candidates)."""
+    given = (("min_diameter_px", args.min_diameter), ("min_score", args.min_score),
+             ("max_candidates", args.max_candidates))
     return {k: v for k, v in given if v is not None}
+
+
+def _detections(args, image):
+    """The illumination detector's craters with the command line's options; its warnings as one-line notes."""
+    import warnings
+
+    from craternav.nav.detect import detect_craters
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", RuntimeWarning)
+        detections = detect_craters(image, sun_azimuth_deg=args.sun_azimuth, method=args.method,
+                                    verifier=args.verifier, **_detector_overrides(args))
+    for w in caught:
+        print(f"craternav: note: {w.message}", file=sys.stderr)
+    return detections
 
 
 def _detector_options(parser, min_score: bool = True) -> None:
@@ -110,14 +126,14 @@ def _detector_options(parser, min_score: bool = True) -> None:
         parser.add_argument("--min-score", type=_finite_float, metavar="P",
                             help="smallest verifier probability accepted, 0-1 (default 0.7; 0.5 for an adapted "
                                  "verifier)")
+    parser.add_argument("--max-candidates", type=_positive_int, metavar="N",
+                        help="blob candidates fitted in the whole image (default 600, for 1024 x 1024 px)")
 
 
 def _cmd_detect(args) -> int:
-    from craternav.nav.detect import detect_craters, read_image, rescale_rims, write_detections_csv
+    from craternav.nav.detect import read_image, rescale_rims, write_detections_csv
 
-    image = read_image(args.image)
-    detections = detect_craters(image, sun_azimuth_deg=args.sun_azimuth, method=args.method, verifier=args.verifier,
-                                **_detector_overrides(args))
+    detections = _detections(args, read_image(args.image))
     if args.rim_scale != 1.0:
         detections = rescale_rims(detections, args.rim_scale)
     # As the other commands' --out folders: created where missing.
@@ -176,7 +192,7 @@ def _cmd_navigate(args) -> int:
     import math
 
     from craternav.nav.catalogue import read_catalogue_csv
-    from craternav.nav.detect import detect_craters, read_image
+    from craternav.nav.detect import read_image
     from craternav.nav.identify import PosePrior, identify
     from craternav.nav.types import Camera
 
@@ -197,8 +213,7 @@ def _cmd_navigate(args) -> int:
         else:
             prior = PosePrior(R_cw=R, t_cw=t, position_sigma_m=args.prior_position_sigma,
                               attitude_sigma_rad=math.radians(args.prior_attitude_sigma))
-    detections = detect_craters(image, sun_azimuth_deg=args.sun_azimuth, verifier=args.verifier,
-                                **_detector_overrides(args))
+    detections = _detections(args, image)
     min_score = args.identify_min_score
     if min_score is None:
         from .config import NavSpec
@@ -316,7 +331,7 @@ def _parser() -> argparse.ArgumentParser:
                                       "(default: the loop's, [nav] identify_min_score)")
     _detector_options(nv)
     nv.add_argument("--verifier", type=Path, metavar="MODEL.npz", help="an adapted verifier, as for detect")
-    nv.set_defaults(fn=_cmd_navigate)
+    nv.set_defaults(fn=_cmd_navigate, method="illumination")
 
     st = sub.add_parser("study", help="numerical studies")
     st_sub = st.add_subparsers(dest="study", required=True, metavar="STUDY")

@@ -616,3 +616,17 @@ def test_rims_cut_by_the_border_are_fitted_without_warnings_or_touching_the_filt
         found = len(detect_craters(cut, fr.sun_azimuth_image_deg))
         monkeypatch.undo()
     assert found > 0 and used == []
+
+
+def test_a_large_image_with_a_frame_budget_is_warned_about():
+    """The candidate budget is the whole image's: an image of more than two frames' area with the frame's
+    600 loses the craters ranked beyond it, and says so; with a frame's density of candidates it does not."""
+    import warnings
+
+    img = np.random.default_rng(0).random((1500, 1500)).astype(np.float32)
+    with pytest.warns(RuntimeWarning, match=r"max_candidates 600 for a 1500 x 1500 image.*about 1288"):
+        detect_craters(img, 30.0, min_diameter_px=40.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        detect_craters(img, 30.0, min_diameter_px=40.0, max_candidates=1288)
+        detect_craters(img[:1024, :1024], 30.0, min_diameter_px=40.0)

@@ -229,6 +229,17 @@ def test_cli_terrain_and_detect(tiny, tmp_path, capsys):
     assert (tmp_path / "d.csv").read_text().splitlines()[0].startswith("x,y,a,b,theta")
 
 
+def test_cli_detect_notes_a_large_image_budget_in_one_line(tmp_path, capsys):
+    img = (np.random.default_rng(0).random((1500, 1500)) * 255).astype(np.uint8)
+    cv2.imwrite(str(tmp_path / "big.png"), img)
+    args = ["detect", str(tmp_path / "big.png"), "--out", str(tmp_path / "d.csv"), "--min-diameter", "40"]
+    assert main(args) == 0
+    notes = [line for line in capsys.readouterr().err.splitlines() if line]
+    assert len(notes) == 1 and notes[0].startswith("craternav: note: detect_craters: max_candidates 600")
+    assert main([*args, "--max-candidates", "1288"]) == 0
+    assert capsys.readouterr().err == ""
+
+
 def _write_catalogue(path, frame, scramble_m=0.0):
     """The frame's craters as a craters.csv (ids from 100), each moved at random by up to ``scramble_m``."""
     moves = np.random.default_rng(0).uniform(-scramble_m, scramble_m, (len(frame.radii), 2))
