@@ -196,8 +196,11 @@ def _cmd_navigate(args) -> int:
     from craternav.nav.identify import PosePrior, identify
     from craternav.nav.types import Camera
 
+    from .config import NavSpec
     from .io import write_json
 
+    # Unset options take the loop's defaults, so that the command and a scene identify alike.
+    loop = NavSpec()
     image = read_image(args.image)
     catalogue = read_catalogue_csv(args.catalogue)
     if args.camera is not None:
@@ -211,14 +214,11 @@ def _cmd_navigate(args) -> int:
         if obj.get("covariance") is not None:
             prior = PosePrior(R_cw=R, t_cw=t, covariance=_json_matrix(args.prior, obj, "covariance", (6, 6)))
         else:
-            prior = PosePrior(R_cw=R, t_cw=t, position_sigma_m=args.prior_position_sigma,
-                              attitude_sigma_rad=math.radians(args.prior_attitude_sigma))
+            sig_p = args.prior_position_sigma or loop.prior_position_sigma_m
+            sig_a = args.prior_attitude_sigma or loop.prior_attitude_sigma_deg
+            prior = PosePrior(R_cw=R, t_cw=t, position_sigma_m=sig_p, attitude_sigma_rad=math.radians(sig_a))
     detections = _detections(args, image)
-    min_score = args.identify_min_score
-    if min_score is None:
-        from .config import NavSpec
-
-        min_score = NavSpec.model_fields["identify_min_score"].default
+    min_score = loop.identify_min_score if args.identify_min_score is None else args.identify_min_score
     ident = identify(detections, catalogue, K, prior=prior, min_score=min_score,
                      image_size=(image.shape[1], image.shape[0]))
     pose = ident.pose
@@ -322,10 +322,12 @@ def _parser() -> argparse.ArgumentParser:
     nv.add_argument("--prior", type=Path, metavar="FILE.json",
                     help="a pose prior: R_cw, t_cw and optionally its 6x6 covariance (a POSE.json this command "
                          "wrote, or a frame JSON); lost in space when left out")
-    nv.add_argument("--prior-position-sigma", type=_positive_float, default=50.0, metavar="M",
-                    help="the prior's 1-sigma position error where it has no covariance (default 50)")
-    nv.add_argument("--prior-attitude-sigma", type=_positive_float, default=1.0, metavar="DEG",
-                    help="the prior's 1-sigma attitude error where it has no covariance (default 1)")
+    nv.add_argument("--prior-position-sigma", type=_positive_float, metavar="M",
+                    help="the prior's 1-sigma position error where it has no covariance (default: the loop's, "
+                         "[nav] prior_position_sigma_m)")
+    nv.add_argument("--prior-attitude-sigma", type=_positive_float, metavar="DEG",
+                    help="the prior's 1-sigma attitude error where it has no covariance (default: the loop's, "
+                         "[nav] prior_attitude_sigma_deg)")
     nv.add_argument("--identify-min-score", type=_number(float, lambda v: 0 <= v <= 1, "a value in [0, 1]"),
                     metavar="P", help="smallest crater probability of the detections identification uses "
                                       "(default: the loop's, [nav] identify_min_score)")

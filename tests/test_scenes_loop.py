@@ -274,6 +274,11 @@ def test_cli_navigate_poses_an_image_against_a_catalogue(tmp_path, capsys):
                  "--out", str(tmp_path / "again.json")]) == 0
     again = json.loads((tmp_path / "again.json").read_text())
     assert again["mode"] == "prior" and len(again["craters"]) >= 20
+    # So is a prior with no covariance, as a frame JSON gives (its sigmas from the options).
+    (tmp_path / "frame.json").write_text(json.dumps({"R_cw": fr.R_cw.tolist(), "t_cw": fr.t_cw.tolist()}))
+    assert main([*base, "--fov-deg", "45", "--prior", str(tmp_path / "frame.json"), "--prior-position-sigma", "20",
+                 "--out", str(tmp_path / "framed.json")]) == 0
+    assert json.loads((tmp_path / "framed.json").read_text())["mode"] == "prior"
     # A catalogue that does not hold this view gives no pose (exit status 1), never a wrong one.
     _write_catalogue(tmp_path / "elsewhere.csv", fr, scramble_m=300.0)
     capsys.readouterr()
