@@ -142,11 +142,12 @@ def render_frame(world: World, spec: FrameSpec, with_mask: bool = False) -> dict
     mask = (crater_id_mask(result.depth, world.K, spec.R_cw, spec.t_cw, cat.ids, cat.centers, cat.normals,
                            cat.radii) if with_mask else None)
     real = world.on_dem
-    _, real_ellipses = visible_craters(real.ids, real.centers, real.normals, real.radii, world.K, spec.R_cw,
-                                       spec.t_cw, width, height, result.depth, whole_rim=False)
+    real_ids, real_ellipses = visible_craters(real.ids, real.centers, real.normals, real.radii, world.K, spec.R_cw,
+                                              spec.t_cw, width, height, result.depth, whole_rim=False)
     return {
         "image": image, "depth": result.depth, "normals": result.normals, "mask": mask,
-        "sun_direction_w": sun_w, "truth_ids": ids, "truth_ellipses": ellipses, "real_ellipses": real_ellipses,
+        "sun_direction_w": sun_w, "truth_ids": ids, "truth_ellipses": ellipses, "real_ids": real_ids,
+        "real_ellipses": real_ellipses, "real_surviving": np.isin(real_ids, cat.ids),
         "t_render_s": time.perf_counter() - t0,
     }
 
@@ -307,6 +308,10 @@ def write_frame(out_dir: Path, world_K: np.ndarray, spec: FrameSpec, rendered: d
         "sun_direction_w": rendered["sun_direction_w"], "sun_azimuth_deg": spec.sun_azimuth_deg,
         "sun_elevation_deg": spec.sun_elevation_deg, "seed": spec.seed,
         "craters": [{"id": _id(i), "ellipse": e} for i, e in zip(rendered["truth_ids"], rendered["truth_ellipses"])],
+        # Every rim on the DEM in view, also those the catalogue leaves out as obscured and those cut by the
+        # border: what a detection's precision is scored against (score_frame).
+        "craters_drawn": [{"id": _id(i), "ellipse": e, "surviving": bool(s)} for i, e, s in
+                          zip(rendered["real_ids"], rendered["real_ellipses"], rendered["real_surviving"])],
     }
     if rendered["mask"] is not None:
         write_npy(paths["normals"], rendered["normals"].astype(np.float16))
