@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import math
 import os
 import uuid
 from pathlib import Path
@@ -33,6 +34,8 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
 
 def to_jsonable(value):
     """Numpy arrays and scalars to lists and floats; NaN and inf to ``None`` (JSON has neither)."""
+    if type(value) is float:  # the commonest by far (arrays' elements): first
+        return value if math.isfinite(value) else None
     if isinstance(value, dict):
         return {str(k): to_jsonable(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
@@ -42,7 +45,7 @@ def to_jsonable(value):
     if isinstance(value, (np.integer,)):
         return int(value)
     if isinstance(value, (float, np.floating)):
-        return float(value) if np.isfinite(value) else None
+        return float(value) if math.isfinite(value) else None
     if isinstance(value, Path):
         return str(value)
     return value
@@ -58,11 +61,14 @@ def write_npy(path: str | Path, array: np.ndarray) -> Path:
     return atomic_write_bytes(path, buf.getvalue())
 
 
-def write_csv(path: str | Path, rows: list[dict], columns: list[str] | None = None) -> Path:
+def write_csv(path: str | Path, rows: list, columns: list[str] | None = None) -> Path:
+    """Rows as dicts (the ``columns`` among their keys; a missing one is empty) or as sequences in the columns'
+    order; None, NaN and inf are written empty."""
     columns = columns or (list(rows[0]) if rows else [])
     buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=columns, extrasaction="ignore", lineterminator="\n")
-    writer.writeheader()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(columns)
     for row in rows:
-        writer.writerow({k: ("" if v is None else v) for k, v in to_jsonable(row).items()})
+        values = [row.get(c) for c in columns] if isinstance(row, dict) else row
+        writer.writerow(["" if v is None else v for v in to_jsonable(values)])
     return atomic_write_bytes(path, buf.getvalue().encode())

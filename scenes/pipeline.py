@@ -290,7 +290,7 @@ def frame_paths(out_dir: Path, index: int) -> dict[str, Path]:
     base = Path(out_dir) / "frames" / f"{index:06d}"
     return {"image": base.with_suffix(".png"), "depth": Path(f"{base}.depth.npy"),
             "normals": Path(f"{base}.normals.npy"), "mask": Path(f"{base}.mask.png"),
-            "json": base.with_suffix(".json")}
+            "drawn": Path(f"{base}.drawn.csv"), "json": base.with_suffix(".json")}
 
 
 def write_frame(out_dir: Path, world_K: np.ndarray, spec: FrameSpec, rendered: dict, nav: dict | None = None) -> Path:
@@ -308,11 +308,13 @@ def write_frame(out_dir: Path, world_K: np.ndarray, spec: FrameSpec, rendered: d
         "sun_direction_w": rendered["sun_direction_w"], "sun_azimuth_deg": spec.sun_azimuth_deg,
         "sun_elevation_deg": spec.sun_elevation_deg, "seed": spec.seed,
         "craters": [{"id": _id(i), "ellipse": e} for i, e in zip(rendered["truth_ids"], rendered["truth_ellipses"])],
-        # Every rim on the DEM in view, also those the catalogue leaves out as obscured and those cut by the
-        # border: what a detection's precision is scored against (score_frame).
-        "craters_drawn": [{"id": _id(i), "ellipse": e, "surviving": bool(s)} for i, e, s in
-                          zip(rendered["real_ids"], rendered["real_ellipses"], rendered["real_surviving"])],
+        "craters_drawn": paths["drawn"].name,
     }
+    # Every rim on the DEM in view, also those the catalogue leaves out as obscured and those cut by the border
+    # (what a detection's precision is scored against, score_frame): thousands, so a CSV beside the JSON.
+    write_csv(paths["drawn"], [(_id(i), *e, int(s)) for i, e, s in zip(rendered["real_ids"],
+                                                                      rendered["real_ellipses"].tolist(),
+                                                                      rendered["real_surviving"])], DRAWN_COLUMNS)
     if rendered["mask"] is not None:
         write_npy(paths["normals"], rendered["normals"].astype(np.float16))
         write_png16(paths["mask"], (rendered["mask"] + 1).astype(np.uint16))
@@ -324,6 +326,11 @@ def write_frame(out_dir: Path, world_K: np.ndarray, spec: FrameSpec, rendered: d
         truth["detections"] = nav["detections"].ellipses
         truth["identified"] = {str(k): _id(v) for k, v in nav["identification"].matches.items()}
     return write_json(paths["json"], truth)
+
+
+#: Columns of a frame's ``NNNNNN.drawn.csv``: every rim drawn on the DEM in view, ``surviving`` 1 where the
+#: catalogue (the frame truth) holds it.
+DRAWN_COLUMNS = ("id", "x", "y", "a", "b", "theta", "surviving")
 
 
 def _id(value):

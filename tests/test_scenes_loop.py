@@ -117,18 +117,20 @@ def test_truth_ellipses_match_catalogue_projection(ran):
     where = {int(i): k for k, i in enumerate(cat.ids)}
     for crater in meta["craters"]:
         np.testing.assert_allclose(crater["ellipse"], ell[where[crater["id"]]], rtol=1e-9, atol=1e-9)
-    # Every rim drawn on the DEM in view holds the surviving ones, flagged, and obscured ones the catalogue leaves
-    # out, from terrain/craters_all.csv (the same projection).
-    drawn = {c["id"]: c for c in meta["craters_drawn"]}
-    every = {r["id"]: r for r in csv.DictReader(open(out / "terrain" / "craters_all.csv"))}
+    # Every rim drawn on the DEM in view (a CSV beside the JSON) holds the surviving ones, flagged, and obscured
+    # ones the catalogue leaves out, from terrain/craters_all.csv (the same projection).
+    with open(out / "frames" / meta["craters_drawn"]) as fh:
+        drawn = {int(r["id"]): r for r in csv.DictReader(fh)}
+    with open(out / "terrain" / "craters_all.csv") as fh:
+        every = {int(r["id"]): r for r in csv.DictReader(fh)}
     assert {c["id"] for c in meta["craters"]} <= set(drawn)
-    assert all(c["surviving"] == (c["id"] in where) for c in drawn.values())
-    assert any(not c["surviving"] for c in drawn.values())
-    for cid, c in drawn.items():
-        row = every[str(cid)]
-        assert row["destroyed"] == "0" and row["erased"] == "0" and row["surviving"] == str(int(c["surviving"]))
-        if c["surviving"]:
-            np.testing.assert_allclose(c["ellipse"], ell[where[cid]], rtol=1e-9, atol=1e-9)
+    assert all(r["surviving"] == str(int(cid in where)) for cid, r in drawn.items())
+    assert any(r["surviving"] == "0" for r in drawn.values())
+    for cid, r in drawn.items():
+        assert every[cid]["destroyed"] == "0" and every[cid]["erased"] == "0"
+        assert every[cid]["surviving"] == r["surviving"]
+        if cid in where:
+            np.testing.assert_allclose([float(r[k]) for k in "x y a b theta".split()], ell[where[cid]], rtol=1e-9)
 
 
 def _frame_bytes(out: Path) -> dict:
