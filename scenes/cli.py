@@ -193,7 +193,7 @@ def _cmd_navigate(args) -> int:
 
     from craternav.nav.catalogue import read_catalogue_csv
     from craternav.nav.detect import read_image
-    from craternav.nav.identify import PosePrior, identify
+    from craternav.nav.identify import CatalogueIndex, PosePrior, identify
     from craternav.nav.types import Camera
 
     from .config import NavSpec
@@ -203,6 +203,10 @@ def _cmd_navigate(args) -> int:
     loop = NavSpec()
     image = read_image(args.image)
     catalogue = read_catalogue_csv(args.catalogue)
+    try:
+        index = CatalogueIndex(catalogue)
+    except ValueError as exc:  # the catalogue read, but it cannot be matched against (too few craters)
+        raise ValueError(f"{args.catalogue}: {exc}") from None
     if args.camera is not None:
         K = _json_matrix(args.camera, _read_json_object(args.camera), "K", (3, 3))
     else:
@@ -219,7 +223,7 @@ def _cmd_navigate(args) -> int:
             prior = PosePrior(R_cw=R, t_cw=t, position_sigma_m=sig_p, attitude_sigma_rad=math.radians(sig_a))
     detections = _detections(args, image)
     min_score = loop.identify_min_score if args.identify_min_score is None else args.identify_min_score
-    ident = identify(detections, catalogue, K, prior=prior, min_score=min_score,
+    ident = identify(detections, index, K, prior=prior, min_score=min_score,
                      image_size=(image.shape[1], image.shape[0]))
     pose = ident.pose
     write_json(args.out, {

@@ -303,8 +303,10 @@ def test_cli_navigate_poses_an_image_against_a_catalogue(tmp_path, capsys):
     assert json.loads((tmp_path / "none.json").read_text())["R_cw"] is None
     # Bad camera or prior files: one line naming the file and key, and nothing written.
     (tmp_path / "nok.json").write_text(json.dumps({"k": 1}))
+    (tmp_path / "two.csv").write_text("id,x,y,z,diameter,nx,ny,nz\n1,0,0,0,50,0,0,1\n2,100,0,0,60,0,0,1\n")
     for extra, words in ((["--camera", str(tmp_path / "nok.json")], ("nok.json", "'K'")),
-                         (["--fov-deg", "45", "--prior", str(tmp_path / "none.json")], ("none.json", "'R_cw'"))):
+                         (["--fov-deg", "45", "--prior", str(tmp_path / "none.json")], ("none.json", "'R_cw'")),
+                         (["--fov-deg", "45", "--catalogue", str(tmp_path / "two.csv")], ("two.csv", "3 craters"))):
         assert main([*base, *extra, "--out", str(tmp_path / "bad.json")]) == 2
         err = capsys.readouterr().err.strip()
         assert "\n" not in err and all(w in err for w in words)
