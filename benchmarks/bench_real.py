@@ -15,6 +15,9 @@ azimuth found by scanning (an upper bound on what knowing the Sun would give). T
 Drawing detector is the baseline. Figure to compare with (DOMAIN.md): open CNN detectors, F1 about
 0.6-0.7 for D >= 10 px and 0.77 for D >= 20 px on this kind of imagery; Edge Drawing alone 0.06.
 
+The candidate budget is the whole image's and acts as a rank threshold as well: a line scores the shipped
+detector with budgets from 300 to a frame's density for this tile's area (``DetectorParams.max_candidates``).
+
 The detector's rims here come out larger than the hand labels (the rim-size model is learned from rendered
 frames), so a third line calibrates the size on labels, two-fold: the factor
 (``nav.detect.rim_scale_from_labels``) is measured on one half of the tile (x below or above its middle) and
@@ -31,15 +34,18 @@ Run: .venv/bin/python benchmarks/bench_real.py
 
 from __future__ import annotations
 
+import math
 import subprocess
 import sys
 import tarfile
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
 
-from craternav.nav.detect import DetectorParams, adapt_verifier, detect_craters, rescale_rims, rim_scale_from_labels
+from craternav.nav.detect import (BUDGET_FRAME_PX, DetectorParams, adapt_verifier, detect_craters, rescale_rims,
+                                  rim_scale_from_labels)
 from craternav.nav.imageio import read_image
 
 DATA = Path(__file__).resolve().parents[1] / "out" / "data"
@@ -116,6 +122,9 @@ def main():
         print("real Mars tile: PyCDA's sdist could not be fetched from the Python registry; nothing measured")
         return
     image = read_image(paths["image"])
+    # The tile is 2.8 frames' area: detect_craters warns that the shipped budget is below a frame's density,
+    # which the budget sweep below measures.
+    warnings.filterwarnings("ignore", message="detect_craters: max_candidates", category=RuntimeWarning)
     # PyCDA's columns are named long, lat: image column (x) and row (y), in pixels.
     truth = np.loadtxt(paths["labels"], delimiter=",", skiprows=1)
     print(f"real Mars tile (PyCDA holdout, {image.shape[1]} x {image.shape[0]} px, {len(truth)} labelled craters, "
@@ -134,6 +143,13 @@ def main():
             p, r, f1 = scores(as_xyd(det), truth, cut)
             cells.append(f"D >= {cut:.0f} px: P {p:.3f} R {r:.3f} F1 {f1:.3f}")
         print(f"  {name:<58s} {len(det):4d} det   " + "   ".join(cells))
+    # The candidate budget is the whole image's and acts as a rank threshold (DetectorParams.max_candidates).
+    density = math.ceil(image.size / BUDGET_FRAME_PX * DetectorParams.max_candidates)
+    sweep = {n: scores(as_xyd(detect_craters(image, estimated.sun_azimuth_deg, max_candidates=n)), truth,
+                       SIZE_CUTS_PX[0])[2] for n in (300, 450, DetectorParams.max_candidates, 900, 1200, density)}
+    names = {n: f"{n} (a frame's density)" if n == density else str(n) for n in sweep}
+    print(f"  ... F1 (D >= {SIZE_CUTS_PX[0]:.0f} px) by candidate budget, sun as estimated: "
+          + ", ".join(f"{names[n]}: {f1:.3f}" for n, f1 in sweep.items()))
     # Two-fold size calibration (module docstring): scale from one half, scored on the other.
     middle = image.shape[1] // 2
     side_t, side_d = truth[:, 0] >= middle, estimated.ellipses[:, 0] >= middle
