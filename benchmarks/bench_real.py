@@ -34,7 +34,6 @@ Run: .venv/bin/python benchmarks/bench_real.py
 
 from __future__ import annotations
 
-import math
 import subprocess
 import sys
 import tarfile
@@ -44,8 +43,8 @@ from pathlib import Path
 
 import numpy as np
 
-from craternav.nav.detect import (BUDGET_FRAME_PX, DetectorParams, adapt_verifier, detect_craters, rescale_rims,
-                                  rim_scale_from_labels)
+from craternav.nav.detect import (DetectorParams, adapt_verifier, detect_craters, frame_density_budget,
+                                  rescale_rims, rim_scale_from_labels)
 from craternav.nav.imageio import read_image
 
 DATA = Path(__file__).resolve().parents[1] / "out" / "data"
@@ -144,7 +143,7 @@ def main():
             cells.append(f"D >= {cut:.0f} px: P {p:.3f} R {r:.3f} F1 {f1:.3f}")
         print(f"  {name:<58s} {len(det):4d} det   " + "   ".join(cells))
     # The candidate budget is the whole image's and acts as a rank threshold (DetectorParams.max_candidates).
-    density = math.ceil(image.size / BUDGET_FRAME_PX * DetectorParams.max_candidates)
+    density = frame_density_budget(image.shape)
     sweep = {n: scores(as_xyd(detect_craters(image, estimated.sun_azimuth_deg, max_candidates=n)), truth,
                        SIZE_CUTS_PX[0])[2] for n in (300, 450, DetectorParams.max_candidates, 900, 1200, density)}
     names = {n: f"{n} (a frame's density)" if n == density else str(n) for n in sweep}

@@ -89,6 +89,7 @@ __all__ = [
     "rim_scale_from_labels",
     "adapt_verifier",
     "rescale_rims",
+    "frame_density_budget",
     "mirror_symmetry_shift",
     "FEATURE_NAMES",
     "write_detections_csv",
@@ -295,6 +296,12 @@ class DetectorParams:
 
 #: The image area (px) that the default candidate budget suits: one 1024 x 1024 frame.
 BUDGET_FRAME_PX = 1024 * 1024
+
+
+def frame_density_budget(shape) -> int:
+    """The ``max_candidates`` that gives an image of ``shape`` (rows, columns) the default budget's density
+    on a frame of :data:`BUDGET_FRAME_PX`."""
+    return math.ceil(shape[0] * shape[1] / BUDGET_FRAME_PX * DetectorParams.max_candidates)
 
 
 # --------------------------------------------------------------------------- image preparation
@@ -1293,13 +1300,13 @@ def detect_craters(image, sun_azimuth_deg: float | None = None, *, method: str =
         return Detections.empty(sun_azimuth_deg)
     if method == "edge_drawing":
         return _detect_edge_drawing(img, sun_azimuth_deg, params)
-    frames = img.size / BUDGET_FRAME_PX
-    if frames > 2 and params.max_candidates < frames * DetectorParams.max_candidates:
+    density = frame_density_budget(img.shape)
+    if img.size > 2 * BUDGET_FRAME_PX and params.max_candidates < density:
         h, w = img.shape
         warnings.warn(f"detect_craters: max_candidates {params.max_candidates} for a {w} x {h} image: the budget "
                       f"is the whole image's, and {DetectorParams.max_candidates} suit a 1024 x 1024 frame; about "
-                      f"{math.ceil(frames * DetectorParams.max_candidates)} keep a frame's density (more time, and "
-                      f"the verifier's doubtful candidates with it), or detect in tiles", RuntimeWarning, stacklevel=2)
+                      f"{density} keep a frame's density (more time, and the verifier's doubtful candidates with "
+                      f"it), or detect in tiles", RuntimeWarning, stacklevel=2)
     return _detect_illumination(img, sun_azimuth_deg, params, _checked_verifier(verifier))
 
 
