@@ -203,10 +203,6 @@ def _cmd_navigate(args) -> int:
     loop = NavSpec()
     image = read_image(args.image)
     catalogue = read_catalogue_csv(args.catalogue)
-    try:
-        index = CatalogueIndex(catalogue)
-    except ValueError as exc:  # the catalogue read, but it cannot be matched against (too few craters)
-        raise ValueError(f"{args.catalogue}: {exc}") from None
     if args.camera is not None:
         K = _json_matrix(args.camera, _read_json_object(args.camera), "K", (3, 3))
     else:
@@ -221,6 +217,11 @@ def _cmd_navigate(args) -> int:
             sig_p = args.prior_position_sigma or loop.prior_position_sigma_m
             sig_a = args.prior_attitude_sigma or loop.prior_attitude_sigma_deg
             prior = PosePrior(R_cw=R, t_cw=t, position_sigma_m=sig_p, attitude_sigma_rad=math.radians(sig_a))
+    # The index takes seconds for a large catalogue: built once every input has been checked.
+    try:
+        index = CatalogueIndex(catalogue)
+    except ValueError as exc:  # the catalogue read, but it cannot be matched against (too few craters)
+        raise ValueError(f"{args.catalogue}: {exc}") from None
     detections = _detections(args, image)
     min_score = loop.identify_min_score if args.identify_min_score is None else args.identify_min_score
     ident = identify(detections, index, K, prior=prior, min_score=min_score,
