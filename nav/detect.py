@@ -950,6 +950,11 @@ def _evidence_profile(gx, gy, e, phi, su, sun, gnoise) -> np.ndarray:
     return np.arcsinh(np.nan_to_num(np.concatenate(sides, axis=1) / gnoise))
 
 
+def _sun_unit(sun_az: float) -> np.ndarray:
+    """The image direction towards the Sun, (cos, sin) of its azimuth (deg)."""
+    return np.array([math.cos(math.radians(sun_az)), math.sin(math.radians(sun_az))])
+
+
 def _rays(n_rays: int, sun: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Ray directions (rad) of the rim search and their cosines to the sun, leaving out the rays within
     ~15 deg of across the sun, where the shading says nothing about the rim."""
@@ -974,7 +979,7 @@ def _fit_candidates(img, sun_az, params, gradients=None):
     """
     gradients = _gradients(img, params.smoothing_px) if gradients is None else gradients
     gx, gy, _ = gradients
-    sun = np.array([math.cos(math.radians(sun_az)), math.sin(math.radians(sun_az))])
+    sun = _sun_unit(sun_az)
     cand = _candidates(img, gx, gy, sun, params)
     rays = _rays(params.n_rays, sun)
     gnoise = _gradient_noise(gx, gy)
@@ -1001,7 +1006,7 @@ def _fit_blobs(img, gradients, sun_az, params, cand, rays, gnoise):
     if len(cand) == 0:
         return none
     gx, gy, _ = gradients
-    sun = np.array([math.cos(math.radians(sun_az)), math.sin(math.radians(sun_az))])
+    sun = _sun_unit(sun_az)
     phi, su = rays
 
     # Pass 1: coarse rim search about the blob's radius (its scale estimate is good to ~15 %), a
@@ -1053,7 +1058,7 @@ def _refine_rims(img, gradients, sun_az, params, e, blobs, rays, gnoise):
     edge noise ``gnoise`` (:func:`_gradient_noise`): the refined ellipses, their sigmas and verification
     features (:data:`FEATURE_NAMES`)."""
     gx, gy, smoothed = gradients
-    sun = np.array([math.cos(math.radians(sun_az)), math.sin(math.radians(sun_az))])
+    sun = _sun_unit(sun_az)
     phi, su = rays
     cx, cy, a0, resp = blobs.T
     # Pass 2: sub-pixel rim points along rays from the fitted centre, within a band about the fit.
