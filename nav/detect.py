@@ -13,12 +13,12 @@ opposite sign at the rims. The default detector
 3. recovers the rim on rays from the candidate centre: at the rim crest the brightness jumps by an amount
    proportional to ``s . u`` (``u`` the outward ray direction), with the sign of the jump fixed by the sun;
    the lit arc on the anti-sun side and the shadow arc on the sun side both give rim points,
-4. fits an ellipse to them (direct least squares, then a robust geometric fit to sub-pixel rim points,
-   each moved from the shading edge out to the crest by the edge's intrinsic width, which a rounded,
-   degraded rim spreads), with a covariance from the fit (inflated for the correlation of neighbouring
-   rim points); across the sun direction, where the shading shows no edge and the arcs say least, the
-   centre is blended with the axis about which the interior shading is mirror-symmetric (a bowl lit
-   from one side is symmetric about the line through its centre along the sun;
+4. fits an ellipse to them (:mod:`craternav.nav.ellipse_fit`: direct least squares [3]_, then a robust
+   geometric fit to sub-pixel rim points, each moved from the shading edge out to the crest by the edge's
+   intrinsic width, which a rounded, degraded rim spreads), with a covariance from the fit (inflated for the
+   correlation of neighbouring rim points); across the sun direction, where the shading shows no edge and the
+   arcs say least, the centre is blended with the axis about which the interior shading is mirror-symmetric (a
+   bowl lit from one side is symmetric about the line through its centre along the sun;
    :func:`mirror_symmetry_shift`),
 5. verifies every fitted candidate with a learned model (:mod:`craternav.nav.verifier`, trained on
    rendered frames by ``benchmarks/train_detect.py``) on its :data:`FEATURE_NAMES` (rim cover on the lit
@@ -71,8 +71,9 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .conics import conic_to_ellipse, is_real_ellipse
 from .csvfile import numbers, read_rows
+from .ellipse_fit import (canonical, conics_to_ellipses, ellipse_radius, fit_conics_direct, geometric_fit,
+                          peak_offsets, radial_residuals)
 from .imageio import as_gray_float, read_image
 from .types import wrap_angle
 from .verifier import Verifier, default_verifier, load_verifier, recalibrated
@@ -430,7 +431,7 @@ def _dark_side_harmonic(img, e: np.ndarray) -> np.ndarray:
     """
     phi = np.linspace(0, 2 * np.pi, 32, endpoint=False)
     rel = np.linspace(0.2, 0.85, 8)
-    rho = _ellipse_radius(e, phi[None, :])
+    rho = ellipse_radius(e, phi[None, :])
     X = e[:, 0, None, None] + rho[:, :, None] * rel * np.cos(phi)[None, :, None]
     Y = e[:, 1, None, None] + rho[:, :, None] * rel * np.sin(phi)[None, :, None]
     ring = _sample(img, X, Y).mean(axis=2)
@@ -519,143 +520,6 @@ def _in_image(x, y, shape) -> np.ndarray:
     """Whether the points (x, y) (px, any shape) lie on an image of ``shape`` (rows, columns)."""
     h, w = shape
     return (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
-
-
-def _fit_conics(px: np.ndarray, py: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """Weighted direct least-squares ellipse fits, batched: conics (N, 3, 3) in the given coordinates.
-
-    Halir and Flusser's stable form of Fitzgibbon's constrained fit [3]_ with per-point weights.
-    """
-    D1 = np.stack([px * px, px * py, py * py], -1)
-    D2 = np.stack([px, py, np.ones_like(px)], -1)
-    D1w = np.swapaxes(D1 * w[..., None], 1, 2)
-    S1 = D1w @ D1
-    S2 = D1w @ D2
-    S3 = np.swapaxes(D2 * w[..., None], 1, 2) @ D2 + 1e-9 * np.eye(3)
-    T = -np.linalg.solve(S3, np.swapaxes(S2, 1, 2))
-    M = S1 + S2 @ T
-    # Premultiply by C1^-1 with C1 = [[0, 0, 2], [0, -1, 0], [2, 0, 0]].
-    M = np.stack([M[:, 2] / 2, -M[:, 1], M[:, 0] / 2], 1)
-    vals, vecs = np.linalg.eig(M)
-    vecs = vecs.real
-    cond = 4 * vecs[:, 0] * vecs[:, 2] - vecs[:, 1] ** 2
-    pick = np.argmax(np.where(cond > 0, cond, -np.inf), axis=1)
-    a1 = np.take_along_axis(vecs, pick[:, None, None].repeat(3, 1), axis=2)[:, :, 0]
-    a2 = (T @ a1[:, :, None])[:, :, 0]
-    A, B, C = a1[:, 0], a1[:, 1], a1[:, 2]
-    Dq, E, F = a2[:, 0], a2[:, 1], a2[:, 2]
-    return np.stack([np.stack([A, B / 2, Dq / 2], -1), np.stack([B / 2, C, E / 2], -1),
-                     np.stack([Dq / 2, E / 2, F], -1)], 1)
-
-
-def _conics_to_ellipses(conics: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    ok = np.atleast_1d(is_real_ellipse(conics)) if len(conics) else np.zeros(0, bool)
-    out = np.full((len(conics), 5), np.nan)
-    if np.any(ok):
-        out[ok] = conic_to_ellipse(conics[ok])
-    return out, ok
-
-
-def _ellipse_radius(e: np.ndarray, phi: np.ndarray) -> np.ndarray:
-    """Distance from the centre to the ellipse along image directions ``phi`` (rad); e is (N, 5)."""
-    return _radius_along(e, np.cos(phi), np.sin(phi))
-
-
-def _radius_along(e: np.ndarray, ux: np.ndarray, uy: np.ndarray) -> np.ndarray:
-    """:func:`_ellipse_radius` along unit directions ``(ux, uy)``, without the angles' trigonometry."""
-    ct, st = np.cos(e[:, 4:5]), np.sin(e[:, 4:5])
-    a, b = e[:, 2:3], e[:, 3:4]
-    return a * b / np.sqrt((b * (ux * ct + uy * st)) ** 2 + (a * (uy * ct - ux * st)) ** 2)
-
-
-def _radial_residuals(e: np.ndarray, px: np.ndarray, py: np.ndarray) -> np.ndarray:
-    dx, dy = px - e[:, 0:1], py - e[:, 1:2]
-    d = np.maximum(np.hypot(dx, dy), 1e-12)
-    return d - _radius_along(e, dx / d, dy / d)
-
-
-def _radial_jacobian(e: np.ndarray, px, py) -> tuple[np.ndarray, np.ndarray]:
-    """Radial residuals ``|p - c| - rho(psi)`` and their derivatives in (x, y, a, b, theta), batched."""
-    dx, dy = px - e[:, 0:1], py - e[:, 1:2]
-    d2 = np.maximum(dx * dx + dy * dy, 1e-12)
-    d = np.sqrt(d2)
-    # cos and sin of the point's angle from the major axis, psi, from the rotated offset.
-    ct, st = np.cos(e[:, 4:5]), np.sin(e[:, 4:5])
-    c, s = (dx * ct + dy * st) / d, (dy * ct - dx * st) / d
-    a, b = e[:, 2:3], e[:, 3:4]
-    S2 = (b * c) ** 2 + (a * s) ** 2
-    S = np.sqrt(S2)
-    S3 = S2 * S
-    rho = a * b / S
-    rho_psi = -a * b * (a * a - b * b) * s * c / S3
-    J = np.stack([-dx / d - rho_psi * dy / d2, -dy / d + rho_psi * dx / d2,
-                  -(b**3) * c * c / S3, -(a**3) * s * s / S3, rho_psi], -1)
-    return d - rho, J
-
-
-def _geometric_fit(e: np.ndarray, px, py, w, iterations: int = 6):
-    """Robust Gauss-Newton fit of (x, y, a, b, theta) to rim points by radial distance, batched.
-
-    Returns the ellipses, their 5x5 covariances (residual variance times the inverse normal matrix),
-    the final residuals and weights.
-    """
-    e = e.copy()
-    for it in range(iterations + 1):
-        r, J = _radial_jacobian(e, px, py)
-        # Cauchy weights on a scale from the median absolute residual (floor 0.3 px).
-        scale = np.maximum(1.4826 * _weighted_median(np.abs(r), w), 0.3)
-        wr = w / (1.0 + (r / (2.5 * scale[:, None])) ** 2)
-        JtW = np.swapaxes(J * wr[..., None], 1, 2)
-        N = JtW @ J + 1e-9 * np.eye(5)
-        if it == iterations:
-            break
-        g = (JtW @ r[..., None])[..., 0]
-        delta = np.linalg.solve(N, -g[..., None])[..., 0]
-        # Bound the step: the starting ellipse is already close.
-        lim = 0.25 * e[:, 3:4]
-        delta[:, :4] = np.clip(delta[:, :4], -lim, lim)
-        delta[:, 4] = np.clip(delta[:, 4], -0.3, 0.3)
-        e = e + delta
-        e[:, 2:4] = np.maximum(e[:, 2:4], 0.5)
-    # Weights are relative (edge strengths): the residual variance per unit weight sets their scale.
-    n_eff = np.sum(wr > 0.05 * np.max(wr, axis=1, keepdims=True), axis=1)
-    var_unit = np.sum(wr * r * r, axis=1) / np.maximum(n_eff - 5, 1)
-    cov = np.linalg.inv(N) * var_unit[:, None, None]
-    return e, cov, r, wr
-
-
-def _weighted_median(x: np.ndarray, w: np.ndarray) -> np.ndarray:
-    order = np.argsort(x, axis=1)
-    xs = np.take_along_axis(x, order, 1)
-    cw = np.cumsum(np.take_along_axis(w, order, 1), axis=1)
-    half = 0.5 * cw[:, -1:]
-    idx = np.minimum(np.sum(cw < half, axis=1), x.shape[1] - 1)
-    return xs[np.arange(len(x)), idx]
-
-
-def _canonical(e: np.ndarray, sig: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Swap axes so that a >= b, wrap theta; the sigmas follow their parameters."""
-    e, sig = e.copy(), sig.copy()
-    swap = e[:, 3] > e[:, 2]
-    e[swap, 2], e[swap, 3] = e[swap, 3], e[swap, 2].copy()
-    sig[swap, 2], sig[swap, 3] = sig[swap, 3], sig[swap, 2].copy()
-    e[swap, 4] += np.pi / 2
-    e[:, 4] = wrap_angle(e[:, 4])
-    return e, sig
-
-
-def _peak_offsets(q: np.ndarray, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Sub-sample argmax along the last axis (parabola through the peak and its neighbours)."""
-    k = np.argmax(q, axis=-1)
-    k = np.clip(k, 1, q.shape[-1] - 2)
-    q0 = np.take_along_axis(q, (k - 1)[..., None], -1)[..., 0]
-    q1 = np.take_along_axis(q, k[..., None], -1)[..., 0]
-    q2 = np.take_along_axis(q, (k + 1)[..., None], -1)[..., 0]
-    den = q0 - 2 * q1 + q2
-    frac = np.where(den < 0, 0.5 * (q0 - q2) / np.where(den < 0, den, -1.0), 0.0)
-    frac = np.clip(frac, -0.5, 0.5)
-    step = positions[..., 1] - positions[..., 0]
-    return positions[..., 0] + (k + frac) * step, q1
 
 
 # --------------------------------------------------------------------------- illumination detector
@@ -933,7 +797,7 @@ def _evidence_profile(gx, gy, e, phi, su, sun, gnoise) -> np.ndarray:
     smaller one inside, or a larger one's wall) and how far each arc's shading edge lies inside its crest,
     which moves the centre along the sun.
     """
-    radii = _ellipse_radius(e, phi[None, :])[:, :, None] * np.asarray(PROFILE_RADII)
+    radii = ellipse_radius(e, phi[None, :])[:, :, None] * np.asarray(PROFILE_RADII)
     q = _rim_profiles(gx, gy, e[:, 0], e[:, 1], phi, radii, sun)
     x = e[:, 0, None, None] + radii * np.cos(phi)[None, :, None]
     y = e[:, 1, None, None] + radii * np.sin(phi)[None, :, None]
@@ -1016,7 +880,7 @@ def _fit_blobs(img, gradients, sun_az, params, cand, rays, gnoise):
     radii = a0[:, None, None] * rel[None, None, :]
     prior = np.exp(-0.5 * (np.log(rel) / 0.3) ** 2)
     q = _rim_profiles(gx, gy, cx, cy, phi, radii, sun) * prior
-    r_peak, q_peak = _peak_offsets(q, np.broadcast_to(radii, q.shape))
+    r_peak, q_peak = peak_offsets(q, np.broadcast_to(radii, q.shape))
     px = cx[:, None] + r_peak * np.cos(phi)
     py = cy[:, None] + r_peak * np.sin(phi)
     w = np.clip(q_peak / gnoise - 1.0, 0.0, None) * np.abs(su)
@@ -1027,11 +891,11 @@ def _fit_blobs(img, gradients, sun_az, params, cand, rays, gnoise):
     nx, ny = (px - cx[:, None]) / a0[:, None], (py - cy[:, None]) / a0[:, None]
     wi = w
     for _ in range(3):
-        conics = _fit_conics(nx, ny, wi)
-        e_n, ok = _conics_to_ellipses(conics)
+        conics = fit_conics_direct(nx, ny, wi)
+        e_n, ok = conics_to_ellipses(conics)
         if not np.any(ok):
             return none
-        r = np.where(ok[:, None], _radial_residuals(np.where(ok[:, None], e_n, [0, 0, 1, 1, 0]), nx, ny), 0.0)
+        r = np.where(ok[:, None], radial_residuals(np.where(ok[:, None], e_n, [0, 0, 1, 1, 0]), nx, ny), 0.0)
         wi = w / (1.0 + (r / 0.08) ** 2)
     e = np.empty_like(e_n)
     e[:, 0] = cx + e_n[:, 0] * a0
@@ -1048,7 +912,7 @@ def _fit_blobs(img, gradients, sun_az, params, cand, rays, gnoise):
         return none
     e, px, py, w = e[ok], px[ok], py[ok], wi[ok]
     blobs = cand[good][ok]
-    e, _, _, _ = _geometric_fit(e, px, py, w, iterations=3)
+    e, _, _, _ = geometric_fit(e, px, py, w, iterations=3)
     return _refine_rims(img, gradients, sun_az, params, e, blobs, rays, gnoise)
 
 
@@ -1065,16 +929,16 @@ def _refine_rims(img, gradients, sun_az, params, e, blobs, rays, gnoise):
     # The band reaches further out than in: the crest lies at or beyond the shading edge.
     half = np.maximum(2.0, 0.15 * e[:, 3])
     offs = np.linspace(-1.0, 2.0, 31)
-    rho = _ellipse_radius(e, phi[None, :])
+    rho = ellipse_radius(e, phi[None, :])
     radii = rho[:, :, None] + half[:, None, None] * offs[None, None, :]
     q = _rim_profiles(gx, gy, e[:, 0], e[:, 1], phi, radii, sun)
-    r_peak, q_peak = _peak_offsets(q, radii)
+    r_peak, q_peak = peak_offsets(q, radii)
     r_rim = r_peak + _crest_offset(q, radii, r_peak, q_peak, params.smoothing_px)
     px = e[:, 0:1] + r_rim * np.cos(phi)
     py = e[:, 1:2] + r_rim * np.sin(phi)
     contrast = q_peak / gnoise
     w = np.clip(contrast - 1.0, 0.0, None) * np.abs(su)
-    e, cov, res, wr = _geometric_fit(e, px, py, w, iterations=4)
+    e, cov, res, wr = geometric_fit(e, px, py, w, iterations=4)
     # Across the sun the shading says least about the rim: a centre that can slide that way is weak.
     perp = np.array([-sun[1], sun[0]])
     cross_sd = np.sqrt(np.maximum(np.einsum("i,nij,j->n", perp, cov[:, :2, :2], perp), 0.0))
@@ -1083,7 +947,7 @@ def _refine_rims(img, gradients, sun_az, params, e, blobs, rays, gnoise):
     spacing = 2 * np.pi * np.sqrt(0.5 * (e[:, 2] ** 2 + e[:, 3] ** 2)) / params.n_rays
     inflate = np.sqrt(np.maximum(1.0, RIM_CORRELATION_PX / spacing)) * SIGMA_MODEL_FACTOR
     sig = np.sqrt(np.clip(np.diagonal(cov, axis1=1, axis2=2), 0.0, None)) * inflate[:, None]
-    e, sig = _canonical(e, sig)
+    e, sig = canonical(e, sig)
     if params.mirror_symmetry:
         shift, sd_mirror = mirror_symmetry_shift(smoothed, e, sun_az)
         # Inverse-variance blend across the sun: the fit's sigma there against the mirror estimate's.
@@ -1237,7 +1101,7 @@ def _detect_edge_drawing(img, sun_az, params) -> Detections:
         if len(e) == 0:
             continue
         edges = cv2.dilate(ed.getEdgeImage(), np.ones((3, 3), np.uint8)).astype(np.float32)
-        rho = _ellipse_radius(e, phi[None, :])
+        rho = ellipse_radius(e, phi[None, :])
         support = _sample(edges, e[:, 0:1] + rho * np.cos(phi), e[:, 1:2] + rho * np.sin(phi)) > 127
         e = e / np.array([scale, scale, scale, scale, 1.0])
         found.append(np.column_stack([e, support.mean(axis=1)]))
@@ -1510,7 +1374,7 @@ def read_detections_csv(path) -> Detections:
     path = os.fspath(path)
     rows = read_rows(path, CSV_COLUMNS[:5])
     vals = numbers(path, rows, CSV_COLUMNS, defaults=dict(zip(CSV_COLUMNS[5:], (1.0, 1.0, 1.0, 1.0, 0.1, 1.0))))
-    e, sig = _canonical(vals[:, :5], vals[:, 5:10])
+    e, sig = canonical(vals[:, :5], vals[:, 5:10])
     try:
         return Detections(e, sig, vals[:, 10])
     except ValueError as exc:
