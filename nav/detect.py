@@ -69,6 +69,7 @@ from functools import lru_cache
 
 import cv2
 import numpy as np
+from scipy.ndimage import distance_transform_edt
 from scipy.spatial import cKDTree
 
 from .csvfile import numbers, read_rows
@@ -151,6 +152,11 @@ COARSE_FACTOR = 4
 # Largest learned centre shift along the sun (fraction of the semi-major axis; the shifts measured on
 # rendered rims have a spread of 0.07).
 MAX_SUN_SHIFT = 0.2
+#: Detections are kept where no no-data pixel lies within this many semi-major axes of their centre. On 8 rendered
+#: frames with bands of no-data, 17 of the 62 detections it drops are false (27 %, against 8 % elsewhere): their
+#: rim fits and features read the fill as flat ground. A reach of 1.5 or 1.9 keeps the precision of the rest
+#: (0.918, 0.917 against 0.918; the full frames' detections in the same region: 0.920) and drops more craters.
+NODATA_REACH = 1.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -309,17 +315,48 @@ def frame_density_budget(shape) -> int:
 
 
 def _normalise(image) -> np.ndarray | None:
-    """Float32 image scaled so its 0.5-99.5 % range is [0, 1]; None when empty or constant."""
+    """Float32 image scaled so its 0.5-99.5 % range is [0, 1], its no-data pixels filled; None when empty,
+    without valid pixels or constant (:func:`_prepared`)."""
+    return _prepared(image)[0]
+
+
+def _prepared(image) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """:func:`_normalise` and the mask of the no-data (non-finite) pixels, None where every pixel is valid.
+
+    No-data pixels (a map-projected tile's outside, a mosaic's gaps) take the value of the nearest valid
+    pixel: the fill meets the data without an edge, and it keeps the texture's local contrast, by which the
+    blobs are ranked. A smooth fill (the valid pixels' local mean) lifts the blobs beside it: on rendered
+    frames with bands of no-data, precision 0.907 against 0.918 with this fill.
+    """
     img = as_gray_float(image)
     if img.size == 0 or min(img.shape) < 8:
-        return None
+        return None, None
+    nodata = ~np.isfinite(img)
+    if not nodata.any():
+        nodata = None
+    elif nodata.all():
+        return None, None
+    else:
+        img = img[tuple(distance_transform_edt(nodata, return_distances=False, return_indices=True))]
     sample = img[:: max(1, img.shape[0] // 256), :: max(1, img.shape[1] // 256)]
     lo, hi = np.percentile(sample, [0.5, 99.5])
     if not hi - lo > 1e-6 * max(1.0, abs(float(hi))):
         lo, hi = float(img.min()), float(img.max())
         if not hi - lo > 1e-6 * max(1.0, abs(hi)):
-            return None
-    return ((img - np.float32(lo)) / np.float32(hi - lo)).astype(np.float32)
+            return None, None
+    return ((img - np.float32(lo)) / np.float32(hi - lo)).astype(np.float32), nodata
+
+
+def _clear_of_nodata(e: np.ndarray, nodata: np.ndarray | None) -> np.ndarray:
+    """Which rims ``e`` (N, 5) have no no-data pixel within :data:`NODATA_REACH` semi-major axes of their centre:
+    the rim fit and the features of the others read partly from the fill."""
+    if nodata is None or len(e) == 0:
+        return np.ones(len(e), bool)
+    clearance = distance_transform_edt(~nodata)
+    h, w = nodata.shape
+    u = np.clip(np.rint(e[:, 0]), 0, w - 1).astype(int)
+    v = np.clip(np.rint(e[:, 1]), 0, h - 1).astype(int)
+    return clearance[v, u] > NODATA_REACH * e[:, 2] + 1.0
 
 
 def _gradients(img: np.ndarray, smoothing_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -1127,7 +1164,10 @@ def detect_craters(image, sun_azimuth_deg: float | None = None, *, method: str =
     Parameters
     ----------
     image : array_like, shape (H, W)
-        Grayscale image (uint8, uint16, bool or float); any intensity scale.
+        Grayscale image (uint8, uint16, bool or float); any intensity scale. Non-finite pixels (NaN, inf)
+        are no-data, such as a map-projected tile's outside or a mosaic's gaps: the search sees them filled
+        from the nearest valid pixel, and no crater is reported within :data:`NODATA_REACH` semi-major axes
+        of them.
     sun_azimuth_deg : float or None
         Image-plane direction towards the Sun, deg from +u towards +v (DEVELOPING.md). None: estimated
         from the image (:func:`estimate_sun_azimuth`).
@@ -1143,12 +1183,12 @@ def detect_craters(image, sun_azimuth_deg: float | None = None, *, method: str =
     Returns
     -------
     Detections
-        Empty (never an error) for an empty, tiny or constant image.
+        Empty (never an error) for an empty, tiny or constant image, or one without valid pixels.
 
     Raises
     ------
     ValueError
-        The image is not a 2-D numeric array with finite values, or a parameter is invalid.
+        The image is not a 2-D numeric array, or a parameter is invalid.
 
     Warns
     -----
@@ -1164,11 +1204,12 @@ def detect_craters(image, sun_azimuth_deg: float | None = None, *, method: str =
         params = DetectorParams(**overrides)
     elif overrides:
         params = DetectorParams(**{**params.__dict__, **overrides})
-    img = _normalise(image)
+    img, nodata = _prepared(image)
     if img is None:
         return Detections.empty(sun_azimuth_deg)
     if method == "edge_drawing":
-        return _detect_edge_drawing(img, sun_azimuth_deg, params)
+        det = _detect_edge_drawing(img, sun_azimuth_deg, params)
+        return det.subset(_clear_of_nodata(det.ellipses, nodata))
     density = frame_density_budget(img.shape)
     if img.size > 2 * BUDGET_FRAME_PX and params.max_candidates < density:
         h, w = img.shape
@@ -1176,7 +1217,8 @@ def detect_craters(image, sun_azimuth_deg: float | None = None, *, method: str =
                       f"is the whole image's, and {DetectorParams.max_candidates} suit a 1024 x 1024 frame; about "
                       f"{density} keep a frame's density (more time, and the verifier's doubtful candidates with "
                       f"it), or detect in tiles", RuntimeWarning, stacklevel=2)
-    return _detect_illumination(img, sun_azimuth_deg, params, _checked_verifier(verifier))
+    det = _detect_illumination(img, sun_azimuth_deg, params, _checked_verifier(verifier))
+    return det.subset(_clear_of_nodata(det.ellipses, nodata))
 
 
 def _checked_azimuth(sun_azimuth_deg) -> float | None:
@@ -1289,9 +1331,9 @@ def adapt_verifier(image, centres_xy, diameters, sun_azimuth_deg: float | None =
         raise ValueError(f"match_fraction: expected a number > 0, got {match_fraction!r}")
     params = params or DetectorParams()
     model = _checked_verifier(verifier)
-    img = _normalise(image)
+    img, nodata = _prepared(image)
     if img is None:
-        raise ValueError("image: expected an image with contrast, got an empty or constant one")
+        raise ValueError("image: expected an image with contrast, got an empty, constant or all no-data one")
     sun_az = _checked_azimuth(sun_azimuth_deg)
     sun_az = _estimate_sun(img, params, model) if sun_az is None else sun_az
     if sun_az is None:
@@ -1301,8 +1343,10 @@ def adapt_verifier(image, centres_xy, diameters, sun_azimuth_deg: float | None =
         e, sig, x = _fit_candidates(im, sun_az, p)
         e, sig = corrected_rims(e, sig, x, sun_az, model)
         gate = _gated(im.shape, p, e, sig, x)
-        parts.append(_enlarged(Detections(e[gate], sig[gate], model.probability(x[gate])), f))
-        feats.append(x[gate])
+        det = _enlarged(Detections(e[gate], sig[gate], model.probability(x[gate])), f)
+        clear = _clear_of_nodata(det.ellipses, nodata)
+        parts.append(det.subset(clear))
+        feats.append(x[gate][clear])
     det = _joined(parts)
     feats = np.concatenate(feats) if feats else np.zeros((0, len(FEATURE_NAMES)))
     e = det.ellipses

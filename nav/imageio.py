@@ -2,7 +2,9 @@
 
 The detector takes any 2-D grayscale image: a rendered frame, a real orbiter frame, an 8- or 16-bit
 file, or a float array. Everything that is not such an image is refused here with a one-line
-``ValueError`` naming what is wrong, so that nothing downstream has to handle it.
+``ValueError`` naming what is wrong, so that nothing downstream has to handle it. Non-finite pixels
+(NaN, inf) are kept: they mark no-data, as in a map-projected tile's outside or a mosaic's gaps, and the
+detector leaves them out.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ def as_gray_float(image, name: str = "image") -> np.ndarray:
     Parameters
     ----------
     image : array_like, shape (H, W)
-        Boolean, integer or floating-point values; floats must be finite.
+        Boolean, integer or floating-point values; non-finite floats are no-data pixels.
     name : str
         Parameter name used in error messages.
 
@@ -33,7 +35,7 @@ def as_gray_float(image, name: str = "image") -> np.ndarray:
     Raises
     ------
     ValueError
-        Not an array of numbers, not 2-D, or non-finite values.
+        Not an array of numbers, or not 2-D.
     """
     if image is None:
         raise ValueError(f"{name}: expected a 2-D grayscale array, got None")
@@ -42,10 +44,7 @@ def as_gray_float(image, name: str = "image") -> np.ndarray:
         raise ValueError(f"{name}: expected a numeric (bool, integer or float) array, got dtype {arr.dtype}")
     if arr.ndim != 2:
         raise ValueError(f"{name}: expected a 2-D grayscale array, got shape {arr.shape}")
-    out = arr.astype(np.float32)
-    if not np.all(np.isfinite(out)):
-        raise ValueError(f"{name}: expected finite pixel values, got NaN or inf")
-    return out
+    return arr.astype(np.float32)
 
 
 def read_image(path) -> np.ndarray:

@@ -166,14 +166,56 @@ def test_real_lunar_image_runs_and_finds_plausible_craters():
 
 
 @pytest.mark.parametrize("image", [np.zeros((0, 0)), np.zeros((0, 10)), np.full((64, 64), 7.0),
-                                   np.zeros((64, 64), np.uint8), np.ones((5, 5))])
-def test_empty_constant_or_tiny_images_give_no_detections(image):
+                                   np.zeros((64, 64), np.uint8), np.ones((5, 5)), np.full((64, 64), np.nan),
+                                   np.where(np.eye(64) > 0, 3.0, np.inf)])
+def test_empty_constant_tiny_or_no_data_images_give_no_detections(image):
     det = detect_craters(image)
     assert len(det) == 0 and det.ellipses.shape == (0, 5)
 
 
+def test_no_data_pixels_are_left_out_and_the_craters_beside_them_kept(tmp_path):
+    # A map-projected tile's outside (a diagonal band of NaN), a gap of inf: the craters clear of them are found
+    # as in the whole image, and nothing is reported in or at them.
+    fr = synthetic_frame(512, n_craters=30, diameter_px=(16, 90), sun_elevation_deg=30, sun_azimuth_deg=70, seed=3)
+    yy, xx = np.mgrid[:512, :512]
+    band, gap = np.abs(xx + 0.3 * yy - 330) < 45, (xx - 120) ** 2 + (yy - 400) ** 2 < 50 ** 2
+    img = fr.image.copy()
+    img[band], img[gap] = np.nan, np.inf
+    full = detect_craters(fr.image, fr.sun_azimuth_image_deg)
+    part = detect_craters(img, fr.sun_azimuth_image_deg)
+    from scipy.ndimage import distance_transform_edt
+
+    clearance = distance_transform_edt(~(band | gap))
+    at = lambda e: clearance[np.rint(e[:, 1]).astype(int).clip(0, 511), np.rint(e[:, 0]).astype(int).clip(0, 511)]
+    assert len(part) > 0 and np.all(at(part.ellipses) > part.ellipses[:, 2])
+    clear_truth = fr.ellipses[at(fr.ellipses) > fr.ellipses[:, 2] + 1]
+    r_full, p_full, _ = score(full.ellipses[at(full.ellipses) > full.ellipses[:, 2] + 1], clear_truth, 512)
+    r_part, p_part, _ = score(part.ellipses, clear_truth, 512)
+    assert r_part >= r_full - 0.05 and r_part >= 0.9 and p_part >= 0.95
+    # The same from a file: a float .npy keeps its NaN for the detector.
+    np.save(tmp_path / "tile.npy", img)
+    assert np.isnan(read_image(tmp_path / "tile.npy")).sum() == (band & ~gap).sum()
+
+
+def test_a_crater_cut_by_no_data_is_not_reported():
+    # Its rim fit and features would read the fill as flat ground: on rendered frames with no-data bands, 27 %
+    # of such detections were false. Two of these four rims, cut 0.6 radii from their centre, are still found
+    # without the filter.
+    fr = synthetic_frame(512, n_craters=30, diameter_px=(16, 90), sun_elevation_deg=30, sun_azimuth_deg=70, seed=3)
+    full = detect_craters(fr.image, fr.sun_azimuth_image_deg)
+    for x, y, a in fr.ellipses[np.argsort(-fr.ellipses[:, 2])[:4], :3]:
+        img = fr.image.copy()
+        if x > 256:
+            img[:, int(x + 0.6 * a):] = np.nan
+        else:  # the larger part of the image is kept
+            img[:, :int(x - 0.6 * a) + 1] = np.nan
+        at_it = lambda det: np.hypot(det.ellipses[:, 0] - x, det.ellipses[:, 1] - y) < 0.25 * a
+        part = detect_craters(img, fr.sun_azimuth_image_deg)
+        assert at_it(full).sum() == 1 and not at_it(part).any() and len(part) >= 5
+
+
 @pytest.mark.parametrize("image", [np.zeros((8, 8, 3)), np.array(["a", "b"]), np.zeros((8, 8), complex),
-                                   np.full((16, 16), np.nan), None, [[object()]]])
+                                   None, [[object()]]])
 def test_wrong_arrays_raise_a_clear_error(image):
     with pytest.raises(ValueError, match="image"):
         detect_craters(image)
