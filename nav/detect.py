@@ -428,12 +428,12 @@ def estimate_sun_azimuth(image, *, min_diameter_px: float = 12.0, max_diameter_p
         Azimuth in ``[-180, 180)`` deg; None for an empty or constant image or one without shading
         structure.
     """
-    img = _normalise(image)
+    img, nodata = _prepared(image)
     if img is None:
         return None
     params = DetectorParams(min_diameter_px=min_diameter_px, max_diameter_px=max_diameter_px,
                             smoothing_px=smoothing_px)
-    return _estimate_sun(img, params)
+    return _estimate_sun(img, params, nodata=nodata)
 
 
 def _sun_axis(gx, gy, params, shape) -> float | None:
@@ -485,10 +485,11 @@ def _shading_azimuth(img, det: "Detections") -> float | None:
     return math.degrees(math.atan2(total.imag, total.real))
 
 
-def _estimate_sun(img, params, model=None) -> float | None:
+def _estimate_sun(img, params, model=None, nodata=None) -> float | None:
     small = img
     while min(small.shape) > SUN_ESTIMATE_MAX_PX:
         small = cv2.pyrDown(small)
+        nodata = None if nodata is None else cv2.pyrDown(nodata.astype(np.float32)) > 0
     f = img.shape[0] / small.shape[0]
     # The strongest blobs carry the sign and the refinement; fewer candidates keep this cheap. The mirror
     # blend is left out: the shading of a hill is as symmetric as a bowl's, so it would favour neither sign.
@@ -504,6 +505,8 @@ def _estimate_sun(img, params, model=None) -> float | None:
     best = None
     for az in (axis, axis + 180.0):
         fitted = _fit_candidates(small, az, sp, gradients)
+        # The fill's streaks (:func:`_prepared`) make rims of either sign: only the candidates clear of it count.
+        fitted = tuple(a[_clear_of_nodata(fitted[0], nodata)] for a in fitted)
         # Not the verifier's scores: it never sees a wrong sun in training, and under one it passes hills.
         total = float(np.sum(fitted[2][:, FEATURE_NAMES.index("heuristic_score")]))
         if best is None or total > best[0]:
@@ -661,9 +664,9 @@ def _greedy_nms(centres, sizes, centre_frac, size_ratio) -> np.ndarray:
     return np.array(keep, dtype=int)
 
 
-def _detect_illumination(img, sun_az, params, model=None) -> Detections:
+def _detect_illumination(img, sun_az, params, model=None, nodata=None) -> Detections:
     if sun_az is None:
-        sun_az = _estimate_sun(img, params, model)
+        sun_az = _estimate_sun(img, params, model, nodata)
         if sun_az is None:
             return Detections.empty(None)
     parts = [_enlarged(_verified(im, sun_az, p, *_fit_candidates(im, sun_az, p), model), f)
@@ -1217,7 +1220,7 @@ def detect_craters(image, sun_azimuth_deg: float | None = None, *, method: str =
                       f"is the whole image's, and {DetectorParams.max_candidates} suit a 1024 x 1024 frame; about "
                       f"{density} keep a frame's density (more time, and the verifier's doubtful candidates with "
                       f"it), or detect in tiles", RuntimeWarning, stacklevel=2)
-    det = _detect_illumination(img, sun_azimuth_deg, params, _checked_verifier(verifier))
+    det = _detect_illumination(img, sun_azimuth_deg, params, _checked_verifier(verifier), nodata)
     return det.subset(_clear_of_nodata(det.ellipses, nodata))
 
 
@@ -1335,7 +1338,7 @@ def adapt_verifier(image, centres_xy, diameters, sun_azimuth_deg: float | None =
     if img is None:
         raise ValueError("image: expected an image with contrast, got an empty, constant or all no-data one")
     sun_az = _checked_azimuth(sun_azimuth_deg)
-    sun_az = _estimate_sun(img, params, model) if sun_az is None else sun_az
+    sun_az = _estimate_sun(img, params, model, nodata) if sun_az is None else sun_az
     if sun_az is None:
         raise ValueError("image: no crater shading to estimate the sun azimuth from; give sun_azimuth_deg")
     parts, feats = [], []

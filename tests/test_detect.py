@@ -197,6 +197,18 @@ def test_no_data_pixels_are_left_out_and_the_craters_beside_them_kept(tmp_path):
     assert np.isnan(read_image(tmp_path / "tile.npy")).sum() == (band & ~gap).sum()
 
 
+@pytest.mark.parametrize("k", [5, 8, 10, 11])
+def test_the_sun_is_estimated_beside_a_large_no_data_region(k):
+    # Half the frame no-data: the nearest-pixel fill's streaks made rims under either sun, and these four
+    # estimates came out 120-175 deg off before only the candidates clear of the fill took part.
+    fr = synthetic_frame(512, n_craters=30, diameter_px=(16, 90), sun_elevation_deg=20 + 4 * k, sun_azimuth_deg=30 * k,
+                         noise=0.015, roughness=0.06, seed=200 + k)
+    img = fr.image.copy()
+    img[:, 256:] = np.nan
+    diff = (estimate_sun_azimuth(img) - fr.sun_azimuth_image_deg + 180) % 360 - 180
+    assert abs(diff) < 10
+
+
 def test_a_crater_cut_by_no_data_is_not_reported():
     # Its rim fit and features would read the fill as flat ground: on rendered frames with no-data bands, 27 %
     # of such detections were false. Two of these four rims, cut 0.6 radii from their centre, are still found
