@@ -742,6 +742,11 @@ def _success(det, sig, index, K, pose, params, d_idx, c_idx, c2, reason, mode, s
 
 # --------------------------------------------------------------------------------------- prior mode
 
+#: Gated pairs per gated detection up to which prior mode verifies the one-to-one assignment of all of them
+#: first (:func:`_identify_prior`): 1.2 on bench_identify's synthetic frames (35 ms a frame that way, 44 ms
+#: the other), 8.4 on a rendered descent frame at a prior of 50 m and 1 deg (66 ms against 87 ms).
+PRIOR_UNAMBIGUOUS_PAIRS = 2.0
+
 
 def _prior_parts(prior):
     if isinstance(prior, PosePrior):
@@ -783,29 +788,30 @@ def _prior_predictions(index, K, R, t, P, params):
     return rows[ok], E0[ok], S_all[ok][:, :4, :4], ""
 
 
-def _prior_pairs(det, sig, predictions, params, min_semi_major: float = 0.0, common_shift: bool = False):
-    """Detection/catalogue pairs among ``predictions`` (:func:`_prior_predictions`): every rim of semi-major
-    axis >= ``min_semi_major`` (and half the smallest detection), gated by the 4-D chi-square of centre and
-    axes against detection plus prediction covariance, with ``common_shift`` only those near the image
-    offset most of them agree on, assigned one to one by Gaussian angle.
-    ``(d_idx, c_idx, reason)``; the indices are None (and ``reason`` says why) where there are none."""
+def _prior_gated(det, sig, predictions, params, min_semi_major: float = 0.0):
+    """The detection/catalogue pairs among ``predictions`` (:func:`_prior_predictions`) that pass the prior's
+    gate: every rim of semi-major axis >= ``min_semi_major`` (and half the smallest detection), gated by the 4-D
+    chi-square of centre and axes against detection plus prediction covariance. ``(di, rows, E0, cj, reason)``:
+    detection indices, the rims' catalogue rows and predicted ellipses, and the pairs' rim indices; None (and
+    ``reason`` says why) where there are none."""
     rows, E0, S_pred, reason = predictions
     if rows is None:
-        return None, None, reason
+        return None, None, None, None, reason
     # Drop rims below half the smallest detection: no detector reports them, and they are most rims.
     ok = E0[:, 2] >= max(0.5 * float(det.ellipses[:, 2].min()), min_semi_major)
     rows, E0, S_pred = rows[ok], E0[ok], S_pred[ok]
     if len(rows) == 0:
-        return None, None, "no detectable catalogue rim projects into the image at the prior pose"
+        return None, None, None, None, "no detectable catalogue rim projects into the image at the prior pose"
     m = det.ellipses
     gate = chi2.ppf(1.0 - params.prior_alpha, 4)
     # Candidate pairs by centre distance first (the gate's centre extent), then the full 4-D test.
     reach = np.sqrt(gate * (S_pred[:, 0, 0] + S_pred[:, 1, 1] + float(np.max(sig[:, :2] ** 2)) * 2))
-    near = cKDTree(m[:, :2]).query_ball_point(E0[:, :2], reach)
-    cj = np.repeat(np.arange(len(rows)), [len(v) for v in near])
-    di = np.fromiter((j for v in near for j in v), dtype=int, count=len(cj))
+    near = cKDTree(E0[:, :2]).sparse_distance_matrix(cKDTree(m[:, :2]), float(reach.max()), output_type="ndarray")
+    near = near[near["v"] <= reach[near["i"]]]
+    near = near[np.lexsort((near["j"], near["i"]))]  # by rim, then detection: the offset vote's ties fall alike
+    cj, di = near["i"].astype(int), near["j"].astype(int)
     if len(di) == 0:
-        return None, None, "no detection falls within the prior's predicted rims"
+        return None, None, None, None, "no detection falls within the prior's predicted rims"
     S = S_pred[cj] + np.eye(4) * (sig[di, :4] ** 2)[:, None, :]
     Sinv = np.linalg.inv(S)
     # Both axis readings of a detection; the gate uses the closer one.
@@ -814,8 +820,15 @@ def _prior_pairs(det, sig, predictions, params, min_semi_major: float = 0.0, com
     q = np.minimum(np.einsum("ni,nij,nj->n", dlt, Sinv, dlt), np.einsum("ni,nij,nj->n", dlt_sw, Sinv, dlt_sw))
     keep = q <= gate
     if not np.any(keep):
-        return None, None, "no detection falls within the prior's predicted rims"
-    di, cj = di[keep], cj[keep]
+        return None, None, None, None, "no detection falls within the prior's predicted rims"
+    return di[keep], rows, E0, cj[keep], ""
+
+
+def _prior_assigned(det, gated, params, common_shift: bool = False):
+    """The pairs of :func:`_prior_gated` assigned one to one by Gaussian angle, with ``common_shift`` only those
+    near the image offset most of them agree on: ``(d_idx, c_idx)``, detection indices and catalogue rows."""
+    di, rows, E0, cj, _ = gated
+    m = det.ellipses
     if common_shift:
         # A prior's error moves the predicted rims nearly together: the right pairs share one image offset,
         # the wrong ones scatter. Keep the pairs near the offset that most pairs agree on, within twice the
@@ -829,46 +842,62 @@ def _prior_pairs(det, sig, predictions, params, min_semi_major: float = 0.0, com
     cost[di, cj] = _gaussian_angle(m[di], E0[cj])
     di, ci = linear_sum_assignment(cost)
     keep = cost[di, ci] < 1e6
-    return di[keep], rows[ci[keep]], ""
+    return di[keep], rows[ci[keep]]
+
+
+def _prior_pairs(det, sig, predictions, params, min_semi_major: float = 0.0):
+    """:func:`_prior_gated` and :func:`_prior_assigned` in one: ``(d_idx, c_idx, reason)``, the indices None (and
+    ``reason`` saying why) where no pair passes the gate."""
+    gated = _prior_gated(det, sig, predictions, params, min_semi_major)
+    if gated[0] is None:
+        return None, None, gated[-1]
+    return (*_prior_assigned(det, gated, params), "")
 
 
 def _identify_prior(det, sig, index, K, prior, params):
-    """Matches at the prior pose, verified; robustly from the pairs that agree on one image offset, then
-    coarse to fine, where that fails.
+    """Matches at the prior pose, verified: all the gated pairs assigned one to one, and the pairs that agree on
+    one image offset, in the order that suits the gate's ambiguity; then coarse to fine, where both fail.
 
     A loose prior gates each small rim with several detections (small craters are dense), and a pose solved
     from such pairs can settle on a few consistent wrong ones, which the guards then refuse. Where the
     detections hold many rims the map does not (a rendered frame's small and degraded craters), most gated
     pairs are wrong. But a prior's error moves all predicted rims by nearly the same image offset: the pairs
     near the offset most pairs agree on are mostly right, and the pose from their centres by RANSAC is grown
-    as a lost-in-space hypothesis is (:func:`_grow_converged`) and verified the same way. The large rims are
-    few and distinct: where that fails too, the pairs of rims of at least ``params.big_rim_px`` (and twice the
-    smallest detection) are verified alone, and all rims are matched again at the pose they give, whose
-    covariance is far tighter than the prior's.
+    as a lost-in-space hypothesis is (:func:`_grow_converged`) and verified the same way. Where the gated
+    detections have at most :data:`PRIOR_UNAMBIGUOUS_PAIRS` pairs each, the one-to-one assignment of all of them
+    is tried first: it is nearly unique, and its verification the quicker. Where both fail, the pairs of rims of
+    at least ``params.big_rim_px`` (and twice the smallest detection) are verified alone: the large rims are few
+    and distinct, and all rims are matched again at the pose they give, whose covariance is far tighter than
+    the prior's.
     """
     R, t, P = _prior_parts(prior)
     predicted = _prior_predictions(index, K, R, t, P, params)
-    d_idx, c_idx, reason = _prior_pairs(det, sig, predicted, params)
-    if d_idx is None:
-        return _failure("no_hypothesis", reason, "prior")
+    gated = _prior_gated(det, sig, predicted, params)
+    if gated[0] is None:
+        return _failure("no_hypothesis", gated[-1], "prior")
+    d_idx, c_idx = _prior_assigned(det, gated, params)
     if len(d_idx) < params.min_matches_prior:
         return _failure("too_few_detections", f"{len(d_idx)} detections pass the prior gate, fewer than "
                         f"{params.min_matches_prior}", "prior")
-    result = _verified_prior(det, sig, index, K, d_idx, c_idx, (R, t), params)
-    if result.ok:
-        return result
-    grown = _grown_prior(det, sig, index, K, predicted, params)
-    if grown is not None and grown.ok:
-        return grown
+    assigned = lambda: _verified_prior(det, sig, index, K, d_idx, c_idx, (R, t), params)
+    grown = lambda: _grown_prior(det, sig, index, K, gated, params)
+    unambiguous = len(gated[0]) <= PRIOR_UNAMBIGUOUS_PAIRS * len(np.unique(gated[0]))
+    failure = None  # the assignment's, which says why
+    for attempt in (assigned, grown) if unambiguous else (grown, assigned):
+        found = attempt()
+        if found is not None and found.ok:
+            return found
+        if attempt is assigned:
+            failure = found
     fine = _coarse_to_fine_prior(det, sig, index, K, R, t, predicted, len(d_idx), params)
-    return fine if fine is not None and fine.ok else result
+    return fine if fine is not None and fine.ok else failure
 
 
-def _grown_prior(det, sig, index, K, predicted, params):
-    """The pairs among the rims ``predicted`` at the prior pose that agree on one image offset, posed by RANSAC
+def _grown_prior(det, sig, index, K, gated, params):
+    """The pairs that pass the prior's gate (:func:`_prior_gated`) and agree on one image offset, posed by RANSAC
     on their centres, grown and verified (:func:`_identify_prior`); None where there are too few or no pose."""
-    d_idx, c_idx, _ = _prior_pairs(det, sig, predicted, params, common_shift=True)
-    if d_idx is None or len(d_idx) < params.min_matches_prior:
+    d_idx, c_idx = _prior_assigned(det, gated, params, common_shift=True)
+    if len(d_idx) < params.min_matches_prior:
         return None
     robust = _robust_centre_pose(det, index.catalogue, K, d_idx, c_idx, params.gate_px)
     if robust is None:
