@@ -743,8 +743,8 @@ def _success(det, sig, index, K, pose, params, d_idx, c_idx, c2, reason, mode, s
 # --------------------------------------------------------------------------------------- prior mode
 
 #: Gated pairs per gated detection up to which prior mode verifies the one-to-one assignment of all of them
-#: first (:func:`_identify_prior`): 1.2 on bench_identify's synthetic frames (35 ms a frame that way, 44 ms
-#: the other), 8.4 on a rendered descent frame at a prior of 50 m and 1 deg (66 ms against 87 ms).
+#: first (:func:`_identify_prior`): 1.2 on bench_identify's synthetic frames (35 ms a frame that way, 45 ms
+#: the other), 8.4 on a rendered descent frame at a prior of 50 m and 1 deg (70 ms the other way, 91 ms this).
 PRIOR_UNAMBIGUOUS_PAIRS = 2.0
 
 
