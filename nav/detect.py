@@ -58,10 +58,8 @@ References
 
 from __future__ import annotations
 
-import csv
 import math
 import os
-import uuid
 import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
@@ -72,7 +70,7 @@ import numpy as np
 from scipy.ndimage import distance_transform_edt
 from scipy.spatial import cKDTree
 
-from .csvfile import numbers, read_rows
+from .detections import Detections
 from .ellipse_fit import (canonical, conics_to_ellipses, ellipse_radius, fit_conics_direct, geometric_fit,
                           peak_offsets, radial_residuals)
 from .imageio import as_gray_float, read_image
@@ -94,15 +92,11 @@ __all__ = [
     "frame_density_budget",
     "mirror_symmetry_shift",
     "FEATURE_NAMES",
-    "write_detections_csv",
-    "read_detections_csv",
-    "read_labels_csv",
     "read_image",
     "METHODS",
 ]
 
 METHODS = ("illumination", "edge_drawing")
-CSV_COLUMNS = ("x", "y", "a", "b", "theta", "sigma_x", "sigma_y", "sigma_a", "sigma_b", "sigma_theta", "score")
 
 # Scale selection of the DoG of -dI/ds: measured on synthetic bowls, the response peaks at sigma ~ 0.4 a.
 SIGMA_PER_SEMI_AXIS = 0.4
@@ -157,62 +151,6 @@ MAX_SUN_SHIFT = 0.2
 #: rim fits and features read the fill as flat ground. A reach of 1.5 or 1.9 keeps the precision of the rest
 #: (0.918, 0.917 against 0.918; the full frames' detections in the same region: 0.920) and drops more craters.
 NODATA_REACH = 1.0
-
-
-@dataclass(frozen=True, eq=False)
-class Detections:
-    """Detected crater rims in one image.
-
-    Attributes
-    ----------
-    ellipses : ndarray, shape (N, 5)
-        ``(x, y, a, b, theta)``: centre (px), semi-axes ``a >= b`` (px), major-axis angle (rad) from +u
-        towards +v in ``[-pi/2, pi/2)``.
-    sigma : ndarray, shape (N, 5)
-        1-sigma uncertainties of the same parameters (px, px, px, px, rad).
-    score : ndarray, shape (N,)
-        Confidence in [0, 1]; higher is more crater-like.
-    sun_azimuth_deg : float or None
-        Image-plane direction towards the Sun (deg from +u towards +v), as given or as estimated;
-        None where there was nothing to estimate it from (an empty or constant image).
-    """
-
-    ellipses: np.ndarray
-    sigma: np.ndarray
-    score: np.ndarray
-    sun_azimuth_deg: float | None = None
-
-    def __post_init__(self):
-        e = np.asarray(self.ellipses, dtype=float).reshape(-1, 5)
-        s = np.asarray(self.sigma, dtype=float).reshape(-1, 5)
-        c = np.asarray(self.score, dtype=float).reshape(-1)
-        if s.shape != e.shape or c.shape != (e.shape[0],):
-            raise ValueError(f"sigma, score: expected shapes {e.shape} and ({e.shape[0]},), got {s.shape} and {c.shape}")
-        if not (np.all(np.isfinite(e)) and np.all(np.isfinite(s)) and np.all(np.isfinite(c))):
-            raise ValueError("ellipses, sigma, score: expected finite values, got NaN or inf")
-        if np.any(e[:, 3] <= 0) or np.any(e[:, 2] < e[:, 3]):
-            raise ValueError("ellipses: expected semi-axes a >= b > 0")
-        if np.any(s < 0):
-            raise ValueError("sigma: expected non-negative uncertainties")
-        if self.sun_azimuth_deg is not None and not math.isfinite(self.sun_azimuth_deg):
-            raise ValueError(f"sun_azimuth_deg: expected a finite angle or None, got {self.sun_azimuth_deg!r}")
-        for name, arr in (("ellipses", e), ("sigma", s), ("score", c)):
-            arr = np.array(arr)
-            arr.setflags(write=False)
-            object.__setattr__(self, name, arr)
-
-    def __len__(self) -> int:
-        return int(self.ellipses.shape[0])
-
-    @classmethod
-    def empty(cls, sun_azimuth_deg: float | None = None) -> "Detections":
-        """No detections."""
-        return cls(np.zeros((0, 5)), np.zeros((0, 5)), np.zeros(0), sun_azimuth_deg)
-
-    def subset(self, index) -> "Detections":
-        """The detections at ``index`` (integer positions or a boolean mask)."""
-        index = np.asarray(index)
-        return Detections(self.ellipses[index], self.sigma[index], self.score[index], self.sun_azimuth_deg)
 
 
 @dataclass(frozen=True)
@@ -1376,80 +1314,3 @@ def rescale_rims(detections: Detections, scale: float) -> Detections:
     e[:, 2:4] *= scale
     sig[:, 2:4] *= scale
     return Detections(e, sig, detections.score, detections.sun_azimuth_deg)
-
-
-# --------------------------------------------------------------------------- files
-
-
-def write_detections_csv(path, detections: Detections) -> None:
-    """Write detections as CSV (columns x,y,a,b,theta, their sigma_*, score), atomically."""
-    if not isinstance(detections, Detections):
-        raise ValueError(f"detections: expected a Detections, got {type(detections).__name__}")
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    if os.path.isdir(path):
-        raise ValueError(f"path: expected a file name, got the folder {path!r}")
-    if not os.path.isdir(folder):
-        raise ValueError(f"path: expected a file in an existing folder, {folder!r} does not exist")
-    # A fresh name opened exclusively: the file gets the umask's mode, not mkstemp's 0600.
-    tmp = os.path.join(folder, f".detections-{os.getpid()}-{uuid.uuid4().hex}.csv.tmp")
-    try:
-        with open(tmp, "x", newline="") as fh:
-            wr = csv.writer(fh)
-            wr.writerow(CSV_COLUMNS)
-            for e, s, c in zip(detections.ellipses, detections.sigma, detections.score):
-                wr.writerow([repr(float(v)) for v in (*e, *s, c)])
-        os.replace(tmp, path)
-    except BaseException as exc:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        if isinstance(exc, OSError):
-            # Name the file asked for, not the temporary one.
-            raise OSError(f"{path}: cannot write the detections ({exc.strerror or exc})") from exc
-        raise
-
-
-def read_detections_csv(path) -> Detections:
-    """Read a detections CSV; only x,y,a,b,theta are required (missing sigmas read as 1 px / 0.1 rad,
-    a missing score as 1). The sun azimuth is not stored and reads as None.
-
-    Raises
-    ------
-    ValueError
-        Naming the file and the missing column or the bad value.
-    """
-    path = os.fspath(path)
-    rows = read_rows(path, CSV_COLUMNS[:5])
-    vals = numbers(path, rows, CSV_COLUMNS, defaults=dict(zip(CSV_COLUMNS[5:], (1.0, 1.0, 1.0, 1.0, 0.1, 1.0))))
-    e, sig = canonical(vals[:, :5], vals[:, 5:10])
-    try:
-        return Detections(e, sig, vals[:, 10])
-    except ValueError as exc:
-        raise ValueError(f"{path}: {exc}") from None
-
-
-def read_labels_csv(path) -> tuple[np.ndarray, np.ndarray]:
-    """Read labelled craters (for :func:`adapt_verifier`): a CSV with columns ``x``, ``y`` (centre, px) and
-    ``diameter`` (px); other columns are ignored.
-
-    Returns
-    -------
-    centres_xy : ndarray, shape (M, 2)
-    diameters : ndarray, shape (M,)
-
-    Raises
-    ------
-    ValueError
-        Naming the file and the missing column, or the row and column of a value that is not a finite
-        number (a diameter must be > 0).
-    """
-    path = os.fspath(path)
-    columns = ("x", "y", "diameter")
-    rows = read_rows(path, columns)
-    vals = numbers(path, rows, columns)
-    bad = ~np.isfinite(vals) | ((vals <= 0) & (np.arange(3) == 2))
-    if bad.any():
-        i, j = np.argwhere(bad)[0]
-        raise ValueError(f"{path}: row {i + 2}, column {columns[j]}: expected a finite number"
-                         f"{' > 0' if j == 2 else ''}, got {rows[i][columns[j]]!r}")
-    return vals[:, :2], vals[:, 2]

@@ -52,7 +52,7 @@ from scipy.stats import chi2, poisson
 from .catalogue import Catalogue
 from .conics import ellipse_to_conic, rim_ellipses, rim_plane_bases, rims_seen_from_above, shrunk_shapes
 from .crlb import perturbed_poses
-from .detect import Detections
+from .detections import Detections
 from .invariants import DESCRIPTOR_SIZE, cyclic_descriptors, cyclic_rotations, ordered_triads, triad_descriptors
 from .pose import PoseEstimate, estimate_pose, solve_pnp_centres
 from .types import intrinsic_matrix, wrap_angle

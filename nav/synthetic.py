@@ -23,7 +23,8 @@ import numpy as np
 
 from .catalogue import Catalogue
 from .conics import project_crater_ellipses
-from .detect import Detections, image_sun_azimuth_deg
+from .detect import image_sun_azimuth_deg
+from .detections import Detections
 
 __all__ = ["SyntheticFrame", "synthetic_frame", "sun_direction", "nadir_pose", "synthetic_catalogue",
            "synthetic_detections"]

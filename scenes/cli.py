@@ -131,7 +131,8 @@ def _detector_options(parser, min_score: bool = True) -> None:
 
 
 def _cmd_detect(args) -> int:
-    from craternav.nav.detect import read_image, rescale_rims, write_detections_csv
+    from craternav.nav.detect import read_image, rescale_rims
+    from craternav.nav.detections import write_detections_csv
 
     detections = _detections(args, read_image(args.image))
     if args.rim_scale != 1.0:
@@ -144,7 +145,8 @@ def _cmd_detect(args) -> int:
 
 
 def _cmd_adapt(args) -> int:
-    from craternav.nav.detect import DetectorParams, adapt_verifier, read_image, read_labels_csv
+    from craternav.nav.detect import DetectorParams, adapt_verifier, read_image
+    from craternav.nav.detections import read_labels_csv
     from craternav.nav.verifier import save_verifier
 
     image = read_image(args.image)

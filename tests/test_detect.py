@@ -8,19 +8,16 @@ import pytest
 from scipy.optimize import linear_sum_assignment
 
 from craternav.nav.detect import (
-    Detections,
     adapt_verifier,
     DetectorParams,
     detect_craters,
     estimate_sun_azimuth,
     image_sun_azimuth_deg,
     mirror_symmetry_shift,
-    read_detections_csv,
-    read_labels_csv,
     rescale_rims,
     rim_scale_from_labels,
-    write_detections_csv,
 )
+from craternav.nav.detections import Detections, read_detections_csv, read_labels_csv, write_detections_csv
 from craternav.nav.imageio import read_image
 from craternav.nav.synthetic import nadir_pose, sun_direction, synthetic_frame
 

@@ -8,7 +8,7 @@ import pytest
 from craternav.nav.catalogue import Catalogue
 from craternav.nav.conics import ellipse_to_conic, shrunk_shapes
 from craternav.nav.crlb import rotation_angle
-from craternav.nav.detect import Detections
+from craternav.nav.detections import Detections
 from craternav.nav.identify import (
     CatalogueIndex,
     IdentifyParams,

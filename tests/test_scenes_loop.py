@@ -314,7 +314,7 @@ def test_cli_navigate_poses_an_image_against_a_catalogue(tmp_path, capsys):
 
 
 def test_cli_detect_rim_scale(tmp_path):
-    from craternav.nav.detect import read_detections_csv
+    from craternav.nav.detections import read_detections_csv
     from craternav.nav.synthetic import synthetic_frame
 
     fr = synthetic_frame(256, n_craters=8, diameter_px=(20, 60), sun_elevation_deg=30, sun_azimuth_deg=40, seed=1)
@@ -331,7 +331,8 @@ def test_cli_detect_rim_scale(tmp_path):
 
 
 def test_cli_adapt_then_detect_with_the_adapted_verifier(tmp_path, capsys):
-    from craternav.nav.detect import DetectorParams, adapt_verifier, detect_craters, read_detections_csv
+    from craternav.nav.detect import DetectorParams, adapt_verifier, detect_craters
+    from craternav.nav.detections import read_detections_csv
     from craternav.nav.synthetic import synthetic_frame
 
     fr = synthetic_frame(256, n_craters=8, diameter_px=(20, 60), sun_elevation_deg=30, sun_azimuth_deg=40, seed=1)
