@@ -276,7 +276,10 @@ def _prepared(image) -> tuple[np.ndarray | None, np.ndarray | None]:
         return None, None
     else:
         img = img[tuple(distance_transform_edt(nodata, return_distances=False, return_indices=True))]
-    sample = img[:: max(1, img.shape[0] // 256), :: max(1, img.shape[1] // 256)]
+    step = (slice(None, None, max(1, img.shape[0] // 256)), slice(None, None, max(1, img.shape[1] // 256)))
+    sample = img[step] if nodata is None else img[step][~nodata[step]]
+    if sample.size == 0:  # the valid pixels all lie between the samples
+        sample = img[~nodata]
     lo, hi = np.percentile(sample, [0.5, 99.5])
     if not hi - lo > 1e-6 * max(1.0, abs(float(hi))):
         lo, hi = float(img.min()), float(img.max())
