@@ -131,17 +131,43 @@ def _detector_options(parser, min_score: bool = True) -> None:
 
 
 def _cmd_detect(args) -> int:
+    from tqdm import tqdm
+
     from craternav.nav.detect import read_image, rescale_rims
     from craternav.nav.detections import write_detections_csv
 
-    detections = _detections(args, read_image(args.image))
-    if args.rim_scale != 1.0:
-        detections = rescale_rims(detections, args.rim_scale)
-    # As the other commands' --out folders: created where missing.
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    write_detections_csv(args.out, detections)
-    print(f"{len(detections.ellipses)} craters -> {args.out}")
+    outs = _detection_outputs(args.image, args.out)
+    # One image at a time, in order: the detector's model and threads stay loaded across them, and every CSV
+    # written is whole (a bad image stops the command there, and read_image's error names it).
+    for image, out in tqdm(list(zip(args.image, outs)), desc="detect", unit="image", disable=len(outs) == 1):
+        detections = _detections(args, read_image(image))
+        if args.rim_scale != 1.0:
+            detections = rescale_rims(detections, args.rim_scale)
+        # As the other commands' --out folders: created where missing.
+        out.parent.mkdir(parents=True, exist_ok=True)
+        write_detections_csv(out, detections)
+        if len(outs) == 1:
+            print(f"{len(detections.ellipses)} craters -> {out}")
+    if len(outs) > 1:
+        print(f"{len(outs)} images -> {args.out}/")
     return 0
+
+
+def _detection_outputs(images: list[Path], out: Path) -> list[Path]:
+    """Where ``craternav detect`` writes each image's craters: ``out`` itself for one image, ``out/STEM.csv``
+    for several (a folder, whose names must then differ)."""
+    if len(images) == 1:
+        return [out]
+    if out.suffix.lower() == ".csv" or out.is_file():
+        raise ValueError(f"--out: expected a folder for {len(images)} images, got the file name {str(out)!r}")
+    outs = [out / f"{image.stem}.csv" for image in images]
+    seen: dict[Path, Path] = {}
+    for image, o in zip(images, outs):
+        if o in seen:
+            raise ValueError(f"{image}: its CSV would overwrite that of {seen[o]} ({o.name}); give images of "
+                             f"different names")
+        seen[o] = image
+    return outs
 
 
 def _cmd_adapt(args) -> int:
@@ -294,9 +320,11 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("dir", type=Path, metavar="DIR")
     r.set_defaults(fn=_cmd_report)
 
-    det = sub.add_parser("detect", help="find craters in a grayscale image")
-    det.add_argument("image", type=Path, metavar="IMAGE")
-    det.add_argument("--out", type=Path, required=True, metavar="FILE.csv")
+    det = sub.add_parser("detect", help="find craters in grayscale images",
+                         description="Find the craters of IMAGE and write them to FILE.csv; with several images, "
+                                     "--out is a folder that gets one STEM.csv per image.")
+    det.add_argument("image", type=Path, nargs="+", metavar="IMAGE")
+    det.add_argument("--out", type=Path, required=True, metavar="FILE.csv|DIR")
     _detector_options(det)
     det.add_argument("--method", choices=["illumination", "edge_drawing"], default="illumination")
     det.add_argument("--rim-scale", type=_positive_float, default=1.0, metavar="FACTOR",

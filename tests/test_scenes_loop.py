@@ -330,6 +330,36 @@ def test_cli_detect_rim_scale(tmp_path):
     assert main([*args, "--out", str(tmp_path / "c.csv"), "--rim-scale", "-1"]) == 2
 
 
+def test_cli_detect_several_images_into_a_folder(tmp_path, capsys):
+    from craternav.nav.detect import detect_craters
+    from craternav.nav.detections import read_detections_csv
+    from craternav.nav.synthetic import synthetic_frame
+
+    frames = [synthetic_frame(256, n_craters=8, diameter_px=(20, 60), sun_elevation_deg=30, sun_azimuth_deg=40,
+                              seed=s) for s in (1, 2)]
+    for k, fr in enumerate(frames):
+        cv2.imwrite(str(tmp_path / f"f{k}.png"), (fr.image * 65535).astype(np.uint16))
+    images = [str(tmp_path / "f0.png"), str(tmp_path / "f1.png")]
+    sun = ["--sun-azimuth", str(frames[0].sun_azimuth_image_deg)]
+    assert main(["detect", *images, *sun, "--out", str(tmp_path / "out")]) == 0
+    for k in range(2):
+        got = read_detections_csv(tmp_path / "out" / f"f{k}.csv")
+        alone = detect_craters(cv2.imread(images[k], cv2.IMREAD_UNCHANGED), frames[0].sun_azimuth_image_deg)
+        assert len(got) >= 4
+        np.testing.assert_allclose(got.ellipses, alone.ellipses)
+    capsys.readouterr()
+    # A file name for several images, two images of one name, a bad image: one line naming it, status 2.
+    (tmp_path / "b").mkdir()
+    (tmp_path / "b" / "f0.png").write_bytes((tmp_path / "f0.png").read_bytes())
+    (tmp_path / "junk.png").write_text("not an image")
+    for extra, out, word in (([], "d.csv", "folder"), ([str(tmp_path / "b" / "f0.png")], "o2", "f0.png"),
+                             ([str(tmp_path / "junk.png")], "o3", "junk.png")):
+        assert main(["detect", *images, *extra, *sun, "--out", str(tmp_path / out)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()[-1]
+        assert err.startswith("craternav: error: ") and word in err
+    assert not (tmp_path / "d.csv").exists() and not (tmp_path / "o2").exists()
+
+
 def test_cli_adapt_then_detect_with_the_adapted_verifier(tmp_path, capsys):
     from craternav.nav.detect import DetectorParams, adapt_verifier, detect_craters
     from craternav.nav.detections import read_detections_csv
