@@ -147,9 +147,9 @@ COARSE_FACTOR = 4
 # rendered rims have a spread of 0.07).
 MAX_SUN_SHIFT = 0.2
 #: Detections are kept where no no-data pixel lies within this many semi-major axes of their centre. On 8 rendered
-#: frames with bands of no-data, 17 of the 62 detections it drops are false (27 %, against 8 % elsewhere): their
+#: frames with bands of no-data, 15 of the 61 detections it drops are false (25 %, against 8 % elsewhere): their
 #: rim fits and features read the fill as flat ground. A reach of 1.5 or 1.9 keeps the precision of the rest
-#: (0.918, 0.917 against 0.918; the full frames' detections in the same region: 0.920) and drops more craters.
+#: (0.919, 0.917 against 0.918; the full frames' detections in the same region: 0.920) and drops more craters.
 NODATA_REACH = 1.0
 
 

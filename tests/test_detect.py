@@ -207,7 +207,7 @@ def test_the_sun_is_estimated_beside_a_large_no_data_region(k):
 
 
 def test_a_crater_cut_by_no_data_is_not_reported():
-    # Its rim fit and features would read the fill as flat ground: on rendered frames with no-data bands, 27 %
+    # Its rim fit and features would read the fill as flat ground: on rendered frames with no-data bands, 25 %
     # of such detections were false. Two of these four rims, cut 0.6 radii from their centre, are still found
     # without the filter.
     fr = synthetic_frame(512, n_craters=30, diameter_px=(16, 90), sun_elevation_deg=30, sun_azimuth_deg=70, seed=3)
