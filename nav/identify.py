@@ -744,7 +744,7 @@ def _success(det, sig, index, K, pose, params, d_idx, c_idx, c2, reason, mode, s
 
 #: Gated pairs per gated detection up to which prior mode verifies the one-to-one assignment of all of them
 #: first (:func:`_identify_prior`): 1.2 on bench_identify's synthetic frames (35 ms a frame that way, 45 ms
-#: the other), 8.4 on a rendered descent frame at a prior of 50 m and 1 deg (70 ms the other way, 91 ms this).
+#: the other), 8.4 on a rendered descent frame at a prior of 50 m and 1 deg (66 ms the other way, 91 ms this).
 PRIOR_UNAMBIGUOUS_PAIRS = 2.0
 
 
@@ -875,22 +875,25 @@ def _identify_prior(det, sig, index, K, prior, params):
     gated = _prior_gated(det, sig, predicted, params)
     if gated[0] is None:
         return _failure("no_hypothesis", gated[-1], "prior")
+    unambiguous = len(gated[0]) <= PRIOR_UNAMBIGUOUS_PAIRS * len(np.unique(gated[0]))
+    if not unambiguous:
+        grown = _grown_prior(det, sig, index, K, gated, params)
+        if grown is not None and grown.ok:
+            return grown
+    # Checked after the offset-agreeing pairs, which are a subset of these: where these are too few, so were they.
     d_idx, c_idx = _prior_assigned(det, gated, params)
     if len(d_idx) < params.min_matches_prior:
         return _failure("too_few_detections", f"{len(d_idx)} detections pass the prior gate, fewer than "
                         f"{params.min_matches_prior}", "prior")
-    assigned = lambda: _verified_prior(det, sig, index, K, d_idx, c_idx, (R, t), params)
-    grown = lambda: _grown_prior(det, sig, index, K, gated, params)
-    unambiguous = len(gated[0]) <= PRIOR_UNAMBIGUOUS_PAIRS * len(np.unique(gated[0]))
-    failure = None  # the assignment's, which says why
-    for attempt in (assigned, grown) if unambiguous else (grown, assigned):
-        found = attempt()
-        if found is not None and found.ok:
-            return found
-        if attempt is assigned:
-            failure = found
+    result = _verified_prior(det, sig, index, K, d_idx, c_idx, (R, t), params)
+    if result.ok:
+        return result
+    if unambiguous:
+        grown = _grown_prior(det, sig, index, K, gated, params)
+        if grown is not None and grown.ok:
+            return grown
     fine = _coarse_to_fine_prior(det, sig, index, K, R, t, predicted, len(d_idx), params)
-    return fine if fine is not None and fine.ok else failure
+    return fine if fine is not None and fine.ok else result
 
 
 def _grown_prior(det, sig, index, K, gated, params):
