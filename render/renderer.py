@@ -58,6 +58,40 @@ class RenderResult:
     normals: np.ndarray
 
 
+def vertex_normals(vertices, faces) -> np.ndarray:
+    """Unit vertex normals (V, 3) float32 of a triangle mesh: the mean of the adjacent faces' normals, each
+    weighted by the face's angle at the vertex [1]_, as Mitsuba computes them, but summed in a fixed order.
+
+    References
+    ----------
+    .. [1] G. Thuermer, C. A. Wuethrich, "Computing vertex normals from polygonal facets", Journal of
+           Graphics Tools 3(1):43-46, 1998.
+    """
+    v = np.asarray(vertices, dtype=np.float32)
+    f = np.asarray(faces, dtype=np.int64)
+    p0, p1, p2 = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    # The edges leaving each corner k towards k + 1, unit length; the angle at k lies between edge k and -edge k-1.
+    edges = [p1 - p0, p2 - p1, p0 - p2]
+    a, b = edges[0], -edges[2]
+    # The cross product by components: np.cross takes several times longer on millions of faces.
+    n = np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                  a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    n = np.divide(n, length, out=np.zeros_like(n), where=length > 0)  # a degenerate face adds nothing
+    units = []
+    for e in edges:
+        norm = np.linalg.norm(e, axis=1, keepdims=True)
+        units.append(np.divide(e, norm, out=np.zeros_like(e), where=norm > 0))
+    out = np.zeros((len(v), 3))
+    for k in range(3):
+        cos = -np.einsum("ij,ij->i", units[k], units[k - 1])
+        weighted = n * np.arccos(np.clip(cos, -1.0, 1.0))[:, None]
+        for c in range(3):
+            out[:, c] += np.bincount(f[:, k], weights=weighted[:, c], minlength=len(v))
+    length = np.linalg.norm(out, axis=1, keepdims=True)
+    return np.divide(out, length, out=np.tile([1.0, 0.0, 0.0], (len(v), 1)), where=length > 0).astype(np.float32)
+
+
 def corner_normals(mesh):
     """The vertex normals at each face's three corners, as 9 flat arrays (x, y, z of corner 0, then 1, 2).
 
@@ -365,6 +399,10 @@ class Renderer:
         # The buffers' own types: mi.Float / mi.UInt32 on JIT variants, dynamic arrays on scalar ones.
         params["vertex_positions"] = type(params["vertex_positions"])(vertices.astype(np.float32).ravel())
         params["faces"] = type(params["faces"])(faces.astype(np.uint32).ravel())
+        if smooth_normals:
+            # Given with the positions, they are kept: Mitsuba's own are summed by parallel atomic adds, whose
+            # order, and so the normals' last bits and the frames', changed from one build to the next.
+            params["vertex_normals"] = type(params["vertex_normals"])(vertex_normals(vertices, faces).ravel())
         params.update()
         return mesh
 

@@ -556,6 +556,27 @@ def test_faces_wound_clockwise_still_face_up():
     np.testing.assert_allclose(result.normals[..., 2], 1.0, atol=1e-6)
 
 
+def test_the_mesh_holds_the_fixed_order_vertex_normals(bumpy):
+    # Mitsuba's own vertex normals are summed by parallel atomic adds: their last bits, and the frames', changed
+    # from one build to the next (192,000 of a 2048^2 tile's 4.2 M vertices). The mesh holds ours instead, which
+    # are the same angle-weighted normals.
+    import mitsuba as mi
+
+    from craternav.render.renderer import vertex_normals
+
+    vertices, faces = bumpy
+    ours = vertex_normals(vertices, faces)
+    held = np.asarray(mi.traverse(Renderer(vertices, faces, width=8, height=8, spp=1).scene)["terrain.vertex_normals"])
+    np.testing.assert_array_equal(held.reshape(-1, 3), ours)
+    mesh = mi.Mesh("own", len(vertices), len(faces), mi.Properties(), has_vertex_normals=True)
+    params = mi.traverse(mesh)
+    params["vertex_positions"] = type(params["vertex_positions"])(vertices.astype(np.float32).ravel())
+    params["faces"] = type(params["faces"])(faces.astype(np.uint32).ravel())
+    params.update()
+    np.testing.assert_allclose(np.asarray(params["vertex_normals"]).reshape(-1, 3), ours, atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(ours, axis=1), 1.0, atol=1e-6)
+
+
 def test_seeded_frames_are_reproducible(bumpy):
     vertices, faces = bumpy
     renderer = Renderer(vertices, faces, width=24, height=24, spp=2, sun_model="disk")
