@@ -90,8 +90,12 @@ class IdentifyParams:
         not perfect.
     triad_neighbours : int
         Per detection, triads are formed with pairs of its this-many nearest detections at least as large.
-        Lost in space on the descent scene: 13 of 16 poses with 4, 14 with 5 (and with 6); the k-d tree
-        queries grow with the triads, 1.7 times from 4 to 5.
+        The k-d tree queries grow with the triads, 1.7 times from 4 to 5.
+    retry_triad_neighbours : int
+        A lost-in-space frame that gets no pose is searched again with triads of this many neighbours
+        (no second search when it is not above ``triad_neighbours``), which costs time only where the first
+        search failed. Which detections form triads decides whether a right one is among them: the descent
+        scene's 2500 m frame gets its pose from 130 matches with 8, none with 5.
     max_triad_detections : int
         The largest this-many detections form triads (bounds the query time). Lost in space on the descent
         scene (8000 to 500 m): 8 of 16 poses with 60, 14 with 200 (no pose at 1000 and 500 m, where only 27
@@ -166,6 +170,7 @@ class IdentifyParams:
     alpha_each: float = 1e-4
     sigma_floor_px: float = 0.5
     triad_neighbours: int = 5
+    retry_triad_neighbours: int = 8
     max_triad_detections: int = 200
     max_descriptor_distance: float = 0.5
     descriptor_shape_weight: float = 0.3
@@ -1132,18 +1137,31 @@ def _nearest_in_each_order(dist: np.ndarray, order: np.ndarray, params) -> np.nd
 
 
 def _identify_lost(det, sig, index, K, params, seed):
-    cat = index.catalogue
     n = len(det)
     if n < params.min_matches:
         return _failure("too_few_detections", f"{n} detections, fewer than {params.min_matches}", "lost_in_space")
+    if len(index) == 0:
+        return _failure("no_hypothesis", "the catalogue has no non-collinear crater triads", "lost_in_space")
+    first = _lost_search(det, sig, index, K, params, seed)
+    wider = params.retry_triad_neighbours
+    if first.ok or wider <= params.triad_neighbours:
+        return first
+    second = _lost_search(det, sig, index, K, replace(params, triad_neighbours=wider), seed)
+    if second.ok:
+        return second
+    return _failure(first.status, f"{first.reason}; with triads of {wider} neighbours: {second.reason}",
+                    "lost_in_space")
+
+
+def _lost_search(det, sig, index, K, params, seed):
+    cat = index.catalogue
+    n = len(det)
     rng = np.random.default_rng(seed)
     use = np.argsort(-det.ellipses[:, 2], kind="stable")[: params.max_triad_detections]
     e = det.ellipses[use]
     triads = ordered_triads(e[:, :2], _image_triads(e, params.triad_neighbours), -1.0)
     if len(triads) == 0:
         return _failure("no_hypothesis", "no non-collinear detection triads", "lost_in_space")
-    if len(index) == 0:
-        return _failure("no_hypothesis", "the catalogue has no non-collinear crater triads", "lost_in_space")
     conics = ellipse_to_conic(shrunk_shapes(e, params.descriptor_shape_weight))
     desc = triad_descriptors(conics, triads)
     finite = np.all(np.isfinite(desc), axis=1)

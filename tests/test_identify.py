@@ -134,6 +134,21 @@ def test_a_wrong_prior_fails_cleanly_or_falls_back(index):
     assert res.ok and res.mode == "lost_in_space" and not _is_wrong(res, R, pos)
 
 
+def test_a_failed_lost_in_space_search_is_repeated_with_wider_triads(index):
+    """Which detections form triads decides whether a right triad is among them. With one neighbour each, a
+    detection forms no triad at all: the frame gets its pose only from the second search, of 8 neighbours."""
+    _, R, t, pos = next(_views(1, seed=6))
+    det, truth = synthetic_detections(index.catalogue, K, R, t, sigma_px=0.5, seed=3)
+    alone = identify(det, index, K, triad_neighbours=1, retry_triad_neighbours=0)
+    assert alone.status == "no_hypothesis" and alone.reason == "no non-collinear detection triads"
+    res = identify(det, index, K, triad_neighbours=1)
+    assert res.ok and not _is_wrong(res, R, pos), res.reason
+    assert np.mean(truth[res.detection_index] == res.catalogue_index) >= 0.95
+    e = np.random.default_rng(2).uniform([0, 0, 15, 10, -1.5], [1023, 1023, 50, 15, 1.5], (30, 5))
+    res = identify(Detections(e, np.full((30, 5), 0.5), np.ones(30)), index, K)
+    assert res.pose is None and "; with triads of 8 neighbours: " in res.reason, res.reason
+
+
 def test_too_few_detections(index):
     det = Detections(np.array([[100.0, 100, 20, 18, 0], [300, 300, 25, 24, 0], [500, 200, 30, 29, 0]]),
                      np.full((3, 5), 0.5), np.ones(3))
