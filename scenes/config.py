@@ -175,8 +175,8 @@ class NavSpec(_Spec):
     (dead reckoning) with an error of the given sigmas, and the frames are navigated in order in one process
     (lost in space until the first pose); ``"none"`` is lost in space. Identification uses the detections whose
     crater probability (`score`) is at least ``identify_min_score``: the doubtful ones add more false triads than
-    matches (with the shipped verifier, lost in space on the descent scene: 14 of 16 poses at 0.95, 0.98 and 0.99;
-    the default scene's 16 of 16 at each of them).
+    matches (with the shipped verifier, lost in space on the descent scene: 12, 14 and 14 of 16 poses at 0.95, 0.98
+    and 0.99; the default scene's 16 of 16 at each of them).
     """
 
     detector: Literal["illumination", "edge_drawing"] = "illumination"
