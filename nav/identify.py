@@ -17,7 +17,9 @@ Two entry points, one verification:
   not settle the frame, by how many detections they explain around their triad (an affine check of all
   hypotheses at once); each is posed from its three centres (PnP) and grown into the largest consistent
   set of detections (RANSAC-style): grown, re-posed from what it explains (robustly, so that a wrong match
-  or two cannot tilt the pose) and grown again until the set stops growing.
+  or two cannot tilt the pose) and grown again until the set stops growing. Which detections form triads
+  decides whether a right triad is among them, so a frame that gets no pose is searched once more with
+  triads of more neighbours.
 
 Every identification is verified with :func:`craternav.nav.pose.estimate_pose` and a chi-square test of
 every matched ellipse's residual against its uncertainty, and of their sum; then three guards against a
