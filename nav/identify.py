@@ -203,6 +203,10 @@ class IdentifyParams:
             if int(v) != v or v < 1:
                 raise ValueError(f"{name}: expected a positive integer, got {v!r}")
             object.__setattr__(self, name, int(v))  # 60.0 is accepted, and then counts and slices as 60
+        v = self.retry_triad_neighbours
+        if int(v) != v or v < 0:
+            raise ValueError(f"retry_triad_neighbours: expected an integer >= 0 (0: no second search), got {v!r}")
+        object.__setattr__(self, "retry_triad_neighbours", int(v))
         if self.min_matches < 4 or self.min_matches_prior < 3:
             raise ValueError("min_matches, min_matches_prior: expected >= 4 and >= 3 (a pose needs 3 rims)")
         for name in ("alpha", "alpha_each", "prior_alpha", "chance_alpha"):

@@ -265,6 +265,9 @@ def test_bad_input_raises(index):
     for bad in (0, -2, 1.5):
         with pytest.raises(ValueError, match=r"^workers: expected -1 \(every CPU\) or a positive integer"):
             IdentifyParams(workers=bad)
+    for bad in (-1, 2.5):
+        with pytest.raises(ValueError, match=r"^retry_triad_neighbours: expected an integer >= 0"):
+            IdentifyParams(retry_triad_neighbours=bad)
     whole = IdentifyParams(max_triad_detections=200.0)
     assert whole == IdentifyParams() and type(whole.max_triad_detections) is int
     assert identify(det, index, K, max_triad_detections=60.0).reason  # a float that is whole counts and slices
