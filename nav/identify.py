@@ -26,9 +26,10 @@ every matched ellipse's residual against its uncertainty, and of their sum; then
 pose that is consistent but wrong: the pose's own covariance must be tight (a weak geometry is re-solved
 from more matches or refused), the number of matches must be far above what chance gives in this field
 (Poisson, chance level measured by shifting the predicted rims across the image), and the large rims the
-pose predicts in view must mostly be detected (negative evidence against a pose in the wrong place or a
-twin of the right one). A frame that fails gets no pose (``Identification.pose is None`` with the
-reason), never a wrong one.
+pose predicts in view must mostly be detected, also by the doubtful detections that ``min_score`` keeps out
+of matching (negative evidence against a pose in the wrong place or a twin of the right one). With a prior,
+the pose must also lie within it (:func:`prior_distance`). A frame that fails gets no pose
+(``Identification.pose is None`` with the reason), never a wrong one.
 
 References
 ----------
@@ -49,6 +50,7 @@ import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 from scipy.stats import chi2, poisson
 
 from .catalogue import Catalogue
@@ -66,6 +68,7 @@ __all__ = [
     "Identification",
     "identify",
     "gaussian_angle_distance",
+    "prior_distance",
     "ellipse_chi2",
 ]
 
@@ -138,7 +141,8 @@ class IdentifyParams:
         (Poisson, at the chance level measured by shifting the predicted rims across the image).
     big_rim_px, min_big_rim_fraction : float
         A pose is refused when fewer than this fraction of the rims it predicts in view with a
-        semi-major axis >= big_rim_px (and >= twice the smallest detection) are matched (with >= 5 such rims).
+        semi-major axis >= big_rim_px (and >= twice the smallest detection) are matched, or lie within the
+        chi-square gate of a detection that ``min_score`` kept out of matching (with >= 5 such rims).
         At 0.1 a wrong pose (366 m, 10 deg off) with 17 chi-square-consistent matches passed on a rendered
         default-scene frame, explaining 17 % of its 36 large rims; right poses there explain far more.
         (That pose was the right hypothesis grown from a least-squares pose dragged by two wrong matches;
@@ -151,15 +155,19 @@ class IdentifyParams:
     gate_rel : float
     prior_alpha : float
         Gate of the prior-mode assignment: pairs whose centre and axes lie outside the prior's
-        predicted uncertainty at this rate are not considered.
+        predicted uncertainty at this rate are not considered; and a pose verified in prior mode is refused
+        where it lies outside its prior at this rate (:func:`prior_distance`).
     fallback_lost_in_space : bool
         With a prior that fails verification, try lost in space before giving up.
     image_size : (int, int) or None
         (width, height) px; None means ``2 K[0, 2] + 1`` by ``2 K[1, 2] + 1``.
     min_score : float
-        Detections whose crater probability (``Detections.score``) is below this take no part; the matches
-        still number the detections as given. The doubtful ones add more false triads than matches: the
-        loop uses 0.98 with the shipped verifier (``[nav] identify_min_score``).
+        Detections whose crater probability (``Detections.score``) is below this take no part in matching; the
+        matches still number the detections as given. The doubtful ones add more false triads than matches: the
+        loop uses 0.98 with the shipped verifier (``[nav] identify_min_score``). They still count as the
+        detection of a predicted large rim (``min_big_rim_fraction``): 26-30 % of the large rims of two right
+        poses of the lighting sweep's frames at sun elevation 25 and 45 deg had a detection above 0.98, and
+        87-89 % had one.
     workers : int
         Threads of the descriptor k-d tree query, some 40 % of a lost-in-space frame's time on one thread
         (``scipy.spatial.cKDTree.query``; -1: every CPU). Each query is independent, so the matches do
@@ -726,8 +734,9 @@ def _final_matches(det: Detections, sig, rows: np.ndarray, E: np.ndarray, params
     return di[keep], rows[ci[keep]], cost[di[keep], ci[keep]]
 
 
-def _success(det, sig, index, K, pose, params, d_idx, c_idx, c2, reason, mode, seed=0) -> Identification:
-    """Final matches at the verified pose, then the chance and negative-evidence guards."""
+def _success(det, sig, index, K, pose, params, d_idx, c_idx, c2, reason, mode, seed=0, evidence=None) -> Identification:
+    """Final matches at the verified pose, then the chance and negative-evidence guards. ``evidence``: the
+    detections that ``min_score`` kept out of matching, which still show where rims are."""
     rows, E = _predicted_in_image(det, index, K, pose.R, pose.t, params)
     d2, c2_idx, x2 = _final_matches(det, sig, rows, E, params, d_idx, c_idx)
     if x2 is not None:
@@ -741,7 +750,12 @@ def _success(det, sig, index, K, pose, params, d_idx, c_idx, c2, reason, mode, s
     # large rims where the detector found none; the right pose has most large rims detected.
     big = E[:, 2] >= max(params.big_rim_px, 2.0 * float(det.ellipses[:, 2].min())) if len(rows) else np.zeros(0, bool)
     if big.sum() >= 5:
-        found = np.isin(rows[big], c_idx).mean()
+        seen = np.isin(rows[big], c_idx)
+        if evidence is not None and len(evidence):
+            gate = chi2.ppf(1.0 - params.alpha_each, 5)
+            _, cj, _ = _gated_pairs(evidence, _effective_sigma(evidence, params.sigma_floor_px), E[big], gate)
+            seen[cj] = True
+        found = seen.mean()
         if found < params.min_big_rim_fraction:
             return _failure("verification_failed", f"only {100 * found:.0f} % of the {int(big.sum())} large rims predicted "
                             f"in view are detected (need {100 * params.min_big_rim_fraction:.0f} %)", mode)
@@ -865,7 +879,7 @@ def _prior_pairs(det, sig, predictions, params, min_semi_major: float = 0.0):
     return (*_prior_assigned(det, gated, params), "")
 
 
-def _identify_prior(det, sig, index, K, prior, params):
+def _identify_prior(det, sig, index, K, prior, params, evidence=None):
     """Matches at the prior pose, verified: all the gated pairs assigned one to one, and the pairs that agree on
     one image offset, in the order that suits the gate's ambiguity; then coarse to fine, where both fail.
 
@@ -888,7 +902,7 @@ def _identify_prior(det, sig, index, K, prior, params):
         return _failure("no_hypothesis", gated[-1], "prior")
     unambiguous = len(gated[0]) <= PRIOR_UNAMBIGUOUS_PAIRS * len(np.unique(gated[0]))
     if not unambiguous:
-        grown = _grown_prior(det, sig, index, K, gated, params)
+        grown = _grown_prior(det, sig, index, K, gated, params, evidence, (R, t, P))
         if grown is not None and grown.ok:
             return grown
     # Checked after the offset-agreeing pairs, which are a subset of these: where these are too few, so were they.
@@ -896,18 +910,18 @@ def _identify_prior(det, sig, index, K, prior, params):
     if len(d_idx) < params.min_matches_prior:
         return _failure("too_few_detections", f"{len(d_idx)} detections pass the prior gate, fewer than "
                         f"{params.min_matches_prior}", "prior")
-    result = _verified_prior(det, sig, index, K, d_idx, c_idx, (R, t), params)
+    result = _verified_prior(det, sig, index, K, d_idx, c_idx, (R, t), params, evidence, (R, t, P))
     if result.ok:
         return result
     if unambiguous:
-        grown = _grown_prior(det, sig, index, K, gated, params)
+        grown = _grown_prior(det, sig, index, K, gated, params, evidence, (R, t, P))
         if grown is not None and grown.ok:
             return grown
-    fine = _coarse_to_fine_prior(det, sig, index, K, R, t, predicted, len(d_idx), params)
+    fine = _coarse_to_fine_prior(det, sig, index, K, (R, t, P), predicted, len(d_idx), params, evidence)
     return fine if fine is not None and fine.ok else result
 
 
-def _grown_prior(det, sig, index, K, gated, params):
+def _grown_prior(det, sig, index, K, gated, params, evidence, prior):
     """The pairs that pass the prior's gate (:func:`_prior_gated`) and agree on one image offset, posed by RANSAC
     on their centres, grown and verified (:func:`_identify_prior`); None where there are too few or no pose."""
     d_idx, c_idx = _prior_assigned(det, gated, params, common_shift=True)
@@ -920,33 +934,52 @@ def _grown_prior(det, sig, index, K, gated, params):
                                    cKDTree(det.ellipses[:, :2]))
     if len(d_g) < params.min_matches_prior:
         return None
-    return _verified_prior(det, sig, index, K, d_g, c_g, rt, params)
+    return _verified_prior(det, sig, index, K, d_g, c_g, rt, params, evidence, prior)
 
 
-def _coarse_to_fine_prior(det, sig, index, K, R, t, predicted, n_pairs, params):
-    """The large rims' pairs among those ``predicted`` at the prior pose (R, t) verified alone, then all rims
+def _coarse_to_fine_prior(det, sig, index, K, prior, predicted, n_pairs, params, evidence):
+    """The large rims' pairs among those ``predicted`` at the ``prior`` pose (R, t, P) verified alone, then all rims
     matched at the pose they give (:func:`_identify_prior`); None where there are too few or no fewer than all
     ``n_pairs``."""
     big = max(params.big_rim_px, 2.0 * float(det.ellipses[:, 2].min()))
     d_b, c_b, _ = _prior_pairs(det, sig, predicted, params, min_semi_major=big)
     if d_b is None or not params.min_matches_prior <= len(d_b) < n_pairs:
         return None
-    coarse = _verify(det, sig, index, K, d_b, c_b, params, initial=(R, t), min_matches=params.min_matches_prior)[0]
+    coarse = _verify(det, sig, index, K, d_b, c_b, params, initial=prior[:2], min_matches=params.min_matches_prior)[0]
     if coarse is None or coarse.covariance is None:
         return None
     d_f, c_f, _ = _prior_pairs(det, sig, _prior_predictions(index, K, coarse.R, coarse.t, coarse.covariance, params),
                                params)
     if d_f is None or len(d_f) < params.min_matches_prior:
         return None
-    return _verified_prior(det, sig, index, K, d_f, c_f, (coarse.R, coarse.t), params)
+    return _verified_prior(det, sig, index, K, d_f, c_f, (coarse.R, coarse.t), params, evidence, prior)
 
 
-def _verified_prior(det, sig, index, K, d_idx, c_idx, initial, params) -> Identification:
+def prior_distance(pose: PoseEstimate, prior) -> float:
+    """Squared Mahalanobis distance of a pose estimate from its prior ``(R_cw, t_cw, covariance)``: position and
+    rotation differences (``R = exp([w]_x) R_prior``) against the sum of both covariances (6 dof).
+
+    A set of matches can be consistent in the image yet pose the camera where its prior says it is not: where
+    the detectors' sigmas are too small, the trade of position against attitude that the image barely tells
+    apart (on a descent frame at 7000 m: 216 m against 1.7 deg, with a covariance of 20 m).
+    """
+    R_p, t_p, P = prior
+    w = Rotation.from_matrix(pose.R @ np.asarray(R_p).T).as_rotvec()
+    delta = np.concatenate([pose.position + np.asarray(R_p).T @ np.asarray(t_p), w])
+    S = np.asarray(P, float) + (pose.covariance if pose.covariance is not None else 0.0)
+    return float(delta @ np.linalg.lstsq(S, delta, rcond=None)[0])
+
+
+def _verified_prior(det, sig, index, K, d_idx, c_idx, initial, params, evidence, prior) -> Identification:
     pose, d_idx, c_idx, c2, reason = _verify(det, sig, index, K, d_idx, c_idx, params, initial=initial,
                                               min_matches=params.min_matches_prior)
     if pose is None:
         return _failure("verification_failed", reason, "prior")
-    return _success(det, sig, index, K, pose, params, d_idx, c_idx, c2, reason, "prior")
+    d2, gate = prior_distance(pose, prior), chi2.ppf(1.0 - params.prior_alpha, 6)
+    if d2 > gate:
+        return _failure("verification_failed", f"the pose from {len(d_idx)} matches lies outside its prior: "
+                        f"chi-square {d2:.1f} > {gate:.1f} (6 dof)", "prior")
+    return _success(det, sig, index, K, pose, params, d_idx, c_idx, c2, reason, "prior", evidence=evidence)
 
 
 # ---------------------------------------------------------------------------------- lost in space
@@ -1142,24 +1175,24 @@ def _nearest_in_each_order(dist: np.ndarray, order: np.ndarray, params) -> np.nd
     return good
 
 
-def _identify_lost(det, sig, index, K, params, seed):
+def _identify_lost(det, sig, index, K, params, seed, evidence=None):
     n = len(det)
     if n < params.min_matches:
         return _failure("too_few_detections", f"{n} detections, fewer than {params.min_matches}", "lost_in_space")
     if len(index) == 0:
         return _failure("no_hypothesis", "the catalogue has no non-collinear crater triads", "lost_in_space")
-    first = _lost_search(det, sig, index, K, params, seed)
+    first = _lost_search(det, sig, index, K, params, seed, evidence)
     wider = params.retry_triad_neighbours
     if first.ok or wider <= params.triad_neighbours:
         return first
-    second = _lost_search(det, sig, index, K, replace(params, triad_neighbours=wider), seed)
+    second = _lost_search(det, sig, index, K, replace(params, triad_neighbours=wider), seed, evidence)
     if second.ok:
         return second
     return _failure(first.status, f"{first.reason}; with triads of {wider} neighbours: {second.reason}",
                     "lost_in_space")
 
 
-def _lost_search(det, sig, index, K, params, seed):
+def _lost_search(det, sig, index, K, params, seed, evidence=None):
     cat = index.catalogue
     n = len(det)
     rng = np.random.default_rng(seed)
@@ -1233,7 +1266,7 @@ def _lost_search(det, sig, index, K, params, seed):
     pose, d_idx, c_idx, c2, reason = _verify(det, sig, index, K, d_idx, c_idx, params, initial=pose_rt)
     if pose is None:
         return _failure("verification_failed", reason, "lost_in_space")
-    return _success(det, sig, index, K, pose, params, d_idx, c_idx, c2, reason, "lost_in_space", seed)
+    return _success(det, sig, index, K, pose, params, d_idx, c_idx, c2, reason, "lost_in_space", seed, evidence)
 
 
 # ------------------------------------------------------------------------------------- entry point
@@ -1281,16 +1314,23 @@ def identify(detections: Detections, catalogue, K, prior=None, seed: int = 0, *,
     elif overrides:
         params = IdentifyParams(**{**params.__dict__, **overrides})
     if params.min_score > 0:
-        keep = np.flatnonzero(detections.score >= params.min_score)
-        result = identify(detections.subset(keep), index, K, prior, seed, params=replace(params, min_score=0.0))
-        return replace(result, detection_index=keep[result.detection_index])
-    sig = _effective_sigma(detections, params.sigma_floor_px)
+        keep = detections.score >= params.min_score
+        # The doubtful detections take no part in matching, but they still show where rims are: the guard
+        # against a pose whose large rims go undetected counts them.
+        evidence = detections.subset(np.flatnonzero(~keep))
+        result = _identified(detections.subset(np.flatnonzero(keep)), index, K, prior, seed, params, evidence)
+        return replace(result, detection_index=np.flatnonzero(keep)[result.detection_index])
+    return _identified(detections, index, K, prior, seed, params)
+
+
+def _identified(det, index, K, prior, seed, params, evidence=None) -> Identification:
+    sig = _effective_sigma(det, params.sigma_floor_px)
     if prior is not None:
-        result = _identify_prior(detections, sig, index, K, prior, params)
+        result = _identify_prior(det, sig, index, K, prior, params, evidence)
         if result.ok or not params.fallback_lost_in_space:
             return result
-        lost = _identify_lost(detections, sig, index, K, params, seed)
+        lost = _identify_lost(det, sig, index, K, params, seed, evidence)
         if lost.ok:
             return lost
         return _failure(result.status, f"prior: {result.reason}; lost in space: {lost.reason}", "prior")
-    return _identify_lost(detections, sig, index, K, params, seed)
+    return _identify_lost(det, sig, index, K, params, seed, evidence)

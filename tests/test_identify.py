@@ -123,6 +123,40 @@ def test_prior_mode_assigns_with_an_uncertain_prior(index):
         assert np.mean(truth[res.detection_index] == res.catalogue_index) >= 0.95
 
 
+def test_prior_distance_is_the_mahalanobis_distance_of_the_pose_increment():
+    from craternav.nav.crlb import perturbed_poses
+    from craternav.nav.identify import prior_distance
+
+    R, _ = nadir_pose(5000.0, 10.0, 30.0)
+    p = np.array([100.0, -200.0, 5000.0])
+    delta = np.r_[30.0, -10.0, 5.0, np.radians([0.2, -0.1, 0.3])]
+    R1, p1 = perturbed_poses(R, p, delta)
+    P, C = np.diag([40.0**2] * 3 + [np.radians(0.5) ** 2] * 3), np.diag([5.0**2] * 3 + [np.radians(0.05) ** 2] * 3)
+    d2 = prior_distance(PoseEstimate(R=R1, t=-R1 @ p1, covariance=C), (R, -R @ p, P))
+    assert np.isclose(d2, delta @ np.linalg.solve(P + C, delta), rtol=1e-6)
+    assert prior_distance(PoseEstimate(R=R, t=-R @ p, covariance=C), (R, -R @ p, P)) < 1e-18
+
+
+def test_a_pose_outside_its_prior_is_refused(index):
+    """A prior moved sideways by 180 m and turned to look at the same ground predicts the rims nearly where they
+    are, so the right pairs pass its gate, and the pose they give is the true one: six sigmas from that prior. A
+    navigation filter must hear that its prior is wrong, not get a pose that it cannot have predicted."""
+    from scipy.spatial.transform import Rotation
+
+    _, R, t, pos = next(_views(1, seed=3))
+    det, _ = synthetic_detections(index.catalogue, K, R, t, sigma_px=0.5, seed=1)
+    axis = R.T @ [0.0, 0.0, 1.0]
+    ground = pos - axis * pos[2] / axis[2]
+    p0 = pos + [180.0, 0.0, 0.0]
+    turn = Rotation.align_vectors([(ground - p0) / np.linalg.norm(ground - p0)], [axis])[0].as_matrix()
+    R0 = R @ turn.T
+    sigmas = dict(position_sigma_m=30.0, attitude_sigma_rad=np.radians(0.3))
+    res = identify(det, index, K, prior=PosePrior(R_cw=R0, t_cw=-R0 @ p0, **sigmas), fallback_lost_in_space=False)
+    assert res.pose is None and "outside its prior" in res.reason, res.reason
+    res = identify(det, index, K, prior=PosePrior(R_cw=R, t_cw=t, **sigmas), fallback_lost_in_space=False)
+    assert res.ok and res.mode == "prior" and not _is_wrong(res, R, pos)
+
+
 def test_a_wrong_prior_fails_cleanly_or_falls_back(index):
     _, R, t, pos = next(_views(1, seed=4))
     det, _ = synthetic_detections(index.catalogue, K, R, t, sigma_px=0.5, seed=0)
@@ -147,6 +181,24 @@ def test_a_failed_lost_in_space_search_is_repeated_with_wider_triads(index):
     e = np.random.default_rng(2).uniform([0, 0, 15, 10, -1.5], [1023, 1023, 50, 15, 1.5], (30, 5))
     res = identify(Detections(e, np.full((30, 5), 0.5), np.ones(30)), index, K)
     assert res.pose is None and "; with triads of 8 neighbours: " in res.reason, res.reason
+
+
+def test_detections_below_min_score_still_count_as_detected_large_rims(index):
+    """``min_score`` keeps doubtful detections out of matching. Where the doubtful ones are most of the large
+    rims, the guard against a pose whose large rims go undetected must still see them: the right pose is
+    refused from the confident detections alone and accepted with the doubtful ones given as well."""
+    refused_alone = 0
+    for k, R, t, pos in _views(6, seed=1):
+        det, truth = synthetic_detections(index.catalogue, K, R, t, sigma_px=0.5, seed=k)
+        doubt = (det.ellipses[:, 2] >= np.median(det.ellipses[:, 2])) & (np.arange(len(det)) % 4 != 0)
+        det = Detections(det.ellipses, det.sigma, np.where(doubt, 0.5, 1.0))
+        alone = identify(det.subset(np.flatnonzero(~doubt)), index, K, seed=k)
+        refused_alone += not alone.ok and "large rims predicted in view are detected" in alone.reason
+        res = identify(det, index, K, seed=k, min_score=0.98)
+        assert res.ok and not _is_wrong(res, R, pos), res.reason
+        assert not doubt[res.detection_index].any()
+        assert np.mean(truth[res.detection_index] == res.catalogue_index) >= 0.95
+    assert refused_alone >= 3
 
 
 def test_too_few_detections(index):
