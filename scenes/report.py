@@ -13,7 +13,7 @@ import numpy as np
 
 from .io import atomic_write_bytes
 
-__all__ = ["write_report", "read_results"]
+__all__ = ["write_report", "read_results", "pose_rate_by"]
 
 _NUMERIC = {"frame", "altitude_m", "sun_azimuth_deg", "sun_elevation_deg", "n_truth", "n_detected", "recall",
             "precision", "centre_rms_px", "n_identified", "median_crater_px", "n_correct_ids", "position_error_m",
@@ -61,6 +61,67 @@ def _scatter(rows, x, ys, xlabel, ylabel, title, logy=False):
     ax.grid(alpha=0.3)
     if len(ys) > 1:
         ax.legend(fontsize=8)
+    return _png(fig)
+
+
+def pose_rate_by(rows, key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The fraction of frames with an accepted pose for each value of ``key`` (a ``results.csv`` column).
+
+    Returns
+    -------
+    values, rate, count : ndarray
+        The column's distinct finite values (sorted), the pose rate among their frames and the number of frames.
+    """
+    xs = np.array([r.get(key, np.nan) for r in rows], float)
+    ok = np.array([bool(r.get("pose_ok")) for r in rows])
+    finite = np.isfinite(xs)
+    values, inverse, count = np.unique(xs[finite], return_inverse=True, return_counts=True)
+    rate = np.bincount(inverse, weights=ok[finite], minlength=len(values)) / np.maximum(count, 1)
+    return values, rate, count
+
+
+def _rate_plot(rows, key, xlabel):
+    """Pose rate against one column: failures, which the error plots cannot show, as a picture."""
+    import matplotlib.pyplot as plt
+
+    values, rate, count = pose_rate_by(rows, key)
+    fig, ax = plt.subplots(figsize=(4.6, 3.2))
+    ax.plot(values, rate, "o-", ms=5)
+    for v, r, n in zip(values, rate, count):
+        ax.annotate(str(n), (v, r), textcoords="offset points", xytext=(0, 6), ha="center", fontsize=7)
+    ax.set(xlabel=xlabel, ylabel="frames with a pose", title="pose rate (frames per point above it)",
+           ylim=(-0.05, 1.15))
+    ax.grid(alpha=0.3)
+    return _png(fig)
+
+
+def _lighting_grid(rows):
+    """Correct identifications for each sun elevation and azimuth, and the frames without a pose (x): where
+    lighting breaks navigation."""
+    import matplotlib.pyplot as plt
+
+    el = np.array([r["sun_elevation_deg"] for r in rows], float)
+    az = np.array([r["sun_azimuth_deg"] for r in rows], float)
+    ids = np.array([r.get("n_correct_ids", np.nan) for r in rows], float)
+    ok = np.array([bool(r.get("pose_ok")) for r in rows])
+    sun = np.isfinite(el) & np.isfinite(az)
+    el, az, ids, ok = el[sun], az[sun], ids[sun], ok[sun]
+    els, azs = np.unique(el), np.unique(az)
+    grid = np.full((len(els), len(azs)), np.nan)
+    failed = np.zeros(grid.shape, bool)
+    i, j = np.searchsorted(els, el), np.searchsorted(azs, az)
+    for a, b in set(zip(i, j)):
+        cell = (i == a) & (j == b)
+        grid[a, b] = np.nanmean(np.where(ok[cell], ids[cell], 0.0))  # a frame without a pose identified nothing
+        failed[a, b] = not ok[cell].all()
+    fig, ax = plt.subplots(figsize=(4.6, 3.2))
+    im = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis")
+    fig.colorbar(im, ax=ax, label="correct identifications")
+    ax.set_xticks(range(len(azs)), [f"{v:.0f}" for v in azs], fontsize=7)
+    ax.set_yticks(range(len(els)), [f"{v:.0f}" for v in els], fontsize=7)
+    fi, fj = np.nonzero(failed)
+    ax.plot(fj, fi, "x", color="red", ms=8, mew=2)
+    ax.set(xlabel="sun azimuth (deg)", ylabel="sun elevation (deg)", title="identifications; x: a frame without a pose")
     return _png(fig)
 
 
@@ -148,6 +209,12 @@ def write_report(out_dir: str | Path, *, sample_frames: int = 4) -> Path:
                  "sun elevation (deg)", "fraction", "detection"),
         _stage_times(rows),
     ]
+    for key, label in (("sun_elevation_deg", "sun elevation (deg)"), ("sun_azimuth_deg", "sun azimuth (deg)"),
+                       ("altitude_m", "altitude (m)")):
+        if len(pose_rate_by(rows, key)[0]) > 1:
+            plots.append(_rate_plot(rows, key, label))
+    if all(len(pose_rate_by(rows, k)[0]) > 1 for k in ("sun_elevation_deg", "sun_azimuth_deg")):
+        plots.append(_lighting_grid(rows))
     frames = sorted((out_dir / "frames").glob("[0-9]" * 6 + ".json"))
     picks = [frames[i] for i in np.linspace(0, len(frames) - 1, min(sample_frames, len(frames))).astype(int)] \
         if frames else []
@@ -164,7 +231,7 @@ td,th{{border:1px solid #ccc;padding:3px 8px;text-align:right}} img{{margin:4px}
 wall time {summary.get('wall_s', 0):.1f} s ({(summary.get('frames_per_s') or 0):.2f} frames/s); median seconds per frame:
 {html.escape(', '.join(f'{k[2:-2]} {v:.3f}' for k, v in timing.items() if v is not None))}.</p>
 {_table(summary)}
-<h2>Errors and detection</h2><div class="g">{''.join(f'<img src="data:image/png;base64,{p}">' for p in plots)}</div>
+<h2>Pose rate, errors and detection</h2><div class="g">{''.join(f'<img src="data:image/png;base64,{p}">' for p in plots)}</div>
 <h2>Sample frames</h2><p>green: true rims of visible catalogue craters; red: detections.</p>
 <div class="g">{''.join(f'<figure><img src="data:image/png;base64,{b}"><figcaption>frame {s}</figcaption></figure>' for s, b in overlays if b)}</div>
 <h2>Frames without a pose</h2><table><tr><th>frame</th><th>status</th></tr>{fail_rows}</table>

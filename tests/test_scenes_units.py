@@ -206,3 +206,31 @@ def test_tracker_hands_each_frame_the_last_accepted_estimate():
         tracker(spec, "scene", "terrain", True, False)
     # Frames 1 and 3 have no pose: the frames after them get the last pose before.
     assert seen == [None, (0, "pose0"), (0, "pose0"), (2, "pose2"), (2, "pose2")]
+
+
+def test_pose_rate_by_counts_the_frames_with_a_pose_per_value(tmp_path):
+    from craternav.scenes.report import pose_rate_by, write_report
+
+    rows = [{"sun_elevation_deg": el, "sun_azimuth_deg": az, "pose_ok": ok, "n_correct_ids": n}
+            for el, az, ok, n in [(5.0, 0.0, False, 0), (5.0, 90.0, True, 7), (45.0, 0.0, True, 30),
+                                  (45.0, 90.0, True, 28), (float("nan"), 0.0, True, 3)]]
+    values, rate, count = pose_rate_by(rows, "sun_elevation_deg")
+    np.testing.assert_array_equal(values, [5.0, 45.0])
+    np.testing.assert_array_equal(rate, [0.5, 1.0])
+    np.testing.assert_array_equal(count, [2, 2])
+    values, rate, count = pose_rate_by(rows, "sun_azimuth_deg")
+    np.testing.assert_allclose(rate, [2 / 3, 1.0])
+    assert len(pose_rate_by([], "altitude_m")[0]) == 0
+    # A run that varies the sun gets the pose-rate plots and the elevation x azimuth grid; one that does not, none.
+    from craternav.scenes.pipeline import write_results
+
+    pages = {}
+    for name, suns in (("sweep", [(0, 5), (90, 5), (0, 45), (90, 45)]), ("fixed", [(0, 30)] * 4)):
+        out = tmp_path / name
+        out.mkdir()
+        (out / "summary.json").write_text(json.dumps({"scene": name, "frames": 4}))
+        cells = [{"frame": k, "status": "ok", "altitude_m": 2000, "sun_azimuth_deg": az, "sun_elevation_deg": el,
+                  "n_correct_ids": 10 + k, "pose_ok": k != 0} for k, (az, el) in enumerate(suns)]
+        write_results(out, cells)
+        pages[name] = write_report(out).read_text()
+    assert pages["sweep"].count("data:image/png;base64,") == pages["fixed"].count("data:image/png;base64,") + 3
