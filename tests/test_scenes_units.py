@@ -209,6 +209,7 @@ def test_tracker_hands_each_frame_the_last_accepted_estimate():
 
 
 def test_pose_rate_by_counts_the_frames_with_a_pose_per_value(tmp_path):
+    from craternav.scenes.pipeline import write_results
     from craternav.scenes.report import pose_rate_by, write_report
 
     rows = [{"sun_elevation_deg": el, "sun_azimuth_deg": az, "pose_ok": ok, "n_correct_ids": n}
@@ -222,8 +223,6 @@ def test_pose_rate_by_counts_the_frames_with_a_pose_per_value(tmp_path):
     np.testing.assert_allclose(rate, [2 / 3, 1.0])
     assert len(pose_rate_by([], "altitude_m")[0]) == 0
     # A run that varies the sun gets the pose-rate plots and the elevation x azimuth grid; one that does not, none.
-    from craternav.scenes.pipeline import write_results
-
     pages = {}
     for name, suns in (("sweep", [(0, 5), (90, 5), (0, 45), (90, 45)]), ("fixed", [(0, 30)] * 4)):
         out = tmp_path / name
