@@ -715,6 +715,20 @@ def _chance_level(det: Detections, sig, E: np.ndarray, gate: float, seed: int, n
     return float(np.mean(counts))
 
 
+def _one_to_one(di: np.ndarray, cj: np.ndarray, cost: np.ndarray, shape) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The pairs ``(di, cj)`` assigned one to one (rows ``shape[0]``, columns ``shape[1]``): as many as can be, of
+    least total ``cost`` (``scipy.optimize.linear_sum_assignment``); ``(d, c, cost)`` of those kept."""
+    full = np.full(shape, _NO_PAIR)
+    full[di, cj] = cost
+    d, c = linear_sum_assignment(full)
+    keep = full[d, c] < _NO_PAIR
+    return d[keep], c[keep], full[d[keep], c[keep]]
+
+
+#: The cost of a pair that is not one (any real pair costs less).
+_NO_PAIR = 1e9
+
+
 def _final_matches(det: Detections, sig, rows: np.ndarray, E: np.ndarray, params, d_idx, c_idx):
     """Re-assign all detections at the verified pose (its predicted rims ``rows``, ``E``): one-to-one by
     ellipse chi-square within the per-ellipse gate. Resolves near-coincident catalogue rims by their full
@@ -725,13 +739,10 @@ def _final_matches(det: Detections, sig, rows: np.ndarray, E: np.ndarray, params
     di, cj, c2 = _gated_pairs(det, sig, E, gate)
     if len(di) == 0:
         return d_idx, c_idx, None
-    cost = np.full((len(det), len(rows)), 1e9)
-    cost[di, cj] = c2
-    di, ci = linear_sum_assignment(cost)
-    keep = cost[di, ci] < 1e9
-    if keep.sum() < len(d_idx):
+    di, ci, c2 = _one_to_one(di, cj, c2, (len(det), len(rows)))
+    if len(di) < len(d_idx):
         return d_idx, c_idx, None
-    return di[keep], rows[ci[keep]], cost[di[keep], ci[keep]]
+    return di, rows[ci], c2
 
 
 def _success(det, sig, index, K, pose, params, d_idx, c_idx, c2, reason, mode, seed=0, evidence=None) -> Identification:
@@ -752,9 +763,11 @@ def _success(det, sig, index, K, pose, params, d_idx, c_idx, c2, reason, mode, s
     if big.sum() >= 5:
         seen = np.isin(rows[big], c_idx)
         if evidence is not None and len(evidence):
+            # One rim per detection: a loose detection must not vouch for many.
+            unseen = np.flatnonzero(~seen)
             gate = chi2.ppf(1.0 - params.alpha_each, 5)
-            _, cj, _ = _gated_pairs(evidence, _effective_sigma(evidence, params.sigma_floor_px), E[big], gate)
-            seen[cj] = True
+            pairs = _gated_pairs(evidence, _effective_sigma(evidence, params.sigma_floor_px), E[big][unseen], gate)
+            seen[unseen[_one_to_one(*pairs, (len(evidence), len(unseen)))[1]]] = True
         found = seen.mean()
         if found < params.min_big_rim_fraction:
             return _failure("verification_failed", f"only {100 * found:.0f} % of the {int(big.sum())} large rims predicted "
@@ -863,11 +876,8 @@ def _prior_assigned(det, gated, params, common_shift: bool = False):
         votes = cKDTree(off).query_ball_point(off, float(np.median(radius)), return_length=True)
         near = np.hypot(*(off - off[int(np.argmax(votes))]).T) <= radius
         di, cj = di[near], cj[near]
-    cost = np.full((len(m), len(rows)), 1e6)
-    cost[di, cj] = _gaussian_angle(m[di], E0[cj])
-    di, ci = linear_sum_assignment(cost)
-    keep = cost[di, ci] < 1e6
-    return di[keep], rows[ci[keep]]
+    di, ci, _ = _one_to_one(di, cj, _gaussian_angle(m[di], E0[cj]), (len(m), len(rows)))
+    return di, rows[ci]
 
 
 def _prior_pairs(det, sig, predictions, params, min_semi_major: float = 0.0):
