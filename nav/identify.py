@@ -715,6 +715,10 @@ def _chance_level(det: Detections, sig, E: np.ndarray, gate: float, seed: int, n
     return float(np.mean(counts))
 
 
+#: The cost of a pair that is not one (any real pair costs less).
+_NO_PAIR = 1e9
+
+
 def _one_to_one(di: np.ndarray, cj: np.ndarray, cost: np.ndarray, shape) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The pairs ``(di, cj)`` assigned one to one (rows ``shape[0]``, columns ``shape[1]``): as many as can be, of
     least total ``cost`` (``scipy.optimize.linear_sum_assignment``); ``(d, c, cost)`` of those kept."""
@@ -723,10 +727,6 @@ def _one_to_one(di: np.ndarray, cj: np.ndarray, cost: np.ndarray, shape) -> tupl
     d, c = linear_sum_assignment(full)
     keep = full[d, c] < _NO_PAIR
     return d[keep], c[keep], full[d[keep], c[keep]]
-
-
-#: The cost of a pair that is not one (any real pair costs less).
-_NO_PAIR = 1e9
 
 
 def _final_matches(det: Detections, sig, rows: np.ndarray, E: np.ndarray, params, d_idx, c_idx):
