@@ -9,7 +9,7 @@ import numpy as np
 
 from .conics import plane_conics, project_crater_ellipses
 from .csvfile import numbers, read_rows
-from .types import Crater
+from .types import Crater, set_read_only_fields
 
 __all__ = ["Catalogue", "read_catalogue_csv", "REQUIRED_COLUMNS"]
 
@@ -59,10 +59,7 @@ class Catalogue:
         if len(np.unique(ids)) != N:
             raise ValueError("ids: expected unique identifiers, got duplicates")
         n = n / nn[:, None]
-        for name, arr in (("ids", ids), ("centers", c), ("normals", n), ("radii", r)):
-            arr = np.array(arr)
-            arr.setflags(write=False)
-            object.__setattr__(self, name, arr)
+        set_read_only_fields(self, ids=ids, centers=c, normals=n, radii=r)
 
     def __len__(self) -> int:
         return int(self.ids.shape[0])

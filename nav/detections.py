@@ -16,6 +16,7 @@ import numpy as np
 
 from .csvfile import numbers, read_rows
 from .ellipse_fit import canonical
+from .types import set_read_only_fields
 
 __all__ = ["Detections", "CSV_COLUMNS", "write_detections_csv", "read_detections_csv", "read_labels_csv"]
 
@@ -59,10 +60,7 @@ class Detections:
             raise ValueError("sigma: expected non-negative uncertainties")
         if self.sun_azimuth_deg is not None and not math.isfinite(self.sun_azimuth_deg):
             raise ValueError(f"sun_azimuth_deg: expected a finite angle or None, got {self.sun_azimuth_deg!r}")
-        for name, arr in (("ellipses", e), ("sigma", s), ("score", c)):
-            arr = np.array(arr)
-            arr.setflags(write=False)
-            object.__setattr__(self, name, arr)
+        set_read_only_fields(self, ellipses=e, sigma=s, score=c)
 
     def __len__(self) -> int:
         return int(self.ellipses.shape[0])

@@ -50,6 +50,15 @@ def det3(M) -> float:
     return a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
 
 
+def set_read_only_fields(value, **arrays) -> None:
+    """From a frozen dataclass's ``__post_init__``: its fields set to read-only copies of ``arrays``, so that
+    nothing changes them behind the checks made there."""
+    for name, arr in arrays.items():
+        arr = np.array(arr)
+        arr.setflags(write=False)
+        object.__setattr__(value, name, arr)
+
+
 def _finite_vector(name: str, value, length: int) -> np.ndarray:
     arr = np.array(value, dtype=float).reshape(-1)
     if arr.shape != (length,) or not np.all(np.isfinite(arr)):
