@@ -70,7 +70,7 @@ def vertex_normals(vertices, faces) -> np.ndarray:
     v = np.asarray(vertices, dtype=np.float32)
     f = np.asarray(faces, dtype=np.int64)
     p0, p1, p2 = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-    # The edges leaving each corner k towards k + 1, unit length; the angle at k lies between edge k and -edge k-1.
+    # The edges leaving each corner k towards k + 1; the angle at k lies between edge k and -edge k-1.
     edges = [p1 - p0, p2 - p1, p0 - p2]
     a, b = edges[0], -edges[2]
     # The cross product by components: np.cross takes several times longer on millions of faces.
