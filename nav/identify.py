@@ -119,7 +119,8 @@ class IdentifyParams:
         Nearest-neighbour distance ratio: a triad match is kept when the best distance is below this
         fraction of the second best [2]_.
     max_hypotheses : int
-        Triad hypotheses posed and grown: the ``vote_first_hypotheses`` best voted first, then the rest
+        Triad hypotheses posed and grown in each lost-in-space search (the second search, with wider
+        triads, skips those the first grew): the ``vote_first_hypotheses`` best voted first, then the rest
         in order of their local support (how many detections they explain around their triad, checked
         for all hypotheses at once), votes breaking ties.
     vote_first_hypotheses : int
@@ -1191,18 +1192,23 @@ def _identify_lost(det, sig, index, K, params, seed, evidence=None):
         return _failure("too_few_detections", f"{n} detections, fewer than {params.min_matches}", "lost_in_space")
     if len(index) == 0:
         return _failure("no_hypothesis", "the catalogue has no non-collinear crater triads", "lost_in_space")
-    first = _lost_search(det, sig, index, K, params, seed, evidence)
+    # The wider triads include the first search's: the second poses only the hypotheses not yet grown.
+    tried = set()
+    first = _lost_search(det, sig, index, K, params, seed, evidence, tried)
     wider = params.retry_triad_neighbours
     if first.ok or wider <= params.triad_neighbours:
         return first
-    second = _lost_search(det, sig, index, K, replace(params, triad_neighbours=wider), seed, evidence)
+    second = _lost_search(det, sig, index, K, replace(params, triad_neighbours=wider), seed, evidence, tried)
     if second.ok:
         return second
     return _failure(first.status, f"{first.reason}; with triads of {wider} neighbours: {second.reason}",
                     "lost_in_space")
 
 
-def _lost_search(det, sig, index, K, params, seed, evidence=None):
+def _lost_search(det, sig, index, K, params, seed, evidence=None, tried=None):
+    """One hypothesise-and-verify search over the frame's triads. ``tried`` holds the (detections,
+    craters) hypotheses already grown, by an earlier search too: they are skipped, and the search adds
+    those it grows; each search grows at most ``max_hypotheses``."""
     cat = index.catalogue
     n = len(det)
     rng = np.random.default_rng(seed)
@@ -1240,22 +1246,26 @@ def _lost_search(det, sig, index, K, params, seed, evidence=None):
         # The best voted few first: where the detections are clean they are right, and settle the frame
         # at once. Only if they do not, every hypothesis is checked locally and the rest taken in that order.
         by_votes = np.lexsort((tie, hyp_dist, -votes))
-        first = by_votes[: min(params.vote_first_hypotheses, params.max_hypotheses)]
+        first = by_votes[: params.vote_first_hypotheses]
         yield from first
         support = _local_support(det, index, hyp_img, hyp_cat, size, params)
         rest = np.ones(len(votes), bool)
         rest[first] = False
         by_support = np.lexsort((tie, hyp_dist, -votes, -support))
-        yield from by_support[rest[by_support]][: params.max_hypotheses - len(first)]
+        yield from by_support[rest[by_support]]
 
     det_tree = cKDTree(det.ellipses[:, :2])
     best = None
-    tried = set()
+    tried = set() if tried is None else tried
+    grown = 0
     for h in ranked():
         key = (tuple(hyp_img[h]), tuple(hyp_cat[h]))
         if key in tried:
             continue
+        if grown == params.max_hypotheses:
+            break
         tried.add(key)
+        grown += 1
         try:
             pnp = solve_pnp_centres(det.ellipses[hyp_img[h]], cat.subset(hyp_cat[h]), K)
         except ValueError:

@@ -183,6 +183,29 @@ def test_a_failed_lost_in_space_search_is_repeated_with_wider_triads(index):
     assert res.pose is None and "; with triads of 8 neighbours: " in res.reason, res.reason
 
 
+def test_the_second_search_grows_only_hypotheses_the_first_did_not(index, monkeypatch):
+    """The wider triads include the first search's: a frame that fails both (no hypothesis explains every
+    detection, 20 of them false) has 2 x max_hypotheses distinct triad hypotheses grown, none twice."""
+    import craternav.nav.identify as identify_module
+
+    _, R, t, pos = next(_views(1, seed=6))
+    det, _ = synthetic_detections(index.catalogue, K, R, t, sigma_px=0.5, seed=3)
+    fake = np.random.default_rng(0).uniform([0, 0, 8, 6, -1.5], [1023, 1023, 40, 8, 1.5], (20, 5))
+    det = Detections(np.vstack([det.ellipses, fake]), np.vstack([det.sigma, np.full((20, 5), 0.5)]),
+                     np.ones(len(det) + 20))
+    grown, solve = [], identify_module.solve_pnp_centres
+
+    def spy(ellipses, craters, K_):
+        if len(ellipses) == 3:  # a triad hypothesis, not a refit of a grown set
+            grown.append((tuple(ellipses[:, 0]), tuple(craters.ids)))
+        return solve(ellipses, craters, K_)
+
+    monkeypatch.setattr(identify_module, "solve_pnp_centres", spy)
+    res = identify(det, index, K, min_matches=len(det), max_hypotheses=20)
+    assert res.pose is None and "; with triads of 8 neighbours: " in res.reason, res.reason
+    assert len(grown) == 40 and len(set(grown)) == 40
+
+
 def test_detections_below_min_score_still_count_as_detected_large_rims(index):
     """``min_score`` keeps doubtful detections out of matching. Where the doubtful ones are most of the large
     rims, the guard against a pose whose large rims go undetected must still see them: the right pose is
