@@ -1,19 +1,29 @@
-"""The crater catalogue: rim circles in world metres, read from CONTRACT.md's ``craters.csv``."""
+"""The crater catalogue: rim circles in world metres, read from and written to CONTRACT.md's ``craters.csv``,
+or converted from a planetary catalogue's latitudes, longitudes and diameters."""
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass
 
 import numpy as np
 
 from .conics import plane_conics, project_crater_ellipses
-from .csvfile import numbers, read_rows
+from .csvfile import numbers, read_rows, write_rows
 from .types import Crater, set_read_only_fields
 
-__all__ = ["Catalogue", "read_catalogue_csv", "REQUIRED_COLUMNS"]
+__all__ = ["Catalogue", "read_catalogue_csv", "write_catalogue_csv", "read_latlon_csv", "catalogue_from_latlon",
+           "BODY_RADII_M", "REQUIRED_COLUMNS"]
 
 REQUIRED_COLUMNS = ("id", "x", "y", "z", "diameter", "nx", "ny", "nz")
+
+#: IAU mean radii (m) of the bodies :func:`catalogue_from_latlon` knows by name [1]_.
+BODY_RADII_M = {"moon": 1_737_400.0, "mars": 3_389_500.0}
+
+#: Largest angle (deg) from the site at which :func:`catalogue_from_latlon` keeps a crater: further out its rim
+#: is seen from above the site at more than this tilt, and beyond 90 deg not at all.
+MAX_SITE_ANGLE_DEG = 60.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -108,12 +118,127 @@ def read_catalogue_csv(path) -> Catalogue:
     path = os.fspath(path)
     rows = read_rows(path, REQUIRED_COLUMNS)
     values = numbers(path, rows, REQUIRED_COLUMNS[1:])
-    raw_ids = [(row["id"] or "").strip() for row in rows]
     try:
-        ids = np.array([int(s) for s in raw_ids], dtype=np.int64)
-    except ValueError:
-        ids = np.array(raw_ids, dtype=str)
-    try:
-        return Catalogue(ids, values[:, 0:3], values[:, 4:7], values[:, 3] / 2.0)
+        return Catalogue(_ids(rows, "id"), values[:, 0:3], values[:, 4:7], values[:, 3] / 2.0)
     except ValueError as exc:
         raise ValueError(f"{path}: {exc}") from None
+
+
+def read_latlon_csv(path, columns=("id", "lat", "lon", "diameter_km")) -> tuple[np.ndarray, np.ndarray,
+                                                                                np.ndarray, np.ndarray]:
+    """A planetary catalogue's ids, latitudes, longitudes (deg) and diameters (m) from a CSV file whose
+    ``columns`` (id, latitude, east longitude, diameter in km) hold them: for Robbins' lunar or Martian
+    catalogue, ``("CRATER_ID", "LAT_CIRC_IMG", "LON_CIRC_IMG", "DIAM_CIRC_IMG")``. Extra columns are ignored.
+
+    Raises
+    ------
+    ValueError
+        Naming the file and a missing column, or the row and column of a value that is not a number.
+    """
+    path = os.fspath(path)
+    if len(columns) != 4:
+        raise ValueError(f"columns: expected 4 names (id, latitude, longitude, diameter in km), got {len(columns)}")
+    rows = read_rows(path, columns)
+    values = numbers(path, rows, columns[1:])
+    return _ids(rows, columns[0]), values[:, 0], values[:, 1], 1000.0 * values[:, 2]
+
+
+def _ids(rows: list[dict], column: str) -> np.ndarray:
+    """The ``column`` of ``rows`` as integers, or as strings where they are not all integers."""
+    raw = [(row[column] or "").strip() for row in rows]
+    try:
+        return np.array([int(s) for s in raw], dtype=np.int64)
+    except ValueError:
+        return np.array(raw, dtype=str)
+
+
+def write_catalogue_csv(path, catalogue: Catalogue, extra: dict | None = None) -> None:
+    """Write ``catalogue`` as a ``craters.csv`` (columns ``id,x,y,z,diameter,nx,ny,nz``, then those of
+    ``extra``: name -> (N,) values), atomically."""
+    if not isinstance(catalogue, Catalogue):
+        raise ValueError(f"catalogue: expected a Catalogue, got {type(catalogue).__name__}")
+    extra = extra or {}
+    for name, values in extra.items():
+        if len(values) != len(catalogue):
+            raise ValueError(f"extra[{name!r}]: expected {len(catalogue)} values, got {len(values)}")
+    cols = [catalogue.centers, 2 * catalogue.radii[:, None], catalogue.normals,
+            *(np.asarray(v, dtype=float).reshape(-1, 1) for v in extra.values())]
+    table = np.hstack(cols) if len(catalogue) else np.zeros((0, 7 + len(extra)))
+    rows = ([str(i), *(repr(float(v)) for v in row)] for i, row in zip(catalogue.ids.tolist(), table))
+    write_rows(path, (*REQUIRED_COLUMNS, *extra), rows, "catalogue")
+
+
+def catalogue_from_latlon(lat_deg, lon_deg, diameter_m, site_lat_deg: float, site_lon_deg: float,
+                          body_radius_m: float, *, ids=None, max_distance_m: float | None = None) -> Catalogue:
+    """Craters on a spherical body, given by latitude, longitude and diameter, as rim circles in a site's frame.
+
+    The site's frame is CONTRACT.md's world frame: x east, y north, z up, in metres, its origin on the sphere
+    at (``site_lat_deg``, ``site_lon_deg``). Each rim's centre lies on the sphere and its plane is the local
+    horizontal there, so the rims curve away below z = 0 with the body: 0.29 m at 1 km on the Moon, 29 m at
+    10 km, which a flat map would put in the pose. Rows beyond ``max_distance_m`` (great-circle, from the
+    site) or :data:`MAX_SITE_ANGLE_DEG` are left out.
+
+    Parameters
+    ----------
+    lat_deg, lon_deg : array_like, shape (N,)
+        Planetocentric latitude and east longitude (deg; longitudes in any range, e.g. 0-360 or -180-180).
+    diameter_m : array_like, shape (N,)
+        Rim diameters (m), > 0.
+    site_lat_deg, site_lon_deg : float
+        The site, the frame's origin.
+    body_radius_m : float
+        The sphere's radius (m): :data:`BODY_RADII_M` holds the Moon's and Mars's.
+    ids : array_like, shape (N,), optional
+        The craters' identifiers (default: their row numbers, 0 to N - 1).
+    max_distance_m : float, optional
+        Keep only the craters within this distance of the site.
+
+    Returns
+    -------
+    Catalogue
+        The rows kept, in their order, with their ids.
+
+    References
+    ----------
+    .. [1] B. A. Archinal et al., "Report of the IAU Working Group on Cartographic Coordinates and Rotational
+       Elements: 2015", Celestial Mechanics and Dynamical Astronomy 130, 22 (2018).
+    """
+    lat, lon, diam = (np.asarray(v, dtype=float).reshape(-1) for v in (lat_deg, lon_deg, diameter_m))
+    n = len(lat)
+    ids = np.arange(n) if ids is None else np.asarray(ids).reshape(-1)
+    if not (len(lon) == len(diam) == len(ids) == n):
+        raise ValueError(f"lat_deg, lon_deg, diameter_m, ids: expected equal lengths, got {n}, {len(lon)}, "
+                         f"{len(diam)}, {len(ids)}")
+    if not (np.isfinite(lat).all() and np.isfinite(lon).all() and np.isfinite(diam).all()):
+        raise ValueError("lat_deg, lon_deg, diameter_m: expected finite values, got NaN or inf")
+    if n and np.abs(lat).max() > 90.0:
+        raise ValueError(f"lat_deg: expected latitudes in [-90, 90], got {lat[np.argmax(np.abs(lat))]}")
+    if n and diam.min() <= 0.0:
+        raise ValueError(f"diameter_m: expected values > 0, got minimum {diam.min()}")
+    if not (math.isfinite(site_lat_deg) and abs(site_lat_deg) <= 90.0 and math.isfinite(site_lon_deg)):
+        raise ValueError(f"site: expected a latitude in [-90, 90] and a finite longitude, got "
+                         f"({site_lat_deg}, {site_lon_deg})")
+    if not (math.isfinite(body_radius_m) and body_radius_m > 0.0):
+        raise ValueError(f"body_radius_m: expected a radius > 0, got {body_radius_m}")
+    if max_distance_m is not None and not (math.isfinite(max_distance_m) and max_distance_m > 0.0):
+        raise ValueError(f"max_distance_m: expected a distance > 0, got {max_distance_m}")
+    up = _unit_vectors(lat, lon)
+    phi0, lam0 = math.radians(site_lat_deg), math.radians(site_lon_deg)
+    # The site's east, north and up axes in body-fixed coordinates, as rows: world = enu @ body.
+    enu = np.array([[-math.sin(lam0), math.cos(lam0), 0.0],
+                    [-math.sin(phi0) * math.cos(lam0), -math.sin(phi0) * math.sin(lam0), math.cos(phi0)],
+                    _unit_vectors(np.array([site_lat_deg]), np.array([site_lon_deg]))[0]])
+    normals = up @ enu.T
+    angle = np.arccos(np.clip(normals[:, 2], -1.0, 1.0))
+    limit = math.radians(MAX_SITE_ANGLE_DEG)
+    if max_distance_m is not None:
+        limit = min(limit, max_distance_m / body_radius_m)
+    keep = angle <= limit
+    centers = body_radius_m * (normals[keep] - [0.0, 0.0, 1.0])
+    return Catalogue(ids[keep], centers, normals[keep], diam[keep] / 2.0)
+
+
+def _unit_vectors(lat_deg: np.ndarray, lon_deg: np.ndarray) -> np.ndarray:
+    """Body-fixed unit vectors (N, 3) of planetocentric latitudes and east longitudes (deg)."""
+    phi, lam = np.radians(lat_deg), np.radians(lon_deg)
+    return np.column_stack([np.cos(phi) * np.cos(lam), np.cos(phi) * np.sin(lam), np.sin(phi)])

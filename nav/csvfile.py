@@ -1,14 +1,15 @@
-"""Reading the project's CSV tables (catalogues, detections, labels): one header check and one number
-parser for all."""
+"""The project's CSV tables (catalogues, detections, labels): one header check, one number parser and one
+atomic writer for all."""
 
 from __future__ import annotations
 
 import csv
 import os
+import uuid
 
 import numpy as np
 
-__all__ = ["read_rows", "numbers"]
+__all__ = ["read_rows", "numbers", "write_rows"]
 
 
 def read_rows(path, required) -> list[dict]:
@@ -51,3 +52,36 @@ def numbers(path, rows: list[dict], columns, defaults: dict | None = None) -> np
                 raise ValueError(f"{os.fspath(path)}: row {i + 2}, column {col}: expected a number, "
                                  f"got {raw!r}") from None
     return out
+
+
+def write_rows(path, header, rows, what: str) -> None:
+    """Write a CSV file of ``header`` and ``rows`` atomically: through a temporary file in the same folder,
+    renamed into place, so that a failure leaves no half-written file. ``what`` names the contents in errors.
+
+    Raises
+    ------
+    ValueError
+        Where ``path`` is a folder or its folder does not exist.
+    OSError
+        Naming ``path`` (not the temporary file) where it cannot be written.
+    """
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    if os.path.isdir(path):
+        raise ValueError(f"path: expected a file name, got the folder {path!r}")
+    if not os.path.isdir(folder):
+        raise ValueError(f"path: expected a file in an existing folder, {folder!r} does not exist")
+    # A fresh name opened exclusively: the file gets the umask's mode, not mkstemp's 0600.
+    tmp = os.path.join(folder, f".{os.path.basename(path)}-{os.getpid()}-{uuid.uuid4().hex}.tmp")
+    try:
+        with open(tmp, "x", newline="") as fh:
+            wr = csv.writer(fh)
+            wr.writerow(header)
+            wr.writerows(rows)
+        os.replace(tmp, path)
+    except BaseException as exc:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        if isinstance(exc, OSError):
+            raise OSError(f"{path}: cannot write the {what} ({exc.strerror or exc})") from exc
+        raise

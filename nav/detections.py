@@ -6,15 +6,13 @@ Identification and pose take a :class:`Detections` from any detector, so this mo
 
 from __future__ import annotations
 
-import csv
 import math
 import os
-import uuid
 from dataclasses import dataclass
 
 import numpy as np
 
-from .csvfile import numbers, read_rows
+from .csvfile import numbers, read_rows, write_rows
 from .ellipse_fit import canonical
 from .types import set_read_only_fields
 
@@ -80,28 +78,9 @@ def write_detections_csv(path, detections: Detections) -> None:
     """Write detections as CSV (columns x,y,a,b,theta, their sigma_*, score), atomically."""
     if not isinstance(detections, Detections):
         raise ValueError(f"detections: expected a Detections, got {type(detections).__name__}")
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    if os.path.isdir(path):
-        raise ValueError(f"path: expected a file name, got the folder {path!r}")
-    if not os.path.isdir(folder):
-        raise ValueError(f"path: expected a file in an existing folder, {folder!r} does not exist")
-    # A fresh name opened exclusively: the file gets the umask's mode, not mkstemp's 0600.
-    tmp = os.path.join(folder, f".detections-{os.getpid()}-{uuid.uuid4().hex}.csv.tmp")
-    try:
-        with open(tmp, "x", newline="") as fh:
-            wr = csv.writer(fh)
-            wr.writerow(CSV_COLUMNS)
-            for e, s, c in zip(detections.ellipses, detections.sigma, detections.score):
-                wr.writerow([repr(float(v)) for v in (*e, *s, c)])
-        os.replace(tmp, path)
-    except BaseException as exc:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        if isinstance(exc, OSError):
-            # Name the file asked for, not the temporary one.
-            raise OSError(f"{path}: cannot write the detections ({exc.strerror or exc})") from exc
-        raise
+    rows = ([repr(float(v)) for v in (*e, *s, c)]
+            for e, s, c in zip(detections.ellipses, detections.sigma, detections.score))
+    write_rows(path, CSV_COLUMNS, rows, "detections")
 
 
 def read_detections_csv(path) -> Detections:

@@ -967,25 +967,41 @@ def _coarse_to_fine_prior(det, sig, index, K, prior, predicted, n_pairs, params,
 
 
 def prior_distance(pose: PoseEstimate, prior) -> float:
-    """Squared Mahalanobis distance of a pose estimate from its prior ``(R_cw, t_cw, covariance)``: position and
-    rotation differences (``R = exp([w]_x) R_prior``) against the sum of both covariances (6 dof).
+    """Squared Mahalanobis distance of a pose estimate from its prior (a :class:`PosePrior`, a pose estimate or
+    ``(R_cw, t_cw, covariance)``, as :func:`identify` takes it): position and rotation differences
+    (``R = exp([w]_x) R_prior``) against the sum of both covariances (6 dof).
 
     A set of matches can be consistent in the image yet pose the camera where its prior says it is not: where
     the detectors' sigmas are too small, the trade of position against attitude that the image barely tells
     apart (on a descent frame at 7000 m: 216 m against 1.7 deg, with a covariance of 20 m).
     """
-    R_p, t_p, P = prior
-    w = Rotation.from_matrix(pose.R @ np.asarray(R_p).T).as_rotvec()
-    delta = np.concatenate([pose.position + np.asarray(R_p).T @ np.asarray(t_p), w])
-    S = np.asarray(P, float) + (pose.covariance if pose.covariance is not None else 0.0)
+    R_p, t_p, P = _prior_parts(prior)
+    w = Rotation.from_matrix(pose.R @ R_p.T).as_rotvec()
+    delta = np.concatenate([pose.position + R_p.T @ t_p, w])
+    S = P + (pose.covariance if pose.covariance is not None else 0.0)
     return float(delta @ np.linalg.lstsq(S, delta, rcond=None)[0])
 
 
 def _verified_prior(det, sig, index, K, d_idx, c_idx, initial, params, evidence, prior) -> Identification:
+    """Verify prior mode's matches, grow them from the pose they give as a lost-in-space hypothesis is grown,
+    and check the pose against its prior.
+
+    A few consistent matches, in one part of the image, can pose the camera off along the trade of position
+    against attitude that they barely tell apart, yet pass the chi-square test: on a descent frame at 7000 m,
+    11 matches (23 at the pose) put it 178 m and 1.4 deg off, inside its prior of 30 m and 0.3 deg drawn 64 m
+    off. Grown from that pose (:func:`_grow_converged`), the matches reach across the frame: 81 of them,
+    5.5 m off.
+    """
     pose, d_idx, c_idx, c2, reason = _verify(det, sig, index, K, d_idx, c_idx, params, initial=initial,
                                               min_matches=params.min_matches_prior)
     if pose is None:
         return _failure("verification_failed", reason, "prior")
+    d_g, c_g, rt = _grow_converged(det, index, K, pose.R, pose.t, _image_size(K, params), params,
+                                   cKDTree(det.ellipses[:, :2]))
+    if len(d_g) > len(d_idx):
+        grown = _verify(det, sig, index, K, d_g, c_g, params, initial=rt, min_matches=params.min_matches_prior)
+        if grown[0] is not None and len(grown[1]) > len(d_idx):
+            pose, d_idx, c_idx, c2, reason = grown
     d2, gate = prior_distance(pose, prior), chi2.ppf(1.0 - params.prior_alpha, 6)
     if d2 > gate:
         return _failure("verification_failed", f"the pose from {len(d_idx)} matches lies outside its prior: "

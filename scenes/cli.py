@@ -1,4 +1,4 @@
-"""The ``craternav`` command: terrain, render, detect, adapt, navigate, run, report, dataset and study.
+"""The ``craternav`` command: terrain, render, detect, adapt, catalogue, navigate, run, report, dataset and study.
 
 Every command prints one clear line and exits with status 2 on bad input, never a traceback.
 """
@@ -188,6 +188,28 @@ def _cmd_adapt(args) -> int:
     return 0
 
 
+def _cmd_catalogue(args) -> int:
+    import numpy as np
+
+    from craternav.nav.catalogue import BODY_RADII_M, catalogue_from_latlon, read_latlon_csv, write_catalogue_csv
+
+    if not -90.0 <= args.site[0] <= 90.0:
+        raise ValueError(f"--site: expected a latitude in [-90, 90] deg, got {args.site[0]:g}")
+    ids, lat, lon, diameter_m = read_latlon_csv(args.table, tuple(args.columns))
+    radius_m = BODY_RADII_M[args.body] if args.body else 1000.0 * args.body_radius_km
+    within_m = None if args.within_km is None else 1000.0 * args.within_km
+    try:
+        cat = catalogue_from_latlon(lat, lon, diameter_m, *args.site, radius_m, ids=ids, max_distance_m=within_m)
+    except ValueError as exc:
+        raise ValueError(f"{args.table}: {exc}") from None
+    kept = np.isin(ids, cat.ids)
+    write_catalogue_csv(args.out, cat, {"lat_deg": lat[kept], "lon_deg": lon[kept]})
+    where = f"within {args.within_km:g} km" if args.within_km is not None else "in view of the site"
+    print(f"{len(cat)} of {len(ids)} craters {where} of ({args.site[0]:g}, {args.site[1]:g}) deg, in the site's "
+          f"frame (x east, y north, z up, m) -> {args.out}")
+    return 0
+
+
 def _json_matrix(path: Path, obj: dict, key: str, shape: tuple[int, ...]):
     """``obj[key]`` as a finite float array of ``shape``, or a ValueError naming the file, key and shape."""
     import numpy as np
@@ -369,6 +391,26 @@ def _parser() -> argparse.ArgumentParser:
     _detector_options(nv)
     nv.add_argument("--verifier", type=Path, metavar="MODEL.npz", help="an adapted verifier, as for detect")
     nv.set_defaults(fn=_cmd_navigate, method="illumination")
+
+    ct = sub.add_parser("catalogue", help="a planetary crater catalogue (latitude, longitude, diameter) as "
+                                          "CRATERS.csv in a site's frame",
+                        description="Convert the craters of LATLON.csv near a site to CONTRACT.md's craters.csv, in "
+                                    "the site's frame (x east, y north, z up, metres, origin on the sphere at the "
+                                    "site), the rims curving away with the body: the catalogue navigate takes.")
+    ct.add_argument("table", type=Path, metavar="LATLON.csv")
+    ct.add_argument("--site", type=_finite_float, nargs=2, required=True, metavar=("LAT", "LON"),
+                    help="the site (deg, planetocentric latitude and east longitude)")
+    ct.add_argument("--out", type=Path, required=True, metavar="CRATERS.csv")
+    body = ct.add_mutually_exclusive_group(required=True)
+    body.add_argument("--body", choices=("moon", "mars"), help="a sphere of the body's IAU mean radius")
+    body.add_argument("--body-radius-km", type=_positive_float, metavar="KM")
+    ct.add_argument("--within-km", type=_positive_float, metavar="KM",
+                    help="keep the craters within this great-circle distance of the site (default: within 60 deg)")
+    ct.add_argument("--columns", nargs=4, default=["id", "lat", "lon", "diameter_km"],
+                    metavar=("ID", "LAT", "LON", "DIAMETER_KM"),
+                    help="the columns of id, latitude, east longitude (deg) and diameter (km); default id lat lon "
+                         "diameter_km (Robbins' catalogues: CRATER_ID LAT_CIRC_IMG LON_CIRC_IMG DIAM_CIRC_IMG)")
+    ct.set_defaults(fn=_cmd_catalogue)
 
     st = sub.add_parser("study", help="numerical studies")
     st_sub = st.add_subparsers(dest="study", required=True, metavar="STUDY")

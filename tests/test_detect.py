@@ -289,7 +289,7 @@ def test_detections_csv_round_trip(tmp_path, frames):
     np.testing.assert_allclose(back.ellipses, det.ellipses)
     np.testing.assert_allclose(back.sigma, det.sigma)
     np.testing.assert_allclose(back.score, det.score)
-    assert not list(tmp_path.glob(".detections-*"))
+    assert [p.name for p in tmp_path.iterdir()] == ["det.csv"]  # no temporary file left
 
 
 def test_detections_csv_write_errors_name_the_path(tmp_path):

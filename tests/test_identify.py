@@ -4,6 +4,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from craternav.nav.catalogue import Catalogue
 from craternav.nav.conics import ellipse_to_conic, shrunk_shapes
@@ -134,6 +135,7 @@ def test_prior_distance_is_the_mahalanobis_distance_of_the_pose_increment():
     P, C = np.diag([40.0**2] * 3 + [np.radians(0.5) ** 2] * 3), np.diag([5.0**2] * 3 + [np.radians(0.05) ** 2] * 3)
     d2 = prior_distance(PoseEstimate(R=R1, t=-R1 @ p1, covariance=C), (R, -R @ p, P))
     assert np.isclose(d2, delta @ np.linalg.solve(P + C, delta), rtol=1e-6)
+    assert prior_distance(PoseEstimate(R=R1, t=-R1 @ p1, covariance=C), PosePrior(R_cw=R, t_cw=-R @ p, covariance=P)) == d2
     assert prior_distance(PoseEstimate(R=R, t=-R @ p, covariance=C), (R, -R @ p, P)) < 1e-18
 
 
@@ -141,7 +143,6 @@ def test_a_pose_outside_its_prior_is_refused(index):
     """A prior moved sideways by 180 m and turned to look at the same ground predicts the rims nearly where they
     are, so the right pairs pass its gate, and the pose they give is the true one: six sigmas from that prior. A
     navigation filter must hear that its prior is wrong, not get a pose that it cannot have predicted."""
-    from scipy.spatial.transform import Rotation
 
     _, R, t, pos = next(_views(1, seed=3))
     det, _ = synthetic_detections(index.catalogue, K, R, t, sigma_px=0.5, seed=1)
@@ -166,6 +167,34 @@ def test_a_wrong_prior_fails_cleanly_or_falls_back(index):
     assert res.pose is None and res.mode == "prior" and res.status != "ok"
     res = identify(det, index, K, prior=prior)
     assert res.ok and res.mode == "lost_in_space" and not _is_wrong(res, R, pos)
+
+
+def test_prior_mode_grows_matches_that_agree_on_a_pose_off_along_the_trade(index):
+    """Matches in one corner can agree on a pose off along the trade of position against attitude that they
+    barely tell apart: here the corner's 12 rims are drawn as seen from 2.5 % of the altitude sideways, turned
+    to look at the same ground. Verified alone, they give that pose; prior mode grows the matches from it
+    across the frame, and the pose they then give is the true one, to well within that offset. (The limits on
+    the pose's sigmas are widened, so that the corner alone passes them.)"""
+    import craternav.nav.identify as identify_module
+
+    params = IdentifyParams(max_position_sigma_frac=0.05, max_attitude_sigma_deg=2.0)
+    for k, R, t, pos in list(_views(3, seed=5)):
+        det, truth = synthetic_detections(index.catalogue, K, R, t, sigma_px=0.3, seed=k)
+        corner = np.argsort(np.hypot(*det.ellipses[:, :2].T))[:12]
+        ground = index.catalogue.centers[truth[corner]].mean(axis=0)
+        p_off = pos + [0.025 * pos[2], 0.0, 0.0]
+        turn = Rotation.align_vectors([ground - pos], [ground - p_off])[0].as_matrix()
+        R_off = R @ turn
+        e = det.ellipses.copy()
+        e[corner], _ = index.catalogue.subset(truth[corner]).project(K, R_off, -R_off @ p_off)
+        e[corner, :2] += np.random.default_rng(k).normal(0.0, 0.3, (12, 2))
+        det = Detections(e, det.sigma, det.score)
+        sig = identify_module._effective_sigma(det, params.sigma_floor_px)
+        prior = PosePrior(R_cw=R, t_cw=t, position_sigma_m=0.05 * pos[2], attitude_sigma_rad=np.radians(2.0))
+        res = identify_module._verified_prior(det, sig, index, K, corner, truth[corner], (R, t), params, None, prior)
+        assert res.ok, res.reason
+        assert len(res.detection_index) >= 0.95 * len(det)
+        assert np.linalg.norm(res.pose.position - pos) < 0.5 * np.linalg.norm(p_off - pos)
 
 
 def test_a_failed_lost_in_space_search_is_repeated_with_wider_triads(index):
