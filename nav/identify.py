@@ -99,8 +99,8 @@ class IdentifyParams:
     retry_triad_neighbours : int
         A lost-in-space frame that gets no pose is searched again with triads of this many neighbours
         (no second search when it is not above ``triad_neighbours``), which costs time only where the first
-        search failed. Which detections form triads decides whether a right one is among them: the descent
-        scene's 2500 m frame gets its pose from 130 matches with 8, none with 5.
+        search failed. Which detections form triads decides whether a right one is among them: in one render of
+        the descent scene, its 2500 m frame got its pose from 130 matches with 8, none with 5.
     max_triad_detections : int
         The largest this-many detections form triads (bounds the query time). Lost in space on the descent
         scene (8000 to 500 m): 8 of 16 poses with 60, 14 with 200 (no pose at 1000 and 500 m, where only 27

@@ -197,15 +197,18 @@ def _cmd_catalogue(args) -> int:
         raise ValueError(f"--site: expected a latitude in [-90, 90] deg, got {args.site[0]:g}")
     ids, lat, lon, diameter_m = read_latlon_csv(args.table, tuple(args.columns))
     radius_m = BODY_RADII_M[args.body] if args.body else 1000.0 * args.body_radius_km
-    within_m = None if args.within_km is None else 1000.0 * args.within_km
     try:
-        cat = catalogue_from_latlon(lat, lon, diameter_m, *args.site, radius_m, ids=ids, max_distance_m=within_m)
+        cat = catalogue_from_latlon(lat, lon, diameter_m, *args.site, radius_m, ids=ids,
+                                    max_distance_m=1000.0 * args.within_km)
     except ValueError as exc:
         raise ValueError(f"{args.table}: {exc}") from None
+    site = f"({args.site[0]:g}, {args.site[1]:g}) deg"
+    if len(cat) == 0:
+        raise ValueError(f"{args.table}: expected craters within {args.within_km:g} km of {site}, "
+                         f"got none of {len(ids)}")
     kept = np.isin(ids, cat.ids)
     write_catalogue_csv(args.out, cat, {"lat_deg": lat[kept], "lon_deg": lon[kept]})
-    where = f"within {args.within_km:g} km" if args.within_km is not None else "in view of the site"
-    print(f"{len(cat)} of {len(ids)} craters {where} of ({args.site[0]:g}, {args.site[1]:g}) deg, in the site's "
+    print(f"{len(cat)} of {len(ids)} craters within {args.within_km:g} km of {site}, in the site's "
           f"frame (x east, y north, z up, m) -> {args.out}")
     return 0
 
@@ -404,8 +407,9 @@ def _parser() -> argparse.ArgumentParser:
     body = ct.add_mutually_exclusive_group(required=True)
     body.add_argument("--body", choices=("moon", "mars"), help="a sphere of the body's IAU mean radius")
     body.add_argument("--body-radius-km", type=_positive_float, metavar="KM")
-    ct.add_argument("--within-km", type=_positive_float, metavar="KM",
-                    help="keep the craters within this great-circle distance of the site (default: within 60 deg)")
+    ct.add_argument("--within-km", type=_positive_float, required=True, metavar="KM",
+                    help="keep the craters within this great-circle distance of the site (at most 60 deg of arc): "
+                         "the area the camera may see, which bounds the catalogue index's size")
     ct.add_argument("--columns", nargs=4, default=["id", "lat", "lon", "diameter_km"],
                     metavar=("ID", "LAT", "LON", "DIAMETER_KM"),
                     help="the columns of id, latitude, east longitude (deg) and diameter (km); default id lat lon "

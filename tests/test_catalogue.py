@@ -141,8 +141,11 @@ def test_cli_catalogue_converts_a_planetary_table(tmp_path, capsys):
                                                 BODY_RADII_M["mars"] * (math.cos(d) - 1.0)], atol=1e-6)
     assert isinstance(cat, Catalogue) and cat.radii.tolist() == [1500.0, 500.0]
     for argv, message in [
-        (["--site", "95", "45", "--body", "moon"], "--site: expected a latitude in [-90, 90] deg, got 95"),
-        (["--site", "0", "45", "--body-radius-km", "100", "--columns", "id", "lat", "lon", "d"],
+        (["--site", "95", "45", "--body", "moon", "--within-km", "5"],
+         "--site: expected a latitude in [-90, 90] deg, got 95"),
+        (["--site", "-12", "45", "--body", "mars", "--within-km", "1"],
+         "latlon.csv: expected craters within 1 km of (-12, 45) deg, got none of 3"),
+        (["--site", "0", "45", "--body-radius-km", "100", "--within-km", "5", "--columns", "id", "lat", "lon", "d"],
          "latlon.csv: expected columns id,lat,lon,d, missing d"),
     ]:
         assert main(["catalogue", str(table), "--out", str(tmp_path / "other.csv"), *argv]) == 2

@@ -135,7 +135,8 @@ def test_prior_distance_is_the_mahalanobis_distance_of_the_pose_increment():
     P, C = np.diag([40.0**2] * 3 + [np.radians(0.5) ** 2] * 3), np.diag([5.0**2] * 3 + [np.radians(0.05) ** 2] * 3)
     d2 = prior_distance(PoseEstimate(R=R1, t=-R1 @ p1, covariance=C), (R, -R @ p, P))
     assert np.isclose(d2, delta @ np.linalg.solve(P + C, delta), rtol=1e-6)
-    assert prior_distance(PoseEstimate(R=R1, t=-R1 @ p1, covariance=C), PosePrior(R_cw=R, t_cw=-R @ p, covariance=P)) == d2
+    as_prior = PosePrior(R_cw=R, t_cw=-R @ p, covariance=P)
+    assert prior_distance(PoseEstimate(R=R1, t=-R1 @ p1, covariance=C), as_prior) == d2
     assert prior_distance(PoseEstimate(R=R, t=-R @ p, covariance=C), (R, -R @ p, P)) < 1e-18
 
 
