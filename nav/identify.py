@@ -973,7 +973,8 @@ def prior_distance(pose: PoseEstimate, prior) -> float:
 
     A set of matches can be consistent in the image yet pose the camera where its prior says it is not: where
     the detectors' sigmas are too small, the trade of position against attitude that the image barely tells
-    apart (on a descent frame at 7000 m: 216 m against 1.7 deg, with a covariance of 20 m).
+    apart (in one render of the descent scene's 7000 m frame: 216 m against 1.7 deg, with a covariance of 20 m,
+    7 sigma from its prior).
     """
     R_p, t_p, P = _prior_parts(prior)
     w = Rotation.from_matrix(pose.R @ R_p.T).as_rotvec()
@@ -987,10 +988,10 @@ def _verified_prior(det, sig, index, K, d_idx, c_idx, initial, params, evidence,
     and check the pose against its prior.
 
     A few consistent matches, in one part of the image, can pose the camera off along the trade of position
-    against attitude that they barely tell apart, yet pass the chi-square test: on a descent frame at 7000 m,
-    11 matches (23 at the pose) put it 178 m and 1.4 deg off, inside its prior of 30 m and 0.3 deg drawn 64 m
-    off. Grown from that pose (:func:`_grow_converged`), the matches reach across the frame: 81 of them,
-    5.5 m off.
+    against attitude that they barely tell apart, yet pass the chi-square test: in another render of that
+    7000 m frame (:func:`prior_distance`), 11 matches (23 at the pose) put it 178 m and 1.4 deg off, inside its
+    prior of 30 m and 0.3 deg drawn 64 m off. Grown from that pose (:func:`_grow_converged`), the matches reach
+    across the frame: 81 of them, 5.5 m off.
     """
     pose, d_idx, c_idx, c2, reason = _verify(det, sig, index, K, d_idx, c_idx, params, initial=initial,
                                               min_matches=params.min_matches_prior)
