@@ -44,6 +44,7 @@ References
 from __future__ import annotations
 
 import math
+from itertools import islice
 from dataclasses import dataclass, field, replace
 
 import cv2
@@ -1271,18 +1272,18 @@ def _lost_search(det, sig, index, K, params, seed, evidence=None, tried=None):
         by_support = np.lexsort((tie, hyp_dist, -votes, -support))
         yield from by_support[rest[by_support]]
 
+    tried = set() if tried is None else tried
+
+    def untried():
+        for h in ranked():
+            key = (tuple(hyp_img[h]), tuple(hyp_cat[h]))
+            if key not in tried:
+                tried.add(key)
+                yield h
+
     det_tree = cKDTree(det.ellipses[:, :2])
     best = None
-    tried = set() if tried is None else tried
-    grown = 0
-    for h in ranked():
-        key = (tuple(hyp_img[h]), tuple(hyp_cat[h]))
-        if key in tried:
-            continue
-        if grown == params.max_hypotheses:
-            break
-        tried.add(key)
-        grown += 1
+    for h in islice(untried(), params.max_hypotheses):
         try:
             pnp = solve_pnp_centres(det.ellipses[hyp_img[h]], cat.subset(hyp_cat[h]), K)
         except ValueError:
