@@ -44,8 +44,8 @@ References
 from __future__ import annotations
 
 import math
-from itertools import islice
 from dataclasses import dataclass, field, replace
+from itertools import islice
 
 import cv2
 import numpy as np

@@ -144,7 +144,6 @@ def test_a_pose_outside_its_prior_is_refused(index):
     """A prior moved sideways by 180 m and turned to look at the same ground predicts the rims nearly where they
     are, so the right pairs pass its gate, and the pose they give is the true one: six sigmas from that prior. A
     navigation filter must hear that its prior is wrong, not get a pose that it cannot have predicted."""
-
     _, R, t, pos = next(_views(1, seed=3))
     det, _ = synthetic_detections(index.catalogue, K, R, t, sigma_px=0.5, seed=1)
     axis = R.T @ [0.0, 0.0, 1.0]
@@ -179,7 +178,7 @@ def test_prior_mode_grows_matches_that_agree_on_a_pose_off_along_the_trade(index
     import craternav.nav.identify as identify_module
 
     params = IdentifyParams(max_position_sigma_frac=0.05, max_attitude_sigma_deg=2.0)
-    for k, R, t, pos in list(_views(3, seed=5)):
+    for k, R, t, pos in _views(3, seed=5):
         det, truth = synthetic_detections(index.catalogue, K, R, t, sigma_px=0.3, seed=k)
         corner = np.argsort(np.hypot(*det.ellipses[:, :2].T))[:12]
         ground = index.catalogue.centers[truth[corner]].mean(axis=0)
