@@ -908,6 +908,9 @@ def _identify_prior(det, sig, index, K, prior, params, evidence=None):
     the prior's.
     """
     R, t, P = _prior_parts(prior)
+    if len(det) < params.min_matches_prior:
+        return _failure("too_few_detections", f"{len(det)} detections, fewer than {params.min_matches_prior}",
+                        "prior")
     predicted = _prior_predictions(index, K, R, t, P, params)
     gated = _prior_gated(det, sig, predicted, params)
     if gated[0] is None:

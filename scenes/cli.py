@@ -136,7 +136,7 @@ def _cmd_detect(args) -> int:
     from craternav.nav.detect import read_image, rescale_rims
     from craternav.nav.detections import write_detections_csv
 
-    outs = _detection_outputs(args.image, args.out)
+    outs = _outputs(args.image, args.out, ".csv")
     # One image at a time, in order: the detector's model and threads stay loaded across them, and every CSV
     # written is whole (a bad image stops the command there, and read_image's error names it).
     for image, out in tqdm(list(zip(args.image, outs)), desc="detect", unit="image", disable=len(outs) == 1):
@@ -153,19 +153,19 @@ def _cmd_detect(args) -> int:
     return 0
 
 
-def _detection_outputs(images: list[Path], out: Path) -> list[Path]:
-    """Where ``craternav detect`` writes each image's craters: ``out`` itself for one image, ``out/STEM.csv``
-    for several (a folder, whose names must then differ)."""
+def _outputs(images: list[Path], out: Path, suffix: str) -> list[Path]:
+    """Where ``craternav detect`` (``suffix`` ".csv") or ``navigate`` (".json") writes each image's result: ``out``
+    itself for one image, ``out/STEM{suffix}`` for several (a folder, whose names must then differ)."""
     if len(images) == 1:
         return [out]
-    if out.suffix.lower() == ".csv" or out.is_file():
+    if out.suffix.lower() == suffix or out.is_file():
         raise ValueError(f"--out: expected a folder for {len(images)} images, got the file name {str(out)!r}")
-    outs = [out / f"{image.stem}.csv" for image in images]
+    outs = [out / f"{image.stem}{suffix}" for image in images]
     seen: dict[Path, Path] = {}
     for image, o in zip(images, outs):
         if o in seen:
-            raise ValueError(f"{image}: its CSV would overwrite that of {seen[o]} ({o.name}); give images of "
-                             f"different names")
+            raise ValueError(f"{image}: its {o.suffix[1:].upper()} would overwrite that of {seen[o]} ({o.name}); "
+                             f"give images of different names")
         seen[o] = image
     return outs
 
@@ -242,7 +242,10 @@ def _read_json_object(path: Path) -> dict:
 
 
 def _cmd_navigate(args) -> int:
+    import itertools
     import math
+
+    import numpy as np
 
     from craternav.nav.catalogue import read_catalogue_csv
     from craternav.nav.detect import read_image
@@ -254,12 +257,13 @@ def _cmd_navigate(args) -> int:
 
     # Unset options take the loop's defaults, so that the command and a scene identify alike.
     loop = NavSpec()
-    image = read_image(args.image)
+    sig_p = args.prior_position_sigma or loop.prior_position_sigma_m
+    sig_a = math.radians(args.prior_attitude_sigma or loop.prior_attitude_sigma_deg)
+    outs = _outputs(args.image, args.out, ".json")
+    images = (read_image(path) for path in args.image)  # one at a time: a bad one stops the command there
+    first = next(images)
     catalogue = read_catalogue_csv(args.catalogue)
-    if args.camera is not None:
-        K = _json_matrix(args.camera, _read_json_object(args.camera), "K", (3, 3))
-    else:
-        K = Camera.from_fov(image.shape[1], image.shape[0], args.fov_deg).K
+    K = None if args.camera is None else _json_matrix(args.camera, _read_json_object(args.camera), "K", (3, 3))
     prior = None
     if args.prior is not None:
         obj = _read_json_object(args.prior)
@@ -267,34 +271,47 @@ def _cmd_navigate(args) -> int:
         if obj.get("covariance") is not None:
             prior = PosePrior(R_cw=R, t_cw=t, covariance=_json_matrix(args.prior, obj, "covariance", (6, 6)))
         else:
-            sig_p = args.prior_position_sigma or loop.prior_position_sigma_m
-            sig_a = args.prior_attitude_sigma or loop.prior_attitude_sigma_deg
-            prior = PosePrior(R_cw=R, t_cw=t, position_sigma_m=sig_p, attitude_sigma_rad=math.radians(sig_a))
-    # The index takes seconds for a large catalogue: built once every input has been checked.
+            prior = PosePrior(R_cw=R, t_cw=t, position_sigma_m=sig_p, attitude_sigma_rad=sig_a)
+    # The index takes seconds for a large catalogue: built once, for every image, when the other inputs (and the
+    # first image) have been checked.
     try:
         index = CatalogueIndex(catalogue)
     except ValueError as exc:  # the catalogue read, but it cannot be matched against (too few craters)
         raise ValueError(f"{args.catalogue}: {exc}") from None
-    detections = _detections(args, image)
     min_score = loop.identify_min_score if args.identify_min_score is None else args.identify_min_score
-    ident = identify(detections, index, K, prior=prior, min_score=min_score,
-                     image_size=(image.shape[1], image.shape[0]))
-    pose = ident.pose
-    write_json(args.out, {
-        "image": str(args.image), "catalogue": str(args.catalogue), "K": K, "status": ident.status,
-        "reason": ident.reason, "mode": ident.mode,
-        "R_cw": None if pose is None else pose.R, "t_cw": None if pose is None else pose.t,
-        "position": None if pose is None else pose.position, "covariance": None if pose is None else pose.covariance,
-        "detections": len(detections.ellipses),
-        "craters": [{"id": cid, "detection": d, "ellipse": detections.ellipses[d]} for d, cid in ident.matches.items()],
-    })
-    if pose is None:
-        print(f"no pose: {ident.reason} -> {args.out}")
-        return 1
-    x, y, z = pose.position
-    print(f"pose from {len(ident.matches)} of {len(detections.ellipses)} detected craters "
-          f"({ident.mode.replace('_', ' ')}): position ({x:.1f}, {y:.1f}, {z:.1f}) m -> {args.out}")
-    return 0
+    # Tracking's motion model is a random walk: the last pose, its covariance grown by the prior sigmas.
+    step = np.diag([sig_p**2] * 3 + [sig_a**2] * 3)
+    posed = 0
+    for path, out, image in zip(args.image, outs, itertools.chain([first], images)):
+        K_i = K if K is not None else Camera.from_fov(image.shape[1], image.shape[0], args.fov_deg).K
+        detections = _detections(args, image)
+        ident = identify(detections, index, K_i, prior=prior, min_score=min_score,
+                         image_size=(image.shape[1], image.shape[0]))
+        pose = ident.pose
+        out.parent.mkdir(parents=True, exist_ok=True)
+        write_json(out, {
+            "image": str(path), "catalogue": str(args.catalogue), "K": K_i, "status": ident.status,
+            "reason": ident.reason, "mode": ident.mode,
+            "R_cw": None if pose is None else pose.R, "t_cw": None if pose is None else pose.t,
+            "position": None if pose is None else pose.position,
+            "covariance": None if pose is None else pose.covariance,
+            "detections": len(detections.ellipses),
+            "craters": [{"id": cid, "detection": d, "ellipse": detections.ellipses[d]}
+                        for d, cid in ident.matches.items()],
+        })
+        name = "" if len(outs) == 1 else f"{path.name}: "
+        if pose is None:
+            print(f"{name}no pose: {ident.reason} -> {out}")
+            continue
+        posed += 1
+        if args.track and pose.covariance is not None:
+            prior = PosePrior(R_cw=pose.R, t_cw=pose.t, covariance=pose.covariance + step)
+        x, y, z = pose.position
+        print(f"{name}pose from {len(ident.matches)} of {len(detections.ellipses)} detected craters "
+              f"({ident.mode.replace('_', ' ')}): position ({x:.1f}, {y:.1f}, {z:.1f}) m -> {out}")
+    if len(outs) > 1:
+        print(f"{posed} of {len(outs)} images posed -> {args.out}/")
+    return 0 if posed == len(outs) else 1
 
 
 def _cmd_study(args) -> int:
@@ -367,10 +384,12 @@ def _parser() -> argparse.ArgumentParser:
     _detector_options(ad, min_score=False)  # give detect the same --min-diameter
     ad.set_defaults(fn=_cmd_adapt, min_score=None)
 
-    nv = sub.add_parser("navigate", help="detect, identify and pose one image against a crater catalogue",
+    nv = sub.add_parser("navigate", help="detect, identify and pose images against a crater catalogue",
                         description="Detect the craters of IMAGE, identify them in CRATERS.csv and solve the "
-                                    "camera pose; writes POSE.json. Exit status 1: no pose could be verified.")
-    nv.add_argument("image", type=Path, metavar="IMAGE")
+                                    "camera pose; writes POSE.json, or DIR/STEM.json for each of several images "
+                                    "(in order, the catalogue index built once). Exit status 1: an image got no "
+                                    "verified pose.")
+    nv.add_argument("image", type=Path, nargs="+", metavar="IMAGE")
     nv.add_argument("--catalogue", type=Path, required=True, metavar="CRATERS.csv",
                     help="columns id,x,y,z,diameter,nx,ny,nz (world metres; rim centre and rim-plane normal)")
     cam = nv.add_mutually_exclusive_group(required=True)
@@ -378,10 +397,14 @@ def _parser() -> argparse.ArgumentParser:
                                                                        "as a rendered frame's JSON has")
     cam.add_argument("--fov-deg", type=_positive_float, metavar="DEG",
                      help="horizontal field of view: square pixels, principal point at the image centre")
-    nv.add_argument("--out", type=Path, required=True, metavar="POSE.json")
+    nv.add_argument("--out", type=Path, required=True, metavar="POSE.json|DIR")
     nv.add_argument("--prior", type=Path, metavar="FILE.json",
                     help="a pose prior: R_cw, t_cw and optionally its 6x6 covariance (a POSE.json this command "
-                         "wrote, or a frame JSON); lost in space when left out")
+                         "wrote, or a frame JSON); lost in space when left out. With several images, every image's "
+                         "prior, or with --track the first's")
+    nv.add_argument("--track", action="store_true",
+                    help="each image's prior is the last pose found, its covariance grown by the prior sigmas "
+                         "(the motion between images): a descent's frames in order")
     nv.add_argument("--prior-position-sigma", type=_positive_float, metavar="M",
                     help="the prior's 1-sigma position error where it has no covariance (default: the loop's, "
                          "[nav] prior_position_sigma_m)")

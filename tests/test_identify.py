@@ -260,6 +260,14 @@ def test_too_few_detections(index):
     assert res.status == "too_few_detections" and res.pose is None
     res = identify(Detections.empty(), index, K)
     assert res.status == "too_few_detections"
+    # With a prior too (a frame of a sequence that shows no crater), and still a bad prior is named.
+    _, R, t, _ = next(_views(1, seed=2))
+    prior = PosePrior(R_cw=R, t_cw=t, position_sigma_m=50.0, attitude_sigma_rad=0.01)
+    for d in (Detections.empty(), det.subset([0])):
+        res = identify(d, index, K, prior=prior)
+        assert res.status == "too_few_detections" and res.pose is None and res.mode == "prior", res.reason
+    with pytest.raises(ValueError, match="^prior: "):
+        identify(Detections.empty(), index, K, prior=(R, t))
 
 
 def test_catalogue_without_triads_gives_no_hypothesis():

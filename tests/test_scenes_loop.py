@@ -313,6 +313,35 @@ def test_cli_navigate_poses_an_image_against_a_catalogue(tmp_path, capsys):
     assert not (tmp_path / "bad.json").exists()
 
 
+def test_cli_navigate_tracks_a_sequence_of_images(tmp_path, capsys):
+    """Several images go in order against one index. With --track each takes the last pose found as its prior,
+    past an image that got none; without, each is lost in space. One image without a pose makes the status 1."""
+    from craternav.nav.synthetic import synthetic_frame
+
+    fr = synthetic_frame(512, n_craters=40, diameter_px=(16, 100), sun_elevation_deg=30, sun_azimuth_deg=100,
+                         tilt_deg=8, altitude_m=1500, seed=4)
+    frame = (fr.image * 65535).astype(np.uint16)
+    for name, img in (("a", frame), ("b", frame), ("blank", np.full_like(frame, 30000))):
+        cv2.imwrite(str(tmp_path / f"{name}.png"), img)
+    _write_catalogue(tmp_path / "craters.csv", fr)
+    base = ["navigate", *(str(tmp_path / f"{n}.png") for n in ("a", "blank", "b")), "--catalogue",
+            str(tmp_path / "craters.csv"), "--fov-deg", "45"]
+    true_position = -fr.R_cw.T @ fr.t_cw
+    for track, modes in ((True, ("lost_in_space", None, "prior")), (False, ("lost_in_space", None, "lost_in_space"))):
+        out = tmp_path / f"track_{track}"
+        assert main([*base, "--out", str(out), *(["--track"] if track else [])]) == 1
+        assert capsys.readouterr().out.splitlines()[-1] == f"2 of 3 images posed -> {out}/"
+        for name, mode in zip(("a", "blank", "b"), modes):
+            pose = json.loads((out / f"{name}.json").read_text())
+            assert pose["mode"] == (mode or pose["mode"])
+            if mode is None:
+                assert pose["R_cw"] is None
+            else:
+                assert np.linalg.norm(np.array(pose["position"]) - true_position) < 0.005 * 1500
+    assert main([*base, "--out", str(tmp_path / "one.json")]) == 2
+    assert "--out: expected a folder for 3 images" in capsys.readouterr().err
+
+
 def test_cli_detect_rim_scale(tmp_path):
     from craternav.nav.detections import read_detections_csv
     from craternav.nav.synthetic import synthetic_frame
