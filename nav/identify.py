@@ -70,6 +70,7 @@ __all__ = [
     "identify",
     "gaussian_angle_distance",
     "prior_distance",
+    "tracking_prior",
     "ellipse_chi2",
 ]
 
@@ -269,6 +270,32 @@ class PosePrior:
         object.__setattr__(self, "R_cw", R)
         object.__setattr__(self, "t_cw", t)
         object.__setattr__(self, "covariance", cov)
+
+
+def tracking_prior(track, frame: int, step_covariance) -> PosePrior:
+    """The pose prior of ``frame`` in a sequence, from the poses found in its earlier frames.
+
+    ``track`` holds ``(frame, PoseEstimate)`` pairs in order. From one, the prior is that pose; from two or more,
+    the last two extrapolated at their constant velocity per frame, in position and in rotation
+    (``R = exp(k [w]_x) R_last``). Its covariance is the last pose's grown by ``step_covariance`` (6x6, position m
+    then rotation rad, as :attr:`PoseEstimate.covariance`) for each frame ahead: the random walk of the motion
+    that the constant velocity leaves out.
+    """
+    if not track:
+        raise ValueError("track: expected at least one (frame, pose) pair, got none")
+    f_last, last = track[-1]
+    ahead = frame - f_last
+    if ahead < 1:
+        raise ValueError(f"frame: expected a frame after the last one tracked ({f_last}), got {frame}")
+    R, position = np.asarray(last.R, float), np.asarray(last.position, float)
+    if len(track) > 1:
+        f_prev, prev = track[-2]
+        k = ahead / (f_last - f_prev)
+        position = position + k * (position - np.asarray(prev.position, float))
+        w = Rotation.from_matrix(R @ np.asarray(prev.R, float).T).as_rotvec()
+        R = Rotation.from_rotvec(k * w).as_matrix() @ R
+    cov = np.asarray(last.covariance, float) + ahead * np.asarray(step_covariance, float)
+    return PosePrior(R_cw=R, t_cw=-R @ position, covariance=cov)
 
 
 @dataclass(frozen=True, eq=False)

@@ -249,7 +249,7 @@ def _cmd_navigate(args) -> int:
 
     from craternav.nav.catalogue import read_catalogue_csv
     from craternav.nav.detect import read_image
-    from craternav.nav.identify import CatalogueIndex, PosePrior, identify
+    from craternav.nav.identify import CatalogueIndex, PosePrior, identify, tracking_prior
     from craternav.nav.types import Camera
 
     from .config import NavSpec
@@ -279,10 +279,11 @@ def _cmd_navigate(args) -> int:
     except ValueError as exc:  # the catalogue read, but it cannot be matched against (too few craters)
         raise ValueError(f"{args.catalogue}: {exc}") from None
     min_score = loop.identify_min_score if args.identify_min_score is None else args.identify_min_score
-    # Tracking's motion model is a random walk: the last pose, its covariance grown by the prior sigmas.
     step = np.diag([sig_p**2] * 3 + [sig_a**2] * 3)
-    posed = 0
-    for path, out, image in zip(args.image, outs, itertools.chain([first], images)):
+    track = []
+    for i, (path, out, image) in enumerate(zip(args.image, outs, itertools.chain([first], images))):
+        if args.track and track:
+            prior = tracking_prior(track, i, step)
         K_i = K if K is not None else Camera.from_fov(image.shape[1], image.shape[0], args.fov_deg).K
         detections = _detections(args, image)
         ident = identify(detections, index, K_i, prior=prior, min_score=min_score,
@@ -303,15 +304,13 @@ def _cmd_navigate(args) -> int:
         if pose is None:
             print(f"{name}no pose: {ident.reason} -> {out}")
             continue
-        posed += 1
-        if args.track and pose.covariance is not None:
-            prior = PosePrior(R_cw=pose.R, t_cw=pose.t, covariance=pose.covariance + step)
+        track.append((i, pose))
         x, y, z = pose.position
         print(f"{name}pose from {len(ident.matches)} of {len(detections.ellipses)} detected craters "
               f"({ident.mode.replace('_', ' ')}): position ({x:.1f}, {y:.1f}, {z:.1f}) m -> {out}")
     if len(outs) > 1:
-        print(f"{posed} of {len(outs)} images posed -> {args.out}/")
-    return 0 if posed == len(outs) else 1
+        print(f"{len(track)} of {len(outs)} images posed -> {args.out}/")
+    return 0 if len(track) == len(outs) else 1
 
 
 def _cmd_study(args) -> int:
@@ -403,8 +402,8 @@ def _parser() -> argparse.ArgumentParser:
                          "wrote, or a frame JSON); lost in space when left out. With several images, every image's "
                          "prior, or with --track the first's")
     nv.add_argument("--track", action="store_true",
-                    help="each image's prior is the last pose found, its covariance grown by the prior sigmas "
-                         "(the motion between images): a descent's frames in order")
+                    help="each image's prior follows the poses found so far at their constant velocity per image, "
+                         "its covariance grown by the prior sigmas for each image ahead: a sequence's frames in order")
     nv.add_argument("--prior-position-sigma", type=_positive_float, metavar="M",
                     help="the prior's 1-sigma position error where it has no covariance (default: the loop's, "
                          "[nav] prior_position_sigma_m)")

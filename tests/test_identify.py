@@ -551,3 +551,27 @@ def test_rendered_frame_with_a_prior_is_identified_in_prior_mode(frame2):
     assert res.ok and res.mode == "prior", res.reason
     assert len(res.detection_index) >= 100
     assert np.mean(truth_ids[res.detection_index] == res.catalogue_ids) >= 0.95
+
+
+def test_tracking_prior_extrapolates_at_constant_velocity():
+    from craternav.nav.identify import tracking_prior
+
+    R0, _ = nadir_pose(3000.0, 5.0, 10.0)
+    turn = Rotation.from_rotvec([0.0, 0.01, 0.02])
+    R1, R3 = turn.as_matrix() @ R0, (turn * turn * turn).as_matrix() @ R0
+    p0, p1 = np.array([0.0, 0.0, 3000.0]), np.array([40.0, -10.0, 2800.0])
+    C = np.diag([4.0] * 3 + [1e-6] * 3)
+    step = np.diag([25.0] * 3 + [1e-4] * 3)
+    track = [(0, PoseEstimate(R=R0, t=-R0 @ p0, covariance=C)), (1, PoseEstimate(R=R1, t=-R1 @ p1, covariance=C))]
+    prior = tracking_prior(track, 3, step)
+    np.testing.assert_allclose(-prior.R_cw.T @ prior.t_cw, [120.0, -30.0, 2400.0], atol=1e-9)
+    np.testing.assert_allclose(prior.R_cw, R3, atol=1e-12)
+    np.testing.assert_allclose(prior.covariance, C + 2 * step)
+    alone = tracking_prior(track[:1], 1, step)  # one pose: that pose, a step wider
+    np.testing.assert_allclose(alone.R_cw, R0, atol=1e-12)
+    np.testing.assert_allclose(alone.t_cw, -R0 @ p0, atol=1e-9)
+    np.testing.assert_allclose(alone.covariance, C + step)
+    with pytest.raises(ValueError, match="^frame: expected a frame after the last one tracked"):
+        tracking_prior(track, 1, step)
+    with pytest.raises(ValueError, match="^track: expected at least one"):
+        tracking_prior([], 0, step)
