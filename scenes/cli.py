@@ -400,16 +400,17 @@ def _parser() -> argparse.ArgumentParser:
     nv.add_argument("--prior", type=Path, metavar="FILE.json",
                     help="a pose prior: R_cw, t_cw and optionally its 6x6 covariance (a POSE.json this command "
                          "wrote, or a frame JSON); lost in space when left out. With several images, every image's "
-                         "prior, or with --track the first's")
+                         "prior; with --track, that of the images before the first pose")
     nv.add_argument("--track", action="store_true",
                     help="each image's prior follows the poses found so far at their constant velocity per image, "
                          "its covariance grown by the prior sigmas for each image ahead: a sequence's frames in order")
     nv.add_argument("--prior-position-sigma", type=_positive_float, metavar="M",
-                    help="the prior's 1-sigma position error where it has no covariance (default: the loop's, "
-                         "[nav] prior_position_sigma_m)")
+                    help="the prior's 1-sigma position error where it has no covariance, and with --track the "
+                         "motion's per image beyond constant velocity (default: the loop's, [nav] "
+                         "prior_position_sigma_m)")
     nv.add_argument("--prior-attitude-sigma", type=_positive_float, metavar="DEG",
-                    help="the prior's 1-sigma attitude error where it has no covariance (default: the loop's, "
-                         "[nav] prior_attitude_sigma_deg)")
+                    help="the prior's 1-sigma attitude error where it has no covariance, and with --track the "
+                         "motion's per image (default: the loop's, [nav] prior_attitude_sigma_deg)")
     nv.add_argument("--identify-min-score", type=_number(float, lambda v: 0 <= v <= 1, "a value in [0, 1]"),
                     metavar="P", help="smallest crater probability of the detections identification uses "
                                       "(default: the loop's, [nav] identify_min_score)")
