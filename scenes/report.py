@@ -197,23 +197,20 @@ def write_report(out_dir: str | Path, *, sample_frames: int = 4) -> Path:
     summary = json.loads((out_dir / "summary.json").read_text())
     rows = read_results(out_dir / "results.csv")
     err = [("position_error_pct_alt", "position error, % of altitude")]
-    att = [("attitude_error_deg", "attitude error, deg")]
-    plots = [
-        _scatter(rows, "sun_elevation_deg", err, "sun elevation (deg)", "% of altitude", "position error"),
-        _scatter(rows, "sun_elevation_deg", att, "sun elevation (deg)", "deg", "attitude error"),
-        _scatter(rows, "sun_azimuth_deg", err, "sun azimuth (deg)", "% of altitude", "position error"),
-        _scatter(rows, "altitude_m", err, "altitude (m)", "% of altitude", "position error"),
-        _scatter(rows, "median_crater_px", err, "median diameter of the identified craters (px)", "% of altitude",
-                 "error against crater size"),
-        _scatter(rows, "sun_elevation_deg", [("recall", "recall"), ("precision", "precision")],
-                 "sun elevation (deg)", "fraction", "detection"),
-        _stage_times(rows),
-    ]
-    for key, label in (("sun_elevation_deg", "sun elevation (deg)"), ("sun_azimuth_deg", "sun azimuth (deg)"),
-                       ("altitude_m", "altitude (m)")):
-        if len(pose_rate_by(rows, key)[0]) > 1:
-            plots.append(_rate_plot(rows, key, label))
-    if all(len(pose_rate_by(rows, k)[0]) > 1 for k in ("sun_elevation_deg", "sun_azimuth_deg")):
+    # Plotted against what the run varies: a column of one value would be a plot of one x.
+    axes = [(key, label) for key, label in (("sun_elevation_deg", "sun elevation (deg)"),
+                                            ("sun_azimuth_deg", "sun azimuth (deg)"), ("altitude_m", "altitude (m)"))
+            if len(pose_rate_by(rows, key)[0]) > 1]
+    plots = [_scatter(rows, key, err, label, "% of altitude", "position error") for key, label in axes]
+    if axes:
+        key, label = axes[0]
+        plots += [_scatter(rows, key, [("attitude_error_deg", "attitude error, deg")], label, "deg", "attitude error"),
+                  _scatter(rows, key, [("recall", "recall"), ("precision", "precision")], label, "fraction",
+                           "detection")]
+    plots += [_scatter(rows, "median_crater_px", err, "median diameter of the identified craters (px)",
+                       "% of altitude", "error against crater size"), _stage_times(rows)]
+    plots += [_rate_plot(rows, key, label) for key, label in axes]
+    if {key for key, _ in axes} >= {"sun_elevation_deg", "sun_azimuth_deg"}:
         plots.append(_lighting_grid(rows))
     frames = sorted((out_dir / "frames").glob("[0-9]" * 6 + ".json"))
     picks = [frames[i] for i in np.linspace(0, len(frames) - 1, min(sample_frames, len(frames))).astype(int)] \

@@ -222,7 +222,10 @@ def test_pose_rate_by_counts_the_frames_with_a_pose_per_value(tmp_path):
     values, rate, count = pose_rate_by(rows, "sun_azimuth_deg")
     np.testing.assert_allclose(rate, [2 / 3, 1.0])
     assert len(pose_rate_by([], "altitude_m")[0]) == 0
-    # A run that varies the sun gets the pose-rate plots and the elevation x azimuth grid; one that does not, none.
+    # Errors, detection and pose rate are plotted against what a run varies, and the elevation x azimuth grid where
+    # both vary: a sun sweep gets the errors against elevation and azimuth, attitude and detection against
+    # elevation, the two rates and the grid (7), a run that varies nothing none of them; both get the errors
+    # against crater size and the stage times.
     pages = {}
     for name, suns in (("sweep", [(0, 5), (90, 5), (0, 45), (90, 45)]), ("fixed", [(0, 30)] * 4)):
         out = tmp_path / name
@@ -232,4 +235,4 @@ def test_pose_rate_by_counts_the_frames_with_a_pose_per_value(tmp_path):
                   "n_correct_ids": 10 + k, "pose_ok": k != 0} for k, (az, el) in enumerate(suns)]
         write_results(out, cells)
         pages[name] = write_report(out).read_text()
-    assert pages["sweep"].count("data:image/png;base64,") == pages["fixed"].count("data:image/png;base64,") + 3
+    assert pages["sweep"].count("data:image/png;base64,") == pages["fixed"].count("data:image/png;base64,") + 7
