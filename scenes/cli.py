@@ -1,4 +1,5 @@
-"""The ``craternav`` command: terrain, render, detect, adapt, catalogue, navigate, run, report, dataset and study.
+"""The ``craternav`` command: terrain, render, detect, adapt, catalogue, navigate, run, report, coco, dataset and
+study.
 
 Every command prints one clear line and exits with status 2 on bad input, never a traceback.
 """
@@ -213,6 +214,15 @@ def _cmd_catalogue(args) -> int:
     return 0
 
 
+def _cmd_coco(args) -> int:
+    from .coco import write_coco
+
+    path, images, annotations = write_coco(args.dir, rims=args.rims, min_diameter_px=args.min_diameter,
+                                           out=args.out)
+    print(f"{annotations} {args.rims} rims in {images} images -> {path}")
+    return 0
+
+
 def _json_matrix(path: Path, obj: dict, key: str, shape: tuple[int, ...]):
     """``obj[key]`` as a finite float array of ``shape``, or a ValueError naming the file, key and shape."""
     import numpy as np
@@ -360,6 +370,16 @@ def _parser() -> argparse.ArgumentParser:
     r = sub.add_parser("report", help="write DIR/report.html from a run")
     r.add_argument("dir", type=Path, metavar="DIR")
     r.set_defaults(fn=_cmd_report)
+
+    co = sub.add_parser("coco", help="write DIR/coco.json: a run's or dataset's rims as COCO detection labels")
+    co.add_argument("dir", type=Path, metavar="DIR")
+    co.add_argument("--rims", choices=("truth", "drawn"), default="truth",
+                    help="the frame truth (the catalogue's surviving, whole rims; default), or every rim drawn on "
+                         "the DEM in view (obscured and border-cut ones too, marked 'surviving' or not)")
+    co.add_argument("--min-diameter", type=_number(float, lambda v: 0 <= v < float("inf"), "a number >= 0"),
+                    default=0.0, metavar="PX", help="leave out rims of a smaller major axis (px)")
+    co.add_argument("--out", type=Path, metavar="FILE.json", help="default DIR/coco.json")
+    co.set_defaults(fn=_cmd_coco)
 
     det = sub.add_parser("detect", help="find craters in grayscale images",
                          description="Find the craters of IMAGE and write them to FILE.csv; with several images, "

@@ -106,6 +106,41 @@ def test_run_writes_contract_outputs(ran):
     assert "data:image/png;base64," in page and "http://" not in page and "https://" not in page
 
 
+def test_coco_labels_hold_every_rim_of_the_run(ran, tmp_path, capsys):
+    from craternav.scenes.coco import write_coco
+
+    out, _ = ran
+    metas = {int(p.stem): json.loads(p.read_text()) for p in sorted((out / "frames").glob("??????.json"))}
+    path, n_images, n_truth = write_coco(out, out=tmp_path / "truth.json")
+    coco = json.loads(path.read_text())
+    assert n_images == len(coco["images"]) == 4 and coco["categories"][0]["name"] == "crater"
+    assert n_truth == len(coco["annotations"]) == sum(len(m["craters"]) for m in metas.values()) > 0
+    for image in coco["images"]:
+        assert (image["width"], image["height"]) == (128, 128) and (out / image["file_name"]).is_file()
+    for ann in coco["annotations"]:
+        truth = {c["id"]: c["ellipse"] for c in metas[ann["image_id"]]["craters"]}
+        x, y, a, b, theta = ellipse = truth[ann["crater_id"]]
+        np.testing.assert_allclose(ann["ellipse"], ellipse)
+        # A whole rim: its box is the ellipse's (to the 32-gon's 0.5 %), its area pi a b.
+        half = np.hypot([a * np.cos(theta), a * np.sin(theta)], [b * np.sin(theta), b * np.cos(theta)])
+        np.testing.assert_allclose(ann["bbox"], [x - half[0], y - half[1], 2 * half[0], 2 * half[1]], rtol=0.01,
+                                   atol=0.01 * a)
+        assert abs(ann["area"] - np.pi * a * b) < 0.01 * np.pi * a * b and ann["surviving"]
+        assert len(ann["segmentation"][0]) == 64
+    _, _, n_drawn = write_coco(out, rims="drawn", out=tmp_path / "drawn.json")
+    drawn = json.loads((tmp_path / "drawn.json").read_text())["annotations"]
+    assert n_drawn == len(drawn) > n_truth and not all(a["surviving"] for a in drawn)
+    for ann in drawn:  # rims cut by the border stay inside the image
+        x0, y0, w, h = ann["bbox"]
+        assert x0 >= 0 and y0 >= 0 and x0 + w <= 127 and y0 + h <= 127
+    _, _, n_big = write_coco(out, rims="drawn", min_diameter_px=20, out=tmp_path / "big.json")
+    assert n_big == sum(2 * a["ellipse"][2] >= 20 for a in drawn) < n_drawn
+    assert main(["coco", str(out), "--out", str(tmp_path / "cli.json")]) == 0
+    assert capsys.readouterr().out.startswith(f"{n_truth} truth rims in 4 images -> ")
+    assert main(["coco", str(tmp_path)]) == 2
+    assert "expected frames/NNNNNN.json" in capsys.readouterr().err
+
+
 def test_truth_ellipses_match_catalogue_projection(ran):
     """The JSON's rims are the catalogue's circles projected through the frame's own K, R, t."""
     from craternav.nav.catalogue import read_catalogue_csv

@@ -1,0 +1,121 @@
+"""`craternav coco`: a run's or dataset's crater rims as COCO object-detection labels, for training detectors.
+
+Each frame is an image, each rim an annotation of the one category "crater": its bounding box, a polygon of the
+ellipse for the segmentation, and the exact ellipse ``[x, y, a, b, theta]`` (CONTRACT.md) beside them. The rims
+are the frame truth (``craters``: the catalogue's surviving, whole rims in view) or every rim drawn on the DEM in
+view (``NNNNNN.drawn.csv``, rims flagged obscured and rims cut by the image border included), each then marked
+``surviving`` or not.
+
+References
+----------
+.. [1] T.-Y. Lin et al., "Microsoft COCO: Common Objects in Context", ECCV 2014; the format of its
+   object-detection annotations.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import struct
+from pathlib import Path
+
+import numpy as np
+
+from .io import write_json
+
+__all__ = ["write_coco", "ellipse_polygon", "RIMS"]
+
+#: Which rims :func:`write_coco` labels.
+RIMS = ("truth", "drawn")
+
+#: Vertices of each rim's segmentation polygon.
+POLYGON_VERTICES = 32
+
+
+def ellipse_polygon(ellipse, n: int = POLYGON_VERTICES) -> np.ndarray:
+    """``n`` points (n, 2) evenly spaced in the ellipse's parameter, on ``(x, y, a, b, theta)``."""
+    x, y, a, b, theta = (float(v) for v in ellipse)
+    t = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)
+    c, s = np.cos(theta), np.sin(theta)
+    return np.column_stack([x + a * np.cos(t) * c - b * np.sin(t) * s, y + a * np.cos(t) * s + b * np.sin(t) * c])
+
+
+def _png_size(path: Path) -> tuple[int, int]:
+    """(width, height) from a PNG's header, without decoding it."""
+    with open(path, "rb") as fh:
+        head = fh.read(24)
+    if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
+        raise ValueError(f"{path}: expected a PNG image")
+    return struct.unpack(">II", head[16:24])
+
+
+def _rims(frame_json: Path, meta: dict, rims: str) -> list[tuple[object, list[float], bool]]:
+    """(crater id, ellipse, surviving) of a frame's rims."""
+    if rims == "truth":
+        return [(c["id"], [float(v) for v in c["ellipse"]], True) for c in meta.get("craters", [])]
+    name = meta.get("craters_drawn")
+    if not name:
+        raise ValueError(f"{frame_json}: expected the key 'craters_drawn' (a frame of this version's render), "
+                         f"got none; use --rims truth")
+    with open(frame_json.parent / name, newline="") as fh:
+        return [(int(r["id"]), [float(r[k]) for k in ("x", "y", "a", "b", "theta")], r["surviving"] == "1")
+                for r in csv.DictReader(fh)]
+
+
+def write_coco(run_dir: str | Path, *, rims: str = "truth", min_diameter_px: float = 0.0,
+               out: str | Path | None = None) -> tuple[Path, int, int]:
+    """Write the COCO labels of the frames under ``run_dir/frames`` to ``out`` (default ``run_dir/coco.json``).
+
+    Parameters
+    ----------
+    run_dir : path
+        A folder that ``craternav run``, ``render`` or ``dataset`` wrote.
+    rims : {"truth", "drawn"}
+        The frame truth, or every rim drawn on the DEM in view.
+    min_diameter_px : float
+        Leave out rims whose major axis is shorter than this.
+    out : path, optional
+
+    Returns
+    -------
+    path, images, annotations
+    """
+    run_dir = Path(run_dir)
+    if rims not in RIMS:
+        raise ValueError(f"rims: expected one of {', '.join(RIMS)}, got {rims!r}")
+    if not min_diameter_px >= 0:
+        raise ValueError(f"min_diameter_px: expected a number >= 0, got {min_diameter_px!r}")
+    frames = sorted((run_dir / "frames").glob("[0-9]" * 6 + ".json"))
+    if not frames:
+        raise ValueError(f"{run_dir}: expected frames/NNNNNN.json (a run, render or dataset folder), found none")
+    images, annotations = [], []
+    for frame_json in frames:
+        try:
+            meta = json.loads(frame_json.read_text())
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{frame_json}: not valid JSON ({exc})") from None
+        image = frame_json.parent / meta["image"]
+        width, height = _png_size(image)
+        image_id = int(frame_json.stem)
+        images.append({"id": image_id, "file_name": str(image.relative_to(run_dir)), "width": width,
+                       "height": height, "sun_azimuth_deg": meta.get("sun_azimuth_deg"),
+                       "sun_elevation_deg": meta.get("sun_elevation_deg")})
+        for crater_id, ellipse, surviving in _rims(frame_json, meta, rims):
+            if 2.0 * ellipse[2] < min_diameter_px:
+                continue
+            poly = ellipse_polygon(ellipse)
+            poly[:, 0] = np.clip(poly[:, 0], 0.0, width - 1.0)
+            poly[:, 1] = np.clip(poly[:, 1], 0.0, height - 1.0)
+            lo, hi = poly.min(axis=0), poly.max(axis=0)
+            # The clipped polygon's area (shoelace): a rim cut by the border covers only its part in the image.
+            area = 0.5 * abs(float(poly[:, 0] @ np.roll(poly[:, 1], 1) - poly[:, 1] @ np.roll(poly[:, 0], 1)))
+            annotations.append({"id": len(annotations) + 1, "image_id": image_id, "category_id": 1,
+                                "bbox": [*lo, *(hi - lo)], "area": area, "iscrowd": 0,
+                                "segmentation": [poly.ravel().tolist()], "ellipse": ellipse,
+                                "crater_id": crater_id, "surviving": surviving})
+    coco = {"info": {"description": f"craternav {rims} rims of {run_dir}", "rims": rims,
+                     "min_diameter_px": min_diameter_px},
+            "images": images, "annotations": annotations,
+            "categories": [{"id": 1, "name": "crater", "supercategory": "landform"}]}
+    path = write_json(Path(out) if out is not None else run_dir / "coco.json", coco)
+    return path, len(images), len(annotations)
