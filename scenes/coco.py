@@ -94,6 +94,8 @@ def write_coco(run_dir: str | Path, *, rims: str = "truth", min_diameter_px: flo
             meta = json.loads(frame_json.read_text())
         except json.JSONDecodeError as exc:
             raise ValueError(f"{frame_json}: not valid JSON ({exc})") from None
+        if not isinstance(meta, dict) or not isinstance(meta.get("image"), str):
+            raise ValueError(f"{frame_json}: expected the key 'image' (the frame's PNG, relative to the JSON)")
         image = frame_json.parent / meta["image"]
         width, height = _png_size(image)
         image_id = int(frame_json.stem)

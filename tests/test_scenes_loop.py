@@ -139,6 +139,10 @@ def test_coco_labels_hold_every_rim_of_the_run(ran, tmp_path, capsys):
     assert capsys.readouterr().out.startswith(f"{n_truth} truth rims in 4 images -> ")
     assert main(["coco", str(tmp_path)]) == 2
     assert "expected frames/NNNNNN.json" in capsys.readouterr().err
+    (tmp_path / "frames").mkdir()
+    (tmp_path / "frames" / "000000.json").write_text("{}")
+    assert main(["coco", str(tmp_path)]) == 2
+    assert "000000.json: expected the key 'image'" in capsys.readouterr().err
 
 
 def test_truth_ellipses_match_catalogue_projection(ran):
