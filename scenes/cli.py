@@ -252,7 +252,6 @@ def _read_json_object(path: Path) -> dict:
 
 
 def _cmd_navigate(args) -> int:
-    import itertools
     import math
 
     import numpy as np
@@ -270,8 +269,8 @@ def _cmd_navigate(args) -> int:
     sig_p = args.prior_position_sigma or loop.prior_position_sigma_m
     sig_a = math.radians(args.prior_attitude_sigma or loop.prior_attitude_sigma_deg)
     outs = _outputs(args.image, args.out, ".json")
-    images = (read_image(path) for path in args.image)  # one at a time: a bad one stops the command there
-    first = next(images)
+    # Read one at a time, the first before the index is built: a bad image stops the command where it stands.
+    first = read_image(args.image[0])
     catalogue = read_catalogue_csv(args.catalogue)
     K = None if args.camera is None else _json_matrix(args.camera, _read_json_object(args.camera), "K", (3, 3))
     prior = None
@@ -291,7 +290,8 @@ def _cmd_navigate(args) -> int:
     min_score = loop.identify_min_score if args.identify_min_score is None else args.identify_min_score
     step = np.diag([sig_p**2] * 3 + [sig_a**2] * 3)
     track = []
-    for i, (path, out, image) in enumerate(zip(args.image, outs, itertools.chain([first], images))):
+    for i, (path, out) in enumerate(zip(args.image, outs)):
+        image = first if i == 0 else read_image(path)
         if args.track and track:
             prior = tracking_prior(track, i, step)
         K_i = K if K is not None else Camera.from_fov(image.shape[1], image.shape[0], args.fov_deg).K
