@@ -1,15 +1,16 @@
 """The project's CSV tables (catalogues, detections, labels): one header check, one number parser and one
-atomic writer for all."""
+atomic writer for all, which nav's other files (the verifier model) use too."""
 
 from __future__ import annotations
 
 import csv
 import os
 import uuid
+from contextlib import contextmanager
 
 import numpy as np
 
-__all__ = ["read_rows", "numbers", "write_rows"]
+__all__ = ["read_rows", "numbers", "write_rows", "atomic_file"]
 
 
 def read_rows(path, required) -> list[dict]:
@@ -55,8 +56,27 @@ def numbers(path, rows: list[dict], columns, defaults: dict | None = None) -> np
 
 
 def write_rows(path, header, rows, what: str) -> None:
-    """Write a CSV file of ``header`` and ``rows`` atomically: through a temporary file in the same folder,
-    renamed into place, so that a failure leaves no half-written file. ``what`` names the contents in errors.
+    """Write a CSV file of ``header`` and ``rows`` atomically (:func:`atomic_file`). ``what`` names the contents
+    in errors.
+
+    Raises
+    ------
+    ValueError
+        Where ``path`` is a folder or its folder does not exist.
+    OSError
+        Naming ``path`` (not the temporary file) where it cannot be written.
+    """
+    with atomic_file(path, what, newline="") as fh:
+        wr = csv.writer(fh)
+        wr.writerow(header)
+        wr.writerows(rows)
+
+
+@contextmanager
+def atomic_file(path, what: str, mode: str = "w", **open_kwargs):
+    """A file opened for writing in place of ``path``: a temporary file in the same folder, renamed into place
+    when the block ends without an error and removed when it raises, so that a failure leaves no half-written
+    file. ``what`` names the contents in errors.
 
     Raises
     ------
@@ -74,10 +94,8 @@ def write_rows(path, header, rows, what: str) -> None:
     # A fresh name opened exclusively: the file gets the umask's mode, not mkstemp's 0600.
     tmp = os.path.join(folder, f".{os.path.basename(path)}-{os.getpid()}-{uuid.uuid4().hex}.tmp")
     try:
-        with open(tmp, "x", newline="") as fh:
-            wr = csv.writer(fh)
-            wr.writerow(header)
-            wr.writerows(rows)
+        with open(tmp, mode.replace("w", "x"), **open_kwargs) as fh:
+            yield fh
         os.replace(tmp, path)
     except BaseException as exc:
         if os.path.exists(tmp):

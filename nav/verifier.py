@@ -31,13 +31,14 @@ References
 from __future__ import annotations
 
 import os
-import tempfile
 import zipfile
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
+
+from .csvfile import atomic_file
 
 MODEL_PATH = Path(__file__).with_name("detect_verifier.npz")
 
@@ -235,22 +236,12 @@ def recalibrated(model: Verifier, features, labels, *, l2: float = 10.0, rim_sca
 
 
 def save_verifier(path, model: Verifier) -> None:
-    """Write the model as ``.npz`` atomically (temp file in the same folder, then rename)."""
-    path = os.fspath(path)
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), prefix=".verifier-", suffix=".npz")
-    os.close(fd)
-    try:
-        os.chmod(tmp, 0o644)  # a shipped file: readable by all, unlike mkstemp's default
-        with open(tmp, "wb") as fh:
-            np.savez(fh, mean=model.mean, scale=model.scale, weights=model.weights,
-                     feature_names=np.array(model.feature_names), size_weights=model.size_weights,
-                     size_sd=np.array(model.size_sd), centre_weights=model.centre_weights,
-                     shift_weights=model.shift_weights, rim_scale=np.array(model.rim_scale))
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Write the model as ``.npz`` atomically (:func:`craternav.nav.csvfile.atomic_file`)."""
+    with atomic_file(path, "verifier model", "wb") as fh:
+        np.savez(fh, mean=model.mean, scale=model.scale, weights=model.weights,
+                 feature_names=np.array(model.feature_names), size_weights=model.size_weights,
+                 size_sd=np.array(model.size_sd), centre_weights=model.centre_weights,
+                 shift_weights=model.shift_weights, rim_scale=np.array(model.rim_scale))
 
 
 def load_verifier(path=MODEL_PATH) -> Verifier:

@@ -501,6 +501,25 @@ def test_rim_size_calibration_recovers_a_labelling_scale(frames):
         rim_scale_from_labels(det, centres, -diameters)
 
 
+def test_verifier_failed_write_names_the_file_and_keeps_the_old_model(tmp_path, monkeypatch):
+    from craternav.nav.verifier import load_verifier, save_verifier
+
+    model = load_verifier()
+    path = tmp_path / "m.npz"
+    save_verifier(path, model)
+    before = path.read_bytes()
+
+    def refuse(src, dst):
+        raise PermissionError(13, "Permission denied", dst)
+
+    monkeypatch.setattr(os, "replace", refuse)
+    with pytest.raises(OSError, match=r"m\.npz: cannot write the verifier model \(Permission denied\)"):
+        save_verifier(path, model)
+    assert [p.name for p in tmp_path.iterdir()] == ["m.npz"] and path.read_bytes() == before
+    with pytest.raises(ValueError, match="got the folder"):
+        save_verifier(tmp_path, model)
+
+
 def test_recalibration_fits_the_logit_and_folds_into_the_quadratic_model(tmp_path):
     """Labels drawn from sigmoid(1 + 2 t + 1.5 z0) of a model's logit t: Platt scaling with the linear term
     recovers those coefficients, folded into the quadratic weights (and the model round-trips)."""
