@@ -68,7 +68,7 @@ def main():
             rows[name]["err"].append(err)
             rows[name]["ms"].append(ms)
             if name == "estimated sun":
-                az_err.append((det.sun_azimuth_deg - fr.sun_azimuth_image_deg + 180) % 360 - 180)
+                az_err.append((det.sun_azimuth_image_deg - fr.sun_azimuth_image_deg + 180) % 360 - 180)
         print(f"frame {k}: sun el {el:2d} az {az:3d} tilt {tilt:2d}: {len(fr.ellipses)} true rims, "
               + ", ".join(f"{n} R {rows[n]['rec'][-1]:.2f} P {rows[n]['prec'][-1]:.2f}" for n in rows))
     print()
@@ -87,7 +87,7 @@ def main():
         img = data.moon()
         det, ms = _timed(lambda: detect_craters(img))
         print(f"skimage.data.moon() (512 x 512, real, unlabelled): {len(det)} craters, sun azimuth estimated "
-              f"{det.sun_azimuth_deg:.0f} deg, {ms:.0f} ms; F1 cannot be measured without labels")
+              f"{det.sun_azimuth_image_deg:.0f} deg, {ms:.0f} ms; F1 cannot be measured without labels")
     runs = os.environ.get("CRATERNAV_FRAMES", str(Path(__file__).resolve().parents[1] / "out" / "default"))
     for run in runs.split(os.pathsep):
         rendered(Path(run))

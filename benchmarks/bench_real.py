@@ -131,7 +131,7 @@ def main():
     t = time.perf_counter()
     estimated = detect_craters(image)
     ms = 1000 * (time.perf_counter() - t)
-    runs = {f"illumination, sun estimated ({estimated.sun_azimuth_deg:.0f} deg), {ms:.0f} ms": estimated}
+    runs = {f"illumination, sun estimated ({estimated.sun_azimuth_image_deg:.0f} deg), {ms:.0f} ms": estimated}
     scan = {az: detect_craters(image, float(az)) for az in range(0, 360, 30)}
     best = max(scan, key=lambda az: scores(as_xyd(scan[az]), truth, SIZE_CUTS_PX[0])[2])
     runs[f"illumination, best fixed azimuth of 12 ({best} deg)"] = scan[best]
@@ -144,7 +144,7 @@ def main():
         print(f"  {name:<58s} {len(det):4d} det   " + "   ".join(cells))
     # The candidate budget is the whole image's and acts as a rank threshold (DetectorParams.max_candidates).
     density = frame_density_budget(image.shape)
-    sweep = {n: scores(as_xyd(detect_craters(image, estimated.sun_azimuth_deg, max_candidates=n)), truth,
+    sweep = {n: scores(as_xyd(detect_craters(image, estimated.sun_azimuth_image_deg, max_candidates=n)), truth,
                        SIZE_CUTS_PX[0])[2] for n in (300, 450, DetectorParams.max_candidates, 900, 1200, density)}
     names = {n: f"{n} (a frame's density)" if n == density else str(n) for n in sweep}
     print(f"  ... F1 (D >= {SIZE_CUTS_PX[0]:.0f} px) by candidate budget, sun as estimated: "
@@ -168,10 +168,10 @@ def main():
     found, ms = 0, []
     for x0, x1 in ((0, middle), (middle, image.shape[1])):
         own = (truth[:, 0] >= x0) & (truth[:, 0] < x1)
-        model = adapt_verifier(image[:, x0:x1], truth[own, :2] - [x0, 0], truth[own, 2], estimated.sun_azimuth_deg,
+        model = adapt_verifier(image[:, x0:x1], truth[own, :2] - [x0, 0], truth[own, 2], estimated.sun_azimuth_image_deg,
                                params=ADAPTED)
         t = time.perf_counter()
-        det = detect_craters(image, estimated.sun_azimuth_deg, params=ADAPTED, verifier=model)
+        det = detect_craters(image, estimated.sun_azimuth_image_deg, params=ADAPTED, verifier=model)
         ms.append(1000 * (time.perf_counter() - t))
         other = det.subset((det.ellipses[:, 0] < x0) | (det.ellipses[:, 0] >= x1))
         found += len(other)

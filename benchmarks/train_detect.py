@@ -47,7 +47,7 @@ class RenderedFrame(NamedTuple):
 
     name: str
     image: np.ndarray
-    sun_azimuth_deg: float  # in the image
+    sun_azimuth_image_deg: float
     truth: np.ndarray  # the frame JSON's craters: surviving rims
     drawn: np.ndarray  # every rim on the terrain (not destroyed or erased), also those the catalogue leaves out
     drawn_obscured: np.ndarray  # per drawn rim: flagged obscured (the DEM's rim or depth disagrees with the catalogue)
@@ -119,7 +119,7 @@ def collect(runs, n_synthetic: int, params: DetectorParams | None = None):
     """Per training frame: the fitted candidate ellipses, their features, the frame's drawn rims and its
     image sun azimuth (deg)."""
     es, xs, rims, azs = [], [], [], []
-    sources = [(f.name, f.image, f.sun_azimuth_deg, f.drawn) for run in runs for f in rendered_frames(run)]
+    sources = [(f.name, f.image, f.sun_azimuth_image_deg, f.drawn) for run in runs for f in rendered_frames(run)]
     sources += list(synthetic_training_frames(n_synthetic))
 
     for name, img, az, drawn in sources:

@@ -7,7 +7,7 @@ opposite sign at the rims. The default detector
 
 1. estimates the image-plane sun azimuth from the image when it is not given (axis from the blob
    responses, sign from which side gives lit/shadow pairs, refined in the craters found; see
-   :func:`estimate_sun_azimuth`),
+   :func:`estimate_sun_azimuth_image_deg`),
 2. finds those blobs in a difference-of-Gaussian scale space of ``-dI/ds`` (lit/shadow pairs along the
    sun azimuth), giving a centre and a radius per candidate,
 3. recovers the rim on rays from the candidate centre: at the rim crest the brightness jumps by an amount
@@ -81,7 +81,7 @@ __all__ = [
     "Detections",
     "DetectorParams",
     "detect_craters",
-    "estimate_sun_azimuth",
+    "estimate_sun_azimuth_image_deg",
     "image_sun_azimuth_deg",
     "candidate_ellipses",
     "crater_probability",
@@ -347,8 +347,8 @@ def _local_maxima(resp: np.ndarray, threshold: float, border: int, radius: int =
 # --------------------------------------------------------------------------- sun azimuth
 
 
-def estimate_sun_azimuth(image, *, min_diameter_px: float = 12.0, max_diameter_px: float | None = None,
-                         smoothing_px: float = 1.0) -> float | None:
+def estimate_sun_azimuth_image_deg(image, *, min_diameter_px: float = 12.0, max_diameter_px: float | None = None,
+                                   smoothing_px: float = 1.0) -> float | None:
     """Estimate the image-plane sun azimuth (deg from +u towards +v, towards the Sun) from crater shading.
 
     1. Axis: the blob response of the detector is linear in the derivative direction; with ``Rx``, ``Ry``
@@ -656,7 +656,7 @@ def _enlarged(det: Detections, f: int) -> Detections:
     e, sig = det.ellipses.copy(), det.sigma.copy()
     e[:, :4] *= f
     sig[:, :4] *= f
-    return Detections(e, sig, det.score, det.sun_azimuth_deg)
+    return Detections(e, sig, det.score, det.sun_azimuth_image_deg)
 
 
 def _gated(shape, params, e, sig, feats) -> np.ndarray:
@@ -686,7 +686,7 @@ def _verified(img, sun_az, params, e, sig, feats, model=None) -> Detections:
     return Detections(e[keep], sig[keep], score[keep], float(sun_az))
 
 
-def mirror_symmetry_shift(image, ellipses, sun_azimuth_deg: float) -> tuple[np.ndarray, np.ndarray]:
+def mirror_symmetry_shift(image, ellipses, sun_azimuth_image_deg: float) -> tuple[np.ndarray, np.ndarray]:
     """Image shift (px) of each rim's centre, across the sun, onto its interior's axis of mirror symmetry.
 
     A circular bowl under a distant Sun is shaded symmetrically about the plane through its axis and
@@ -703,7 +703,7 @@ def mirror_symmetry_shift(image, ellipses, sun_azimuth_deg: float) -> tuple[np.n
         The (denoised) image.
     ellipses : ndarray, shape (N, 5)
         Rims ``(x, y, a, b, theta)`` (px, rad).
-    sun_azimuth_deg : float
+    sun_azimuth_image_deg : float
         Image-plane direction towards the Sun, deg from +u towards +v.
 
     Returns
@@ -723,7 +723,7 @@ def mirror_symmetry_shift(image, ellipses, sun_azimuth_deg: float) -> tuple[np.n
     e = np.asarray(ellipses, dtype=float).reshape(-1, 5)
     if len(e) == 0:
         return np.zeros((0, 2)), np.zeros(0)
-    az = math.radians(sun_azimuth_deg)
+    az = math.radians(sun_azimuth_image_deg)
     ct, st = np.cos(e[:, 4]), np.sin(e[:, 4])
     # L maps the unit circle onto the ellipse: x = centre + L z.
     L = np.stack([np.stack([ct * e[:, 2], -st * e[:, 3]], -1), np.stack([st * e[:, 2], ct * e[:, 3]], -1)], -2)
@@ -995,7 +995,7 @@ def crater_probability(features: np.ndarray, model=None) -> np.ndarray:
     return _checked_verifier(model).probability(features)
 
 
-def corrected_rims(e: np.ndarray, sig: np.ndarray, features: np.ndarray, sun_azimuth_deg: float,
+def corrected_rims(e: np.ndarray, sig: np.ndarray, features: np.ndarray, sun_azimuth_image_deg: float,
                    model=None) -> tuple[np.ndarray, np.ndarray]:
     """Move fitted shading edges out to the rim crest with the learned models (``nav.verifier``): the
     shipped ones, or ``model`` (a ``Verifier``, as while training one).
@@ -1010,7 +1010,7 @@ def corrected_rims(e: np.ndarray, sig: np.ndarray, features: np.ndarray, sun_azi
     model = _checked_verifier(model)
     k = np.exp(np.clip(model.log_size_correction(features), math.log(0.8), math.log(2.5))) * model.rim_scale
     shift = np.clip(model.sun_shift(features), -MAX_SUN_SHIFT, MAX_SUN_SHIFT) * e[:, 2]
-    az = math.radians(sun_azimuth_deg)
+    az = math.radians(sun_azimuth_image_deg)
     e, sig = e.copy(), sig.copy()
     e[:, 0] += shift * math.cos(az)
     e[:, 1] += shift * math.sin(az)
@@ -1025,7 +1025,7 @@ def corrected_rims(e: np.ndarray, sig: np.ndarray, features: np.ndarray, sun_azi
     return e, sig
 
 
-def candidate_ellipses(image, sun_azimuth_deg: float, params: DetectorParams | None = None):
+def candidate_ellipses(image, sun_azimuth_image_deg: float, params: DetectorParams | None = None):
     """Every fitted rim candidate before verification, with its verification features.
 
     For training and studying the verifier (``benchmarks/train_detect.py``); :func:`detect_craters`
@@ -1042,7 +1042,7 @@ def candidate_ellipses(image, sun_azimuth_deg: float, params: DetectorParams | N
     params = params or DetectorParams()
     if img is None:
         return np.zeros((0, 5)), np.zeros((0, 5)), np.zeros((0, len(FEATURE_NAMES)))
-    return _fit_candidates(img, float(sun_azimuth_deg), params)
+    return _fit_candidates(img, float(sun_azimuth_image_deg), params)
 
 
 # --------------------------------------------------------------------------- Edge Drawing baseline
@@ -1101,7 +1101,7 @@ def _detect_edge_drawing(img, sun_az, params) -> Detections:
 # --------------------------------------------------------------------------- public entry point
 
 
-def detect_craters(image, sun_azimuth_deg: float | None = None, *, method: str = "illumination",
+def detect_craters(image, sun_azimuth_image_deg: float | None = None, *, method: str = "illumination",
                    params: DetectorParams | None = None, verifier=None, **overrides) -> Detections:
     """Detect crater rims in a grayscale image.
 
@@ -1112,9 +1112,9 @@ def detect_craters(image, sun_azimuth_deg: float | None = None, *, method: str =
         are no-data, such as a map-projected tile's outside or a mosaic's gaps: the search sees them filled
         from the nearest valid pixel, and no crater is reported within :data:`NODATA_REACH` semi-major axes
         of them.
-    sun_azimuth_deg : float or None
+    sun_azimuth_image_deg : float or None
         Image-plane direction towards the Sun, deg from +u towards +v (DEVELOPING.md). None: estimated
-        from the image (:func:`estimate_sun_azimuth`).
+        from the image (:func:`estimate_sun_azimuth_image_deg`).
     method : {"illumination", "edge_drawing"}
         The illumination-aware detector (default) or the seed's Edge Drawing baseline.
     params : DetectorParams, optional
@@ -1143,16 +1143,16 @@ def detect_craters(image, sun_azimuth_deg: float | None = None, *, method: str =
     """
     if method not in METHODS:
         raise ValueError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
-    sun_azimuth_deg = _checked_azimuth(sun_azimuth_deg)
+    sun_azimuth_image_deg = _checked_azimuth(sun_azimuth_image_deg)
     if params is None:
         params = DetectorParams(**overrides)
     elif overrides:
         params = DetectorParams(**{**params.__dict__, **overrides})
     img, nodata = _prepared(image)
     if img is None:
-        return Detections.empty(sun_azimuth_deg)
+        return Detections.empty(sun_azimuth_image_deg)
     if method == "edge_drawing":
-        det = _detect_edge_drawing(img, sun_azimuth_deg, params)
+        det = _detect_edge_drawing(img, sun_azimuth_image_deg, params)
         return det.subset(_clear_of_nodata(det.ellipses, nodata))
     density = frame_density_budget(img.shape)
     if img.size > 2 * BUDGET_FRAME_PX and params.max_candidates < density:
@@ -1161,20 +1161,21 @@ def detect_craters(image, sun_azimuth_deg: float | None = None, *, method: str =
                       f"is the whole image's, and {DetectorParams.max_candidates} suit a 1024 x 1024 frame; about "
                       f"{density} keep a frame's density (more time, and the verifier's doubtful candidates with "
                       f"it), or detect in tiles", RuntimeWarning, stacklevel=2)
-    det = _detect_illumination(img, sun_azimuth_deg, params, _checked_verifier(verifier), nodata)
+    det = _detect_illumination(img, sun_azimuth_image_deg, params, _checked_verifier(verifier), nodata)
     return det.subset(_clear_of_nodata(det.ellipses, nodata))
 
 
-def _checked_azimuth(sun_azimuth_deg) -> float | None:
+def _checked_azimuth(sun_azimuth_image_deg) -> float | None:
     """The sun azimuth argument as a float (None stays None), or a ValueError naming it."""
-    if sun_azimuth_deg is None:
+    if sun_azimuth_image_deg is None:
         return None
     try:
-        value = float(sun_azimuth_deg)
+        value = float(sun_azimuth_image_deg)
     except (TypeError, ValueError):
         value = math.nan
     if not math.isfinite(value):
-        raise ValueError(f"sun_azimuth_deg: expected a finite angle in degrees or None, got {sun_azimuth_deg!r}")
+        raise ValueError(f"sun_azimuth_image_deg: expected a finite angle in degrees or None, "
+                         f"got {sun_azimuth_image_deg!r}")
     return value
 
 
@@ -1219,7 +1220,7 @@ def rim_scale_from_labels(detections: Detections, centres_xy, diameters, max_off
     return float(np.median(d[near] / (e[j[near], 2] + e[j[near], 3])))
 
 
-def adapt_verifier(image, centres_xy, diameters, sun_azimuth_deg: float | None = None, *,
+def adapt_verifier(image, centres_xy, diameters, sun_azimuth_image_deg: float | None = None, *,
                    params: DetectorParams | None = None, verifier=None, l2: float = 10.0,
                    match_fraction: float = 0.4) -> Verifier:
     """The detector's verifier adapted to a kind of imagery from one image whose craters are labelled.
@@ -1242,7 +1243,7 @@ def adapt_verifier(image, centres_xy, diameters, sun_azimuth_deg: float | None =
         Labelled crater centres (px).
     diameters : array_like, shape (M,)
         Labelled diameters (px).
-    sun_azimuth_deg : float or None
+    sun_azimuth_image_deg : float or None
         As in :func:`detect_craters` (None: estimated).
     params : DetectorParams, optional
         The parameters the model will detect with (the candidates come from them).
@@ -1278,10 +1279,10 @@ def adapt_verifier(image, centres_xy, diameters, sun_azimuth_deg: float | None =
     img, nodata = _prepared(image)
     if img is None:
         raise ValueError("image: expected an image with contrast, got an empty, constant or all no-data one")
-    sun_az = _checked_azimuth(sun_azimuth_deg)
+    sun_az = _checked_azimuth(sun_azimuth_image_deg)
     sun_az = _estimate_sun(img, params, model, nodata) if sun_az is None else sun_az
     if sun_az is None:
-        raise ValueError("image: no crater shading to estimate the sun azimuth from; give sun_azimuth_deg")
+        raise ValueError("image: no crater shading to estimate the sun azimuth from; give sun_azimuth_image_deg")
     parts, feats = [], []
     for f, im, p in _passes(img, params):
         e, sig, x = _fit_candidates(im, sun_az, p)
@@ -1316,4 +1317,4 @@ def rescale_rims(detections: Detections, scale: float) -> Detections:
     e, sig = detections.ellipses.copy(), detections.sigma.copy()
     e[:, 2:4] *= scale
     sig[:, 2:4] *= scale
-    return Detections(e, sig, detections.score, detections.sun_azimuth_deg)
+    return Detections(e, sig, detections.score, detections.sun_azimuth_image_deg)

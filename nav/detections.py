@@ -34,7 +34,7 @@ class Detections:
         1-sigma uncertainties of the same parameters (px, px, px, px, rad).
     score : ndarray, shape (N,)
         Confidence in [0, 1]; higher is more crater-like.
-    sun_azimuth_deg : float or None
+    sun_azimuth_image_deg : float or None
         Image-plane direction towards the Sun (deg from +u towards +v), as given or as estimated;
         None where there was nothing to estimate it from (an empty or constant image).
     """
@@ -42,7 +42,7 @@ class Detections:
     ellipses: np.ndarray
     sigma: np.ndarray
     score: np.ndarray
-    sun_azimuth_deg: float | None = None
+    sun_azimuth_image_deg: float | None = None
 
     def __post_init__(self):
         e = np.asarray(self.ellipses, dtype=float).reshape(-1, 5)
@@ -56,22 +56,22 @@ class Detections:
             raise ValueError("ellipses: expected semi-axes a >= b > 0")
         if np.any(s < 0):
             raise ValueError("sigma: expected non-negative uncertainties")
-        if self.sun_azimuth_deg is not None and not math.isfinite(self.sun_azimuth_deg):
-            raise ValueError(f"sun_azimuth_deg: expected a finite angle or None, got {self.sun_azimuth_deg!r}")
+        if self.sun_azimuth_image_deg is not None and not math.isfinite(self.sun_azimuth_image_deg):
+            raise ValueError(f"sun_azimuth_image_deg: expected a finite angle or None, got {self.sun_azimuth_image_deg!r}")
         set_read_only_fields(self, ellipses=e, sigma=s, score=c)
 
     def __len__(self) -> int:
         return int(self.ellipses.shape[0])
 
     @classmethod
-    def empty(cls, sun_azimuth_deg: float | None = None) -> "Detections":
+    def empty(cls, sun_azimuth_image_deg: float | None = None) -> "Detections":
         """No detections."""
-        return cls(np.zeros((0, 5)), np.zeros((0, 5)), np.zeros(0), sun_azimuth_deg)
+        return cls(np.zeros((0, 5)), np.zeros((0, 5)), np.zeros(0), sun_azimuth_image_deg)
 
     def subset(self, index) -> "Detections":
         """The detections at ``index`` (integer positions or a boolean mask)."""
         index = np.asarray(index)
-        return Detections(self.ellipses[index], self.sigma[index], self.score[index], self.sun_azimuth_deg)
+        return Detections(self.ellipses[index], self.sigma[index], self.score[index], self.sun_azimuth_image_deg)
 
 
 def write_detections_csv(path, detections: Detections) -> None:

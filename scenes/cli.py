@@ -103,24 +103,49 @@ def _detector_overrides(args) -> dict:
     return {k: v for k, v in given if v is not None}
 
 
-def _detections(args, image):
-    """The illumination detector's craters with the command line's options; its warnings as one-line notes."""
+def _image_sun(args, K=None, R_cw=None, t_cw=None) -> float | None:
+    """``--sun-azimuth`` (CONTRACT.md's azimuth: deg clockwise from north towards east) as the detector's image
+    direction towards the Sun (deg from +u towards +v): through the camera's attitude where ``K``, ``R_cw`` and
+    ``t_cw`` give it (navigate's prior), else on an image taken north up (north -v, east +u), as orbital map
+    tiles are; None where the option is not given (the detector estimates it)."""
+    if args.sun_azimuth is None:
+        return None
+    if R_cw is None:
+        return (args.sun_azimuth - 90.0 + 180.0) % 360.0 - 180.0
+    import math
+
+    from craternav.nav.detect import image_sun_azimuth_deg
+
+    az = math.radians(args.sun_azimuth)
+    centre = -R_cw.T @ t_cw
+    axis = R_cw[2]  # the optical axis in the world
+    # The direction at the ground point on the optical axis (z = 0); 1 m ahead where the axis misses the ground.
+    ahead = -centre[2] / axis[2] if axis[2] < -1e-3 and centre[2] > 0 else 1.0
+    return image_sun_azimuth_deg([math.sin(az), math.cos(az), 0.0], K, R_cw, t_cw, centre + ahead * axis)
+
+
+def _detections(args, image, sun_image_deg: float | None):
+    """The illumination detector's craters with the command line's options and the image direction towards the
+    Sun (:func:`_image_sun`); its warnings as one-line notes."""
     import warnings
 
     from craternav.nav.detect import detect_craters
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", RuntimeWarning)
-        detections = detect_craters(image, sun_azimuth_deg=args.sun_azimuth, method=args.method,
+        detections = detect_craters(image, sun_azimuth_image_deg=sun_image_deg, method=args.method,
                                     verifier=args.verifier, **_detector_overrides(args))
     for w in caught:
         print(f"craternav: note: {w.message}", file=sys.stderr)
     return detections
 
 
-def _detector_options(parser, min_score: bool = True) -> None:
+def _detector_options(parser, min_score: bool = True, prior: bool = False) -> None:
     parser.add_argument("--sun-azimuth", type=_finite_float, metavar="DEG",
-                        help="image direction towards the Sun, deg from +u towards +v; estimated when left out")
+                        help="the Sun's azimuth, deg clockwise from north towards east (a frame's "
+                             "sun_azimuth_deg); north is taken as the image's top, east on its right%s; estimated "
+                             "from the image when left out"
+                             % (", or where the prior's attitude (--prior, --track) puts them" if prior else ""))
     parser.add_argument("--min-diameter", type=_positive_float, metavar="PX",
                         help="smallest rim diameter searched for (default 16)")
     if min_score:
@@ -141,7 +166,7 @@ def _cmd_detect(args) -> int:
     # One image at a time, in order: the detector's model and threads stay loaded across them, and every CSV
     # written is whole (a bad image stops the command there, and read_image's error names it).
     for image, out in tqdm(list(zip(args.image, outs)), desc="detect", unit="image", disable=len(outs) == 1):
-        detections = _detections(args, read_image(image))
+        detections = _detections(args, read_image(image), _image_sun(args))
         if args.rim_scale != 1.0:
             detections = rescale_rims(detections, args.rim_scale)
         # As the other commands' --out folders: created where missing.
@@ -180,7 +205,7 @@ def _cmd_adapt(args) -> int:
     centres, diameters = read_labels_csv(args.labels)
     if len(diameters) == 0:
         raise ValueError(f"{args.labels}: expected at least one labelled crater (a row of x,y,diameter), got none")
-    model = adapt_verifier(image, centres, diameters, args.sun_azimuth, params=DetectorParams(**_detector_overrides(args)))
+    model = adapt_verifier(image, centres, diameters, _image_sun(args), params=DetectorParams(**_detector_overrides(args)))
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     save_verifier(args.out, model)
     same = f" --min-diameter {args.min_diameter:g}" if args.min_diameter is not None else ""
@@ -295,7 +320,8 @@ def _cmd_navigate(args) -> int:
         if args.track and track:
             prior = tracking_prior(track, i, step)
         K_i = K if K is not None else Camera.from_fov(image.shape[1], image.shape[0], args.fov_deg).K
-        detections = _detections(args, image)
+        attitude = () if prior is None else (K_i, prior.R_cw, prior.t_cw)
+        detections = _detections(args, image, _image_sun(args, *attitude))
         ident = identify(detections, index, K_i, prior=prior, min_score=min_score,
                          image_size=(image.shape[1], image.shape[0]))
         pose = ident.pose
@@ -434,7 +460,7 @@ def _parser() -> argparse.ArgumentParser:
     nv.add_argument("--identify-min-score", type=_number(float, lambda v: 0 <= v <= 1, "a value in [0, 1]"),
                     metavar="P", help="smallest crater probability of the detections identification uses "
                                       "(default: the loop's, [nav] identify_min_score)")
-    _detector_options(nv)
+    _detector_options(nv, prior=True)
     nv.add_argument("--verifier", type=Path, metavar="MODEL.npz", help="an adapted verifier, as for detect")
     nv.set_defaults(fn=_cmd_navigate, method="illumination")
 

@@ -199,7 +199,7 @@ def navigate_frame(world: World, spec: FrameSpec, image: np.ndarray, sun_directi
     if nav.sun_azimuth == "known":
         ground = spec.position - np.array([0.0, 0.0, spec.position[2]])
         sun_az = image_sun_azimuth_deg(sun_direction_w, world.K, spec.R_cw, spec.t_cw, ground)
-    detections = detect_craters(image, sun_azimuth_deg=sun_az, method=nav.detector)
+    detections = detect_craters(image, sun_azimuth_image_deg=sun_az, method=nav.detector)
     t1 = time.perf_counter()
     if world.index is None:
         world.index = CatalogueIndex(world.nav_map)

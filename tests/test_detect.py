@@ -11,7 +11,7 @@ from craternav.nav.detect import (
     adapt_verifier,
     DetectorParams,
     detect_craters,
-    estimate_sun_azimuth,
+    estimate_sun_azimuth_image_deg,
     image_sun_azimuth_deg,
     mirror_symmetry_shift,
     rescale_rims,
@@ -68,12 +68,12 @@ def test_detection_with_known_sun_meets_targets(frames, k):
     assert recall >= 0.9
     assert precision >= 0.95
     assert np.sqrt(np.mean(err**2)) <= 1.0
-    assert det.sun_azimuth_deg == pytest.approx(fr.sun_azimuth_image_deg)
+    assert det.sun_azimuth_image_deg == pytest.approx(fr.sun_azimuth_image_deg)
 
 
 def test_sun_azimuth_is_estimated_and_detection_still_works(frames):
     for fr in frames:
-        est = estimate_sun_azimuth(fr.image)
+        est = estimate_sun_azimuth_image_deg(fr.image)
         diff = (est - fr.sun_azimuth_image_deg + 180) % 360 - 180
         assert abs(diff) < 10, (est, fr.sun_azimuth_image_deg)
     fr = frames[1]
@@ -87,7 +87,7 @@ def test_sun_sign_is_found_on_a_reduced_image():
     # wrong on this one (174 deg off), as the verifier never sees a wrong sun in training.
     fr = synthetic_frame(512, n_craters=22, diameter_px=(14, 110), sun_elevation_deg=30, sun_azimuth_deg=160,
                          tilt_deg=25, noise=0.015, seed=106)
-    diff = (estimate_sun_azimuth(fr.image) - fr.sun_azimuth_image_deg + 180) % 360 - 180
+    diff = (estimate_sun_azimuth_image_deg(fr.image) - fr.sun_azimuth_image_deg + 180) % 360 - 180
     assert abs(diff) < 10
 
 
@@ -153,7 +153,7 @@ def test_real_lunar_image_runs_and_finds_plausible_craters():
     det = detect_craters(img)
     # No labels: the big fresh crater (upper left, ~50 px across) must be found, lit from the left.
     assert len(det) >= 5
-    assert abs((det.sun_azimuth_deg - 180 + 180) % 360 - 180) < 30
+    assert abs((det.sun_azimuth_image_deg - 180 + 180) % 360 - 180) < 30
     big = np.hypot(det.ellipses[:, 0] - 120, det.ellipses[:, 1] - 88) < 8
     assert np.any(big & (det.ellipses[:, 2] > 20))
     assert np.all(np.isfinite(det.sigma)) and np.all(det.score > 0)
@@ -202,7 +202,7 @@ def test_the_sun_is_estimated_beside_a_large_no_data_region(k):
                          noise=0.015, roughness=0.06, seed=200 + k)
     img = fr.image.copy()
     img[:, 256:] = np.nan
-    diff = (estimate_sun_azimuth(img) - fr.sun_azimuth_image_deg + 180) % 360 - 180
+    diff = (estimate_sun_azimuth_image_deg(img) - fr.sun_azimuth_image_deg + 180) % 360 - 180
     assert abs(diff) < 10
 
 
@@ -234,8 +234,8 @@ def test_bad_parameters_raise():
     img = np.zeros((32, 32))
     with pytest.raises(ValueError, match="method"):
         detect_craters(img, method="hough")
-    with pytest.raises(ValueError, match="sun_azimuth_deg"):
-        detect_craters(img, sun_azimuth_deg=float("nan"))
+    with pytest.raises(ValueError, match="sun_azimuth_image_deg"):
+        detect_craters(img, sun_azimuth_image_deg=float("nan"))
     with pytest.raises(ValueError, match="min_diameter_px"):
         DetectorParams(min_diameter_px=1)
     with pytest.raises(ValueError, match="mirror_symmetry"):
@@ -596,7 +596,7 @@ def test_adapt_verifier_rejects_bad_labels_and_images(frames):
         adapt_verifier(fr.image, centres, diameters, az, verifier=42)
     with pytest.raises(ValueError, match="match_fraction"):
         adapt_verifier(fr.image, centres, diameters, az, match_fraction=0.0)
-    with pytest.raises(ValueError, match="sun_azimuth_deg"):
+    with pytest.raises(ValueError, match="sun_azimuth_image_deg"):
         adapt_verifier(fr.image, centres, diameters, float("nan"))
 
 

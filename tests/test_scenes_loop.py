@@ -381,13 +381,34 @@ def test_cli_navigate_tracks_a_sequence_of_images(tmp_path, capsys):
     assert "--out: expected a folder for 3 images" in capsys.readouterr().err
 
 
+def test_cli_sun_azimuth_is_the_contracts_turned_into_the_image():
+    """--sun-azimuth is CONTRACT.md's azimuth (clockwise from north towards east): on a north-up image the
+    detector's direction from +u towards +v is 90 deg less; through a prior's attitude it is where the camera
+    sees the Sun's horizontal direction, which a yawed camera turns."""
+    from argparse import Namespace
+
+    from craternav.nav.synthetic import synthetic_frame
+    from craternav.scenes.cli import _image_sun
+
+    for azimuth, image in ((90.0, 0.0), (0.0, -90.0), (180.0, 90.0), (225.0, 135.0), (300.0, -150.0)):
+        assert _image_sun(Namespace(sun_azimuth=azimuth)) == pytest.approx(image)
+    assert _image_sun(Namespace(sun_azimuth=None)) is None
+    for yaw in (0.0, 30.0, 120.0):
+        fr = synthetic_frame(256, n_craters=4, sun_elevation_deg=30, sun_azimuth_deg=70, tilt_deg=8, yaw_deg=yaw,
+                             seed=2)
+        got = _image_sun(Namespace(sun_azimuth=70.0), fr.K, fr.R_cw, fr.t_cw)
+        assert abs((got - fr.sun_azimuth_image_deg + 180) % 360 - 180) < 3.0
+    # Yawed 120 deg, the north-up reading would be far off: the attitude is what puts the Sun right.
+    assert abs((_image_sun(Namespace(sun_azimuth=70.0)) - fr.sun_azimuth_image_deg + 180) % 360 - 180) > 90
+
+
 def test_cli_detect_rim_scale(tmp_path):
     from craternav.nav.detections import read_detections_csv
     from craternav.nav.synthetic import synthetic_frame
 
     fr = synthetic_frame(256, n_craters=8, diameter_px=(20, 60), sun_elevation_deg=30, sun_azimuth_deg=40, seed=1)
     cv2.imwrite(str(tmp_path / "f.png"), (fr.image * 65535).astype(np.uint16))
-    args = ["detect", str(tmp_path / "f.png"), "--sun-azimuth", str(fr.sun_azimuth_image_deg)]
+    args = ["detect", str(tmp_path / "f.png"), "--sun-azimuth", "40"]
     assert main([*args, "--out", str(tmp_path / "new" / "a.csv")]) == 0  # the folder is created
     (tmp_path / "new" / "a.csv").rename(tmp_path / "a.csv")
     assert main([*args, "--out", str(tmp_path / "b.csv"), "--rim-scale", "0.8"]) == 0
@@ -408,11 +429,11 @@ def test_cli_detect_several_images_into_a_folder(tmp_path, capsys):
     for k, fr in enumerate(frames):
         cv2.imwrite(str(tmp_path / f"f{k}.png"), (fr.image * 65535).astype(np.uint16))
     images = [str(tmp_path / "f0.png"), str(tmp_path / "f1.png")]
-    sun = ["--sun-azimuth", str(frames[0].sun_azimuth_image_deg)]
+    sun = ["--sun-azimuth", "40"]
     assert main(["detect", *images, *sun, "--out", str(tmp_path / "out")]) == 0
     for k in range(2):
         got = read_detections_csv(tmp_path / "out" / f"f{k}.csv")
-        alone = detect_craters(cv2.imread(images[k], cv2.IMREAD_UNCHANGED), frames[0].sun_azimuth_image_deg)
+        alone = detect_craters(cv2.imread(images[k], cv2.IMREAD_UNCHANGED), 40.0 - 90.0)
         assert len(got) >= 4
         np.testing.assert_allclose(got.ellipses, alone.ellipses)
     capsys.readouterr()
@@ -436,10 +457,10 @@ def test_cli_adapt_then_detect_with_the_adapted_verifier(tmp_path, capsys):
     fr = synthetic_frame(256, n_craters=8, diameter_px=(20, 60), sun_elevation_deg=30, sun_azimuth_deg=40, seed=1)
     image = (fr.image * 65535).astype(np.uint16)
     cv2.imwrite(str(tmp_path / "f.png"), image)
-    az = fr.sun_azimuth_image_deg
+    az = 40.0 - 90.0  # the image direction of --sun-azimuth 40 on a north-up image
     labels = np.column_stack([fr.ellipses[:, :2], 1.6 * fr.ellipses[:, 2]])
     np.savetxt(tmp_path / "labels.csv", labels, delimiter=",", header="x,y,diameter", comments="")
-    sun = ["--sun-azimuth", str(az), "--min-diameter", "14"]
+    sun = ["--sun-azimuth", "40", "--min-diameter", "14"]
     assert main(["adapt", str(tmp_path / "f.png"), str(tmp_path / "labels.csv"), "--out", str(tmp_path / "m" / "m.npz"),
                  *sun]) == 0
     assert "--min-score 0.5 --min-diameter 14" in capsys.readouterr().out
