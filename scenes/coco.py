@@ -1,7 +1,9 @@
 """`craternav coco`: a run's or dataset's crater rims as COCO object-detection labels, for training detectors.
 
 Each frame is an image, each rim an annotation of the one category "crater": its bounding box, a polygon of the
-ellipse for the segmentation, and the exact ellipse ``[x, y, a, b, theta]`` (CONTRACT.md) beside them. The rims
+ellipse for the segmentation (both in COCO's pixel coordinates, whose (0, 0) is the top-left pixel's corner,
+clipped to the image), and the exact ellipse ``[x, y, a, b, theta]`` beside them (CONTRACT.md's, whose (0, 0) is
+that pixel's centre). The rims
 are the frame truth (``craters``: the catalogue's surviving, whole rims in view) or every rim drawn on the DEM in
 view (``NNNNNN.drawn.csv``, rims flagged obscured and rims cut by the image border included), each then marked
 ``surviving`` or not.
@@ -30,6 +32,12 @@ RIMS = ("truth", "drawn")
 
 #: Vertices of each rim's segmentation polygon.
 POLYGON_VERTICES = 32
+
+
+def _half_extents(ellipse) -> np.ndarray:
+    """Half the width and height of the box that bounds the ellipse ``(x, y, a, b, theta)``."""
+    _, _, a, b, theta = (float(v) for v in ellipse)
+    return np.hypot([a * np.cos(theta), a * np.sin(theta)], [b * np.sin(theta), b * np.cos(theta)])
 
 
 def ellipse_polygon(ellipse, n: int = POLYGON_VERTICES) -> np.ndarray:
@@ -105,10 +113,11 @@ def write_coco(run_dir: str | Path, *, rims: str = "truth", min_diameter_px: flo
         for crater_id, ellipse, surviving in _rims(frame_json, meta, rims):
             if 2.0 * ellipse[2] < min_diameter_px:
                 continue
-            poly = ellipse_polygon(ellipse)
-            poly[:, 0] = np.clip(poly[:, 0], 0.0, width - 1.0)
-            poly[:, 1] = np.clip(poly[:, 1], 0.0, height - 1.0)
-            lo, hi = poly.min(axis=0), poly.max(axis=0)
+            # COCO's coordinates put (0, 0) at the top-left pixel's corner, CONTRACT.md's at its centre.
+            size = np.array([width, height], float)
+            poly = np.clip(ellipse_polygon(ellipse) + 0.5, 0.0, size)
+            lo, hi = (np.clip(np.array(ellipse[:2]) + 0.5 + sign * _half_extents(ellipse), 0.0, size)
+                      for sign in (-1.0, 1.0))
             # The clipped polygon's area (shoelace): a rim cut by the border covers only its part in the image.
             area = 0.5 * abs(float(poly[:, 0] @ np.roll(poly[:, 1], 1) - poly[:, 1] @ np.roll(poly[:, 0], 1)))
             annotations.append({"id": len(annotations) + 1, "image_id": image_id, "category_id": 1,

@@ -121,18 +121,22 @@ def test_coco_labels_hold_every_rim_of_the_run(ran, tmp_path, capsys):
         truth = {c["id"]: c["ellipse"] for c in metas[ann["image_id"]]["craters"]}
         x, y, a, b, theta = ellipse = truth[ann["crater_id"]]
         np.testing.assert_allclose(ann["ellipse"], ellipse)
-        # A whole rim: its box is the ellipse's (to the 32-gon's 0.5 %), its area pi a b.
+        # A whole rim: its box is the ellipse's, its area pi a b (to the 32-gon's 1 %), both in COCO's pixels,
+        # whose (0, 0) is the top-left pixel's corner: half a pixel from CONTRACT.md's.
         half = np.hypot([a * np.cos(theta), a * np.sin(theta)], [b * np.sin(theta), b * np.cos(theta)])
-        np.testing.assert_allclose(ann["bbox"], [x - half[0], y - half[1], 2 * half[0], 2 * half[1]], rtol=0.01,
-                                   atol=0.01 * a)
+        np.testing.assert_allclose(ann["bbox"], [x + 0.5 - half[0], y + 0.5 - half[1], 2 * half[0], 2 * half[1]],
+                                   atol=1e-9)
         assert abs(ann["area"] - np.pi * a * b) < 0.01 * np.pi * a * b and ann["surviving"]
-        assert len(ann["segmentation"][0]) == 64
+        poly = np.reshape(ann["segmentation"][0], (32, 2))
+        np.testing.assert_allclose(poly.mean(axis=0), [x + 0.5, y + 0.5], atol=1e-9)
     _, _, n_drawn = write_coco(out, rims="drawn", out=tmp_path / "drawn.json")
     drawn = json.loads((tmp_path / "drawn.json").read_text())["annotations"]
     assert n_drawn == len(drawn) > n_truth and not all(a["surviving"] for a in drawn)
-    for ann in drawn:  # rims cut by the border stay inside the image
+    for ann in drawn:  # rims cut by the border stay inside the image, 128 px to its far edges
         x0, y0, w, h = ann["bbox"]
-        assert x0 >= 0 and y0 >= 0 and x0 + w <= 127 and y0 + h <= 127
+        poly = np.reshape(ann["segmentation"][0], (32, 2))
+        assert x0 >= 0 and y0 >= 0 and x0 + w <= 128 and y0 + h <= 128 and 0 <= poly.min() <= poly.max() <= 128
+    assert any(a["bbox"][0] + a["bbox"][2] == 128 or a["bbox"][0] == 0 for a in drawn)
     _, _, n_big = write_coco(out, rims="drawn", min_diameter_px=20, out=tmp_path / "big.json")
     assert n_big == sum(2 * a["ellipse"][2] >= 20 for a in drawn) < n_drawn
     assert main(["coco", str(out), "--out", str(tmp_path / "cli.json")]) == 0
