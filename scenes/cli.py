@@ -366,8 +366,16 @@ def _version() -> str:
         return "unknown (not installed)"
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with its errors on one line (CONTRACT.md), pointing to ``--help`` instead of printing the usage;
+    its subcommands' parsers are of this class too."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="craternav", description="Rendered-terrain crater navigation simulator.")
+    p = _Parser(prog="craternav", description="Rendered-terrain crater navigation simulator.")
     p.add_argument("--version", action="version", version=f"craternav {_version()}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
@@ -501,7 +509,7 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``craternav`` console script."""
     try:
         args = _parser().parse_args(argv)
-    except SystemExit as exc:  # argparse has printed its one-line usage error (or the help)
+    except SystemExit as exc:  # argparse has printed its one-line error (or the help)
         return int(exc.code or 0)
     try:
         return args.fn(args)

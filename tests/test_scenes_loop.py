@@ -274,6 +274,13 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert "nothing.png" in capsys.readouterr().err
     assert main(["report", str(tmp_path)]) == 2
     assert not (tmp_path / "o").exists()
+    capsys.readouterr()
+    # Argument errors too: one line (argparse's usage block left out), naming the option and --help.
+    for argv, words in ((["terrain", str(bad), "--out", "x", "--spacing", "-1"], ("--spacing", "positive")),
+                        (["detect", "x.png"], ("--out",)), (["bogus"], ("bogus",)), ([], ("COMMAND",))):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert "\n" not in err and "--help" in err and all(w in err for w in words), err
 
 
 def test_cli_terrain_and_detect(tiny, tmp_path, capsys):
