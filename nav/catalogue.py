@@ -117,7 +117,7 @@ def read_catalogue_csv(path) -> Catalogue:
     """
     path = os.fspath(path)
     rows = read_rows(path, REQUIRED_COLUMNS)
-    values = numbers(path, rows, REQUIRED_COLUMNS[1:])
+    values = numbers(path, rows, REQUIRED_COLUMNS[1:], finite=True, positive=("diameter",))
     try:
         return Catalogue(_ids(rows, "id"), values[:, 0:3], values[:, 4:7], values[:, 3] / 2.0)
     except ValueError as exc:
@@ -139,7 +139,7 @@ def read_latlon_csv(path, columns=("id", "lat", "lon", "diameter_km")) -> tuple[
     if len(columns) != 4:
         raise ValueError(f"columns: expected 4 names (id, latitude, longitude, diameter in km), got {len(columns)}")
     rows = read_rows(path, columns)
-    values = numbers(path, rows, columns[1:])
+    values = numbers(path, rows, columns[1:], finite=True, positive=(columns[3],))
     return _ids(rows, columns[0]), values[:, 0], values[:, 1], 1000.0 * values[:, 2]
 
 

@@ -32,15 +32,17 @@ def read_rows(path, required) -> list[dict]:
         return list(reader)
 
 
-def numbers(path, rows: list[dict], columns, defaults: dict | None = None) -> np.ndarray:
+def numbers(path, rows: list[dict], columns, defaults: dict | None = None, *, finite: bool = False,
+            positive=()) -> np.ndarray:
     """The ``columns`` of ``rows`` (from :func:`read_rows`) as floats, (len(rows), len(columns)); a column of
-    ``defaults`` may be absent or empty and reads as its default.
+    ``defaults`` may be absent or empty and reads as its default. With ``finite``, every value must be finite;
+    those of the ``positive`` columns must be finite and > 0.
 
     Raises
     ------
     ValueError
-        Naming the file, the row (as the file counts lines, header first) and the column of a value that is
-        not a number.
+        Naming the file, the row (as the file counts lines, header first), the column and what was expected of
+        a value that is not a number, or not a finite or positive one.
     """
     defaults = defaults or {}
     out = np.empty((len(rows), len(columns)))
@@ -52,6 +54,12 @@ def numbers(path, rows: list[dict], columns, defaults: dict | None = None) -> np
             except (TypeError, ValueError):
                 raise ValueError(f"{os.fspath(path)}: row {i + 2}, column {col}: expected a number, "
                                  f"got {raw!r}") from None
+    must_be_positive = np.isin(np.asarray(columns, dtype=object), list(positive))
+    bad = ((~np.isfinite(out)) & (finite | must_be_positive)) | ((out <= 0) & must_be_positive)
+    if bad.any():
+        i, j = np.argwhere(bad)[0]
+        raise ValueError(f"{os.fspath(path)}: row {i + 2}, column {columns[j]}: expected a finite number"
+                         f"{' > 0' if must_be_positive[j] else ''}, got {rows[i].get(columns[j])!r}")
     return out
 
 

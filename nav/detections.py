@@ -120,10 +120,5 @@ def read_labels_csv(path) -> tuple[np.ndarray, np.ndarray]:
     path = os.fspath(path)
     columns = ("x", "y", "diameter")
     rows = read_rows(path, columns)
-    vals = numbers(path, rows, columns)
-    bad = ~np.isfinite(vals) | ((vals <= 0) & (np.arange(3) == 2))
-    if bad.any():
-        i, j = np.argwhere(bad)[0]
-        raise ValueError(f"{path}: row {i + 2}, column {columns[j]}: expected a finite number"
-                         f"{' > 0' if j == 2 else ''}, got {rows[i][columns[j]]!r}")
+    vals = numbers(path, rows, columns, finite=True, positive=("diameter",))
     return vals[:, :2], vals[:, 2]

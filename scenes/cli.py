@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 from pathlib import Path
 
@@ -25,6 +26,66 @@ def _number(convert, ok, expected: str):
             raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
         return value
     return parse
+
+
+def _input_file(text: str) -> Path:
+    """An argparse type: a file that exists (named in the option's error, before any work)."""
+    if not Path(text).is_file():
+        raise argparse.ArgumentTypeError(f"expected an existing file, got {text!r}"
+                                         + (" (a folder)" if Path(text).is_dir() else ""))
+    return Path(text)
+
+
+def _writable_place(path: Path) -> None:
+    """Raise argparse's error where ``path`` (a file or folder to be made) cannot be made: its nearest existing
+    folder above is a file, or cannot be written in."""
+    above = path.parent
+    while not above.exists() and above != above.parent:
+        above = above.parent
+    if not above.is_dir():
+        raise argparse.ArgumentTypeError(f"expected a place to write, got {str(path)!r}: {str(above)!r} is a file")
+    if not os.access(above, os.W_OK | os.X_OK):
+        raise argparse.ArgumentTypeError(f"expected a place to write, got {str(path)!r}: cannot write in "
+                                         f"{str(above)!r}")
+
+
+def _output_folder(text: str) -> Path:
+    """An argparse type: a folder to write into (made where missing), not an existing file."""
+    path = Path(text)
+    if path.exists() and not path.is_dir():
+        raise argparse.ArgumentTypeError(f"expected a folder, got the file {text!r}")
+    _writable_place(path)
+    return path
+
+
+def _output_file(text: str) -> Path:
+    """An argparse type: a file to write (its folder made where missing), not an existing folder."""
+    path = Path(text)
+    if path.is_dir() or text.endswith(("/", os.sep)):
+        raise argparse.ArgumentTypeError(f"expected a file name, got the folder {text!r}")
+    _writable_place(path)
+    return path
+
+
+def _output_file_or_folder(text: str) -> str:
+    """An argparse type for detect's and navigate's ``--out``: a file for one image, a folder for several, kept as
+    written (a trailing separator says folder); :func:`_outputs` decides."""
+    _writable_place(Path(text))
+    return text
+
+
+def _scheduler_address(text: str) -> str:
+    """An argparse type: a Dask scheduler's address, ``tcp://HOST:PORT``."""
+    from urllib.parse import urlsplit
+
+    try:
+        parts = urlsplit(text)
+        ok = parts.scheme == "tcp" and bool(parts.hostname) and parts.port is not None
+    except ValueError:  # a port that is not a number
+        ok = False
+    if not ok:
+        raise argparse.ArgumentTypeError(f"expected tcp://HOST:PORT, got {text!r}")
+    return text
 
 
 _positive_int = _number(int, lambda v: v >= 1, "a positive integer")
@@ -58,7 +119,7 @@ def _cmd_render(args) -> int:
                         scheduler=args.scheduler, progress=not args.quiet)
     print(f"wrote {summary['frames']} frames to {Path(args.out) / 'frames'}"
           + (f" ({summary['failed_frames']} failed)" if summary["failed_frames"] else ""))
-    return 1 if summary["failed_frames"] == summary["frames"] else 0
+    return 1 if summary["failed_frames"] else 0
 
 
 def _cmd_run(args) -> int:
@@ -76,9 +137,10 @@ def _cmd_run(args) -> int:
     failed = summary["failed_frames"]
     # A frame that failed (its error is in results.csv) is not a frame without a pose: say so.
     failures = f", {failed} failed (their errors: {Path(args.out) / 'results.csv'})" if failed else ""
-    print(f"{summary['frames']} frames, pose in {0 if rate is None else rate:.0%} of those at sun elevation 15-60 deg, "
+    rate = "n/a (none)" if rate is None else f"{rate:.0%}"
+    print(f"{summary['frames']} frames, pose in {rate} of those at sun elevation 15-60 deg, "
           f"{summary['all']['wrong_poses']} wrong poses{failures}; report: {summary.get('report')}")
-    return 0
+    return 1 if failed else 0
 
 
 def _cmd_report(args) -> int:
@@ -149,7 +211,8 @@ def _detector_options(parser, min_score: bool = True, prior: bool = False) -> No
     parser.add_argument("--min-diameter", type=_positive_float, metavar="PX",
                         help="smallest rim diameter searched for (default 16)")
     if min_score:
-        parser.add_argument("--min-score", type=_finite_float, metavar="P",
+        parser.add_argument("--min-score", type=_number(float, lambda v: 0 <= v <= 1, "a value in [0, 1]"),
+                            metavar="P",
                             help="smallest verifier probability accepted, 0-1 (default 0.7; 0.5 for an adapted "
                                  "verifier)")
     parser.add_argument("--max-candidates", type=_positive_int, metavar="N",
@@ -175,18 +238,20 @@ def _cmd_detect(args) -> int:
         if len(outs) == 1:
             print(f"{len(detections.ellipses)} craters -> {out}")
     if len(outs) > 1:
-        print(f"{len(outs)} images -> {args.out}/")
+        print(f"{len(outs)} images -> {Path(args.out)}/")
     return 0
 
 
-def _outputs(images: list[Path], out: Path, suffix: str) -> list[Path]:
+def _outputs(images: list[Path], out: str, suffix: str) -> list[Path]:
     """Where ``craternav detect`` (``suffix`` ".csv") or ``navigate`` (".json") writes each image's result: ``out``
-    itself for one image, ``out/STEM{suffix}`` for several (a folder, whose names must then differ)."""
-    if len(images) == 1:
-        return [out]
-    if out.suffix.lower() == suffix or out.is_file():
-        raise ValueError(f"--out: expected a folder for {len(images)} images, got the file name {str(out)!r}")
-    outs = [out / f"{image.stem}{suffix}" for image in images]
+    itself for one image, ``out/STEM{suffix}`` for several or where ``out`` is a folder (an existing one, or a
+    name ending in a separator), whose names must then differ."""
+    folder = Path(out)
+    if len(images) == 1 and not (folder.is_dir() or out.endswith(("/", os.sep))):
+        return [folder]
+    if folder.is_file() or (len(images) > 1 and folder.suffix.lower() == suffix):
+        raise ValueError(f"--out: expected a folder for {len(images)} images, got the file name {out!r}")
+    outs = [folder / f"{image.stem}{suffix}" for image in images]
     seen: dict[Path, Path] = {}
     for image, o in zip(images, outs):
         if o in seen:
@@ -233,6 +298,7 @@ def _cmd_catalogue(args) -> int:
         raise ValueError(f"{args.table}: expected craters within {args.within_km:g} km of {site}, "
                          f"got none of {len(ids)}")
     kept = np.isin(ids, cat.ids)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
     write_catalogue_csv(args.out, cat, {"lat_deg": lat[kept], "lon_deg": lon[kept]})
     print(f"{len(cat)} of {len(ids)} craters within {args.within_km:g} km of {site}, in the site's "
           f"frame (x east, y north, z up, m) -> {args.out}")
@@ -298,14 +364,21 @@ def _cmd_navigate(args) -> int:
     first = read_image(args.image[0])
     catalogue = read_catalogue_csv(args.catalogue)
     K = None if args.camera is None else _json_matrix(args.camera, _read_json_object(args.camera), "K", (3, 3))
+    if K is not None and not abs(np.linalg.det(K)) > 0:
+        raise ValueError(f"{args.camera}: key 'K': expected a non-singular 3 x 3 intrinsic matrix, got {K.tolist()}")
     prior = None
     if args.prior is not None:
         obj = _read_json_object(args.prior)
+        if "R_cw" in obj and obj["R_cw"] is None:  # a POSE.json of an image that got none
+            raise ValueError(f"{args.prior}: expected a pose prior, but it holds no pose ({obj.get('reason')})")
         R, t = _json_matrix(args.prior, obj, "R_cw", (3, 3)), _json_matrix(args.prior, obj, "t_cw", (3,))
-        if obj.get("covariance") is not None:
-            prior = PosePrior(R_cw=R, t_cw=t, covariance=_json_matrix(args.prior, obj, "covariance", (6, 6)))
-        else:
-            prior = PosePrior(R_cw=R, t_cw=t, position_sigma_m=sig_p, attitude_sigma_rad=sig_a)
+        given = obj.get("covariance") is not None
+        cov = _json_matrix(args.prior, obj, "covariance", (6, 6)) if given else None
+        try:
+            prior = (PosePrior(R_cw=R, t_cw=t, covariance=cov) if given else
+                     PosePrior(R_cw=R, t_cw=t, position_sigma_m=sig_p, attitude_sigma_rad=sig_a))
+        except ValueError as exc:
+            raise ValueError(f"{args.prior}: {exc}") from None
     # The index takes seconds for a large catalogue: built once, for every image, when the other inputs (and the
     # first image) have been checked.
     try:
@@ -345,7 +418,7 @@ def _cmd_navigate(args) -> int:
         print(f"{name}pose from {len(ident.matches)} of {len(detections.ellipses)} detected craters "
               f"({ident.mode.replace('_', ' ')}): position ({x:.1f}, {y:.1f}, {z:.1f}) m -> {out}")
     if len(outs) > 1:
-        print(f"{len(track)} of {len(outs)} images posed -> {args.out}/")
+        print(f"{len(track)} of {len(outs)} images posed -> {Path(args.out)}/")
     return 0 if len(track) == len(outs) else 1
 
 
@@ -382,24 +455,28 @@ def _parser() -> argparse.ArgumentParser:
     def scene_cmd(name, help_, fn, frames=False, parallel=False):
         sp = sub.add_parser(name, help=help_)
         sp.add_argument("scene", type=Path, metavar="SCENE.toml")
-        sp.add_argument("--out", type=Path, required=True, metavar="DIR")
+        sp.add_argument("--out", type=_output_folder, required=True, metavar="DIR")
         if frames:
-            sp.add_argument("--frames", type=_positive_int, metavar="N")
+            sp.add_argument("--frames", type=_positive_int, metavar="N",
+                            help="only the scene's first N frames (all when N is more)")
         if parallel:
             sp.add_argument("--workers", type=_positive_int, metavar="N", help="local worker processes")
-            sp.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="run frames on this Dask cluster")
+            sp.add_argument("--scheduler", type=_scheduler_address, metavar="tcp://HOST:PORT",
+                            help="run frames on this Dask cluster")
             sp.add_argument("--quiet", action="store_true", help="no progress bar")
         sp.set_defaults(fn=fn)
         return sp
 
     t = scene_cmd("terrain", "generate the DEM, crater catalogue and mesh", _cmd_terrain)
-    t.add_argument("--seed", type=_nonneg_int)
-    t.add_argument("--size", type=_positive_int, metavar="PX")
-    t.add_argument("--spacing", type=_positive_float, metavar="M")
+    t.add_argument("--seed", type=_nonneg_int, help="the terrain's seed instead of the scene's")
+    t.add_argument("--size", type=_positive_int, metavar="N", help="DEM cells per side instead of [terrain] size_px")
+    t.add_argument("--spacing", type=_positive_float, metavar="M",
+                   help="DEM cell size (m) instead of [terrain] spacing_m")
     scene_cmd("render", "render a scene's frames with their ground truth", _cmd_render, frames=True, parallel=True)
     scene_cmd("run", "terrain, render, detect, identify, pose and score", _cmd_run, frames=True, parallel=True)
     d = scene_cmd("dataset", "a resumable training/testing dataset", _cmd_dataset, parallel=True)
-    d.add_argument("--frames", type=_positive_int, metavar="N", required=True)
+    d.add_argument("--frames", type=_positive_int, metavar="N", required=True,
+                   help="frames in all; those already in DIR are kept")
 
     r = sub.add_parser("report", help="write DIR/report.html from a run")
     r.add_argument("dir", type=Path, metavar="DIR")
@@ -412,28 +489,29 @@ def _parser() -> argparse.ArgumentParser:
                          "the DEM in view (obscured and border-cut ones too, marked 'surviving' or not)")
     co.add_argument("--min-diameter", type=_number(float, lambda v: 0 <= v < float("inf"), "a number >= 0"),
                     default=0.0, metavar="PX", help="leave out rims of a smaller major axis (px)")
-    co.add_argument("--out", type=Path, metavar="FILE.json", help="default DIR/coco.json")
+    co.add_argument("--out", type=_output_file, metavar="FILE.json", help="default DIR/coco.json")
     co.set_defaults(fn=_cmd_coco)
 
     det = sub.add_parser("detect", help="find craters in grayscale images",
                          description="Find the craters of IMAGE and write them to FILE.csv; with several images, "
                                      "--out is a folder that gets one STEM.csv per image.")
-    det.add_argument("image", type=Path, nargs="+", metavar="IMAGE")
-    det.add_argument("--out", type=Path, required=True, metavar="FILE.csv|DIR")
+    det.add_argument("image", type=_input_file, nargs="+", metavar="IMAGE")
+    det.add_argument("--out", type=_output_file_or_folder, required=True, metavar="FILE.csv|DIR")
     _detector_options(det)
-    det.add_argument("--method", choices=["illumination", "edge_drawing"], default="illumination")
+    det.add_argument("--method", choices=["illumination", "edge_drawing"], default="illumination",
+                     help="the illumination detector (default) or the seed paper's Edge Drawing baseline")
     det.add_argument("--rim-scale", type=_positive_float, default=1.0, metavar="FACTOR",
                      help="multiply the rims' semi-axes by this (a size calibration from labelled craters: "
                           "nav.detect.rim_scale_from_labels)")
-    det.add_argument("--verifier", type=Path, metavar="MODEL.npz",
+    det.add_argument("--verifier", type=_input_file, metavar="MODEL.npz",
                      help="a verifier adapted to this kind of imagery (nav.detect.adapt_verifier) instead of the "
                           "shipped one")
     det.set_defaults(fn=_cmd_detect)
 
     ad = sub.add_parser("adapt", help="adapt the detector's verifier to a kind of imagery from one labelled image")
-    ad.add_argument("image", type=Path, metavar="IMAGE")
-    ad.add_argument("labels", type=Path, metavar="LABELS.csv", help="every crater of the image: columns x,y,diameter (px)")
-    ad.add_argument("--out", type=Path, required=True, metavar="MODEL.npz")
+    ad.add_argument("image", type=_input_file, metavar="IMAGE")
+    ad.add_argument("labels", type=_input_file, metavar="LABELS.csv", help="every crater of the image: columns x,y,diameter (px)")
+    ad.add_argument("--out", type=_output_file, required=True, metavar="MODEL.npz")
     _detector_options(ad, min_score=False)  # give detect the same --min-diameter
     ad.set_defaults(fn=_cmd_adapt, min_score=None)
 
@@ -442,16 +520,17 @@ def _parser() -> argparse.ArgumentParser:
                                     "camera pose; writes POSE.json, or DIR/STEM.json for each of several images "
                                     "(in order, the catalogue index built once). Exit status 1: an image got no "
                                     "verified pose.")
-    nv.add_argument("image", type=Path, nargs="+", metavar="IMAGE")
-    nv.add_argument("--catalogue", type=Path, required=True, metavar="CRATERS.csv",
+    nv.add_argument("image", type=_input_file, nargs="+", metavar="IMAGE")
+    nv.add_argument("--catalogue", type=_input_file, required=True, metavar="CRATERS.csv",
                     help="columns id,x,y,z,diameter,nx,ny,nz (world metres; rim centre and rim-plane normal)")
     cam = nv.add_mutually_exclusive_group(required=True)
-    cam.add_argument("--camera", type=Path, metavar="FILE.json", help="a JSON object with the intrinsics K (3x3 px), "
+    cam.add_argument("--camera", type=_input_file, metavar="FILE.json", help="a JSON object with the intrinsics K (3x3 px), "
                                                                        "as a rendered frame's JSON has")
-    cam.add_argument("--fov-deg", type=_positive_float, metavar="DEG",
+    cam.add_argument("--fov-deg", type=_number(float, lambda v: 0 < v < 180, "an angle in (0, 180) deg"),
+                     metavar="DEG",
                      help="horizontal field of view: square pixels, principal point at the image centre")
-    nv.add_argument("--out", type=Path, required=True, metavar="POSE.json|DIR")
-    nv.add_argument("--prior", type=Path, metavar="FILE.json",
+    nv.add_argument("--out", type=_output_file_or_folder, required=True, metavar="POSE.json|DIR")
+    nv.add_argument("--prior", type=_input_file, metavar="FILE.json",
                     help="a pose prior: R_cw, t_cw and optionally its 6x6 covariance (a POSE.json this command "
                          "wrote, or a frame JSON); lost in space when left out. With several images, every image's "
                          "prior; with --track, that of the images before the first pose")
@@ -469,7 +548,7 @@ def _parser() -> argparse.ArgumentParser:
                     metavar="P", help="smallest crater probability of the detections identification uses "
                                       "(default: the loop's, [nav] identify_min_score)")
     _detector_options(nv, prior=True)
-    nv.add_argument("--verifier", type=Path, metavar="MODEL.npz", help="an adapted verifier, as for detect")
+    nv.add_argument("--verifier", type=_input_file, metavar="MODEL.npz", help="an adapted verifier, as for detect")
     nv.set_defaults(fn=_cmd_navigate, method="illumination")
 
     ct = sub.add_parser("catalogue", help="a planetary crater catalogue (latitude, longitude, diameter) as "
@@ -477,10 +556,10 @@ def _parser() -> argparse.ArgumentParser:
                         description="Convert the craters of LATLON.csv near a site to CONTRACT.md's craters.csv, in "
                                     "the site's frame (x east, y north, z up, metres, origin on the sphere at the "
                                     "site), the rims curving away with the body: the catalogue navigate takes.")
-    ct.add_argument("table", type=Path, metavar="LATLON.csv")
+    ct.add_argument("table", type=_input_file, metavar="LATLON.csv")
     ct.add_argument("--site", type=_finite_float, nargs=2, required=True, metavar=("LAT", "LON"),
                     help="the site (deg, planetocentric latitude and east longitude)")
-    ct.add_argument("--out", type=Path, required=True, metavar="CRATERS.csv")
+    ct.add_argument("--out", type=_output_file, required=True, metavar="CRATERS.csv")
     body = ct.add_mutually_exclusive_group(required=True)
     body.add_argument("--body", choices=("moon", "mars"), help="a sphere of the body's IAU mean radius")
     body.add_argument("--body-radius-km", type=_positive_float, metavar="KM")
@@ -497,10 +576,10 @@ def _parser() -> argparse.ArgumentParser:
     st_sub = st.add_subparsers(dest="study", required=True, metavar="STUDY")
     mc = st_sub.add_parser("montecarlo", help="the seed paper's Table 1 Monte Carlo")
     mc.add_argument("scene", type=Path, metavar="SCENE.toml")
-    mc.add_argument("--out", type=Path, required=True, metavar="DIR")
-    mc.add_argument("--trials", type=_positive_int, metavar="N")
-    mc.add_argument("--seed", type=_nonneg_int)
-    mc.add_argument("--quiet", action="store_true")
+    mc.add_argument("--out", type=_output_folder, required=True, metavar="DIR")
+    mc.add_argument("--trials", type=_positive_int, metavar="N", help="trials per condition instead of the file's")
+    mc.add_argument("--seed", type=_nonneg_int, help="the study's seed instead of the file's")
+    mc.add_argument("--quiet", action="store_true", help="no progress bar")
     mc.set_defaults(fn=_cmd_study)
     return p
 

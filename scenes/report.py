@@ -20,21 +20,69 @@ _NUMERIC = {"frame", "altitude_m", "sun_azimuth_deg", "sun_elevation_deg", "n_tr
             "position_error_pct_alt", "attitude_error_deg", "t_render_s", "t_detect_s", "t_identify_s", "t_total_s"}
 
 
+# The columns the report reads: a results.csv without them would give a report of empty plots and tables.
+_NEEDED = ("frame", "status", "pose_ok", "altitude_m", "sun_azimuth_deg", "sun_elevation_deg", "n_correct_ids",
+           "recall", "precision", "median_crater_px", "position_error_pct_alt", "attitude_error_deg", "t_render_s",
+           "t_detect_s", "t_identify_s")
+
+
+def _cell(path: Path, line: int, key: str, value: str | None):
+    """One ``results.csv`` cell as the report uses it: a float (empty to NaN), a boolean or the text."""
+    if key in _NUMERIC:
+        if value in ("", None) and key != "frame":  # every row names its frame: the failures table lists them
+            return float("nan")
+        try:
+            return float(value)
+        except (TypeError, ValueError):
+            expected = "a number"
+    elif key in ("pose_ok", "wrong_pose"):
+        if value in ("True", "False", "", None):
+            return value == "True"
+        expected = "True or False"
+    else:
+        return value
+    raise ValueError(f"{path}: line {line}, column {key}: expected {expected}, got {value!r}")
+
+
 def read_results(path: Path) -> list[dict]:
-    """``results.csv`` back as dicts of floats (empty cells to NaN) and booleans."""
-    rows = []
-    with open(path, newline="") as fh:
-        for raw in csv.DictReader(fh):
-            row = {}
-            for k, v in raw.items():
-                if k in _NUMERIC:
-                    row[k] = float(v) if v not in ("", None) else float("nan")
-                elif k in ("pose_ok", "wrong_pose"):
-                    row[k] = v == "True"
-                else:
-                    row[k] = v
-            rows.append(row)
-    return rows
+    """``results.csv`` back as dicts of floats (empty cells to NaN) and booleans.
+
+    Raises ValueError, naming the file, for a file that lacks one of the columns the report reads or holds a cell
+    that is not of its column's kind.
+    """
+    try:
+        with open(path, newline="") as fh:
+            reader = csv.DictReader(fh)
+            missing = [c for c in _NEEDED if c not in (reader.fieldnames or [])]
+            if missing:
+                raise ValueError(f"{path}: missing column(s) {', '.join(missing)}; expected the columns "
+                                 "`craternav run` writes")
+            return [{k: _cell(path, reader.line_num, k, v) for k, v in raw.items()} for raw in reader]
+    except csv.Error as exc:
+        raise ValueError(f"{path}: not a readable CSV file ({exc})") from None
+    except UnicodeDecodeError as exc:  # a ValueError, but its message names no file
+        raise ValueError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+
+
+def _read_summary(path: Path) -> dict:
+    """``summary.json``, checked for the kinds of the entries the report formats; ValueError naming the file."""
+    try:
+        summary = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc})") from None
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    if not isinstance(summary, dict):
+        raise ValueError(f"{path}: expected a JSON object, got {type(summary).__name__}")
+    for key in ("all", "sun_elevation_15_60", "targets", "time_per_frame_s"):
+        if not isinstance(summary.get(key, {}), dict):
+            raise ValueError(f"{path}: {key}: expected an object, got {type(summary[key]).__name__}")
+    numbers = {k: summary.get(k) for k in ("wall_s", "frames_per_s")}
+    numbers.update({f"time_per_frame_s.{k}": v for k, v in summary.get("time_per_frame_s", {}).items()})
+    for key, v in numbers.items():
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))):
+            raise ValueError(f"{path}: {key}: expected a number or null, got {v!r}")
+    return summary
 
 
 def _png(fig) -> str:
@@ -144,8 +192,14 @@ def _frame_overlay(out_dir: Path, frame_json: Path, min_diameter_px: float = 10.
     """
     import cv2
 
-    meta = json.loads(frame_json.read_text())
-    img = cv2.imread(str(frame_json.parent / meta["image"]), cv2.IMREAD_UNCHANGED)
+    try:
+        meta = json.loads(frame_json.read_text())
+        image = meta["image"]
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{frame_json}: not valid JSON ({exc})") from None
+    except (KeyError, TypeError):
+        raise ValueError(f"{frame_json}: expected an object with the frame's image file name under 'image'") from None
+    img = cv2.imread(str(frame_json.parent / image), cv2.IMREAD_UNCHANGED)
     if img is None:
         return ""
     img = img.astype(np.float32)
@@ -179,7 +233,10 @@ def _table(summary: dict) -> str:
 
     keys = ["frames", "pose_rate", "wrong_poses", "median_position_error_m", "median_position_error_pct_alt",
             "median_attitude_error_deg", "mean_recall", "mean_precision", "median_centre_rms_px"]
-    body = "".join(f"<tr><td>{k}</td><td>{fmt(overall.get(k))}</td><td>{fmt(band.get(k))}</td>"
+    # Without a frame at those elevations the band's figures do not exist (its pose rate is null, not 0): n/a.
+    empty_band = not band.get("frames")
+    body = "".join(f"<tr><td>{k}</td><td>{fmt(overall.get(k))}</td>"
+                   f"<td>{'n/a' if empty_band and k != 'frames' else fmt(band.get(k))}</td>"
                    f"<td>{fmt(targets.get(k))}</td></tr>" for k in keys)
     return ("<table><tr><th>figure</th><th>all frames</th><th>sun elevation 15-60 deg</th><th>target</th></tr>"
             f"{body}</table>")
@@ -194,7 +251,7 @@ def write_report(out_dir: str | Path, *, sample_frames: int = 4) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
-    summary = json.loads((out_dir / "summary.json").read_text())
+    summary = _read_summary(out_dir / "summary.json")
     rows = read_results(out_dir / "results.csv")
     err = [("position_error_pct_alt", "position error, % of altitude")]
     # Plotted against what the run varies: a column of one value would be a plot of one x.
@@ -219,18 +276,24 @@ def write_report(out_dir: str | Path, *, sample_frames: int = 4) -> Path:
     failed = [r for r in rows if not r.get("pose_ok")]
     fail_rows = "".join(f"<tr><td>{int(r['frame'])}</td><td>{html.escape(str(r.get('status')))}</td></tr>"
                         for r in failed[:50])
-    timing = summary.get("time_per_frame_s", {})
-    page = f"""<!doctype html><html><head><meta charset="utf-8"><title>craternav: {html.escape(summary.get('scene', ''))}</title>
+    # An empty table reads as a broken report: say there are none, and that a long list is cut.
+    fails = ("<p>none: every frame has a pose.</p>" if not failed else
+             (f"<p>the first 50 of {len(failed)}.</p>" if len(failed) > 50 else "")
+             + f"<table><tr><th>frame</th><th>status</th></tr>{fail_rows}</table>")
+    timing = ', '.join(f'{k[2:-2]} {v:.3f}' for k, v in summary.get("time_per_frame_s", {}).items() if v is not None)
+    wall, rate = summary.get("wall_s"), summary.get("frames_per_s")
+    wall = "n/a" if wall is None else f"{wall:.1f} s"
+    rate = "n/a" if rate is None else f"{rate:.2f}"
+    page = f"""<!doctype html><html><head><meta charset="utf-8"><title>craternav: {html.escape(str(summary.get('scene', '')))}</title>
 <style>body{{font-family:sans-serif;max-width:1100px;margin:auto;padding:1em}} table{{border-collapse:collapse}}
 td,th{{border:1px solid #ccc;padding:3px 8px;text-align:right}} img{{margin:4px}} .g{{display:flex;flex-wrap:wrap}}</style>
-</head><body><h1>craternav report: {html.escape(summary.get('scene', ''))}</h1>
+</head><body><h1>craternav report: {html.escape(str(summary.get('scene', '')))}</h1>
 <p>seed {summary.get('seed')}, {summary.get('frames')} frames, {summary.get('failed_frames', 0)} failed,
-wall time {summary.get('wall_s', 0):.1f} s ({(summary.get('frames_per_s') or 0):.2f} frames/s); median seconds per frame:
-{html.escape(', '.join(f'{k[2:-2]} {v:.3f}' for k, v in timing.items() if v is not None))}.</p>
+wall time {wall} ({rate} frames/s); median seconds per frame: {html.escape(timing or 'n/a')}.</p>
 {_table(summary)}
 <h2>Pose rate, errors and detection</h2><div class="g">{''.join(f'<img src="data:image/png;base64,{p}">' for p in plots)}</div>
 <h2>Sample frames</h2><p>green: true rims of visible catalogue craters; red: detections.</p>
 <div class="g">{''.join(f'<figure><img src="data:image/png;base64,{b}"><figcaption>frame {s}</figcaption></figure>' for s, b in overlays if b)}</div>
-<h2>Frames without a pose</h2><table><tr><th>frame</th><th>status</th></tr>{fail_rows}</table>
+<h2>Frames without a pose</h2>{fails}
 </body></html>"""
     return atomic_write_bytes(out_dir / "report.html", page.encode())

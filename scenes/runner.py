@@ -158,6 +158,15 @@ def summarise(rows: list[dict], wall_s: float, scene: Scene) -> dict:
     }
 
 
+def _remove_old_frames(out_dir: Path) -> None:
+    """Remove the frame files (``frames/NNNNNN.*``, and temporary ones) of an earlier run into the same folder:
+    this run writes every frame anew, and the files of one it does not make (an earlier run had more, or one
+    that fails now) would stand beside its results and be read with them (by ``craternav coco``, for one)."""
+    for path in (out_dir / "frames").glob("*"):
+        if path.is_file() and (path.name.endswith(".tmp") or path.name[:6].isdigit() and path.name[6:7] == "."):
+            path.unlink()
+
+
 def run_scene(scene_path: str | Path, out_dir: str | Path, *, frames: int | None = None, navigate: bool = True,
               workers: int | None = None, scheduler: str | None = None, progress: bool = True,
               report: bool = True) -> dict:
@@ -180,6 +189,7 @@ def run_scene(scene_path: str | Path, out_dir: str | Path, *, frames: int | None
                          + (f" and the scheduler {scheduler}" if scheduler else ""))
     t0 = time.perf_counter()
     prepare_terrain(scene, terrain_dir)
+    _remove_old_frames(out_dir)
     rows, errors = [], []
     K = scene.model.camera.K()
     results = map_frames(Tracker() if tracking else frame_task, specs,

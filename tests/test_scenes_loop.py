@@ -229,12 +229,17 @@ def test_failed_frame_is_recorded_and_the_run_goes_on(tmp_path, capsys):
     scene = tmp_path / "sky.toml"
     scene.write_text(TINY.replace('{ position_m = [10.0, 5.0, 280.0], attitude_deg = [2.0, 1.0, 5.0] }',
                                   '{ position_m = [10.0, 5.0, 280.0], attitude_deg = [180.0, 0.0, 0.0] }'))
-    assert main(["run", str(scene), "--out", str(tmp_path / "out"), "--quiet"]) == 0
+    # Every frame is run and written, and the exit status says that some failed.
+    assert main(["run", str(scene), "--out", str(tmp_path / "out"), "--quiet"]) == 1
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert summary["frames"] == 4 and summary["failed_frames"] == 2
     assert "2 failed (their errors: " in capsys.readouterr().out  # not just "no pose"
     assert sorted(p.stem for p in (tmp_path / "out" / "frames").glob("??????.json")) == ["000000", "000001"]
     assert "error" in (tmp_path / "out" / "results.csv").read_text()
+    # Run again into the same folder with one frame: the earlier run's other frames do not stay beside it.
+    assert main(["run", str(scene), "--out", str(tmp_path / "out"), "--quiet", "--frames", "1"]) == 0
+    assert sorted(p.name for p in (tmp_path / "out" / "frames").iterdir() if p.name.startswith("000001")) == []
+    assert (tmp_path / "out" / "frames" / "000000.json").is_file()
 
 
 def test_tracking_runs_in_order_and_refuses_parallel_workers(tmp_path, capsys):
@@ -276,11 +281,23 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert not (tmp_path / "o").exists()
     capsys.readouterr()
     # Argument errors too: one line (argparse's usage block left out), naming the option and --help.
+    # Input files that are not there and outputs that cannot be written are found so, before any work.
+    (tmp_path / "afile").write_text("x")
+    afile, out = str(tmp_path / "afile"), str(tmp_path / "o")
     for argv, words in ((["terrain", str(bad), "--out", "x", "--spacing", "-1"], ("--spacing", "positive")),
-                        (["detect", "x.png"], ("--out",)), (["bogus"], ("bogus",)), ([], ("COMMAND",))):
+                        (["detect", afile], ("--out",)), (["bogus"], ("bogus",)), ([], ("COMMAND",)),
+                        (["detect", "x.png", "--out", out], ("IMAGE", "existing file", "x.png")),
+                        (["terrain", str(bad), "--out", afile], ("--out", "expected a folder", "afile")),
+                        (["run", str(bad), "--out", f"{afile}/run"], ("--out", "afile' is a file")),
+                        (["adapt", afile, afile, "--out", str(tmp_path)], ("--out", "expected a file name")),
+                        (["catalogue", afile, "--site", "0", "0", "--body", "moon", "--within-km", "5",
+                          "--out", f"{out}/"], ("--out", "the folder")),
+                        (["navigate", afile, "--catalogue", "nope.csv", "--fov-deg", "45", "--out", out],
+                         ("--catalogue", "nope.csv"))):
         assert main(argv) == 2
         err = capsys.readouterr().err.strip()
         assert "\n" not in err and "--help" in err and all(w in err for w in words), err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "bad.toml"]  # nothing made
 
 
 def test_cli_terrain_and_detect(tiny, tmp_path, capsys):
@@ -354,8 +371,12 @@ def test_cli_navigate_poses_an_image_against_a_catalogue(tmp_path, capsys):
     # Bad camera or prior files: one line naming the file and key, and nothing written.
     (tmp_path / "nok.json").write_text(json.dumps({"k": 1}))
     (tmp_path / "two.csv").write_text("id,x,y,z,diameter,nx,ny,nz\n1,0,0,0,50,0,0,1\n2,100,0,0,60,0,0,1\n")
+    (tmp_path / "flat.json").write_text(json.dumps({"K": [[1, 0, 0], [0, 1, 0], [0, 0, 0]]}))
+    (tmp_path / "skew.json").write_text(json.dumps({"R_cw": (2 * fr.R_cw).tolist(), "t_cw": fr.t_cw.tolist()}))
     for extra, words in ((["--camera", str(tmp_path / "nok.json")], ("nok.json", "'K'")),
-                         (["--fov-deg", "45", "--prior", str(tmp_path / "none.json")], ("none.json", "'R_cw'")),
+                         (["--camera", str(tmp_path / "flat.json")], ("flat.json", "non-singular")),
+                         (["--fov-deg", "45", "--prior", str(tmp_path / "none.json")], ("none.json", "holds no pose")),
+                         (["--fov-deg", "45", "--prior", str(tmp_path / "skew.json")], ("skew.json", "rotation")),
                          (["--fov-deg", "45", "--catalogue", str(tmp_path / "two.csv")], ("two.csv", "3 craters"))):
         assert main([*base, *extra, "--out", str(tmp_path / "bad.json")]) == 2
         err = capsys.readouterr().err.strip()
@@ -447,6 +468,10 @@ def test_cli_detect_several_images_into_a_folder(tmp_path, capsys):
         alone = detect_craters(cv2.imread(images[k], cv2.IMREAD_UNCHANGED), 40.0 - 90.0)
         assert len(got) >= 4
         np.testing.assert_allclose(got.ellipses, alone.ellipses)
+    # One image into a folder: a name ending in a separator, or an existing folder.
+    assert main(["detect", images[0], *sun, "--out", f"{tmp_path / 'one'}/"]) == 0
+    assert main(["detect", images[1], *sun, "--out", str(tmp_path / "one")]) == 0
+    assert sorted(p.name for p in (tmp_path / "one").iterdir()) == ["f0.csv", "f1.csv"]
     capsys.readouterr()
     # A file name for several images, two images of one name, a bad image: one line naming it, status 2.
     (tmp_path / "b").mkdir()
@@ -486,7 +511,7 @@ def test_cli_adapt_then_detect_with_the_adapted_verifier(tmp_path, capsys):
     assert main([*args, "--verifier", str(tmp_path / "none.npz")]) == 2
     assert "none.npz" in capsys.readouterr().err
     assert main([*args, "--min-score", "2"]) == 2
-    assert "min_score" in capsys.readouterr().err
+    assert "--min-score: expected a value in [0, 1]" in capsys.readouterr().err
     (tmp_path / "bad.csv").write_text("x,y\n1,2\n")
     assert main(["adapt", str(tmp_path / "f.png"), str(tmp_path / "bad.csv"), "--out", str(tmp_path / "n.npz")]) == 2
     err = capsys.readouterr().err

@@ -236,3 +236,74 @@ def test_pose_rate_by_counts_the_frames_with_a_pose_per_value(tmp_path):
         write_results(out, cells)
         pages[name] = write_report(out).read_text()
     assert pages["sweep"].count("data:image/png;base64,") == pages["fixed"].count("data:image/png;base64,") + 7
+
+
+def _run_dir(tmp_path, name, elevations, posed):
+    """A run's results.csv and summary.json (from the runner's own summarise) for frames at these sun elevations."""
+    from types import SimpleNamespace
+
+    from craternav.scenes.pipeline import write_results
+    from craternav.scenes.runner import summarise
+
+    out = tmp_path / name
+    out.mkdir()
+    rows = [{"frame": k, "status": "ok" if ok else "no pose", "altitude_m": 2000.0, "sun_azimuth_deg": 0.0,
+             "sun_elevation_deg": el, "pose_ok": ok, "wrong_pose": False} for k, (el, ok) in
+            enumerate(zip(elevations, posed))]
+    write_results(out, rows)
+    write_json(out / "summary.json", summarise(rows, 1.0, SimpleNamespace(name=name, seed=1)))
+    return out
+
+
+@pytest.mark.parametrize("name, text, match", [
+    ("summary.json", '{\n"frames": 1,}', r"summary\.json: not valid JSON \(.*line 2 column 13"),
+    ("summary.json", "[1, 2]", r"summary\.json: expected a JSON object, got list"),
+    ("summary.json", '{"sun_elevation_15_60": 0.5}', r"summary\.json: sun_elevation_15_60: expected an object"),
+    ("summary.json", '{"wall_s": "long"}', r"summary\.json: wall_s: expected a number or null"),
+    ("results.csv", "a,b\n1,2\n", r"results\.csv: missing column\(s\) frame, status, pose_ok, .*t_identify_s;"),
+    ("results.csv", b"\xff\xfe\n", r"results\.csv: not UTF-8 text"),
+    ("results.csv", (2, "recall", "high"), r"results\.csv: line 3, column recall: expected a number, got 'high'"),
+    ("results.csv", (1, "pose_ok", "yes"), r"results\.csv: line 2, column pose_ok: expected True or False, got 'yes'"),
+    ("results.csv", (1, "frame", ""), r"results\.csv: line 2, column frame: expected a number, got ''"),
+    ("frames/000000.json", "{", r"000000\.json: not valid JSON"),
+    ("frames/000000.json", "{}", r"000000\.json: expected an object with the frame's image file name under 'image'"),
+])
+def test_report_rejects_a_bad_input_naming_the_file_and_writes_nothing(tmp_path, name, text, match):
+    out = _run_dir(tmp_path, "run", [30.0, 30.0], [True, True])
+    if isinstance(text, tuple):  # (line index, column, value): one cell spoiled in a results.csv otherwise whole
+        row, column, value = text
+        lines = [line.split(",") for line in (out / name).read_text().splitlines()]
+        lines[row][lines[0].index(column)] = value
+        text = "".join(",".join(cells) + "\n" for cells in lines)
+    (out / name).parent.mkdir(exist_ok=True)
+    (out / name).write_bytes(text if isinstance(text, bytes) else text.encode())
+    from craternav.scenes.report import write_report
+
+    with pytest.raises(ValueError, match=match) as info:
+        write_report(out)
+    assert str(out / name) in str(info.value) and "\n" not in str(info.value)
+    # No report.html, and no temporary beside it.
+    assert not [p.name for p in out.iterdir() if p.suffix not in (".csv", ".json") and p.name != "frames"]
+
+
+def test_report_says_none_and_n_a_rather_than_empty_tables_and_zeros(tmp_path):
+    from craternav.scenes.report import write_report
+
+    # Every frame below 15 deg and with a pose: the band has no frames (its pose rate is null, not 0) and
+    # there are no frames without a pose.
+    low = _run_dir(tmp_path, "low", [5.0, 10.0], [True, True])
+    assert json.loads((low / "summary.json").read_text())["sun_elevation_15_60"]["pose_rate"] is None
+    page = write_report(low).read_text()
+    band = [row.split("</td><td>")[2] for row in page.split("<tr><td>")[1:10]]
+    assert band == ["0"] + ["n/a"] * 8
+    assert "none: every frame has a pose" in page and "<th>status</th>" not in page
+    assert "median seconds per frame: n/a." in page  # no stage timed
+    # In the band, and one frame without a pose: figures, and the table of that frame.
+    mid = _run_dir(tmp_path, "mid", [30.0, 30.0], [True, False])
+    page = write_report(mid).read_text()
+    band = [row.split("</td><td>")[2] for row in page.split("<tr><td>")[1:10]]
+    assert band[:3] == ["2", "0.5", "0"] and "n/a" not in band
+    assert "none: every frame" not in page and "<tr><td>1</td><td>no pose</td></tr>" in page
+    # A long list is cut, and says so.
+    page = write_report(_run_dir(tmp_path, "many", [30.0] * 51, [False] * 51)).read_text()
+    assert "the first 50 of 51" in page and page.count("<td>no pose</td>") == 50
