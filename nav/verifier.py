@@ -262,8 +262,10 @@ def load_verifier(path=MODEL_PATH) -> Verifier:
     # np.load raises EOFError on an empty file, BadZipFile on a damaged .npz and ValueError on any other file
     # (it will not unpickle); arrays of the wrong shapes raise TypeError or the Verifier's ValueError.
     except (OSError, KeyError, EOFError, TypeError, ValueError, zipfile.BadZipFile) as exc:
+        # np.load's own words for a file that is no .npz read as advice to unpickle it: say what it is not.
+        why = "not an .npz archive" if isinstance(exc, ValueError) and "pickle" in str(exc) else str(exc)
         raise ValueError(f"{path}: expected a verifier model (.npz with mean, scale, weights, feature_names, "
-                         f"size_weights, size_sd, centre_weights, shift_weights[, rim_scale]): {exc}") from None
+                         f"size_weights, size_sd, centre_weights, shift_weights[, rim_scale]): {why}") from None
 
 
 @lru_cache(maxsize=1)

@@ -108,7 +108,7 @@ def _cmd_terrain(args) -> int:
         raise SceneError(f"{args.scene}: {exc}") from None
     tile = T.generate(params, seed=scene.seed if args.seed is None else args.seed)
     T.write_terrain(tile, args.out)
-    print(f"wrote {args.out}/dem.tif, craters.csv, terrain.ply, terrain.json")
+    print(f"wrote {args.out}/dem.tif, craters.csv, craters_all.csv, terrain.ply, terrain.json, hillshade.png")
     return 0
 
 
@@ -186,12 +186,20 @@ def _image_sun(args, K=None, R_cw=None, t_cw=None) -> float | None:
     return image_sun_azimuth_deg([math.sin(az), math.cos(az), 0.0], K, R_cw, t_cw, centre + ahead * axis)
 
 
-def _detections(args, image, sun_image_deg: float | None):
-    """The illumination detector's craters with the command line's options and the image direction towards the
-    Sun (:func:`_image_sun`); its warnings as one-line notes."""
+def _detections(args, path: Path, image, sun_image_deg: float | None):
+    """The illumination detector's craters in ``image`` (read from ``path``) with the command line's options and
+    the image direction towards the Sun (:func:`_image_sun`); its warnings, and an image with nothing to find, as
+    one-line notes."""
     import warnings
 
+    import numpy as np
+
     from craternav.nav.detect import detect_craters
+
+    valid = np.asarray(image)[np.isfinite(image)]
+    if valid.size == 0 or valid.min() == valid.max():
+        print(f"craternav: note: {path}: the image is constant or all no-data, so it shows no craters",
+              file=sys.stderr)
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", RuntimeWarning)
@@ -229,7 +237,7 @@ def _cmd_detect(args) -> int:
     # One image at a time, in order: the detector's model and threads stay loaded across them, and every CSV
     # written is whole (a bad image stops the command there, and read_image's error names it).
     for image, out in tqdm(list(zip(args.image, outs)), desc="detect", unit="image", disable=len(outs) == 1):
-        detections = _detections(args, read_image(image), _image_sun(args))
+        detections = _detections(args, image, read_image(image), _image_sun(args))
         if args.rim_scale != 1.0:
             detections = rescale_rims(detections, args.rim_scale)
         # As the other commands' --out folders: created where missing.
@@ -282,12 +290,19 @@ def _cmd_adapt(args) -> int:
 def _cmd_catalogue(args) -> int:
     import numpy as np
 
-    from craternav.nav.catalogue import BODY_RADII_M, catalogue_from_latlon, read_latlon_csv, write_catalogue_csv
+    import math
+
+    from craternav.nav.catalogue import (BODY_RADII_M, MAX_SITE_ANGLE_DEG, catalogue_from_latlon, read_latlon_csv,
+                                         write_catalogue_csv)
 
     if not -90.0 <= args.site[0] <= 90.0:
         raise ValueError(f"--site: expected a latitude in [-90, 90] deg, got {args.site[0]:g}")
-    ids, lat, lon, diameter_m = read_latlon_csv(args.table, tuple(args.columns))
     radius_m = BODY_RADII_M[args.body] if args.body else 1000.0 * args.body_radius_km
+    reach_km = radius_m * math.radians(MAX_SITE_ANGLE_DEG) / 1000.0
+    if args.within_km > reach_km:
+        raise ValueError(f"--within-km: expected at most {reach_km:.0f} km ({MAX_SITE_ANGLE_DEG:g} deg of arc, "
+                         f"beyond which a rim is seen too obliquely), got {args.within_km:g}")
+    ids, lat, lon, diameter_m = read_latlon_csv(args.table, tuple(args.columns))
     try:
         cat = catalogue_from_latlon(lat, lon, diameter_m, *args.site, radius_m, ids=ids,
                                     max_distance_m=1000.0 * args.within_km)
@@ -394,7 +409,7 @@ def _cmd_navigate(args) -> int:
             prior = tracking_prior(track, i, step)
         K_i = K if K is not None else Camera.from_fov(image.shape[1], image.shape[0], args.fov_deg).K
         attitude = () if prior is None else (K_i, prior.R_cw, prior.t_cw)
-        detections = _detections(args, image, _image_sun(args, *attitude))
+        detections = _detections(args, path, image, _image_sun(args, *attitude))
         ident = identify(detections, index, K_i, prior=prior, min_score=min_score,
                          image_size=(image.shape[1], image.shape[0]))
         pose = ident.pose

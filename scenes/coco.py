@@ -16,12 +16,13 @@ References
 
 from __future__ import annotations
 
-import csv
 import json
 import struct
 from pathlib import Path
 
 import numpy as np
+
+from craternav.nav.csvfile import numbers, read_rows
 
 from .io import write_json
 
@@ -65,9 +66,13 @@ def _rims(frame_json: Path, meta: dict, rims: str) -> list[tuple[object, list[fl
     if not name:
         raise ValueError(f"{frame_json}: expected the key 'craters_drawn' (a frame of this version's render), "
                          f"got none; use --rims truth")
-    with open(frame_json.parent / name, newline="") as fh:
-        return [(int(r["id"]), [float(r[k]) for k in ("x", "y", "a", "b", "theta")], r["surviving"] == "1")
-                for r in csv.DictReader(fh)]
+    path = frame_json.parent / name
+    if not path.is_file():
+        raise ValueError(f"{frame_json}: expected its drawn rims in {path.name}, which is missing; use --rims truth")
+    columns = ("x", "y", "a", "b", "theta")
+    rows = read_rows(path, ("id", *columns, "surviving"))
+    ellipses = numbers(path, rows, columns, finite=True)
+    return [(int(r["id"]), e.tolist(), r["surviving"] == "1") for r, e in zip(rows, ellipses)]
 
 
 def write_coco(run_dir: str | Path, *, rims: str = "truth", min_diameter_px: float = 0.0,

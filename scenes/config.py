@@ -14,13 +14,16 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
+import typing
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Discriminator, Field, Tag, ValidationError, field_validator
 
-__all__ = ["SceneError", "Scene", "load_scene", "parse_scene", "build_params", "read_scene_toml", "scene_kind"]
+__all__ = ["SceneError", "Scene", "load_scene", "parse_scene", "build_params", "check_keys", "read_scene_toml",
+           "scene_kind"]
 
 
 class SceneError(ValueError):
@@ -32,7 +35,22 @@ class _Spec(BaseModel):
 
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
-Vec3 = tuple[Finite, Finite, Finite]
+Positive = Annotated[float, Field(gt=0)]
+
+
+def _numbers(n: int, item: Any = Finite) -> Any:
+    """A list of exactly ``n`` numbers. Its length is checked first, as one error for the whole list: pydantic's
+    tuple reports a short list as a missing item (``Field required`` at ``position_m.2``)."""
+
+    def check_length(value):
+        if isinstance(value, (list, tuple)) and len(value) != n:
+            raise ValueError(f"expected {n} numbers, got {list(value)}")
+        return value
+
+    return Annotated[tuple[(item,) * n], BeforeValidator(check_length)]
+
+
+Vec2, Vec3, PositiveVec2 = _numbers(2), _numbers(3), _numbers(2, Positive)
 
 
 class RangeSpec(_Spec):
@@ -46,7 +64,17 @@ class RangeSpec(_Spec):
         return [float(v) for v in np.linspace(self.start, self.stop, self.num)]
 
 
-Sweep = Finite | list[Finite] | RangeSpec
+def _sweep_form(value: Any) -> str:
+    return "<range>" if isinstance(value, (dict, RangeSpec)) else "<list>" if isinstance(value, list) else "<number>"
+
+
+# A swept value: one number, a non-empty list, or a range. The form is picked from the input's type, so that a bad
+# value is reported against the form it was written in (a list's bad item, a range's missing key) rather than
+# against the first form pydantic tried; an empty list is refused, as it would sweep no frames at all. The forms'
+# tags, which pydantic puts in an error's location, are no scene keys: the messages leave them out.
+_SWEEP_TAGS = ("<number>", "<list>", "<range>")
+Sweep = Annotated[Annotated[Finite, Tag("<number>")] | Annotated[list[Finite], Field(min_length=1), Tag("<list>")]
+                  | Annotated[RangeSpec, Tag("<range>")], Discriminator(_sweep_form)]
 
 
 def _sweep_values(value: Sweep) -> list[float]:
@@ -58,19 +86,32 @@ def _sweep_values(value: Sweep) -> list[float]:
 
 
 class CameraSpec(_Spec):
-    """A pinhole camera; by default the seed's Table 1 camera (1024 px square, 45 deg field of view)."""
+    """A pinhole camera; by default the seed's Table 1 camera (1024 px square, 45 deg field of view).
+
+    The horizontal focal length is given either as ``fov_deg`` (45 deg when neither is given) or as ``fx``.
+    """
 
     width: Annotated[int, Field(ge=8, le=16384)] = 1024
     height: Annotated[int, Field(ge=8, le=16384)] = 1024
-    fov_deg: Annotated[float, Field(gt=0, lt=180)] = 45.0
-    fx: Annotated[float, Field(gt=0)] | None = None
-    fy: Annotated[float, Field(gt=0)] | None = None
+    fov_deg: Annotated[float, Field(gt=0, lt=180)] | None = None
+    fx: Positive | None = None
+    fy: Positive | None = None
     cx: Finite | None = None
     cy: Finite | None = None
 
+    @field_validator("fx")
+    @classmethod
+    def _fov_or_fx(cls, fx, info):
+        # Both give the horizontal focal length: with both, one of them would be silently ignored.
+        if info.data.get("fov_deg") is not None:
+            raise ValueError(f"expected camera.fov_deg or camera.fx, not both, got fov_deg = {info.data['fov_deg']} "
+                             f"and fx = {fx}")
+        return fx
+
     def K(self) -> np.ndarray:
         """Intrinsics: ``fx`` from the horizontal field of view unless given; principal point at the centre."""
-        fx = self.fx if self.fx is not None else (self.width / 2) / math.tan(math.radians(self.fov_deg) / 2)
+        fov_deg = 45.0 if self.fov_deg is None else self.fov_deg
+        fx = self.fx if self.fx is not None else (self.width / 2) / math.tan(math.radians(fov_deg) / 2)
         fy = self.fy if self.fy is not None else fx
         cx = self.cx if self.cx is not None else (self.width - 1) / 2
         cy = self.cy if self.cy is not None else (self.height - 1) / 2
@@ -94,26 +135,23 @@ class TrajectorySpec(_Spec):
     """
 
     kind: Literal["poses", "descent", "random"] = "poses"
-    poses: list[PoseSpec] = [PoseSpec(position_m=(0.0, 0.0, 2000.0))]
+    poses: Annotated[list[PoseSpec], Field(min_length=1)] = [PoseSpec(position_m=(0.0, 0.0, 2000.0))]
     start_altitude_m: Annotated[float, Field(gt=0)] = 8000.0
     end_altitude_m: Annotated[float, Field(gt=0)] = 500.0
-    start_xy_m: tuple[Finite, Finite] = (0.0, 0.0)
-    end_xy_m: tuple[Finite, Finite] = (0.0, 0.0)
+    start_xy_m: Vec2 = (0.0, 0.0)
+    end_xy_m: Vec2 = (0.0, 0.0)
     steps: Annotated[int, Field(ge=1, le=100_000)] = 16
-    altitude_range_m: tuple[Annotated[float, Field(gt=0)], Annotated[float, Field(gt=0)]] = (1500.0, 2500.0)
+    altitude_range_m: PositiveVec2 = (1500.0, 2500.0)
     xy_range_m: Annotated[float, Field(ge=0)] = 200.0
     attitude_deg: Vec3 = (0.0, 0.0, 0.0)
     attitude_sigma_deg: Annotated[float, Field(ge=0, le=45)] = 0.0
 
-    @model_validator(mode="after")
-    def _ranges(self):
-        lo, hi = self.altitude_range_m
-        if lo > hi:
-            raise ValueError(f"altitude_range_m: expected [low, high] with low <= high, "
-                             f"got {list(self.altitude_range_m)}")
-        if not self.poses:
-            raise ValueError("poses: expected at least one pose, got an empty list")
-        return self
+    @field_validator("altitude_range_m")
+    @classmethod
+    def _low_high(cls, value):
+        if value[0] > value[1]:
+            raise ValueError(f"expected [low, high] with low <= high, got {list(value)}")
+        return value
 
 
 class SunSpec(_Spec):
@@ -229,23 +267,66 @@ class Scene:
         return self.model.seed
 
 
-def _format_validation_error(source: str, err: ValidationError) -> str:
+def _unknown_key(source: str, where: str, valid: Iterable[str]) -> SceneError:
+    """Every table's unknown-key error: a misspelt key must not be silently ignored, so name the ones it takes."""
+    return SceneError(f"{source}: [{where}] unknown key; expected one of {', '.join(sorted(valid))}")
+
+
+def check_keys(keys: Iterable[str], valid: Iterable[str], source: str, section: str = "") -> None:
+    """`SceneError` for the first of ``keys`` (a table's) not among ``valid``, listing those."""
+    valid = set(valid)
+    for key in keys:
+        if key not in valid:
+            raise _unknown_key(source, f"{section}.{key}" if section else key, valid)
+
+
+def _spec_in(annotation: Any) -> type[BaseModel] | None:
+    """The spec class in a field's annotation (``PoseSpec`` in ``list[PoseSpec]``), or None."""
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return annotation
+    return next(filter(None, map(_spec_in, typing.get_args(annotation))), None)
+
+
+def _table_keys(loc: list[str | int]) -> set[str]:
+    """The keys of the scene table at ``loc``, e.g. ``["trajectory", "poses", 0]``: a `PoseSpec`'s."""
+    spec = SceneModel
+    for part in loc:
+        if isinstance(part, str):  # not a list index, which names an item of the list
+            spec = _spec_in(spec.model_fields[part].annotation)
+    return set(spec.model_fields)
+
+
+# What pydantic's wording of these errors means in a scene file.
+_EXPECTED = {
+    "missing": "expected a value",
+    "too_short": "expected at least one value",
+    "float_type": "expected a number",
+    "float_parsing": "expected a number",
+    "int_type": "expected an integer",
+    "int_parsing": "expected an integer",
+    "int_from_float": "expected an integer",
+    "model_type": "expected a table",
+    "dict_type": "expected a table",
+}
+
+
+def _validation_error(source: str, err: ValidationError) -> SceneError:
     first = err.errors()[0]
-    loc = ".".join(str(p) for p in first["loc"] if not str(p).startswith(("function-", "tagged-union")))
-    # pydantic reports a failed union once per member: the first one names the expectation well enough.
-    loc = ".".join(p for p in loc.split(".") if p not in {"float", "list[float]", "RangeSpec", "int"})
+    loc = [p for p in first["loc"] if p not in _SWEEP_TAGS]
+    where = ".".join(map(str, loc))
+    if first["type"] == "extra_forbidden":
+        return _unknown_key(source, where, _table_keys(loc[:-1]))
     msg = first["msg"].removeprefix("Value error, ")
+    msg = _EXPECTED.get(first["type"], msg.replace("Input should be", "expected", 1))
     value = first.get("input")
-    shown = "" if isinstance(value, dict) else f", got {value!r}"
-    return f"{source}: [{loc}] {msg}{shown}" if "got" not in msg else f"{source}: [{loc}] {msg}"
+    # A missing key's input is the table around it; a bad value is shown unless the message shows it already.
+    shown = "" if isinstance(value, dict) or "got" in msg else f", got {value!r}"
+    return SceneError(f"{source}: [{where}] {msg}{shown}")
 
 
 def build_params(cls: type, table: dict[str, Any], source: str, section: str) -> Any:
     """Build a room's frozen parameter dataclass from a scene table, naming file and key on any error."""
-    names = {f.name for f in dataclasses.fields(cls) if f.init}
-    for key in table:
-        if key not in names:
-            raise SceneError(f"{source}: [{section}.{key}] unknown key; expected one of {', '.join(sorted(names))}")
+    check_keys(table, (f.name for f in dataclasses.fields(cls) if f.init), source, section)
     try:
         return cls(**table)
     except (TypeError, ValueError) as exc:
@@ -259,10 +340,13 @@ def parse_scene(data: dict[str, Any], source: str = "<scene>", path: Path | None
 
     if not isinstance(data, dict):
         raise SceneError(f"{source}: expected a table at the top level, got {type(data).__name__}")
+    if data.get("kind") == "montecarlo":
+        raise SceneError(f'{source}: not a loop scene but a Monte Carlo study (kind = "montecarlo"); '
+                         "run it with craternav run or craternav study montecarlo")
     try:
         model = SceneModel.model_validate(data)
     except ValidationError as exc:
-        raise SceneError(_format_validation_error(source, exc)) from None
+        raise _validation_error(source, exc) from None
     terrain = build_params(TerrainParams, model.terrain, source, "terrain")
     sensor = build_params(SensorParams, model.sensor, source, "sensor")
     try:

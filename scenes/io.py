@@ -16,8 +16,18 @@ __all__ = ["atomic_write_bytes", "write_json", "write_npy", "write_csv", "to_jso
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
-    """Write ``data`` to ``path`` through a temporary file in the same folder and `os.replace`."""
+    """Write ``data`` to ``path`` through a temporary file in the same folder and `os.replace`.
+
+    Raises
+    ------
+    ValueError
+        Where ``path`` is a folder.
+    OSError
+        Naming ``path`` (not the temporary file) where it cannot be written.
+    """
     path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{path}: expected a file name, got a folder")
     path.parent.mkdir(parents=True, exist_ok=True)
     # A fresh name opened exclusively, so the file gets the umask's mode (mkstemp's 0600 would survive the
     # rename and leave reports and datasets readable by their writer alone).
@@ -26,8 +36,10 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
         with open(tmp, "xb") as fh:
             fh.write(data)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         tmp.unlink(missing_ok=True)
+        if isinstance(exc, OSError):
+            raise OSError(f"{path}: cannot write it ({exc.strerror or exc})") from exc
         raise
     return path
 

@@ -21,7 +21,6 @@ import json
 import math
 import os
 import time
-import tomllib
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 
@@ -32,6 +31,7 @@ from craternav.nav.crlb import crlb_covariance, rotation_angle
 from craternav.nav.pose import estimate_pose, solve_linear, solve_pnp_centres
 from craternav.nav.types import Camera, wrap_angle
 
+from .config import check_keys, read_scene_toml
 from .frames import attitude_to_R_cw
 from .io import atomic_write_bytes
 
@@ -40,6 +40,11 @@ __all__ = ["StudyConfig", "load_study", "run_study", "simulate", "summarise", "w
 SOLVERS = ("linear", "pnp", "mle")
 # A trial counts as a catastrophic outlier when its position error exceeds this many CRLB RMS.
 OUTLIER_FACTOR = 5.0
+
+
+def _finite_tuple(v) -> bool:
+    """Whether ``v`` is a tuple (a list in the scene file, not a single number) of finite numbers."""
+    return isinstance(v, tuple) and all(isinstance(x, (int, float)) and math.isfinite(x) for x in v)
 
 
 @dataclass(frozen=True)
@@ -76,17 +81,17 @@ class StudyConfig:
             raise ValueError(f"count: expected an integer >= 3, got {self.count!r}")
         if not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed: expected a non-negative integer, got {self.seed!r}")
-        if not 0 <= self.tilt_arc_px:
+        if not _finite_tuple((self.tilt_arc_px,)) or self.tilt_arc_px < 0:
             raise ValueError(f"tilt_arc_px: expected a number >= 0, got {self.tilt_arc_px!r}")
         for name, n in (("attitude_deg", 3), ("position_m", 3)):
             v = getattr(self, name)
-            if len(v) != n or not all(isinstance(x, (int, float)) and math.isfinite(x) for x in v):
+            if not _finite_tuple(v) or len(v) != n:
                 raise ValueError(f"{name}: expected {n} finite numbers, got {v!r}")
         if self.position_m[2] <= 0:
             raise ValueError(f"position_m: expected a positive altitude (z), got {self.position_m[2]!r}")
         for name in ("size_radius_m", "alt_altitude_m"):
             v = getattr(self, name)
-            if not v or not all(isinstance(x, (int, float)) and math.isfinite(x) and x > 0 for x in v):
+            if not _finite_tuple(v) or not v or min(v) <= 0:
                 raise ValueError(f"{name}: expected a non-empty list of numbers > 0, got {v!r}")
 
     def camera(self) -> Camera:
@@ -117,21 +122,26 @@ _FIELD_KEYS = {field: (table, key) for table, keys in _KEYS.items() for key, fie
 def load_study(scene_path) -> StudyConfig:
     """Read and validate a Monte Carlo scene file; errors name the file and the key."""
     path = os.fspath(scene_path)
-    try:
-        with open(path, "rb") as fh:
-            doc = tomllib.load(fh)
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{path}: expected a TOML file, got a parse error: {exc}") from None
+    doc = read_scene_toml(path)
+    kind = doc.get("kind")
+    if kind != "montecarlo":
+        # Say what the file is rather than which study key it lacks first: a loop scene has none of them.
+        what = " but a loop scene; run it with craternav run" if kind in (None, "loop") else ""
+        raise ValueError(f'{path}: not a Monte Carlo study (expected kind = "montecarlo", '
+                         f'got {"none" if kind is None else repr(kind)}){what}')
     kwargs = {}
     for table, keys in _KEYS.items():
         section = doc.get(table)
         if not isinstance(section, dict):
             raise ValueError(f"{path}: expected a [{table}] table")
+        check_keys(section, keys, path, table)
         for key, field in keys.items():
             if key not in section:
                 raise ValueError(f"{path}: [{table}] {key}: expected a value, got none")
             value = section[key]
             kwargs[field] = tuple(value) if isinstance(value, list) else value
+    # After the tables: a misspelt table name is reported as the table it should have been.
+    check_keys(doc, ("kind", *_KEYS), path)
     try:
         return StudyConfig(**kwargs)
     except ValueError as exc:

@@ -147,6 +147,8 @@ def test_cli_catalogue_converts_a_planetary_table(tmp_path, capsys):
          "latlon.csv: expected craters within 1 km of (-12, 45) deg, got none of 3"),
         (["--site", "0", "45", "--body-radius-km", "100", "--within-km", "5", "--columns", "id", "lat", "lon", "d"],
          "latlon.csv: expected columns id,lat,lon,d, missing d"),
+        (["--site", "0", "45", "--body", "moon", "--within-km", "2000"],
+         "--within-km: expected at most 1819 km (60 deg of arc"),
     ]:
         assert main(["catalogue", str(table), "--out", str(tmp_path / "other.csv"), *argv]) == 2
         assert message in capsys.readouterr().err

@@ -305,9 +305,9 @@ def test_read_catalogue_csv(tmp_path):
     [
         ("id,x,y,diameter,nx,ny,nz\n1,0,0,1,0,0,1\n", "missing z"),
         ("id,x,y,z,diameter,nx,ny,nz\n1,0,0,0,abc,0,0,1\n", "row 2, column diameter"),
-        ("id,x,y,z,diameter,nx,ny,nz\n1,0,0,0,-4,0,0,1\n", "radii"),
+        ("id,x,y,z,diameter,nx,ny,nz\n1,0,0,0,-4,0,0,1\n", r"row 2, column diameter: expected a finite number > 0, got .-4."),
         ("id,x,y,z,diameter,nx,ny,nz\n1,0,0,0,4,0,0,0\n", "normals"),
-        ("id,x,y,z,diameter,nx,ny,nz\n1,0,0,nan,4,0,0,1\n", "finite"),
+        ("id,x,y,z,diameter,nx,ny,nz\n1,0,0,nan,4,0,0,1\n", r"row 2, column z: expected a finite number"),
         ("id,x,y,z,diameter,nx,ny,nz\n1,0,0,0,4,0,0,1\n1,5,0,0,4,0,0,1\n", "duplicates"),
     ],
 )

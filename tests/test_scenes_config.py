@@ -10,6 +10,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from craternav.scenes.config import SceneError, load_scene, parse_scene
+from craternav.scenes.montecarlo import load_study
 from craternav.nav.detect import image_sun_azimuth_deg
 from craternav.scenes.frames import attitude_to_R_cw, frame_specs
 
@@ -43,7 +44,7 @@ def test_default_scene_is_table1_camera():
     ({"camera": {"fov_deg": -3}}, "camera.fov_deg"),
     ({"camera": {"width": 2.5}}, "camera.width"),
     ({"trajectory": {"kind": "spiral"}}, "trajectory.kind"),
-    ({"trajectory": {"altitude_range_m": [3000, 1000]}}, "trajectory"),
+    ({"trajectory": {"altitude_range_m": [3000, 1000]}}, "trajectory.altitude_range_m"),
     ({"render": {"spp": 0}}, "render.spp"),
     ({"render": {"shadow_rays": "some"}}, "render.shadow_rays"),
     ({"nav": {"map": {"missing_frac": 1.5}}}, "nav.map.missing_frac"),
@@ -59,6 +60,71 @@ def test_bad_values_name_file_and_key(data, key):
     assert message.startswith("my.toml: ")
     assert key in message
     assert "\n" not in message
+
+
+@pytest.mark.parametrize("key", ["sun.elevation_deg", "sun.azimuth_deg", "trajectory.poses"])
+def test_an_empty_sweep_is_refused_not_run_as_no_frames(key):
+    table, name = key.split(".")
+    with pytest.raises(SceneError, match=rf"^my\.toml: \[{key}\] expected at least one value, got \[\]$"):
+        parse_scene({table: {name: []}}, "my.toml")
+
+
+def test_camera_takes_fov_or_fx_not_both():
+    with pytest.raises(SceneError, match=r"^my\.toml: \[camera\.fx\] expected camera\.fov_deg or camera\.fx, not "):
+        parse_scene({"camera": {"fov_deg": 45.0, "fx": 1000.0}}, "my.toml")
+    assert parse_scene({"camera": {"fx": 1000.0}}).model.camera.K()[0, 0] == 1000.0
+    assert parse_scene({"camera": {"fov_deg": 90.0, "fy": 700.0}}).model.camera.K()[0, 0] == pytest.approx(512)
+
+
+@pytest.mark.parametrize("data, message", [
+    ({"camera": {"fov": 45}}, "[camera.fov] unknown key; expected one of cx, cy, fov_deg, fx, fy, height, width"),
+    ({"trajectory": {"poses": [{"position_m": [0, 0, 9], "yaw": 1}]}},
+     "[trajectory.poses.0.yaw] unknown key; expected one of attitude_deg, position_m"),
+    ({"sun": {"azimuth_deg": {"start": 0, "stop": 90, "num": 3, "n": 3}}},
+     "[sun.azimuth_deg.n] unknown key; expected one of num, start, stop"),
+    ({"sensor": {"gain": 2}}, "[sensor.gain] unknown key; expected one of "),
+    ({"trajectory": {"poses": [{"attitude_deg": [0, 0, 0]}]}}, "[trajectory.poses.0.position_m] expected a value"),
+    ({"sun": {"azimuth_deg": {"start": 0, "num": 3}}}, "[sun.azimuth_deg.stop] expected a value"),
+    ({"trajectory": {"poses": [{"position_m": [0, 0]}]}},
+     "[trajectory.poses.0.position_m] expected 3 numbers, got [0, 0]"),
+    ({"trajectory": {"start_xy_m": [0, 0, 0]}}, "[trajectory.start_xy_m] expected 2 numbers, got [0, 0, 0]"),
+    ({"sun": {"elevation_deg": [10, "x"]}}, "[sun.elevation_deg.1] expected a number, got 'x'"),
+    ({"camera": 3}, "[camera] expected a table, got 3"),
+])
+def test_messages_say_what_is_expected_in_scene_terms(data, message):
+    with pytest.raises(SceneError) as err:
+        parse_scene(data, "my.toml")
+    assert str(err.value).startswith("my.toml: " + message)
+
+
+def _study_copy(tmp_path, old, new):
+    text = (SCENES / "table1.toml").read_text()
+    assert old in text
+    path = tmp_path / "study.toml"
+    path.write_text(text.replace(old, new, 1))
+    return path
+
+
+@pytest.mark.parametrize("old, new, message", [
+    ("count = 4", "count = 4\ncolor = 1", "[craters.color] unknown key; expected one of count, spread_fraction"),
+    ("[study]", "[extra]\nx = 1\n\n[study]", "[extra] unknown key; expected one of altitude_sweep, camera, craters, "
+                                            "kind, noise, pose, size_sweep, study"),
+    ("radius_m = [50.0, 75.0, 100.0, 150.0, 200.0, 250.0]", "radius_m = 50.0",
+     "[size_sweep] radius_m: expected a non-empty list of numbers > 0, got 50.0"),
+])
+def test_study_files_are_checked_like_scenes(tmp_path, old, new, message):
+    path = _study_copy(tmp_path, old, new)
+    with pytest.raises(ValueError) as err:
+        load_study(path)
+    assert str(err.value) == f"{path}: {message}"
+
+
+def test_a_loop_scene_is_no_study_and_a_study_no_loop_scene():
+    with pytest.raises(ValueError, match=r'default\.toml: not a Monte Carlo study \(expected kind = "montecarlo", '
+                                         r"got none\) but a loop scene"):
+        load_study(SCENES / "default.toml")
+    with pytest.raises(SceneError, match=r"table1\.toml: not a loop scene but a Monte Carlo study"):
+        load_scene(SCENES / "table1.toml")
 
 
 def test_room_validation_is_prefixed_with_file_and_section():
@@ -102,6 +168,8 @@ def test_fuzzed_scenes_never_crash(data):
         scene = parse_scene(data, "fuzz.toml")
     except SceneError as exc:
         assert str(exc).startswith("fuzz.toml: ") and "\n" not in str(exc)
+        # pydantic's own wording says what went wrong in its terms, not what a scene file should hold
+        assert not any(raw in str(exc) for raw in ("Input should", "Field required", "Extra inputs", "should have"))
         return
     frame_specs(scene.model, 2)
 

@@ -147,6 +147,13 @@ def test_coco_labels_hold_every_rim_of_the_run(ran, tmp_path, capsys):
     (tmp_path / "frames" / "000000.json").write_text("{}")
     assert main(["coco", str(tmp_path)]) == 2
     assert "000000.json: expected the key 'image'" in capsys.readouterr().err
+    # A frame whose drawn rims are gone is named; --out onto a folder is refused before any work.
+    (out / "frames" / "000001.drawn.csv").rename(tmp_path / "kept.csv")
+    assert main(["coco", str(out), "--rims", "drawn", "--out", str(tmp_path / "d2.json")]) == 2
+    assert "000001.json: expected its drawn rims in 000001.drawn.csv, which is missing" in capsys.readouterr().err
+    (tmp_path / "kept.csv").rename(out / "frames" / "000001.drawn.csv")
+    assert main(["coco", str(out), "--out", str(tmp_path)]) == 2
+    assert "--out: expected a file name, got the folder" in capsys.readouterr().err
 
 
 def test_truth_ellipses_match_catalogue_projection(ran):
@@ -320,6 +327,11 @@ def test_cli_detect_notes_a_large_image_budget_in_one_line(tmp_path, capsys):
     assert len(notes) == 1 and notes[0].startswith("craternav: note: detect_craters: max_candidates 600")
     assert main([*args, "--max-candidates", "1288"]) == 0
     assert capsys.readouterr().err == ""
+    # An image with nothing to find: no craters, and a note that says why.
+    np.save(tmp_path / "void.npy", np.full((64, 64), np.nan))
+    assert main(["detect", str(tmp_path / "void.npy"), "--out", str(tmp_path / "v.csv")]) == 0
+    assert capsys.readouterr().err.strip() == f"craternav: note: {tmp_path / 'void.npy'}: the image is constant or " \
+                                              "all no-data, so it shows no craters"
 
 
 def _write_catalogue(path, frame, scramble_m=0.0):
@@ -509,7 +521,11 @@ def test_cli_adapt_then_detect_with_the_adapted_verifier(tmp_path, capsys):
     np.testing.assert_allclose(got.ellipses, want.ellipses)
     capsys.readouterr()
     assert main([*args, "--verifier", str(tmp_path / "none.npz")]) == 2
-    assert "none.npz" in capsys.readouterr().err
+    assert "--verifier: expected an existing file, got" in capsys.readouterr().err
+    (tmp_path / "text.npz").write_text("not a model")
+    assert main([*args, "--verifier", str(tmp_path / "text.npz")]) == 2
+    err = capsys.readouterr().err
+    assert "text.npz: expected a verifier model" in err and err.strip().endswith("not an .npz archive")
     assert main([*args, "--min-score", "2"]) == 2
     assert "--min-score: expected a value in [0, 1]" in capsys.readouterr().err
     (tmp_path / "bad.csv").write_text("x,y\n1,2\n")
