@@ -127,6 +127,9 @@ def _cmd_run(args) -> int:
     from .runner import run_scene
 
     if scene_kind(args.scene) == "montecarlo":
+        if args.frames is not None:
+            raise ValueError(f"--frames: {args.scene} is a Monte Carlo study, of trials rather than frames; "
+                             f"give their number with craternav study montecarlo --trials N")
         args.trials, args.seed = None, None
         return _cmd_study(args)
 

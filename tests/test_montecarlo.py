@@ -64,3 +64,10 @@ def test_bad_scene_files_name_the_file_and_key(tmp_path, old, new, match):
     with pytest.raises(ValueError, match=match) as info:
         load_study(bad)
     assert str(bad) in str(info.value)
+
+
+def test_run_refuses_frames_for_a_study(tmp_path, capsys):
+    from craternav.scenes.cli import main
+
+    assert main(["run", str(SCENE), "--out", str(tmp_path / "o"), "--frames", "2"]) == 2
+    assert "--frames: " in capsys.readouterr().err and not (tmp_path / "o").exists()
