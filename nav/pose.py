@@ -137,9 +137,10 @@ def _image_ellipses(image_conics) -> np.ndarray:
     return conic_to_ellipse(A)
 
 
-def _check_count(n: int, m: int):
+def _check_count(n: int, m: int, name: str = "craters"):
+    """One of ``name`` (``m``) per image conic (``n``), and at least 3."""
     if n != m:
-        raise ValueError(f"craters: expected one per image conic ({n}), got {m}")
+        raise ValueError(f"{name}: expected one per image conic ({n}), got {m}")
     if n < 3:
         raise ValueError(f"image_conics: expected at least 3 craters, got {n}")
 
@@ -394,7 +395,7 @@ def solve_linear(image_conics, plane_conics, K) -> PoseEstimate:
     if C.ndim != 3 or C.shape[1:] != (3, 3):
         raise ValueError(f"plane_conics: expected an (N, 3, 3) array of conics, got shape {C.shape}")
     n = len(A)
-    _check_count(n, len(C))
+    _check_count(n, len(C), "plane_conics")
     X = np.concatenate([A, C]).reshape(-1, 9)
     if not np.isfinite(X).all():
         name = "image_conics" if not np.isfinite(A).all() else "plane_conics"
