@@ -291,9 +291,9 @@ def _cmd_adapt(args) -> int:
 
 
 def _cmd_catalogue(args) -> int:
-    import numpy as np
-
     import math
+
+    import numpy as np
 
     from craternav.nav.catalogue import (BODY_RADII_M, MAX_SITE_ANGLE_DEG, catalogue_from_latlon, read_latlon_csv,
                                          write_catalogue_csv)
