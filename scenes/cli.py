@@ -156,9 +156,15 @@ def _cmd_report(args) -> int:
 def _cmd_dataset(args) -> int:
     from .dataset import build_dataset
 
-    print(build_dataset(args.scene, args.out, args.frames, workers=args.workers, scheduler=args.scheduler,
-                        progress=not args.quiet))
-    return 0
+    import json
+
+    path = build_dataset(args.scene, args.out, args.frames, workers=args.workers, scheduler=args.scheduler,
+                         progress=not args.quiet)
+    index = json.loads(path.read_text())
+    failed = len(index["failed"])
+    print(f"{len(index['frames'])} of {index['frames_requested']} frames"
+          + (f" ({failed} failed this time: their errors are in it)" if failed else "") + f" -> {path}")
+    return 1 if failed else 0
 
 
 def _detector_overrides(args) -> dict:

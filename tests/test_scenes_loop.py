@@ -223,8 +223,9 @@ def test_dataset_killed_and_rerun_equals_an_uninterrupted_run(tiny_random, tmp_p
     assert (whole / index["frames"][0]["mask"]).is_file()
 
 
-def test_dataset_redoes_a_frame_whose_json_is_missing(tiny, tmp_path):
-    build_dataset(tiny, tmp_path, 2, progress=False)
+def test_dataset_redoes_a_frame_whose_json_is_missing(tiny, tmp_path, capsys):
+    assert main(["dataset", str(tiny), "--out", str(tmp_path), "--frames", "2", "--quiet"]) == 0
+    assert capsys.readouterr().out.strip() == f"2 of 2 frames -> {tmp_path / 'index.json'}"
     (tmp_path / "frames" / "000001.json").unlink()
     (tmp_path / "frames" / "000001.png").write_bytes(b"half")
     build_dataset(tiny, tmp_path, 2, progress=False)
