@@ -137,7 +137,7 @@ def load_study(scene_path) -> StudyConfig:
         check_keys(section, keys, path, table)
         for key, field in keys.items():
             if key not in section:
-                raise ValueError(f"{path}: [{table}] {key}: expected a value, got none")
+                raise ValueError(f"{path}: [{table}.{key}] expected a value, got none")
             value = section[key]
             kwargs[field] = tuple(value) if isinstance(value, list) else value
     # After the tables: a misspelt table name is reported as the table it should have been.
@@ -147,7 +147,7 @@ def load_study(scene_path) -> StudyConfig:
     except ValueError as exc:
         field, _, what = str(exc).partition(": ")
         table, key = _FIELD_KEYS[field]
-        raise ValueError(f"{path}: [{table}] {key}: {what}") from None
+        raise ValueError(f"{path}: [{table}.{key}] {what}") from None
 
 
 # ------------------------------------------------------------------------------------------- one trial

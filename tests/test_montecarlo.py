@@ -49,10 +49,10 @@ def test_run_study_writes_its_outputs_deterministically(tmp_path):
 @pytest.mark.parametrize(
     "old, new, match",
     [
-        ("trials = 1000", "trials = 0", r"\[study\] trials: expected a number > 0"),
-        ("count = 4", "count = 2", r"\[craters\] count"),
-        ("tilt_deg = 1.25", "", r"\[noise\] tilt_deg: expected a value"),
-        ("attitude_deg = [5.73, 5.73, 11.46]", "attitude_deg = [1, 2]", r"\[pose\] attitude_deg"),
+        ("trials = 1000", "trials = 0", r"\[study\.trials\] expected a number > 0"),
+        ("count = 4", "count = 2", r"\[craters\.count\]"),
+        ("tilt_deg = 1.25", "", r"\[noise\.tilt_deg\] expected a value"),
+        ("attitude_deg = [5.73, 5.73, 11.46]", "attitude_deg = [1, 2]", r"\[pose\.attitude_deg\]"),
         ("[size_sweep]", "[sizes]", r"\[size_sweep\] table"),
     ],
 )
