@@ -15,7 +15,7 @@ from .config import load_scene
 from .frames import frame_specs
 from .io import write_json
 from .pipeline import frame_paths, prepare_terrain, write_frame
-from .runner import frame_task, map_frames
+from .runner import check_scheduler, frame_task, map_frames
 
 __all__ = ["build_dataset"]
 
@@ -33,6 +33,7 @@ def build_dataset(scene_path: str | Path, out_dir: str | Path, frames: int, *, w
     for stale in (out_dir / "frames").glob(".*.tmp"):
         stale.unlink(missing_ok=True)
     terrain_dir = out_dir / "terrain"
+    check_scheduler(scheduler)
     if not all((terrain_dir / f).is_file() for f in TERRAIN_FILES):
         prepare_terrain(scene, terrain_dir)
     specs = frame_specs(scene.model, frames)

@@ -67,6 +67,22 @@ class Tracker:
         return result
 
 
+def check_scheduler(scheduler: str | None, timeout_s: float = 5.0) -> None:
+    """Raise a ValueError naming the Dask scheduler at ``scheduler`` (``tcp://host:port``) where nothing answers
+    there: before the terrain is made, not after (Dask's client waits 30 s, then fails)."""
+    if not scheduler:
+        return
+    import socket
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(scheduler)
+    try:
+        socket.create_connection((parts.hostname, parts.port), timeout=timeout_s).close()
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"scheduler {scheduler}: cannot be reached ({getattr(exc, 'strerror', None) or exc})") \
+            from None
+
+
 def map_frames(task: Callable, specs: list[FrameSpec], args: tuple, *, workers: int = 1,
                scheduler: str | None = None) -> Iterator[tuple]:
     """Yield ``task(spec, *args)`` for every spec, as the results complete.
@@ -187,6 +203,7 @@ def run_scene(scene_path: str | Path, out_dir: str | Path, *, frames: int | None
         raise ValueError(f'{scene.path}: [nav] prior = "previous" navigates the frames in order, in one process: '
                          f"expected 1 worker and no scheduler, got {workers} workers"
                          + (f" and the scheduler {scheduler}" if scheduler else ""))
+    check_scheduler(scheduler)
     t0 = time.perf_counter()
     prepare_terrain(scene, terrain_dir)
     _remove_old_frames(out_dir)

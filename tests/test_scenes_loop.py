@@ -306,6 +306,11 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
         err = capsys.readouterr().err.strip()
         assert "\n" not in err and "--help" in err and all(w in err for w in words), err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "bad.toml"]  # nothing made
+    # A scheduler where nothing answers is found so before the terrain is made.
+    (tmp_path / "tiny.toml").write_text(TINY)
+    assert main(["run", str(tmp_path / "tiny.toml"), "--out", out, "--scheduler", "tcp://127.0.0.1:1"]) == 2
+    assert "scheduler tcp://127.0.0.1:1: cannot be reached" in capsys.readouterr().err
+    assert not Path(out).exists()
 
 
 def test_cli_terrain_and_detect(tiny, tmp_path, capsys):
