@@ -22,14 +22,20 @@ def read_rows(path, required) -> list[dict]:
         Naming the file and the required columns that its header lacks.
     """
     path = os.fspath(path)
-    with open(path, newline="") as fh:
-        reader = csv.DictReader(fh)
-        header = [h.strip() for h in (reader.fieldnames or [])]
-        missing = [c for c in required if c not in header]
-        if missing:
-            raise ValueError(f"{path}: expected columns {','.join(required)}, missing {','.join(missing)}")
-        reader.fieldnames = header
-        return list(reader)
+    try:
+        # utf-8-sig: a byte-order mark (as spreadsheets write) is not part of the first column's name.
+        with open(path, newline="", encoding="utf-8-sig") as fh:
+            reader = csv.DictReader(fh)
+            header = [h.strip() for h in (reader.fieldnames or [])]
+            missing = [c for c in required if c not in header]
+            if missing:
+                raise ValueError(f"{path}: expected columns {','.join(required)}, missing {','.join(missing)}")
+            reader.fieldnames = header
+            return list(reader)
+    except UnicodeDecodeError as exc:  # a ValueError whose message names no file
+        raise ValueError(f"{path}: expected CSV text, got bytes that are not UTF-8 ({exc.reason})") from None
+    except csv.Error as exc:
+        raise ValueError(f"{path}: not a readable CSV file ({exc})") from None
 
 
 def numbers(path, rows: list[dict], columns, defaults: dict | None = None, *, finite: bool = False,

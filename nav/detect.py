@@ -1151,6 +1151,10 @@ def detect_craters(image, sun_azimuth_image_deg: float | None = None, *, method:
     img, nodata = _prepared(image)
     if img is None:
         return Detections.empty(sun_azimuth_image_deg)
+    too_large = _too_large(params, img.shape)
+    if too_large:
+        warnings.warn(f"detect_craters: {too_large}: no craters", RuntimeWarning, stacklevel=2)
+        return Detections.empty(sun_azimuth_image_deg)
     if method == "edge_drawing":
         det = _detect_edge_drawing(img, sun_azimuth_image_deg, params)
         return det.subset(_clear_of_nodata(det.ellipses, nodata))
@@ -1163,6 +1167,16 @@ def detect_craters(image, sun_azimuth_image_deg: float | None = None, *, method:
                       f"it), or detect in tiles", RuntimeWarning, stacklevel=2)
     det = _detect_illumination(img, sun_azimuth_image_deg, params, _checked_verifier(verifier), nodata)
     return det.subset(_clear_of_nodata(det.ellipses, nodata))
+
+
+def _too_large(params: DetectorParams, shape) -> str | None:
+    """Why no rim of ``params``' sizes fits an image of ``shape``, or None: the search would find nothing, and a
+    scale space at such sizes costs only time and memory."""
+    largest = 0.9 * min(shape)
+    if params.max_diameter_px is None and params.min_diameter_px > largest:
+        return (f"min_diameter_px {params.min_diameter_px:g} is larger than any rim searched in a {shape[1]} x "
+                f"{shape[0]} image (at most {largest:g} px)")
+    return None
 
 
 def _checked_azimuth(sun_azimuth_image_deg) -> float | None:
@@ -1279,6 +1293,8 @@ def adapt_verifier(image, centres_xy, diameters, sun_azimuth_image_deg: float | 
     img, nodata = _prepared(image)
     if img is None:
         raise ValueError("image: expected an image with contrast, got an empty, constant or all no-data one")
+    if _too_large(params, img.shape):
+        raise ValueError(f"params: {_too_large(params, img.shape)}")
     sun_az = _checked_azimuth(sun_azimuth_image_deg)
     sun_az = _estimate_sun(img, params, model, nodata) if sun_az is None else sun_az
     if sun_az is None:

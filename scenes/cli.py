@@ -51,6 +51,8 @@ def _writable_place(path: Path) -> None:
 
 def _output_folder(text: str) -> Path:
     """An argparse type: a folder to write into (made where missing), not an existing file."""
+    if not text:
+        raise argparse.ArgumentTypeError("expected a folder, got ''")
     path = Path(text)
     if path.exists() and not path.is_dir():
         raise argparse.ArgumentTypeError(f"expected a folder, got the file {text!r}")
@@ -61,7 +63,7 @@ def _output_folder(text: str) -> Path:
 def _output_file(text: str) -> Path:
     """An argparse type: a file to write (its folder made where missing), not an existing folder."""
     path = Path(text)
-    if path.is_dir() or text.endswith(("/", os.sep)):
+    if not text or path.is_dir() or text.endswith(("/", os.sep)):
         raise argparse.ArgumentTypeError(f"expected a file name, got the folder {text!r}")
     _writable_place(path)
     return path
@@ -70,8 +72,19 @@ def _output_file(text: str) -> Path:
 def _output_file_or_folder(text: str) -> str:
     """An argparse type for detect's and navigate's ``--out``: a file for one image, a folder for several, kept as
     written (a trailing separator says folder); :func:`_outputs` decides."""
+    if not text:
+        raise argparse.ArgumentTypeError("expected a file or folder name, got ''")
     _writable_place(Path(text))
     return text
+
+
+def _not_inputs(outs, *inputs) -> None:
+    """Refuse outputs that are one of the command's input files: writing one would destroy it."""
+    given = {Path(p).resolve() for p in inputs if p is not None}
+    for out in outs:
+        if Path(out).resolve() in given:
+            raise ValueError(f"--out: {out} is one of this command's inputs, which writing it would destroy; "
+                             f"give another name")
 
 
 def _scheduler_address(text: str) -> str:
@@ -243,6 +256,7 @@ def _cmd_detect(args) -> int:
     from craternav.nav.detections import write_detections_csv
 
     outs = _outputs(args.image, args.out, ".csv")
+    _not_inputs(outs, *args.image, args.verifier)
     # One image at a time, in order: the detector's model and threads stay loaded across them, and every CSV
     # written is whole (a bad image stops the command there, and read_image's error names it).
     for image, out in tqdm(list(zip(args.image, outs)), desc="detect", unit="image", disable=len(outs) == 1):
@@ -283,6 +297,7 @@ def _cmd_adapt(args) -> int:
     from craternav.nav.detections import read_labels_csv
     from craternav.nav.verifier import save_verifier
 
+    _not_inputs([args.out], args.image, args.labels)
     image = read_image(args.image)
     centres, diameters = read_labels_csv(args.labels)
     if len(diameters) == 0:
@@ -311,6 +326,7 @@ def _cmd_catalogue(args) -> int:
     if args.within_km > reach_km:
         raise ValueError(f"--within-km: expected at most {reach_km:.0f} km ({MAX_SITE_ANGLE_DEG:g} deg of arc, "
                          f"beyond which a rim is seen too obliquely), got {args.within_km:g}")
+    _not_inputs([args.out], args.table)
     ids, lat, lon, diameter_m = read_latlon_csv(args.table, tuple(args.columns))
     try:
         cat = catalogue_from_latlon(lat, lon, diameter_m, *args.site, radius_m, ids=ids,
@@ -331,6 +347,9 @@ def _cmd_catalogue(args) -> int:
 
 def _cmd_coco(args) -> int:
     from .coco import write_coco
+
+    if args.out is not None and args.out.resolve().parent == (args.dir / "frames").resolve():
+        raise ValueError(f"--out: {args.out} lies among the frames it labels; give a name outside {args.dir}/frames")
 
     path, images, annotations = write_coco(args.dir, rims=args.rims, min_diameter_px=args.min_diameter,
                                            out=args.out)
@@ -354,6 +373,16 @@ def _json_matrix(path: Path, obj: dict, key: str, shape: tuple[int, ...]):
     return value
 
 
+def _pinhole_K(path: Path):
+    """The intrinsic matrix ``K`` of a camera JSON: a pinhole camera's, ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]``
+    with fx, fy > 0 (up to scale), or a ValueError naming the file and key."""
+    K = _json_matrix(path, _read_json_object(path), "K", (3, 3))
+    if not (K[2, 2] > 0 and K[0, 0] > 0 and K[1, 1] > 0 and K[1, 0] == K[2, 0] == K[2, 1] == 0):
+        raise ValueError(f"{path}: key 'K': expected a pinhole camera's [[fx, s, cx], [0, fy, cy], [0, 0, 1]] "
+                         f"with fx, fy > 0, got {K.tolist()}")
+    return K / K[2, 2]
+
+
 def _read_json_object(path: Path) -> dict:
     import json
 
@@ -361,6 +390,8 @@ def _read_json_object(path: Path) -> dict:
         obj = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
         raise ValueError(f"{path}: not valid JSON ({exc})") from None
+    except UnicodeDecodeError as exc:  # a ValueError whose message names no file
+        raise ValueError(f"{path}: expected JSON text, got bytes that are not UTF-8 ({exc.reason})") from None
     if not isinstance(obj, dict):
         raise ValueError(f"{path}: expected a JSON object, got {type(obj).__name__}")
     return obj
@@ -384,12 +415,11 @@ def _cmd_navigate(args) -> int:
     sig_p = args.prior_position_sigma or loop.prior_position_sigma_m
     sig_a = math.radians(args.prior_attitude_sigma or loop.prior_attitude_sigma_deg)
     outs = _outputs(args.image, args.out, ".json")
+    _not_inputs(outs, *args.image, args.catalogue, args.camera, args.prior, args.verifier)
     # Read one at a time, the first before the index is built: a bad image stops the command where it stands.
     first = read_image(args.image[0])
     catalogue = read_catalogue_csv(args.catalogue)
-    K = None if args.camera is None else _json_matrix(args.camera, _read_json_object(args.camera), "K", (3, 3))
-    if K is not None and not abs(np.linalg.det(K)) > 0:
-        raise ValueError(f"{args.camera}: key 'K': expected a non-singular 3 x 3 intrinsic matrix, got {K.tolist()}")
+    K = None if args.camera is None else _pinhole_K(args.camera)
     prior = None
     if args.prior is not None:
         obj = _read_json_object(args.prior)
@@ -619,6 +649,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("craternav: interrupted", file=sys.stderr)
         return 130
+    except MemoryError:
+        print("craternav: error: out of memory: the input asks for more than this machine has (a smaller scene, "
+              "image or number of trials?)", file=sys.stderr)
+        return 2
     except (ValueError, OSError) as exc:
         message = str(exc).splitlines()[0] if str(exc) else exc.__class__.__name__
         print(f"craternav: error: {message}", file=sys.stderr)

@@ -7,6 +7,7 @@ the result equals that of an uninterrupted run.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from craternav.terrain.io import TERRAIN_FILES
@@ -21,6 +22,25 @@ __all__ = ["build_dataset"]
 
 
 
+def _check_resumable(out_dir: Path, scene) -> None:
+    """Refuse a folder that holds another scene's dataset, or a run: their frames are not this dataset's, and
+    resuming would mix them into its index."""
+    if (out_dir / "results.csv").is_file():
+        raise ValueError(f"{out_dir}: expected a dataset's folder or a new one, got a run's (results.csv); "
+                         f"give another folder")
+    index = out_dir / "index.json"
+    if index.is_file():
+        try:
+            held = json.loads(index.read_text())
+            held = (held["scene"], held["seed"])
+        except (ValueError, KeyError, TypeError):
+            raise ValueError(f"{index}: expected a dataset's index (keys scene, seed, frames), which it is not; "
+                             f"give another folder") from None
+        if held != (scene.name, scene.seed):
+            raise ValueError(f"{out_dir}: holds the dataset of scene {held[0]!r}, seed {held[1]}, not of "
+                             f"{scene.name!r}, seed {scene.seed}; give another folder")
+
+
 def build_dataset(scene_path: str | Path, out_dir: str | Path, frames: int, *, workers: int | None = None,
                   scheduler: str | None = None, progress: bool = True) -> Path:
     """Render ``frames`` frames of a scene into ``out_dir`` (skipping finished ones); returns ``index.json``."""
@@ -30,6 +50,7 @@ def build_dataset(scene_path: str | Path, out_dir: str | Path, frames: int, *, w
         raise ValueError(f"--frames: expected a positive number of frames, got {frames}")
     scene = load_scene(scene_path)
     out_dir = Path(out_dir)
+    _check_resumable(out_dir, scene)
     for stale in (out_dir / "frames").glob(".*.tmp"):
         stale.unlink(missing_ok=True)
     terrain_dir = out_dir / "terrain"

@@ -203,6 +203,9 @@ def run_scene(scene_path: str | Path, out_dir: str | Path, *, frames: int | None
         raise ValueError(f'{scene.path}: [nav] prior = "previous" navigates the frames in order, in one process: '
                          f"expected 1 worker and no scheduler, got {workers} workers"
                          + (f" and the scheduler {scheduler}" if scheduler else ""))
+    if (out_dir / "index.json").is_file():
+        raise ValueError(f"{out_dir}: expected a run's folder or a new one, got a dataset's (index.json), whose "
+                         f"frames and terrain a run would replace; give another folder")
     check_scheduler(scheduler)
     t0 = time.perf_counter()
     prepare_terrain(scene, terrain_dir)

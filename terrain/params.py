@@ -84,6 +84,10 @@ BODIES: dict[str, BodyConstants] = {
         chronology=(2.68e-14, 6.93, 4.13e-4)),
 }
 
+#: Largest DEM side (cells): a 16384^2 tile would peak near 6 GB while it is made (scaled from bench_terrain's
+#: 0.36 GB at 4096^2).
+MAX_SIZE_PX = 16384
+
 PRODUCTION_FUNCTIONS = ("power_law", "neukum")
 AGE_MODELS = ("equilibrium", "production")
 
@@ -171,8 +175,8 @@ class TerrainParams:
     transition_diameter_m: float | None = None
 
     def __post_init__(self):
-        _check(isinstance(self.size_px, int) and not isinstance(self.size_px, bool) and self.size_px >= 16,
-               "size_px", "an integer >= 16", self.size_px)
+        _check(isinstance(self.size_px, int) and not isinstance(self.size_px, bool)
+               and 16 <= self.size_px <= MAX_SIZE_PX, "size_px", f"an integer in [16, {MAX_SIZE_PX}]", self.size_px)
         _check(_is_real(self.spacing_m) and self.spacing_m > 0, "spacing_m", "a finite number > 0", self.spacing_m)
         _check(self.body in BODIES, "body", f"one of {sorted(BODIES)}", self.body)
         _check(self.production in PRODUCTION_FUNCTIONS, "production", f"one of {list(PRODUCTION_FUNCTIONS)}",
@@ -203,8 +207,9 @@ class TerrainParams:
         _check(_is_real(self.hurst) and 0 < self.hurst <= 1, "hurst", "a number in (0, 1]", self.hurst)
         _check(_is_real(self.relief_rms_m) and self.relief_rms_m >= 0, "relief_rms_m", "a finite number >= 0",
                self.relief_rms_m)
-        _check(_is_real(self.relief_baseline_m) and self.relief_baseline_m > 0, "relief_baseline_m",
-               "a finite number > 0", self.relief_baseline_m)
+        # The relief is scaled by its RMS deviation at this baseline, which must fit on the tile.
+        _check(_is_real(self.relief_baseline_m) and 0 < self.relief_baseline_m <= width / 2, "relief_baseline_m",
+               f"a number in (0, half the tile width = {width / 2:g}] m", self.relief_baseline_m)
         _check(_is_real(self.texture_wavelength_m) and self.texture_wavelength_m >= 0, "texture_wavelength_m",
                "a finite number >= 0", self.texture_wavelength_m)
         _check(_is_real(self.diffusivity_m2_myr) and self.diffusivity_m2_myr >= 0, "diffusivity_m2_myr",

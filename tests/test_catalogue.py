@@ -153,3 +153,13 @@ def test_cli_catalogue_converts_a_planetary_table(tmp_path, capsys):
         assert main(["catalogue", str(table), "--out", str(tmp_path / "other.csv"), *argv]) == 2
         assert message in capsys.readouterr().err
         assert not (tmp_path / "other.csv").exists()
+
+
+def test_csv_tables_take_a_byte_order_mark_and_name_a_file_that_is_not_text(tmp_path):
+    from craternav.nav.csvfile import read_rows
+
+    (tmp_path / "bom.csv").write_bytes("\ufeffid,x\n1,2\n".encode("utf-8"))
+    assert read_rows(tmp_path / "bom.csv", ("id", "x")) == [{"id": "1", "x": "2"}]
+    (tmp_path / "bin.csv").write_bytes(b"id,x\n\xf9\xfa,1\n")
+    with pytest.raises(ValueError, match=r"bin\.csv: expected CSV text, got bytes that are not UTF-8"):
+        read_rows(tmp_path / "bin.csv", ("id", "x"))

@@ -230,6 +230,19 @@ def test_wrong_arrays_raise_a_clear_error(image):
         detect_craters(image)
 
 
+def test_rims_larger_than_the_image_are_not_searched_for():
+    """A smallest diameter beyond what the image can hold finds nothing, at once (its scale space would take
+    minutes and gigabytes), and says so; adaptation, which needs candidates, refuses it."""
+    from craternav.nav.detect import adapt_verifier
+
+    img = np.random.default_rng(0).random((64, 64))
+    with pytest.warns(RuntimeWarning, match="min_diameter_px 1e\\+09 is larger than any rim searched in a 64 x 64"):
+        det = detect_craters(img, 30.0, min_diameter_px=1e9)
+    assert len(det) == 0
+    with pytest.raises(ValueError, match="larger than any rim"):
+        adapt_verifier(img, [[32, 32]], [20], 30.0, params=DetectorParams(min_diameter_px=1e9))
+
+
 def test_bad_parameters_raise():
     img = np.zeros((32, 32))
     with pytest.raises(ValueError, match="method"):

@@ -226,6 +226,17 @@ def test_dataset_killed_and_rerun_equals_an_uninterrupted_run(tiny_random, tmp_p
 def test_dataset_redoes_a_frame_whose_json_is_missing(tiny, tmp_path, capsys):
     assert main(["dataset", str(tiny), "--out", str(tmp_path), "--frames", "2", "--quiet"]) == 0
     assert capsys.readouterr().out.strip() == f"2 of 2 frames -> {tmp_path / 'index.json'}"
+    # Neither another scene's dataset nor a run goes into its folder, and it goes into no run's.
+    other = tmp_path.parent / f"{tmp_path.name}_other.toml"
+    other.write_text(TINY.replace('name = "tiny"', 'name = "other"'))
+    for argv, words in ((["dataset", str(other), "--frames", "2"], "holds the dataset of scene 'tiny', seed 3"),
+                        (["run", str(tiny)], "got a dataset's (index.json)")):
+        assert main([*argv, "--out", str(tmp_path), "--quiet"]) == 2
+        assert words in capsys.readouterr().err
+    (tmp_path.parent / f"{tmp_path.name}_run").mkdir()
+    (tmp_path.parent / f"{tmp_path.name}_run" / "results.csv").write_text("frame\n")
+    assert main(["dataset", str(tiny), "--out", str(tmp_path.parent / f"{tmp_path.name}_run"), "--frames", "1"]) == 2
+    assert "got a run's (results.csv)" in capsys.readouterr().err
     (tmp_path / "frames" / "000001.json").unlink()
     (tmp_path / "frames" / "000001.png").write_bytes(b"half")
     build_dataset(tiny, tmp_path, 2, progress=False)
@@ -301,16 +312,35 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
                         (["catalogue", afile, "--site", "0", "0", "--body", "moon", "--within-km", "5",
                           "--out", f"{out}/"], ("--out", "the folder")),
                         (["navigate", afile, "--catalogue", "nope.csv", "--fov-deg", "45", "--out", out],
-                         ("--catalogue", "nope.csv"))):
+                         ("--catalogue", "nope.csv")),
+                        (["terrain", str(bad), "--out", ""], ("--out", "expected a folder, got ''"))):
         assert main(argv) == 2
         err = capsys.readouterr().err.strip()
         assert "\n" not in err and "--help" in err and all(w in err for w in words), err
+    # An output that is one of the inputs is refused, and the input kept.
+    for argv in (["detect", afile, "--out", afile], ["adapt", afile, str(bad), "--out", str(bad)]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert "\n" not in err and "is one of this command's inputs" in err, err
+    assert (tmp_path / "afile").read_text() == "x" and bad.read_text().startswith("[sun]")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "bad.toml"]  # nothing made
     # A scheduler where nothing answers is found so before the terrain is made.
     (tmp_path / "tiny.toml").write_text(TINY)
     assert main(["run", str(tmp_path / "tiny.toml"), "--out", out, "--scheduler", "tcp://127.0.0.1:1"]) == 2
     assert "scheduler tcp://127.0.0.1:1: cannot be reached" in capsys.readouterr().err
     assert not Path(out).exists()
+
+
+def test_cli_out_of_memory_is_one_line(tmp_path, capsys, monkeypatch):
+    from craternav.scenes import cli
+
+    def exhausted(args):
+        raise MemoryError
+
+    monkeypatch.setattr(cli, "_cmd_report", exhausted)
+    assert main(["report", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("craternav: error: out of memory") and "\n" not in err
 
 
 def test_cli_terrain_and_detect(tiny, tmp_path, capsys):
@@ -390,9 +420,11 @@ def test_cli_navigate_poses_an_image_against_a_catalogue(tmp_path, capsys):
     (tmp_path / "nok.json").write_text(json.dumps({"k": 1}))
     (tmp_path / "two.csv").write_text("id,x,y,z,diameter,nx,ny,nz\n1,0,0,0,50,0,0,1\n2,100,0,0,60,0,0,1\n")
     (tmp_path / "flat.json").write_text(json.dumps({"K": [[1, 0, 0], [0, 1, 0], [0, 0, 0]]}))
+    (tmp_path / "mirror.json").write_text(json.dumps({"K": (fr.K * [[-1], [1], [1]]).tolist()}))
     (tmp_path / "skew.json").write_text(json.dumps({"R_cw": (2 * fr.R_cw).tolist(), "t_cw": fr.t_cw.tolist()}))
     for extra, words in ((["--camera", str(tmp_path / "nok.json")], ("nok.json", "'K'")),
-                         (["--camera", str(tmp_path / "flat.json")], ("flat.json", "non-singular")),
+                         (["--camera", str(tmp_path / "flat.json")], ("flat.json", "pinhole")),
+                         (["--camera", str(tmp_path / "mirror.json")], ("mirror.json", "fx, fy > 0")),
                          (["--fov-deg", "45", "--prior", str(tmp_path / "none.json")], ("none.json", "holds no pose")),
                          (["--fov-deg", "45", "--prior", str(tmp_path / "skew.json")], ("skew.json", "rotation")),
                          (["--fov-deg", "45", "--catalogue", str(tmp_path / "two.csv")], ("two.csv", "3 craters"))):

@@ -301,7 +301,7 @@ def test_same_seed_same_bytes_other_seed_differs(tile):
 
 @pytest.mark.parametrize("kwargs, name", [
     (dict(size_px=0), "size_px"), (dict(size_px=-5), "size_px"), (dict(size_px=8), "size_px"),
-    (dict(size_px=256.0), "size_px"), (dict(size_px=True), "size_px"),
+    (dict(size_px=256.0), "size_px"), (dict(size_px=True), "size_px"), (dict(size_px=10**7), "size_px"),
     (dict(spacing_m=0.0), "spacing_m"), (dict(spacing_m=-2.0), "spacing_m"),
     (dict(spacing_m=float("nan")), "spacing_m"),
     (dict(body="venus"), "body"), (dict(production="gaussian"), "production"), (dict(age_model="old"), "age_model"),
@@ -316,6 +316,7 @@ def test_same_seed_same_bytes_other_seed_differs(tile):
     (dict(surface_age_gyr=0.0), "surface_age_gyr"), (dict(power_law_slope=0.0), "power_law_slope"),
     (dict(power_law_n1_km2=-1.0), "power_law_n1_km2"), (dict(hurst=0.0), "hurst"), (dict(hurst=1.5), "hurst"),
     (dict(relief_rms_m=-1.0), "relief_rms_m"), (dict(relief_baseline_m=0.0), "relief_baseline_m"),
+    (dict(size_px=64, spacing_m=1e-9), "relief_baseline_m"),  # a baseline that no longer fits on the tile
     (dict(texture_wavelength_m=-1.0), "texture_wavelength_m"),
     (dict(diffusivity_m2_myr=-1.0), "diffusivity_m2_myr"),
     (dict(min_visible_depth_fraction=0.0), "min_visible_depth_fraction"),
