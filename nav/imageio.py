@@ -67,7 +67,9 @@ def read_image(path) -> np.ndarray:
         try:
             arr = np.load(path, allow_pickle=False)
         except (ValueError, OSError) as exc:
-            raise ValueError(f"image: expected a readable .npy array in {path!r} ({exc})") from None
+            # numpy's words for a file that is no .npy read as advice to unpickle it: say what it is not.
+            why = "not a .npy array file" if "pickle" in str(exc) else str(exc)
+            raise ValueError(f"image: expected a readable .npy array in {path!r} ({why})") from None
     else:
         data = np.fromfile(path, dtype=np.uint8)
         arr = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)

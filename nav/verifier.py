@@ -253,7 +253,10 @@ def load_verifier(path=MODEL_PATH) -> Verifier:
         The file is missing, unreadable or not a verifier model.
     """
     try:
-        with np.load(os.fspath(path), allow_pickle=False) as z:
+        z = np.load(os.fspath(path), allow_pickle=False)
+        if not isinstance(z, np.lib.npyio.NpzFile):  # a .npy holds one array, a model many
+            raise ValueError("not an .npz archive but one array")
+        with z:
             # Optional: 1 where absent, as in the shipped model.
             rim_scale = float(z["rim_scale"]) if "rim_scale" in z.files else 1.0
             return Verifier(z["mean"], z["scale"], z["weights"], tuple(str(n) for n in z["feature_names"]),

@@ -113,12 +113,16 @@ def _cmd_terrain(args) -> int:
     from .config import SceneError, load_scene
 
     scene = load_scene(args.scene)
-    overrides = {"size_px": args.size, "spacing_m": args.spacing}
-    overrides = {k: v for k, v in overrides.items() if v is not None}
+    options = {"size_px": ("--size", args.size), "spacing_m": ("--spacing", args.spacing)}
+    overrides = {k: v for k, (_, v) in options.items() if v is not None}
     try:
         params = dataclasses.replace(scene.terrain, **overrides)
     except (TypeError, ValueError) as exc:
-        raise SceneError(f"{args.scene}: {exc}") from None
+        # Name the option where it is the one refused, else the scene key its value clashes with.
+        name = str(exc).partition(":")[0]
+        if name in overrides:
+            raise ValueError(f"{options[name][0]}: {str(exc).partition(': ')[2]}") from None
+        raise SceneError(f"{args.scene}: [terrain.{name}] {str(exc).partition(': ')[2]}") from None
     tile = T.generate(params, seed=scene.seed if args.seed is None else args.seed)
     T.write_terrain(tile, args.out)
     print(f"wrote {args.out}/dem.tif, craters.csv, craters_all.csv, terrain.ply, terrain.json, hillshade.png")
@@ -238,8 +242,8 @@ def _detector_options(parser, min_score: bool = True, prior: bool = False) -> No
                              "sun_azimuth_deg); north is taken as the image's top, east on its right%s; estimated "
                              "from the image when left out"
                              % (", or where the prior's attitude (--prior, --track) puts them" if prior else ""))
-    parser.add_argument("--min-diameter", type=_positive_float, metavar="PX",
-                        help="smallest rim diameter searched for (default 16)")
+    parser.add_argument("--min-diameter", type=_number(float, lambda v: 4 <= v < float("inf"), "a diameter >= 4 px"),
+                        metavar="PX", help="smallest rim diameter searched for (default 16, at least 4)")
     if min_score:
         parser.add_argument("--min-score", type=_number(float, lambda v: 0 <= v <= 1, "a value in [0, 1]"),
                             metavar="P",
@@ -638,14 +642,23 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _note(message, category, filename, lineno, file=None, line=None) -> None:
+    """A warning as the command line's one-line note, not Python's two lines with the source that warned."""
+    print(f"craternav: note: {message}", file=sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``craternav`` console script."""
+    import warnings
+
     try:
         args = _parser().parse_args(argv)
     except SystemExit as exc:  # argparse has printed its one-line error (or the help)
         return int(exc.code or 0)
     try:
-        return args.fn(args)
+        with warnings.catch_warnings():
+            warnings.showwarning = _note
+            return args.fn(args)
     except KeyboardInterrupt:
         print("craternav: interrupted", file=sys.stderr)
         return 130

@@ -16,7 +16,8 @@ References
 
 from __future__ import annotations
 
-import json
+import itertools
+import os
 import struct
 from pathlib import Path
 
@@ -24,6 +25,7 @@ import numpy as np
 
 from craternav.nav.csvfile import numbers, read_rows
 
+from .frames import frame_jsons, read_frame_json
 from .io import write_json
 
 __all__ = ["write_coco", "ellipse_polygon", "RIMS"]
@@ -59,20 +61,32 @@ def _png_size(path: Path) -> tuple[int, int]:
 
 
 def _rims(frame_json: Path, meta: dict, rims: str) -> list[tuple[object, list[float], bool]]:
-    """(crater id, ellipse, surviving) of a frame's rims."""
+    """(crater id, ellipse, surviving) of a frame's rims (``meta`` from `read_frame_json`)."""
     if rims == "truth":
-        return [(c["id"], [float(v) for v in c["ellipse"]], True) for c in meta.get("craters", [])]
+        return [(c["id"], c["ellipse"], True) for c in meta["craters"]]
     name = meta.get("craters_drawn")
-    if not name:
+    if not name or not isinstance(name, str):
         raise ValueError(f"{frame_json}: expected the key 'craters_drawn' (a frame of this version's render), "
-                         f"got none; use --rims truth")
+                         f"got {name!r}; use --rims truth")
     path = frame_json.parent / name
     if not path.is_file():
         raise ValueError(f"{frame_json}: expected its drawn rims in {path.name}, which is missing; use --rims truth")
     columns = ("x", "y", "a", "b", "theta")
     rows = read_rows(path, ("id", *columns, "surviving"))
-    ellipses = numbers(path, rows, columns, finite=True)
-    return [(int(r["id"]), e.tolist(), r["surviving"] == "1") for r, e in zip(rows, ellipses)]
+    ellipses = numbers(path, rows, columns, finite=True, positive=("a", "b"))
+    for line, r, e in zip(itertools.count(2), rows, ellipses):  # lines as the file counts them, header first
+        for column, expected, ok in (("id", "an id", bool((r["id"] or "").strip())),
+                                     ("b", "a number <= a", e[3] <= e[2]),
+                                     ("surviving", "0 or 1", r["surviving"] in ("0", "1"))):
+            if not ok:
+                raise ValueError(f"{path}: row {line}, column {column}: expected {expected}, got {r[column]!r}")
+    # The ids as write_frame wrote them (as the catalogue reads them): all integers, or the catalogue's text ids.
+    ids = [r["id"].strip() for r in rows]
+    try:
+        ids = [int(i) for i in ids]
+    except ValueError:
+        pass
+    return [(i, e.tolist(), r["surviving"] == "1") for i, r, e in zip(ids, rows, ellipses)]
 
 
 def write_coco(run_dir: str | Path, *, rims: str = "truth", min_diameter_px: float = 0.0,
@@ -98,21 +112,17 @@ def write_coco(run_dir: str | Path, *, rims: str = "truth", min_diameter_px: flo
         raise ValueError(f"rims: expected one of {', '.join(RIMS)}, got {rims!r}")
     if not min_diameter_px >= 0:
         raise ValueError(f"min_diameter_px: expected a number >= 0, got {min_diameter_px!r}")
-    frames = sorted((run_dir / "frames").glob("[0-9]" * 6 + ".json"))
+    frames = frame_jsons(run_dir)
     if not frames:
         raise ValueError(f"{run_dir}: expected frames/NNNNNN.json (a run, render or dataset folder), found none")
     images, annotations = [], []
     for frame_json in frames:
-        try:
-            meta = json.loads(frame_json.read_text())
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{frame_json}: not valid JSON ({exc})") from None
-        if not isinstance(meta, dict) or not isinstance(meta.get("image"), str):
-            raise ValueError(f"{frame_json}: expected the key 'image' (the frame's PNG, relative to the JSON)")
+        meta = read_frame_json(frame_json)
         image = frame_json.parent / meta["image"]
         width, height = _png_size(image)
         image_id = int(frame_json.stem)
-        images.append({"id": image_id, "file_name": str(image.relative_to(run_dir)), "width": width,
+        # relpath, not relative_to: an image named by an absolute or ../ path is relative to run_dir too.
+        images.append({"id": image_id, "file_name": os.path.relpath(image, run_dir), "width": width,
                        "height": height, "sun_azimuth_deg": meta.get("sun_azimuth_deg"),
                        "sun_elevation_deg": meta.get("sun_elevation_deg")})
         for crater_id, ellipse, surviving in _rims(frame_json, meta, rims):

@@ -1,4 +1,5 @@
-"""The frames of a scene: each frame's camera pose, Sun and seed, and the truth that goes beside it.
+"""The frames of a scene: each frame's camera pose, Sun and seed, and the truth that goes beside it (and its
+JSON read back, `read_frame_json`).
 
 Attitude convention (stated once, and used by every study): the reference attitude is nadir-looking with the
 image's up pointing north, i.e. camera x = east, camera y = south, camera z = down. ``attitude_deg = (roll,
@@ -12,11 +13,14 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import json
 import math
+from pathlib import Path
 
 import numpy as np
 
-__all__ = ["R_NADIR", "FrameSpec", "attitude_to_R_cw", "frame_specs", "frame_seed", "visible_craters"]
+__all__ = ["R_NADIR", "FrameSpec", "attitude_to_R_cw", "frame_specs", "frame_seed", "visible_craters", "frame_jsons",
+           "read_frame_json"]
 
 R_NADIR = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
 
@@ -163,3 +167,89 @@ def visible_craters(ids, centers, normals, radii, K, R_cw, t_cw, width, height, 
     n_on = on_image.sum(axis=1)
     keep = (agree.sum(axis=1) >= 0.75 * n_on) & (n_on >= 4)
     return ids[idx[keep]], ell[idx[keep]]
+
+
+# A frame JSON (pipeline.write_frame's) read back: ``coco`` and ``report`` read the same keys, checked once here,
+# so that a corrupt file is named with its key instead of failing as a traceback further on.
+
+def frame_jsons(run_dir: Path) -> list[Path]:
+    """The frame JSONs ``run_dir/frames/NNNNNN.json`` in order (none where there is no ``frames``).
+
+    Raises
+    ------
+    ValueError
+        Where ``run_dir`` is not a folder.
+    """
+    if not run_dir.is_dir():
+        got = "a file" if run_dir.exists() else "nothing: it does not exist"
+        raise ValueError(f"{run_dir}: expected a folder (a run, render or dataset output), got {got}")
+    return sorted((run_dir / "frames").glob("[0-9]" * 6 + ".json"))
+
+
+_ELLIPSE = "5 finite numbers with a >= b > 0"
+
+
+def _ellipse(value) -> list[float] | None:
+    """CONTRACT.md's ellipse ``[x, y, a, b, theta]`` as floats, or None where ``value`` is not one."""
+    if not (isinstance(value, list) and len(value) == 5
+            and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)):
+        return None
+    try:
+        e = [float(v) for v in value]
+    except OverflowError:  # an integer too large for a float
+        return None
+    return e if all(map(math.isfinite, e)) and e[2] >= e[3] > 0 else None
+
+
+def read_frame_json(path: Path) -> dict:
+    """A frame JSON, with the keys that ``coco`` and ``report`` read checked.
+
+    ``image`` must name a file beside the JSON; ``craters`` is a list of ``{"id": int or str, "ellipse": [x, y,
+    a, b, theta]}`` and ``detections`` (absent before navigation) a list of ellipses, each 5 finite numbers with
+    a >= b > 0 (as `visible_craters` and the detector give them). The ellipses come back as lists of floats and
+    ``detections`` as a list, empty where absent; the other keys as they are.
+
+    Raises
+    ------
+    ValueError
+        Naming the file, the key and what was expected.
+    """
+    try:
+        meta = json.loads(path.read_bytes().decode())
+    except UnicodeDecodeError as exc:  # a ValueError, but its message names no file
+        raise ValueError(f"{path}: expected JSON text, got bytes that are not UTF-8 ({exc.reason} at byte "
+                         f"{exc.start})") from None
+    except (json.JSONDecodeError, RecursionError) as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc})") from None
+    except OSError as exc:  # a folder of that name, or a file that cannot be read
+        raise ValueError(f"{path}: cannot read it ({exc.strerror or exc})") from None
+    if not isinstance(meta, dict) or "image" not in meta:
+        raise ValueError(f"{path}: expected the key 'image' (the frame's image file, relative to the JSON)")
+    if not isinstance(meta["image"], str) or not (path.parent / meta["image"]).is_file():
+        raise ValueError(f"{path}: image: expected the name of an existing file beside the JSON, "
+                         f"got {_shown(meta['image'])}")
+    craters = meta.get("craters")
+    if not isinstance(craters, list):
+        raise ValueError(f"{path}: craters: expected a list of {{\"id\", \"ellipse\"}} objects, got {_shown(craters)}")
+    for i, c in enumerate(craters):
+        if not (isinstance(c, dict) and isinstance(c.get("id"), (int, str)) and not isinstance(c["id"], bool)):
+            raise ValueError(f"{path}: craters[{i}]: expected an object with an integer or text 'id' and an "
+                             f"'ellipse', got {_shown(c)}")
+        if (ellipse := _ellipse(c.get("ellipse"))) is None:
+            raise ValueError(f"{path}: craters[{i}].ellipse: expected {_ELLIPSE}, got {_shown(c.get('ellipse'))}")
+        c["ellipse"] = ellipse
+    detections = meta.get("detections")
+    detections = [] if detections is None else detections  # absent or null: no detector ran
+    if not isinstance(detections, list):
+        raise ValueError(f"{path}: detections: expected a list of ellipses, got {_shown(detections)}")
+    meta["detections"] = [_ellipse(d) for d in detections]
+    if None in meta["detections"]:
+        i = meta["detections"].index(None)
+        raise ValueError(f"{path}: detections[{i}]: expected {_ELLIPSE}, got {_shown(detections[i])}")
+    return meta
+
+
+def _shown(value, limit: int = 80) -> str:
+    """``repr(value)``, cut short: an error message stays one readable line."""
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit] + "..."

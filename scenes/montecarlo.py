@@ -22,7 +22,7 @@ import math
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
@@ -38,6 +38,13 @@ from .io import atomic_write_bytes
 __all__ = ["StudyConfig", "load_study", "run_study", "simulate", "summarise", "write_figures", "SOLVERS"]
 
 SOLVERS = ("linear", "pnp", "mle")
+# The least value of each integer field.
+_INT_LEAST = {"width_px": 1, "height_px": 1, "count": 3, "trials": 1, "seed": 0, "workers": 1}
+# Trials times conditions: the study holds every row until it writes trials.csv, about 6 kB a trial (measured: its
+# three rows as dicts, then their CSV text), so 1,000,000 need some 6 GB, well within a 24 GB machine.
+MAX_TRIAL_CONDITIONS = 1_000_000
+# Values per sweep: enough for any figure, and leaving each condition at least 500 trials of the bound above.
+MAX_SWEEP_VALUES = 1000
 # A trial counts as a catastrophic outlier when its position error exceeds this many CRLB RMS.
 OUTLIER_FACTOR = 5.0
 
@@ -71,16 +78,18 @@ class StudyConfig:
     tilt_arc_noise_px: float
 
     def __post_init__(self):
-        positive = ("width_px", "height_px", "fov_deg", "center_px", "axis_px", "tilt_deg", "spread_fraction",
-                    "trials", "workers", "alt_radius_m", "tilt_arc_noise_px")
+        # Integers are checked as such (not bool, not float): 2.5 trials or 1.5 workers would only fail deep inside
+        # numpy or the process pool.
+        for name, least in _INT_LEAST.items():
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < least:
+                raise ValueError(f"{name}: expected an integer >= {least}, got {v!r}")
+        positive = ("fov_deg", "center_px", "axis_px", "tilt_deg", "spread_fraction", "alt_radius_m",
+                    "tilt_arc_noise_px")
         for name in positive:
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v <= 0:
                 raise ValueError(f"{name}: expected a number > 0, got {v!r}")
-        if not isinstance(self.count, int) or self.count < 3:
-            raise ValueError(f"count: expected an integer >= 3, got {self.count!r}")
-        if not isinstance(self.seed, int) or self.seed < 0:
-            raise ValueError(f"seed: expected a non-negative integer, got {self.seed!r}")
         if not _finite_tuple((self.tilt_arc_px,)) or self.tilt_arc_px < 0:
             raise ValueError(f"tilt_arc_px: expected a number >= 0, got {self.tilt_arc_px!r}")
         for name, n in (("attitude_deg", 3), ("position_m", 3)):
@@ -91,8 +100,27 @@ class StudyConfig:
             raise ValueError(f"position_m: expected a positive altitude (z), got {self.position_m[2]!r}")
         for name in ("size_radius_m", "alt_altitude_m"):
             v = getattr(self, name)
-            if not _finite_tuple(v) or not v or min(v) <= 0:
-                raise ValueError(f"{name}: expected a non-empty list of numbers > 0, got {v!r}")
+            if not _finite_tuple(v) or not 0 < len(v) <= MAX_SWEEP_VALUES or min(v) <= 0:
+                raise ValueError(f"{name}: expected a non-empty list of at most {MAX_SWEEP_VALUES} numbers > 0, "
+                                 f"got {v!r}")
+        most = MAX_TRIAL_CONDITIONS // len(self.conditions())
+        if self.trials > most:
+            raise ValueError(f"trials: expected an integer from 1 to {most} (every trial's rows are held in memory, "
+                             f"about 6 kB each: at most {MAX_TRIAL_CONDITIONS:,} trials over the "
+                             f"{len(self.conditions())} conditions), got {self.trials!r}")
+        K, R = self.camera().K, self.attitude()  # the camera's own errors (fov_deg) name their field
+        # The craters are laid out around the point where the optical axis meets the ground; 1e-9 rather than 0, as
+        # [90, 0, 0] leaves the axis level but for a rounding error of either sign.
+        if -R[2, 2] < 1e-9:
+            off_nadir = math.degrees(math.acos(max(-1.0, min(1.0, -R[2, 2]))))
+            raise ValueError(f"attitude_deg: expected a camera that sees the ground (its optical axis below the "
+                             f"horizon), got {list(self.attitude_deg)}, {off_nadir:.1f} deg from nadir")
+        # One trial's geometry per condition, so that craters which cannot be placed, or a pose without a bound,
+        # fail here, before any output, rather than in a worker mid-run. Seeded apart from the study's seed, on
+        # which validity then does not depend.
+        rng = np.random.default_rng(0)
+        for sweep, value in self.conditions():
+            _geometry(self, R, K, sweep, value, rng)
 
     def camera(self) -> Camera:
         return Camera.from_fov(self.width_px, self.height_px, self.fov_deg)
@@ -145,36 +173,88 @@ def load_study(scene_path) -> StudyConfig:
     try:
         return StudyConfig(**kwargs)
     except ValueError as exc:
-        field, _, what = str(exc).partition(": ")
-        table, key = _FIELD_KEYS[field]
-        raise ValueError(f"{path}: [{table}.{key}] {what}") from None
+        raise _named(exc, path) from None
+
+
+def _named(exc: ValueError, path: str, options=()) -> ValueError:
+    """A StudyConfig error (``field: what``) naming the file and ``[table.key]``, or ``--field`` where the value is
+    the command line's (one of ``options``)."""
+    field, _, what = str(exc).partition(": ")
+    if field in options:
+        return ValueError(f"--{field}: {what}")
+    if field not in _FIELD_KEYS:
+        return ValueError(f"{path}: {exc}")
+    table, key = _FIELD_KEYS[field]
+    return ValueError(f"{path}: [{table}.{key}] {what}")
 
 
 # ------------------------------------------------------------------------------------------- one trial
 
 
-def _layout(cfg: StudyConfig, R, p, radius, K, rng):
-    """Rim centres on z = 0 around the optical axis' ground point: every rim inside the image,
-    no overlaps, centres not near-collinear (redrawn until so)."""
+# The field of each sweep's values, named in a condition's errors.
+_SWEEP_FIELD = {"size": "size_radius_m", "altitude": "alt_altitude_m"}
+# A layout's checks in the order made, and the keys that decide whether a draw passes each.
+_REJECTED = {
+    "overlapping rims": "fewer [craters.count], a larger [craters.spread_fraction] or smaller craters",
+    "near-collinear centres": "more [craters.count]",
+    "a rim not wholly in the image": "a smaller [craters.spread_fraction], fewer [craters.count], craters of another "
+                                     "size, a larger [camera.width_px], [camera.height_px] or [camera.fov_deg], "
+                                     "or a more nadir [pose.attitude_deg]",
+}
+
+
+def _layout(cfg: StudyConfig, R, K, sweep: str, value: float, rng):
+    """The camera position of a condition and its craters: rim centres on z = 0 around the optical axis' ground
+    point, every rim inside the image, no overlaps, centres not near-collinear (redrawn until so)."""
+    p = np.array(cfg.position_m, dtype=float)
+    if sweep == "altitude":
+        p[2] = value
+    radius = value if sweep == "size" else cfg.alt_radius_m
     axis_w = R[2]  # optical axis in the world
     ground = p - axis_w * (p[2] / axis_w[2])
     half = cfg.spread_fraction * p[2]
     n = np.tile([0.0, 0.0, 1.0], (cfg.count, 1))
     r = np.full(cfg.count, radius)
     t = -R @ p
+    last_px = np.array([cfg.width_px - 1, cfg.height_px - 1])
+    rejected = dict.fromkeys(_REJECTED, 0)
     for _ in range(10000):
         c = np.c_[ground[:2] + rng.uniform(-half, half, (cfg.count, 2)), np.zeros(cfg.count)]
         d = np.linalg.norm(c[:, None, :2] - c[None, :, :2], axis=-1) + np.eye(cfg.count) * 1e18
         if d.min() <= 2.2 * radius:
+            rejected["overlapping rims"] += 1
             continue
         s = np.linalg.svd(c[:, :2] - c[:, :2].mean(axis=0), compute_uv=False)
         if s[1] < 0.2 * s[0]:
+            rejected["near-collinear centres"] += 1
+            continue
+        # The centres first, cheaply: a rim wholly in the image has its centre's image in it too.
+        q = (c - p) @ (K @ R).T  # homogeneous pixels: (u, v) = q[:2] / q[2]
+        if np.any(q[:, 2] <= 0) or np.any((q[:, :2] < 0) | (q[:, :2] > last_px * q[:, 2:])):
+            rejected["a rim not wholly in the image"] += 1
             continue
         e, ok = project_crater_ellipses(c, n, r, K, R, t)
-        if ok.all() and np.all(e[:, :2] - e[:, 2:3] >= 0) and np.all(e[:, 0] + e[:, 2] <= cfg.width_px - 1) \
-                and np.all(e[:, 1] + e[:, 2] <= cfg.height_px - 1):
-            return c, n, r, e
-    raise ValueError(f"radius_m: expected craters that fit in the image, got {radius} m at altitude {p[2]} m")
+        if ok.all() and np.all(e[:, :2] - e[:, 2:3] >= 0) and np.all(e[:, :2] + e[:, 2:3] <= last_px):
+            return p, c, n, r, e
+        rejected["a rim not wholly in the image"] += 1
+    # The last check that any draw reached is what stops them all: draws pass the checks before it.
+    cause = [k for k, v in rejected.items() if v][-1]
+    raise ValueError(f"{_SWEEP_FIELD[sweep]}: expected craters that can be laid out, got no layout of {cfg.count} "
+                     f"craters of {radius:g} m at {p[2]:g} m altitude in 10000 draws ({rejected[cause]} failed on "
+                     f"{cause}, the furthest check reached: {_REJECTED[cause]} may fit)")
+
+
+def _geometry(cfg: StudyConfig, R, K, sweep: str, value: float, rng):
+    """A trial's layout (see :func:`_layout`) and the Cramer-Rao covariance of its pose."""
+    p, c, n, r, e = _layout(cfg, R, K, sweep, value, rng)
+    try:
+        crlb = crlb_covariance(c, n, r, K, R, -R @ p, _sigma(e, sweep, cfg))
+    except ValueError as exc:
+        raise ValueError(f"{_SWEEP_FIELD[sweep]}: expected a pose with a Cramer-Rao bound, got none at {value:g} m "
+                         f"({exc}): a camera at nadir, no roll or pitch in [pose.attitude_deg], sees every rim as "
+                         f"a circle, whose tilt is undefined; or a sigma in [noise] or "
+                         f"[altitude_sweep.tilt_arc_noise_px] is too small") from None
+    return p, c, n, r, e, crlb
 
 
 def _tilt_sigma_eq19(b, cfg: StudyConfig):
@@ -214,13 +294,8 @@ def _trial(cfg: StudyConfig, index: int, sweep: str, value: float, trial: int) -
     rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, index, trial]))
     K = cfg.camera().K
     R = cfg.attitude()
-    p = np.array(cfg.position_m, dtype=float)
-    if sweep == "altitude":
-        p[2] = value
-    radius = value if sweep == "size" else cfg.alt_radius_m
-    c, n, r, e = _layout(cfg, R, p, radius, K, rng)
+    p, c, n, r, e, crlb = _geometry(cfg, R, K, sweep, value, rng)
     meas = _measure(e, sweep, cfg, rng)
-    crlb = crlb_covariance(c, n, r, K, R, -R @ p, _sigma(e, sweep, cfg))
     crlb_pos = float(np.sqrt(np.trace(crlb[:3, :3])))
     crlb_att = float(np.degrees(np.sqrt(np.trace(crlb[3:, 3:]))))
     conics, planes = ellipse_to_conic(meas), plane_conics(c, r)
@@ -362,8 +437,10 @@ def simulate(cfg: StudyConfig, *, progress: bool = True) -> tuple[list[dict], fl
     t0 = time.perf_counter()
     rows = []
     with tqdm(total=len(cfg.conditions()) * cfg.trials, disable=not progress, desc="montecarlo", unit="trial") as bar:
-        if cfg.workers > 1:
-            with ProcessPoolExecutor(max_workers=cfg.workers) as pool:
+        # No more processes than cores or jobs: more would not be faster, and each holds its own numpy and OpenCV.
+        workers = min(cfg.workers, len(jobs), os.cpu_count() or 1)
+        if workers > 1:
+            with ProcessPoolExecutor(max_workers=workers) as pool:
                 for job, result in zip(jobs, pool.map(_chunk, jobs)):
                     rows.extend(result)
                     bar.update(len(job[4]))
@@ -382,10 +459,12 @@ def run_study(scene_path, out_dir, *, trials=None, seed=None, progress=True, wor
     scene_path : path
         A scene file with the tables of ``scenes/table1.toml``.
     out_dir : path
-        Created if missing; receives ``trials.csv``, ``summary.json``, ``size_position.png``,
+        Created if missing, once the study is valid (and removed again, if it was, when the run fails before
+        writing into it); receives ``trials.csv``, ``summary.json``, ``size_position.png``,
         ``size_attitude.png``, ``altitude_position.png``, ``altitude_attitude.png``.
     trials, seed, workers : int, optional
-        Override the scene's ``[study]`` values. Results depend on ``seed`` and ``trials`` only.
+        Override the scene's ``[study]`` values; their errors name them as the command line's ``--trials``,
+        ``--seed``. Results depend on ``seed`` and ``trials`` only.
     progress : bool
         Show a tqdm progress bar.
 
@@ -394,14 +473,42 @@ def run_study(scene_path, out_dir, *, trials=None, seed=None, progress=True, wor
     dict
         The summary written to ``summary.json``.
     """
-    cfg = load_study(scene_path)
+    path = os.fspath(scene_path)
+    cfg = load_study(path)
     overrides = {k: v for k, v in (("trials", trials), ("seed", seed), ("workers", workers)) if v is not None}
-    if overrides:
-        cfg = StudyConfig(**{**asdict(cfg), **overrides})
-    out_dir = os.fspath(out_dir)
+    try:
+        cfg = replace(cfg, **overrides)
+    except ValueError as exc:
+        raise _named(exc, path, overrides) from None
+    # Made only once the study is valid; removed again (those folders it made, while empty) if the run fails.
+    made = _missing_folders(os.fspath(out_dir))
     os.makedirs(out_dir, exist_ok=True)
-    rows, wall = simulate(cfg, progress=progress)
+    try:
+        return _write_study(cfg, path, out_dir, progress)
+    except BaseException:
+        for folder in made:  # deepest first; a folder holding anything is kept
+            try:
+                os.rmdir(folder)
+            except OSError:
+                break
+        raise
 
+
+def _missing_folders(path: str) -> list[str]:
+    """The folders ``os.makedirs(path)`` would make, deepest first."""
+    path, missing = os.path.abspath(path), []
+    while not os.path.exists(path):
+        missing.append(path)
+        path = os.path.dirname(path)
+    return missing
+
+
+def _write_study(cfg: StudyConfig, scene_path: str, out_dir, progress: bool) -> dict:
+    """Simulate ``cfg`` and write :func:`run_study`'s outputs into ``out_dir``, which exists."""
+    try:
+        rows, wall = simulate(cfg, progress=progress)
+    except ValueError as exc:  # a later trial's geometry failed where the one checked on load did not
+        raise _named(exc, scene_path) from None
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=_COLUMNS, lineterminator="\n")
     writer.writeheader()

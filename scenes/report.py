@@ -7,10 +7,12 @@ import csv
 import html
 import io
 import json
+import math
 from pathlib import Path
 
 import numpy as np
 
+from .frames import frame_jsons, read_frame_json
 from .io import atomic_write_bytes
 
 __all__ = ["write_report", "read_results", "pose_rate_by"]
@@ -28,8 +30,16 @@ _NEEDED = ("frame", "status", "pose_ok", "altitude_m", "sun_azimuth_deg", "sun_e
 
 def _cell(path: Path, line: int, key: str, value: str | None):
     """One ``results.csv`` cell as the report uses it: a float (empty to NaN), a boolean or the text."""
-    if key in _NUMERIC:
-        if value in ("", None) and key != "frame":  # every row names its frame: the failures table lists them
+    if key == "frame":  # every row names its frame: the failures table lists them by it
+        try:
+            frame = float(value)
+        except (TypeError, ValueError):
+            frame = -1.0
+        if math.isfinite(frame) and frame >= 0 and frame == int(frame):
+            return int(frame)
+        expected = "a frame number (an integer >= 0)"
+    elif key in _NUMERIC:
+        if value in ("", None):
             return float("nan")
         try:
             return float(value)
@@ -192,15 +202,9 @@ def _frame_overlay(out_dir: Path, frame_json: Path, min_diameter_px: float = 10.
     """
     import cv2
 
-    try:
-        meta = json.loads(frame_json.read_text())
-        image = meta["image"]
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{frame_json}: not valid JSON ({exc})") from None
-    except (KeyError, TypeError):
-        raise ValueError(f"{frame_json}: expected an object with the frame's image file name under 'image'") from None
-    img = cv2.imread(str(frame_json.parent / image), cv2.IMREAD_UNCHANGED)
-    if img is None:
+    meta = read_frame_json(frame_json)
+    img = cv2.imread(str(frame_json.parent / meta["image"]), cv2.IMREAD_UNCHANGED)
+    if img is None:  # not an image OpenCV reads: the page goes without this frame
         return ""
     img = img.astype(np.float32)
     lo, hi = np.percentile(img, [0.5, 99.5])
@@ -208,13 +212,16 @@ def _frame_overlay(out_dir: Path, frame_json: Path, min_diameter_px: float = 10.
 
     def draw(ellipse, color):
         x, y, a, b, th = ellipse
+        # OpenCV takes 32-bit integer pixels: a rim that far out is nowhere near the frame anyway.
+        if max(abs(x), abs(y), a) > 1e6:
+            return
         cv2.ellipse(rgb, (int(round(x)), int(round(y))), (max(int(round(a)), 1), max(int(round(b)), 1)),
                     float(np.degrees(th)), 0, 360, color, 2, cv2.LINE_AA)
 
-    for c in meta.get("craters", []):
+    for c in meta["craters"]:
         if 2 * c["ellipse"][2] >= min_diameter_px:
             draw(c["ellipse"], (60, 200, 60))
-    for e in meta.get("detections", []) or []:
+    for e in meta["detections"]:
         if 2 * e[2] >= min_diameter_px:
             draw(e, (40, 40, 230))
     scale = 512 / max(rgb.shape[:2])
@@ -245,6 +252,7 @@ def _table(summary: dict) -> str:
 def write_report(out_dir: str | Path, *, sample_frames: int = 4) -> Path:
     """Write ``out_dir/report.html`` from ``summary.json``, ``results.csv`` and the frame files; returns its path."""
     out_dir = Path(out_dir)
+    frames = frame_jsons(out_dir)
     for name in ("summary.json", "results.csv"):
         if not (out_dir / name).is_file():
             raise FileNotFoundError(f"{out_dir / name}: missing; run `craternav run` into {out_dir} first")
@@ -269,7 +277,6 @@ def write_report(out_dir: str | Path, *, sample_frames: int = 4) -> Path:
     plots += [_rate_plot(rows, key, label) for key, label in axes]
     if {key for key, _ in axes} >= {"sun_elevation_deg", "sun_azimuth_deg"}:
         plots.append(_lighting_grid(rows))
-    frames = sorted((out_dir / "frames").glob("[0-9]" * 6 + ".json"))
     picks = [frames[i] for i in np.linspace(0, len(frames) - 1, min(sample_frames, len(frames))).astype(int)] \
         if frames else []
     overlays = [(p.stem, _frame_overlay(out_dir, p)) for p in picks]

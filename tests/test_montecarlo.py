@@ -7,7 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from craternav.scenes.montecarlo import SOLVERS, load_study, run_study
+from craternav.scenes import montecarlo
+from craternav.scenes.montecarlo import MAX_TRIAL_CONDITIONS, SOLVERS, load_study, run_study
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "table1.toml"
 
@@ -46,24 +47,120 @@ def test_run_study_writes_its_outputs_deterministically(tmp_path):
     assert c["conditions"][0]["crlb_pos_rms_m"] != a["conditions"][0]["crlb_pos_rms_m"]
 
 
-@pytest.mark.parametrize(
-    "old, new, match",
-    [
-        ("trials = 1000", "trials = 0", r"\[study\.trials\] expected a number > 0"),
-        ("count = 4", "count = 2", r"\[craters\.count\]"),
-        ("tilt_deg = 1.25", "", r"\[noise\.tilt_deg\] expected a value"),
-        ("attitude_deg = [5.73, 5.73, 11.46]", "attitude_deg = [1, 2]", r"\[pose\.attitude_deg\]"),
-        ("[size_sweep]", "[sizes]", r"\[size_sweep\] table"),
-    ],
-)
-def test_bad_scene_files_name_the_file_and_key(tmp_path, old, new, match):
+ATTITUDE = "attitude_deg = [5.73, 5.73, 11.46]"
+# Table 1 has 14 conditions (6 sizes, 8 altitudes).
+MOST_TRIALS = MAX_TRIAL_CONDITIONS // 14
+
+
+def _bad_scene(tmp_path, old, new):
     text = SCENE.read_text()
     assert old in text
     bad = tmp_path / "bad.toml"
     bad.write_text(text.replace(old, new, 1))
+    return bad
+
+
+@pytest.mark.parametrize(
+    "old, new, match",
+    [
+        ("trials = 1000", "trials = 0", r"\[study\.trials\] expected an integer >= 1, got 0"),
+        ("count = 4", "count = 2", r"\[craters\.count\]"),
+        ("tilt_deg = 1.25", "", r"\[noise\.tilt_deg\] expected a value"),
+        (ATTITUDE, "attitude_deg = [1, 2]", r"\[pose\.attitude_deg\]"),
+        ("[size_sweep]", "[sizes]", r"\[size_sweep\] table"),
+        # Integers must be integers: not floats, not booleans.
+        ("trials = 1000", "trials = 2.5", r"\[study\.trials\] expected an integer >= 1, got 2\.5"),
+        ("workers = 2", "workers = 1.5", r"\[study\.workers\] expected an integer >= 1, got 1\.5"),
+        ("seed = 2015", "seed = 1.5", r"\[study\.seed\] expected an integer >= 0"),
+        ("seed = 2015", "seed = true", r"\[study\.seed\] expected an integer >= 0, got True"),
+        ("count = 4", "count = 4.0", r"\[craters\.count\] expected an integer >= 3"),
+        ("width_px = 1024", "width_px = 1024.5", r"\[camera\.width_px\] expected an integer >= 1, got 1024\.5"),
+        ("height_px = 1024", "height_px = 0", r"\[camera\.height_px\] expected an integer >= 1"),
+        # Bounded so that the rows held in memory fit.
+        ("trials = 1000", "trials = 10000000000",
+         rf"\[study\.trials\] expected an integer from 1 to {MOST_TRIALS} \(.*1,000,000 trials over the 14 "
+         rf"conditions\), got 10000000000"),
+        ("radius_m = [50.0,", f"radius_m = [{', '.join(['60.0'] * 1001)},",
+         r"\[size_sweep\.radius_m\] expected a non-empty list of at most 1000 numbers"),
+        # The camera is built on load, so its own errors name the file and key.
+        ("fov_deg = 45.0", "fov_deg = 180", r"\[camera\.fov_deg\] expected a value in \(0, 180\), got 180"),
+        ("fov_deg = 45.0", "fov_deg = 200", r"\[camera\.fov_deg\] expected a value in \(0, 180\)"),
+        # The causes of craters that cannot be laid out are named.
+        (ATTITUDE, "attitude_deg = [90, 0, 0]",
+         r"\[pose\.attitude_deg\] expected a camera that sees the ground .*90\.0 deg from nadir"),
+        (ATTITUDE, "attitude_deg = [0, 0, 30]",
+         r"\[size_sweep\.radius_m\] expected a pose with a Cramer-Rao bound.*at nadir.*\[pose\.attitude_deg\]"),
+        ("count = 4", "count = 60", r"\[size_sweep\.radius_m\] expected craters that can be laid out, got no layout "
+                                    r"of 60 craters.*overlapping rims.*fewer \[craters\.count\]"),
+        ("spread_fraction = 0.3", "spread_fraction = 100",
+         r"\[size_sweep\.radius_m\] .*not wholly in the image.*smaller \[craters\.spread_fraction\]"),
+        ("width_px = 1024", "width_px = 2",
+         r"\[size_sweep\.radius_m\] .*not wholly in the image.*\[camera\.width_px\]"),
+        ("radius_m = 100.0", "radius_m = 1000.0",
+         r"\[altitude_sweep\.altitude_m\] expected craters that can be laid out.* of 1000 m at "),
+    ],
+)
+def test_bad_scene_files_name_the_file_and_key(tmp_path, old, new, match):
+    bad = _bad_scene(tmp_path, old, new)
     with pytest.raises(ValueError, match=match) as info:
         load_study(bad)
-    assert str(bad) in str(info.value)
+    assert str(info.value).startswith(f"{bad}: ") and "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize(
+    "overrides, match",
+    [
+        (dict(trials=10_000_000_000), rf"^--trials: expected an integer from 1 to {MOST_TRIALS} \("),
+        (dict(trials=2.5), r"^--trials: expected an integer >= 1, got 2\.5"),
+        (dict(seed=-1), r"^--seed: expected an integer >= 0, got -1"),
+        (dict(seed=True), r"^--seed: expected an integer >= 0, got True"),
+    ],
+)
+def test_run_study_names_bad_overrides_as_options_and_makes_no_folder(tmp_path, overrides, match):
+    with pytest.raises(ValueError, match=match):
+        run_study(SCENE, tmp_path / "o", progress=False, **overrides)
+    assert not (tmp_path / "o").exists()
+
+
+def test_run_study_makes_no_folder_for_a_bad_scene(tmp_path):
+    bad = _bad_scene(tmp_path, "fov_deg = 45.0", "fov_deg = 180")
+    with pytest.raises(ValueError, match=r"\[camera\.fov_deg\]"):
+        run_study(bad, tmp_path / "o" / "deep", progress=False)
+    assert not (tmp_path / "o").exists()
+
+
+def test_run_study_removes_only_the_empty_folders_it_made_when_a_trial_fails(tmp_path, monkeypatch):
+    def fail(cfg, progress):  # a later trial's layout failing mid-run
+        raise ValueError("alt_altitude_m: expected craters that can be laid out, got none")
+
+    monkeypatch.setattr(montecarlo, "simulate", fail)
+    (tmp_path / "kept").mkdir()
+    with pytest.raises(ValueError, match=rf"^{SCENE}: \[altitude_sweep\.altitude_m\] expected craters"):
+        run_study(SCENE, tmp_path / "kept" / "a" / "b", progress=False)
+    assert (tmp_path / "kept").is_dir() and not (tmp_path / "kept" / "a").exists()
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "note.txt").write_text("mine")
+    with pytest.raises(ValueError):
+        run_study(SCENE, tmp_path / "full", progress=False)
+    assert (tmp_path / "full" / "note.txt").read_text() == "mine"
+
+
+@pytest.mark.parametrize(
+    "old, new, args, message",
+    [
+        ("fov_deg = 45.0", "fov_deg = 200", [], "bad.toml: [camera.fov_deg] expected a value in (0, 180), got 200"),
+        ("trials = 1000", "trials = 1000", ["--trials", "10000000000"], f"--trials: expected an integer from 1 to "
+                                                                         f"{MOST_TRIALS} ("),
+    ],
+)
+def test_study_command_reports_one_line_and_leaves_nothing(tmp_path, capsys, old, new, args, message):
+    from craternav.scenes.cli import main
+
+    bad = _bad_scene(tmp_path, old, new)
+    assert main(["study", "montecarlo", str(bad), "--out", str(tmp_path / "o"), "--quiet", *args]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1 and "Traceback" not in err
+    assert not (tmp_path / "o").exists()
 
 
 def test_run_refuses_frames_for_a_study(tmp_path, capsys):

@@ -110,7 +110,7 @@ def _study_copy(tmp_path, old, new):
     ("[study]", "[extra]\nx = 1\n\n[study]", "[extra] unknown key; expected one of altitude_sweep, camera, craters, "
                                             "kind, noise, pose, size_sweep, study"),
     ("radius_m = [50.0, 75.0, 100.0, 150.0, 200.0, 250.0]", "radius_m = 50.0",
-     "[size_sweep] radius_m: expected a non-empty list of numbers > 0, got 50.0"),
+     "[size_sweep.radius_m] expected a non-empty list of at most 1000 numbers > 0, got 50.0"),
 ])
 def test_study_files_are_checked_like_scenes(tmp_path, old, new, message):
     path = _study_copy(tmp_path, old, new)

@@ -323,7 +323,11 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
         err = capsys.readouterr().err.strip()
         assert "\n" not in err and "is one of this command's inputs" in err, err
     assert (tmp_path / "afile").read_text() == "x" and bad.read_text().startswith("[sun]")
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "bad.toml"]  # nothing made
+    # A terrain option's value is named by the option, not by the scene it overrides.
+    (tmp_path / "ok.toml").write_text("")
+    assert main(["terrain", str(tmp_path / "ok.toml"), "--out", out, "--size", "8"]) == 2
+    assert capsys.readouterr().err.strip() == "craternav: error: --size: expected an integer in [16, 16384], got 8"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "bad.toml", "ok.toml"]  # nothing made
     # A scheduler where nothing answers is found so before the terrain is made.
     (tmp_path / "tiny.toml").write_text(TINY)
     assert main(["run", str(tmp_path / "tiny.toml"), "--out", out, "--scheduler", "tcp://127.0.0.1:1"]) == 2

@@ -264,9 +264,14 @@ def _run_dir(tmp_path, name, elevations, posed):
     ("results.csv", b"\xff\xfe\n", r"results\.csv: not UTF-8 text"),
     ("results.csv", (2, "recall", "high"), r"results\.csv: line 3, column recall: expected a number, got 'high'"),
     ("results.csv", (1, "pose_ok", "yes"), r"results\.csv: line 2, column pose_ok: expected True or False, got 'yes'"),
-    ("results.csv", (1, "frame", ""), r"results\.csv: line 2, column frame: expected a number, got ''"),
+    ("results.csv", (1, "frame", ""),
+     r"results\.csv: line 2, column frame: expected a frame number \(an integer >= 0\), got ''"),
+    ("results.csv", (1, "frame", "inf"), r"results\.csv: line 2, column frame: expected a frame number .*got 'inf'"),
+    ("results.csv", (2, "frame", "nan"), r"results\.csv: line 3, column frame: expected a frame number .*got 'nan'"),
+    ("results.csv", (1, "frame", "-1"), r"results\.csv: line 2, column frame: expected a frame number"),
+    ("results.csv", (1, "frame", "1.5"), r"results\.csv: line 2, column frame: expected a frame number"),
     ("frames/000000.json", "{", r"000000\.json: not valid JSON"),
-    ("frames/000000.json", "{}", r"000000\.json: expected an object with the frame's image file name under 'image'"),
+    ("frames/000000.json", "{}", r"000000\.json: expected the key 'image'"),
 ])
 def test_report_rejects_a_bad_input_naming_the_file_and_writes_nothing(tmp_path, name, text, match):
     out = _run_dir(tmp_path, "run", [30.0, 30.0], [True, True])
@@ -307,3 +312,144 @@ def test_report_says_none_and_n_a_rather_than_empty_tables_and_zeros(tmp_path):
     # A long list is cut, and says so.
     page = write_report(_run_dir(tmp_path, "many", [30.0] * 51, [False] * 51)).read_text()
     assert "the first 50 of 51" in page and page.count("<td>no pose</td>") == 50
+
+
+def _frame_run(tmp_path, frame=None, drawn=None):
+    """A run folder (results.csv, summary.json) with one whole frame: its PNG, JSON and drawn rims; ``frame``
+    updates the JSON's keys (or, as text, replaces the JSON) and ``drawn`` replaces the drawn rims' CSV text."""
+    import cv2
+
+    out = _run_dir(tmp_path, "run", [30.0], [True])
+    (out / "frames").mkdir()
+    cv2.imwrite(str(out / "frames" / "000000.png"), np.full((64, 80), 1000, np.uint16))
+    ellipse = [40.0, 30.0, 12.0, 8.0, 0.3]
+    meta = frame if isinstance(frame, str) else {
+        "image": "000000.png", "craters": [{"id": 7, "ellipse": ellipse}], "detections": [ellipse],
+        "craters_drawn": "000000.drawn.csv", **(frame or {})}
+    (out / "frames" / "000000.json").write_text(meta if isinstance(meta, str) else json.dumps(meta))
+    (out / "frames" / "000000.drawn.csv").write_text(drawn or "id,x,y,a,b,theta,surviving\n7,40,30,12,8,0.3,1\n"
+                                                              "8,70,10,20,6,-0.5,0\n")
+    return out
+
+
+_NOT_ELLIPSE = r"expected 5 finite numbers with a >= b > 0, got "
+
+
+@pytest.mark.parametrize("frame, match", [
+    ({"craters": 5}, r"craters: expected a list of \{\"id\", \"ellipse\"\} objects, got 5"),
+    ({"craters": None}, r"craters: expected a list"),
+    ({"craters": [[1, 2]]}, r"craters\[0\]: expected an object with an integer or text 'id'"),
+    ({"craters": [{"ellipse": [1, 1, 1, 1, 0]}]}, r"craters\[0\]: expected an object with an integer or text 'id'"),
+    ({"craters": [{"id": True, "ellipse": [1, 1, 1, 1, 0]}]}, r"craters\[0\]: expected an object"),
+    ({"craters": [{"id": 1}]}, r"craters\[0\]\.ellipse: " + _NOT_ELLIPSE + "None"),
+    ({"craters": [{"id": 1, "ellipse": [1, 1, 1, 1, 0]}, {"id": 2, "ellipse": [1, 2]}]},
+     r"craters\[1\]\.ellipse: " + _NOT_ELLIPSE + r"\[1, 2\]"),
+    ({"craters": [{"id": 1, "ellipse": "1 2 3 4 5"}]}, r"craters\[0\]\.ellipse: " + _NOT_ELLIPSE),
+    ({"craters": [{"id": 1, "ellipse": [1, 2, "3", 2, 0]}]}, r"craters\[0\]\.ellipse: " + _NOT_ELLIPSE),
+    ({"craters": [{"id": 1, "ellipse": [1, None, 3, 2, 0]}]}, r"craters\[0\]\.ellipse: " + _NOT_ELLIPSE),
+    ({"craters": [{"id": 1, "ellipse": [1, 2, -5, -6, 0]}]}, r"craters\[0\]\.ellipse: " + _NOT_ELLIPSE),
+    ({"craters": [{"id": 1, "ellipse": [1, 2, 3, 0, 0]}]}, r"craters\[0\]\.ellipse: " + _NOT_ELLIPSE),
+    ({"craters": [{"id": 1, "ellipse": [1, 2, 3, 4, 0]}]}, r"craters\[0\]\.ellipse: " + _NOT_ELLIPSE),  # a < b
+    ({"craters": [{"id": 1, "ellipse": [1, 2, 3, 2, float("nan")]}]}, r"craters\[0\]\.ellipse: " + _NOT_ELLIPSE),
+    ({"detections": [[1, 2]]}, r"detections\[0\]: " + _NOT_ELLIPSE + r"\[1, 2\]"),
+    ({"detections": 5}, r"detections: expected a list of ellipses, got 5"),
+    ({"detections": 0}, r"detections: expected a list of ellipses, got 0"),
+    ({"image": 5}, r"image: expected the name of an existing file beside the JSON, got 5"),
+    ({"image": "nothere.png"}, r"image: expected the name of an existing file .*got 'nothere.png'"),
+    ({"image": ""}, r"image: expected the name of an existing file"),  # the folder itself
+    ("[1, 2]", r"expected the key 'image'"),
+    ('{"image": "000000.png", "craters": [{"id": 1, "ellipse": [1, 2, 1' + "0" * 400 + ', 2, 0]}]}',
+     r"craters\[0\]\.ellipse: " + _NOT_ELLIPSE),  # an integer no float holds
+])
+def test_coco_and_report_name_the_frame_and_key_of_a_corrupt_frame_json(tmp_path, frame, match):
+    from craternav.scenes.coco import write_coco
+    from craternav.scenes.report import write_report
+
+    out = _frame_run(tmp_path, frame)
+    for write in (write_coco, write_report):
+        with pytest.raises(ValueError, match=match) as info:
+            write(out)
+        assert str(out / "frames" / "000000.json") in str(info.value) and "\n" not in str(info.value)
+        assert info.value.__cause__ is None or isinstance(info.value.__cause__, ValueError)
+    assert not (out / "coco.json").exists() and not (out / "report.html").exists()
+
+
+def test_coco_and_report_name_a_frame_json_that_is_not_utf8_or_a_file(tmp_path):
+    from craternav.scenes.coco import write_coco
+    from craternav.scenes.report import write_report
+
+    out = _frame_run(tmp_path)
+    frame = out / "frames" / "000000.json"
+    frame.write_bytes(b'{"image": "\xff.png"}')
+    for write in (write_coco, write_report):
+        with pytest.raises(ValueError, match=r"000000\.json: expected JSON text, got bytes that are not UTF-8 "
+                                             r"\(invalid start byte at byte 11\)"):
+            write(out)
+    frame.unlink()
+    frame.mkdir()
+    for write in (write_coco, write_report):
+        with pytest.raises(ValueError, match=r"000000\.json: cannot read it \(Is a directory\)"):
+            write(out)
+    # A file, or nothing, in place of the folder: said so, not "summary.json: missing" nor "found none".
+    for write in (write_coco, write_report):
+        for where, got in ((out / "results.csv", "a file"), (tmp_path / "none", "nothing: it does not exist")):
+            with pytest.raises(ValueError, match=rf"{where.name}: expected a folder \(a run.*\), got {got}$"):
+                write(where)
+
+
+def test_coco_and_report_take_a_whole_frame_with_text_ids_and_far_rims(tmp_path):
+    from craternav.scenes.coco import write_coco
+    from craternav.scenes.report import write_report
+
+    # A rim far outside the image is a finite ellipse: the report draws the others and leaves it out.
+    far = [1e300, 30.0, 12.0, 8.0, 0.3]
+    out = _frame_run(tmp_path, {"craters": [{"id": "A-1", "ellipse": [40, 30, 12, 8, 0.3]}, {"id": 3, "ellipse": far}],
+                                "detections": None},
+                     drawn="id,x,y,a,b,theta,surviving\nA-1,40,30,12,8,0.3,1\nB-2,70,10,20,6,-0.5,0\n")
+    page = write_report(out).read_text()
+    assert "<figcaption>frame 000000</figcaption>" in page
+    path, n_images, n_rims = write_coco(out)
+    coco = json.loads(path.read_text())
+    assert (n_images, n_rims) == (1, 2) and coco["images"][0]["file_name"] == "frames/000000.png"
+    assert [a["crater_id"] for a in coco["annotations"]] == ["A-1", 3]
+    assert (coco["images"][0]["width"], coco["images"][0]["height"]) == (80, 64)
+    drawn = json.loads(write_coco(out, rims="drawn")[0].read_text())["annotations"]
+    assert [(a["crater_id"], a["surviving"]) for a in drawn] == [("A-1", True), ("B-2", False)]
+    # Integer ids (as the catalogue writes them) stay integers.
+    (tmp_path / "int").mkdir()
+    out = _frame_run(tmp_path / "int")
+    drawn = json.loads(write_coco(out, rims="drawn")[0].read_text())["annotations"]
+    assert [(a["crater_id"], a["ellipse"]) for a in drawn] == [(7, [40, 30, 12, 8, 0.3]), (8, [70, 10, 20, 6, -0.5])]
+
+
+@pytest.mark.parametrize("cell, match", [
+    ("x=", r"row 2, column x: expected a number, got ''"),
+    ("a=wide", r"row 2, column a: expected a number, got 'wide'"),
+    ("a=-5", r"row 2, column a: expected a finite number > 0, got '-5'"),
+    ("b=0", r"row 2, column b: expected a finite number > 0, got '0'"),
+    ("b=13", r"row 2, column b: expected a number <= a, got '13'"),
+    ("theta=inf", r"row 2, column theta: expected a finite number, got 'inf'"),
+    ("id=", r"row 2, column id: expected an id, got ''"),
+    ("surviving=yes", r"row 2, column surviving: expected 0 or 1, got 'yes'"),
+    ("surviving=01", r"row 2, column surviving: expected 0 or 1, got '01'"),
+    (b"\xff", r"000000\.drawn\.csv: expected CSV text, got bytes that are not UTF-8"),
+])
+def test_coco_names_the_row_and_column_of_a_bad_drawn_rim(tmp_path, cell, match):
+    from craternav.scenes.coco import write_coco
+
+    if isinstance(cell, bytes):
+        drawn = None
+    else:
+        column, value = cell.split("=")
+        header = ["id", "x", "y", "a", "b", "theta", "surviving"]
+        row = ["7", "40", "30", "12", "8", "0.3", "1"]
+        row[header.index(column)] = value
+        drawn = ",".join(header) + "\n" + ",".join(row) + "\n"
+    out = _frame_run(tmp_path, drawn=drawn)
+    if drawn is None:
+        (out / "frames" / "000000.drawn.csv").write_bytes(b"id,x,y,a,b,theta,surviving\n" + cell + b"\n")
+    assert write_coco(out)[2] == 1  # the frame truth reads no drawn rims
+    with pytest.raises(ValueError, match=match) as info:
+        write_coco(out, rims="drawn", out=tmp_path / "drawn.json")
+    assert str(out / "frames" / "000000.drawn.csv") in str(info.value)
+    assert not (tmp_path / "drawn.json").exists()
