@@ -70,16 +70,8 @@ def numbers(path, rows: list[dict], columns, defaults: dict | None = None, *, fi
 
 
 def write_rows(path, header, rows, what: str) -> None:
-    """Write a CSV file of ``header`` and ``rows`` atomically (:func:`atomic_file`). ``what`` names the contents
-    in errors.
-
-    Raises
-    ------
-    ValueError
-        Where ``path`` is a folder or its folder does not exist.
-    OSError
-        Naming ``path`` (not the temporary file) where it cannot be written.
-    """
+    """Write a CSV file of ``header`` and ``rows`` atomically, raising as :func:`atomic_file` does. ``what``
+    names the contents in errors."""
     with atomic_file(path, what, newline="") as fh:
         wr = csv.writer(fh)
         wr.writerow(header)
