@@ -14,7 +14,7 @@ from .csvfile import numbers, read_rows, write_rows
 from .types import Crater, set_read_only_fields
 
 __all__ = ["Catalogue", "read_catalogue_csv", "write_catalogue_csv", "read_latlon_csv", "catalogue_from_latlon",
-           "BODY_RADII_M", "REQUIRED_COLUMNS"]
+           "id_column", "BODY_RADII_M", "REQUIRED_COLUMNS"]
 
 REQUIRED_COLUMNS = ("id", "x", "y", "z", "diameter", "nx", "ny", "nz")
 
@@ -119,7 +119,7 @@ def read_catalogue_csv(path) -> Catalogue:
     rows = read_rows(path, REQUIRED_COLUMNS)
     values = numbers(path, rows, REQUIRED_COLUMNS[1:], finite=True, positive=("diameter",))
     try:
-        return Catalogue(_ids(rows, "id"), values[:, 0:3], values[:, 4:7], values[:, 3] / 2.0)
+        return Catalogue(id_column(rows, "id"), values[:, 0:3], values[:, 4:7], values[:, 3] / 2.0)
     except ValueError as exc:
         raise ValueError(f"{path}: {exc}") from None
 
@@ -140,11 +140,12 @@ def read_latlon_csv(path, columns=("id", "lat", "lon", "diameter_km")) -> tuple[
         raise ValueError(f"columns: expected 4 names (id, latitude, longitude, diameter in km), got {len(columns)}")
     rows = read_rows(path, columns)
     values = numbers(path, rows, columns[1:], finite=True, positive=(columns[3],))
-    return _ids(rows, columns[0]), values[:, 0], values[:, 1], 1000.0 * values[:, 2]
+    return id_column(rows, columns[0]), values[:, 0], values[:, 1], 1000.0 * values[:, 2]
 
 
-def _ids(rows: list[dict], column: str) -> np.ndarray:
-    """The ``column`` of ``rows`` as integers, or as strings where they are not all integers."""
+def id_column(rows: list[dict], column: str) -> np.ndarray:
+    """The ``column`` of ``rows`` (``csvfile.read_rows``') as integers, or as strings where they are not all
+    integers: a catalogue's crater ids, wherever a table holds them."""
     raw = [(row[column] or "").strip() for row in rows]
     try:
         return np.array([int(s) for s in raw], dtype=np.int64)

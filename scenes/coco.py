@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from craternav.nav.catalogue import id_column
 from craternav.nav.csvfile import numbers, read_rows
 
 from .frames import frame_jsons, read_frame_json
@@ -80,12 +81,8 @@ def _rims(frame_json: Path, meta: dict, rims: str) -> list[tuple[object, list[fl
                                      ("surviving", "0 or 1", r["surviving"] in ("0", "1"))):
             if not ok:
                 raise ValueError(f"{path}: row {line}, column {column}: expected {expected}, got {r[column]!r}")
-    # The ids as write_frame wrote them (as the catalogue reads them): all integers, or the catalogue's text ids.
-    ids = [r["id"].strip() for r in rows]
-    try:
-        ids = [int(i) for i in ids]
-    except ValueError:
-        pass
+    # The ids as the catalogue reads them: all integers, or its text ids.
+    ids = id_column(rows, "id").tolist()
     return [(i, e.tolist(), r["surviving"] == "1") for i, r, e in zip(ids, rows, ellipses)]
 
 
