@@ -14,7 +14,7 @@ import os
 import cv2
 import numpy as np
 
-__all__ = ["read_image", "as_gray_float"]
+__all__ = ["read_image", "check_image_file", "as_gray_float"]
 
 
 def as_gray_float(image, name: str = "image") -> np.ndarray:
@@ -47,6 +47,26 @@ def as_gray_float(image, name: str = "image") -> np.ndarray:
     return arr.astype(np.float32)
 
 
+def check_image_file(path) -> None:
+    """Raise the ValueError :func:`read_image` would for a file that is missing, empty or of no image format it
+    reads, from its header alone (cheap: a command checks all its images so before it works on the first).
+    A damaged file past its header is found only when read."""
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise ValueError(f"image: expected an existing image file, got {path!r}")
+    if os.path.getsize(path) == 0:
+        raise ValueError(f"image: expected an image file, got an empty file {path!r}")
+    if path.lower().endswith(".npy"):
+        try:
+            np.load(path, mmap_mode="r", allow_pickle=False)
+        except (ValueError, OSError) as exc:
+            # numpy's words for a file that is no .npy read as advice to unpickle it: say what it is not.
+            why = "not a .npy array file" if "pickle" in str(exc) else str(exc)
+            raise ValueError(f"image: expected a readable .npy array in {path!r} ({why})") from None
+    elif not cv2.haveImageReader(path):
+        raise ValueError(f"image: expected a decodable image file, could not decode {path!r}")
+
+
 def read_image(path) -> np.ndarray:
     """Read an image file (PNG, TIFF, JPEG, ... or ``.npy``) as a 2-D float32 grayscale array.
 
@@ -59,17 +79,12 @@ def read_image(path) -> np.ndarray:
         The file is missing, empty, not a decodable image, or not grayscale/colour.
     """
     path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise ValueError(f"image: expected an existing image file, got {path!r}")
-    if os.path.getsize(path) == 0:
-        raise ValueError(f"image: expected an image file, got an empty file {path!r}")
+    check_image_file(path)
     if path.lower().endswith(".npy"):
         try:
             arr = np.load(path, allow_pickle=False)
-        except (ValueError, OSError) as exc:
-            # numpy's words for a file that is no .npy read as advice to unpickle it: say what it is not.
-            why = "not a .npy array file" if "pickle" in str(exc) else str(exc)
-            raise ValueError(f"image: expected a readable .npy array in {path!r} ({why})") from None
+        except (ValueError, OSError) as exc:  # past a sound header
+            raise ValueError(f"image: expected a readable .npy array in {path!r} ({exc})") from None
     else:
         data = np.fromfile(path, dtype=np.uint8)
         arr = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)

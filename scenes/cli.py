@@ -258,11 +258,14 @@ def _cmd_detect(args) -> int:
 
     from craternav.nav.detect import read_image, rescale_rims
     from craternav.nav.detections import write_detections_csv
+    from craternav.nav.imageio import check_image_file
 
     outs = _outputs(args.image, args.out, ".csv")
     _not_inputs(outs, *args.image, args.verifier)
+    for image in args.image:  # every image's format, before the first is worked on
+        check_image_file(image)
     # One image at a time, in order: the detector's model and threads stay loaded across them, and every CSV
-    # written is whole (a bad image stops the command there, and read_image's error names it).
+    # written is whole (an image damaged past its header stops the command there, and read_image names it).
     for image, out in tqdm(list(zip(args.image, outs)), desc="detect", unit="image", disable=len(outs) == 1):
         detections = _detections(args, image, read_image(image), _image_sun(args))
         if args.rim_scale != 1.0:
@@ -409,6 +412,7 @@ def _cmd_navigate(args) -> int:
     from craternav.nav.catalogue import read_catalogue_csv
     from craternav.nav.detect import read_image
     from craternav.nav.identify import CatalogueIndex, PosePrior, identify, tracking_prior
+    from craternav.nav.imageio import check_image_file
     from craternav.nav.types import Camera
 
     from .config import NavSpec
@@ -420,7 +424,10 @@ def _cmd_navigate(args) -> int:
     sig_a = math.radians(args.prior_attitude_sigma or loop.prior_attitude_sigma_deg)
     outs = _outputs(args.image, args.out, ".json")
     _not_inputs(outs, *args.image, args.catalogue, args.camera, args.prior, args.verifier)
-    # Read one at a time, the first before the index is built: a bad image stops the command where it stands.
+    for image in args.image:  # every image's format, before the catalogue index is built
+        check_image_file(image)
+    # Read one at a time, the first before the index is built (where it is damaged past its header, it stops the
+    # command before that work).
     first = read_image(args.image[0])
     catalogue = read_catalogue_csv(args.catalogue)
     K = None if args.camera is None else _pinhole_K(args.camera)

@@ -277,6 +277,18 @@ def test_unreadable_files_raise_a_clear_error(tmp_path):
     np.save(bad_npy, np.zeros((4, 4, 4)))
     with pytest.raises(ValueError, match="2-D"):
         read_image(bad_npy)
+    text_npy = tmp_path / "t.npy"
+    text_npy.write_text("not an array")
+    with pytest.raises(ValueError, match=r"t\.npy' \(not a \.npy array file\)"):
+        read_image(text_npy)
+    # The same errors from the header alone, as commands check their images before working on any.
+    from craternav.nav.imageio import check_image_file
+
+    for path, word in ((tmp_path / "missing.png", "existing"), (empty, "empty"), (junk, "decod"),
+                       (text_npy, "not a .npy array file")):
+        with pytest.raises(ValueError, match=word):
+            check_image_file(path)
+    check_image_file(bad_npy)  # a sound header: its shape is read_image's to refuse
 
 
 def test_read_image_converts_colour_files(tmp_path):

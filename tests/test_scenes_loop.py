@@ -536,7 +536,8 @@ def test_cli_detect_several_images_into_a_folder(tmp_path, capsys):
         assert main(["detect", *images, *extra, *sun, "--out", str(tmp_path / out)]) == 2
         err = capsys.readouterr().err.strip().splitlines()[-1]
         assert err.startswith("craternav: error: ") and word in err
-    assert not (tmp_path / "d.csv").exists() and not (tmp_path / "o2").exists()
+    # The bad image is found before any image is worked on: nothing of the good ones is written either.
+    assert not (tmp_path / "d.csv").exists() and not (tmp_path / "o2").exists() and not (tmp_path / "o3").exists()
 
 
 def test_cli_adapt_then_detect_with_the_adapted_verifier(tmp_path, capsys):
