@@ -10,6 +10,7 @@ import argparse
 import dataclasses
 import os
 import sys
+import tempfile
 from pathlib import Path
 
 __all__ = ["main"]
@@ -44,9 +45,11 @@ def _writable_place(path: Path) -> None:
         above = above.parent
     if not above.is_dir():
         raise argparse.ArgumentTypeError(f"expected a place to write, got {str(path)!r}: {str(above)!r} is a file")
-    if not os.access(above, os.W_OK | os.X_OK):
+    try:  # the file system's word, not only the permission bits (root may write anywhere they say, /proc aside)
+        tempfile.TemporaryFile(dir=above).close()
+    except OSError as exc:
         raise argparse.ArgumentTypeError(f"expected a place to write, got {str(path)!r}: cannot write in "
-                                         f"{str(above)!r}")
+                                         f"{str(above)!r} ({exc.strerror or exc})") from None
 
 
 def _output_folder(text: str) -> Path:
@@ -565,7 +568,8 @@ def _parser() -> argparse.ArgumentParser:
     _detector_options(det)
     det.add_argument("--method", choices=["illumination", "edge_drawing"], default="illumination",
                      help="the illumination detector (default) or the seed paper's Edge Drawing baseline")
-    det.add_argument("--rim-scale", type=_positive_float, default=1.0, metavar="FACTOR",
+    det.add_argument("--rim-scale", type=_number(float, lambda v: 0.1 <= v <= 10, "a factor in [0.1, 10]"),
+                     default=1.0, metavar="FACTOR",
                      help="multiply the rims' semi-axes by this (a size calibration from labelled craters: "
                           "nav.detect.rim_scale_from_labels)")
     det.add_argument("--verifier", type=_input_file, metavar="MODEL.npz",

@@ -313,7 +313,9 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
                           "--out", f"{out}/"], ("--out", "the folder")),
                         (["navigate", afile, "--catalogue", "nope.csv", "--fov-deg", "45", "--out", out],
                          ("--catalogue", "nope.csv")),
-                        (["terrain", str(bad), "--out", ""], ("--out", "expected a folder, got ''"))):
+                        (["terrain", str(bad), "--out", ""], ("--out", "expected a folder, got ''")),
+                        (["terrain", str(bad), "--out", "/proc/craternav"], ("--out", "cannot write in '/proc'")),
+                        (["detect", afile, "--out", out, "--rim-scale", "1e300"], ("--rim-scale", "[0.1, 10]"))):
         assert main(argv) == 2
         err = capsys.readouterr().err.strip()
         assert "\n" not in err and "--help" in err and all(w in err for w in words), err
