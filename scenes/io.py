@@ -6,17 +6,18 @@ import csv
 import io
 import json
 import math
-import os
-import uuid
 from pathlib import Path
 
 import numpy as np
+
+from craternav.nav.csvfile import atomic_file
 
 __all__ = ["atomic_write_bytes", "write_json", "write_npy", "write_csv", "to_jsonable"]
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
-    """Write ``data`` to ``path`` through a temporary file in the same folder and `os.replace`.
+    """Write ``data`` to ``path`` whole or not at all (``nav.csvfile.atomic_file``), its folder made where
+    missing.
 
     Raises
     ------
@@ -26,21 +27,10 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
         Naming ``path`` (not the temporary file) where it cannot be written.
     """
     path = Path(path)
-    if path.is_dir():
-        raise ValueError(f"{path}: expected a file name, got a folder")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    # A fresh name opened exclusively, so the file gets the umask's mode (mkstemp's 0600 would survive the
-    # rename and leave reports and datasets readable by their writer alone).
-    tmp = path.parent / f".{path.name}.{os.getpid()}.{uuid.uuid4().hex}.tmp"
-    try:
-        with open(tmp, "xb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException as exc:
-        tmp.unlink(missing_ok=True)
-        if isinstance(exc, OSError):
-            raise OSError(f"{path}: cannot write it ({exc.strerror or exc})") from exc
-        raise
+    if not path.is_dir():
+        path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_file(path, "file", "wb") as fh:
+        fh.write(data)
     return path
 
 
