@@ -121,11 +121,11 @@ def _cmd_terrain(args) -> int:
     try:
         params = dataclasses.replace(scene.terrain, **overrides)
     except (TypeError, ValueError) as exc:
-        # Name the option where it is the one refused, else the scene key its value clashes with.
-        name = str(exc).partition(":")[0]
+        # Name the option where it is the one refused, else the scene's key, as loading the scene would.
+        name, _, what = str(exc).partition(": ")
         if name in overrides:
-            raise ValueError(f"{options[name][0]}: {str(exc).partition(': ')[2]}") from None
-        raise SceneError(f"{args.scene}: [terrain.{name}] {str(exc).partition(': ')[2]}") from None
+            raise ValueError(f"{options[name][0]}: {what}") from None
+        raise SceneError(f"{args.scene}: [terrain] {exc}") from None
     tile = T.generate(params, seed=scene.seed if args.seed is None else args.seed)
     T.write_terrain(tile, args.out)
     print(f"wrote {args.out}/dem.tif, craters.csv, craters_all.csv, terrain.ply, terrain.json, hillshade.png")
@@ -174,9 +174,9 @@ def _cmd_report(args) -> int:
 
 
 def _cmd_dataset(args) -> int:
-    from .dataset import build_dataset
-
     import json
+
+    from .dataset import build_dataset
 
     path = build_dataset(args.scene, args.out, args.frames, workers=args.workers, scheduler=args.scheduler,
                          progress=not args.quiet)
@@ -217,8 +217,8 @@ def _image_sun(args, K=None, R_cw=None, t_cw=None) -> float | None:
 
 def _detections(args, path: Path, image, sun_image_deg: float | None):
     """The illumination detector's craters in ``image`` (read from ``path``) with the command line's options and
-    the image direction towards the Sun (:func:`_image_sun`); its warnings, and an image with nothing to find, as
-    one-line notes."""
+    the image direction towards the Sun (:func:`_image_sun`); an image with nothing to find gets a one-line
+    note."""
     import warnings
 
     import numpy as np
@@ -230,13 +230,11 @@ def _detections(args, path: Path, image, sun_image_deg: float | None):
         print(f"craternav: note: {path}: the image is constant or all no-data, so it shows no craters",
               file=sys.stderr)
 
-    with warnings.catch_warnings(record=True) as caught:
+    # Every image's notes (main prints warnings as notes), not only the first one's.
+    with warnings.catch_warnings():
         warnings.simplefilter("always", RuntimeWarning)
-        detections = detect_craters(image, sun_azimuth_image_deg=sun_image_deg, method=args.method,
-                                    verifier=args.verifier, **_detector_overrides(args))
-    for w in caught:
-        print(f"craternav: note: {w.message}", file=sys.stderr)
-    return detections
+        return detect_craters(image, sun_azimuth_image_deg=sun_image_deg, method=args.method,
+                              verifier=args.verifier, **_detector_overrides(args))
 
 
 def _detector_options(parser, min_score: bool = True, prior: bool = False) -> None:
