@@ -324,6 +324,25 @@ def _validation_error(source: str, err: ValidationError) -> SceneError:
     return SceneError(f"{source}: [{where}] {msg}{shown}")
 
 
+# The [trajectory] keys each kind reads (`craternav.scenes.frames.frame_specs`); any other would be ignored.
+_TRAJECTORY_KEYS = {
+    "poses": {"kind", "poses"},
+    "descent": {"kind", "start_altitude_m", "end_altitude_m", "start_xy_m", "end_xy_m", "steps", "attitude_deg",
+                "attitude_sigma_deg"},
+    "random": {"kind", "steps", "altitude_range_m", "xy_range_m", "attitude_deg", "attitude_sigma_deg"},
+}
+
+
+def _check_trajectory_keys(model: SceneModel, source: str) -> None:
+    """`SceneError` for a [trajectory] key that the trajectory's kind does not read, naming those it does."""
+    traj = model.trajectory
+    used = _TRAJECTORY_KEYS[traj.kind] | ({"steps"} if model.sun.sampling == "random" else set())
+    unused = sorted(traj.model_fields_set - used)
+    if unused:
+        raise SceneError(f'{source}: [trajectory.{unused[0]}] not used by kind = "{traj.kind}"; it reads '
+                         f"{', '.join(sorted(used))}")
+
+
 def build_params(cls: type, table: dict[str, Any], source: str, section: str) -> Any:
     """Build a room's frozen parameter dataclass from a scene table, naming file and key on any error."""
     check_keys(table, (f.name for f in dataclasses.fields(cls) if f.init), source, section)
@@ -347,6 +366,7 @@ def parse_scene(data: dict[str, Any], source: str = "<scene>", path: Path | None
         model = SceneModel.model_validate(data)
     except ValidationError as exc:
         raise _validation_error(source, exc) from None
+    _check_trajectory_keys(model, source)
     terrain = build_params(TerrainParams, model.terrain, source, "terrain")
     sensor = build_params(SensorParams, model.sensor, source, "sensor")
     try:

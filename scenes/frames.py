@@ -81,41 +81,45 @@ def frame_specs(model, count: int | None = None) -> list[FrameSpec]:
     """Enumerate a scene's frames (`SceneModel`): trajectory poses times Sun directions, or random draws.
 
     Grid scenes give ``poses x elevations x azimuths`` frames in that nesting order; ``count`` truncates (or, for
-    random trajectories and Sun sampling, sets) the number of frames.
+    random trajectories and Sun sampling, sets) the number of frames. With random Sun sampling a listed or
+    descent trajectory's poses are taken in turn, one Sun drawn for each frame.
     """
     traj, sun, seed = model.trajectory, model.sun, model.seed
-    if traj.kind == "random" or sun.sampling == "random":
+    poses = None if traj.kind == "random" else _trajectory_poses(traj)
+    if poses is None or sun.sampling == "random":
         n = count or model.run.frames or traj.steps
-        return [_random_spec(model, i) for i in range(n)]
-    if traj.kind == "poses":
-        poses = [(p.position_m, p.attitude_deg, 0.0) for p in traj.poses]
-    else:
-        fractions = np.linspace(0.0, 1.0, traj.steps)
-        xy0, xy1 = np.asarray(traj.start_xy_m), np.asarray(traj.end_xy_m)
-        poses = [((*(xy0 + f * (xy1 - xy0)),
-                   traj.start_altitude_m + f * (traj.end_altitude_m - traj.start_altitude_m)),
-                  traj.attitude_deg, traj.attitude_sigma_deg) for f in fractions]
+        return [_random_spec(model, i, poses) for i in range(n)]
     specs = []
     for index, ((position, attitude, sigma), elevation, azimuth) in enumerate(
             itertools.product(poses, sun.elevations(), sun.azimuths())):
         fseed = frame_seed(seed, index)
-        attitude = _noisy(attitude, sigma, np.random.default_rng([fseed, 1]))
-        specs.append(_spec(index, position, attitude, azimuth, elevation, fseed))
+        specs.append(_spec(index, position, _noisy(attitude, sigma, np.random.default_rng([fseed, 1])), azimuth,
+                           elevation, fseed))
     n = count or model.run.frames
     return specs[:n] if n else specs
 
 
-def _random_spec(model, index: int) -> FrameSpec:
+def _trajectory_poses(traj) -> list[tuple]:
+    """``(position, attitude, attitude noise sigma)`` of each pose of a ``"poses"`` or ``"descent"`` trajectory."""
+    if traj.kind == "poses":
+        return [(p.position_m, p.attitude_deg, 0.0) for p in traj.poses]
+    xy0, xy1 = np.asarray(traj.start_xy_m), np.asarray(traj.end_xy_m)
+    return [((*(xy0 + f * (xy1 - xy0)), traj.start_altitude_m + f * (traj.end_altitude_m - traj.start_altitude_m)),
+             traj.attitude_deg, traj.attitude_sigma_deg) for f in np.linspace(0.0, 1.0, traj.steps)]
+
+
+def _random_spec(model, index: int, poses: list[tuple] | None) -> FrameSpec:
+    """Frame ``index`` with a random Sun: at a random pose (``poses`` None), or at ``poses``' next one in turn."""
     traj, sun = model.trajectory, model.sun
     fseed = frame_seed(model.seed, index)
     rng = np.random.default_rng(fseed)
-    if traj.kind == "random":
+    if poses is None:
         xy = rng.uniform(-traj.xy_range_m, traj.xy_range_m, 2)
         position = (xy[0], xy[1], rng.uniform(*traj.altitude_range_m))
         attitude = _noisy(traj.attitude_deg, traj.attitude_sigma_deg, rng)
     else:
-        pose = traj.poses[index % len(traj.poses)]
-        position, attitude = pose.position_m, pose.attitude_deg
+        position, attitude, sigma = poses[index % len(poses)]
+        attitude = _noisy(attitude, sigma, np.random.default_rng([fseed, 1]))
     az, el = sun.azimuths(), sun.elevations()
     return _spec(index, position, attitude, rng.uniform(min(az), max(az)), rng.uniform(min(el), max(el)), fseed)
 

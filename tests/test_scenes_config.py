@@ -196,6 +196,31 @@ def test_random_frames_are_deterministic_and_within_ranges():
     assert 10 <= min(s.sun_elevation_deg for s in a) and max(s.sun_elevation_deg for s in a) <= 70
 
 
+@pytest.mark.parametrize("trajectory, sun, message", [
+    ({"kind": "poses", "steps": 5}, {}, '[trajectory.steps] not used by kind = "poses"; it reads kind, poses'),
+    ({"kind": "descent", "poses": [{"position_m": [0, 0, 900]}]}, {}, '[trajectory.poses] not used by kind = "descent"'),
+    ({"kind": "random", "end_altitude_m": 400.0}, {}, '[trajectory.end_altitude_m] not used by kind = "random"'),
+])
+def test_a_trajectory_key_its_kind_ignores_is_refused(trajectory, sun, message):
+    with pytest.raises(SceneError) as err:
+        parse_scene({"trajectory": trajectory, "sun": sun}, "my.toml")
+    assert str(err.value).startswith("my.toml: " + message)
+
+
+def test_random_sun_takes_a_listed_or_descent_trajectory_in_turn():
+    """With random Sun sampling the frames keep the trajectory's poses (and ``steps`` sets their count)."""
+    poses = parse_scene({"trajectory": {"kind": "poses", "steps": 4, "poses": [{"position_m": [0, 0, 900]},
+                                                                                 {"position_m": [5, 0, 700]}]},
+                         "sun": {"sampling": "random", "elevation_deg": [20, 40]}}).model
+    np.testing.assert_allclose([s.position[2] for s in frame_specs(poses)], [900, 700, 900, 700])
+    descent = parse_scene({"trajectory": {"kind": "descent", "start_altitude_m": 3000.0, "end_altitude_m": 1000.0,
+                                          "steps": 3},
+                           "sun": {"sampling": "random", "elevation_deg": [20, 40]}}).model
+    specs = frame_specs(descent)
+    np.testing.assert_allclose([s.position[2] for s in specs], [3000, 2000, 1000])
+    assert all(20 <= s.sun_elevation_deg <= 40 for s in specs) and len({s.sun_elevation_deg for s in specs}) == 3
+
+
 def test_nadir_attitude_and_image_sun_direction():
     R = attitude_to_R_cw(0, 0, 0)
     np.testing.assert_allclose(R @ [0, 0, -1.0], [0, 0, 1])   # looking down
