@@ -254,10 +254,28 @@ def _detector_options(parser, min_score: bool = True, prior: bool = False) -> No
                         help="blob candidates fitted in the whole image (default 600, for 1024 x 1024 px)")
 
 
+def _read_images(paths: list[Path]):
+    """``(path, image)`` for each of ``paths`` in order, read one at a time when asked for. Where one of several
+    is damaged past its header, its one-line error is printed and its image is None, so that the others still get
+    their results (the command then exits 1); one image's error stops the command."""
+    from tqdm import tqdm
+
+    from craternav.nav.detect import read_image
+
+    for path in paths:
+        try:
+            yield path, read_image(path)
+        except ValueError as exc:
+            if len(paths) == 1:
+                raise
+            tqdm.write(f"craternav: error: {exc}", file=sys.stderr)
+            yield path, None
+
+
 def _cmd_detect(args) -> int:
     from tqdm import tqdm
 
-    from craternav.nav.detect import read_image, rescale_rims
+    from craternav.nav.detect import rescale_rims
     from craternav.nav.detections import write_detections_csv
     from craternav.nav.imageio import check_image_file
 
@@ -266,19 +284,25 @@ def _cmd_detect(args) -> int:
     for image in args.image:  # every image's format, before the first is worked on
         check_image_file(image)
     # One image at a time, in order: the detector's model and threads stay loaded across them, and every CSV
-    # written is whole (an image damaged past its header stops the command there, and read_image names it).
-    for image, out in tqdm(list(zip(args.image, outs)), desc="detect", unit="image", disable=len(outs) == 1):
-        detections = _detections(args, image, read_image(image), _image_sun(args))
+    # written is whole.
+    done = 0
+    for (path, image), out in tqdm(zip(_read_images(args.image), outs), total=len(outs), desc="detect",
+                                   unit="image", disable=len(outs) == 1):
+        if image is None:
+            continue
+        detections = _detections(args, path, image, _image_sun(args))
         if args.rim_scale != 1.0:
             detections = rescale_rims(detections, args.rim_scale)
         # As the other commands' --out folders: created where missing.
         out.parent.mkdir(parents=True, exist_ok=True)
         write_detections_csv(out, detections)
+        done += 1
         if len(outs) == 1:
             print(f"{len(detections.ellipses)} craters -> {out}")
     if len(outs) > 1:
-        print(f"{len(outs)} images -> {Path(args.out)}/")
-    return 0
+        unread = f" ({len(outs) - done} could not be read)" if done < len(outs) else ""
+        print(f"{done} of {len(outs)} images{unread} -> {Path(args.out)}/")
+    return 0 if done == len(outs) else 1
 
 
 def _outputs(images: list[Path], out: str, suffix: str) -> list[Path]:
@@ -406,12 +430,12 @@ def _read_json_object(path: Path) -> dict:
 
 
 def _cmd_navigate(args) -> int:
+    import itertools
     import math
 
     import numpy as np
 
     from craternav.nav.catalogue import read_catalogue_csv
-    from craternav.nav.detect import read_image
     from craternav.nav.identify import CatalogueIndex, PosePrior, identify, tracking_prior
     from craternav.nav.imageio import check_image_file
     from craternav.nav.types import Camera
@@ -427,9 +451,10 @@ def _cmd_navigate(args) -> int:
     _not_inputs(outs, *args.image, args.catalogue, args.camera, args.prior, args.verifier)
     for image in args.image:  # every image's format, before the catalogue index is built
         check_image_file(image)
-    # Read one at a time, the first before the index is built (where it is damaged past its header, it stops the
-    # command before that work).
-    first = read_image(args.image[0])
+    # Read one at a time, the first before the index is built (where it is the only one and damaged past its header,
+    # it stops the command before that work).
+    images = _read_images(args.image)
+    first = next(images)
     catalogue = read_catalogue_csv(args.catalogue)
     K = None if args.camera is None else _pinhole_K(args.camera)
     prior = None
@@ -453,9 +478,11 @@ def _cmd_navigate(args) -> int:
         raise ValueError(f"{args.catalogue}: {exc}") from None
     min_score = loop.identify_min_score if args.identify_min_score is None else args.identify_min_score
     step = np.diag([sig_p**2] * 3 + [sig_a**2] * 3)
-    track = []
-    for i, (path, out) in enumerate(zip(args.image, outs)):
-        image = first if i == 0 else read_image(path)
+    track, unread = [], 0
+    for i, ((path, image), out) in enumerate(zip(itertools.chain([first], images), outs)):
+        if image is None:
+            unread += 1
+            continue
         if args.track and track:
             prior = tracking_prior(track, i, step)
         K_i = K if K is not None else Camera.from_fov(image.shape[1], image.shape[0], args.fov_deg).K
@@ -484,7 +511,8 @@ def _cmd_navigate(args) -> int:
         print(f"{name}pose from {len(ident.matches)} of {len(detections.ellipses)} detected craters "
               f"({ident.mode.replace('_', ' ')}): position ({x:.1f}, {y:.1f}, {z:.1f}) m -> {out}")
     if len(outs) > 1:
-        print(f"{len(track)} of {len(outs)} images posed -> {Path(args.out)}/")
+        print(f"{len(track)} of {len(outs)} images posed{f' ({unread} could not be read)' if unread else ''} "
+              f"-> {Path(args.out)}/")
     return 0 if len(track) == len(outs) else 1
 
 

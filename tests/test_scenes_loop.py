@@ -467,6 +467,17 @@ def test_cli_navigate_tracks_a_sequence_of_images(tmp_path, capsys):
                 assert np.linalg.norm(np.array(pose["position"]) - true_position) < 0.005 * 1500
     assert main([*base, "--out", str(tmp_path / "one.json")]) == 2
     assert "--out: expected a folder for 3 images" in capsys.readouterr().err
+    # An image damaged past its header (its header passes the up-front check) is named and passed over: the
+    # others are posed, the track going on past it, and the status is 1.
+    (tmp_path / "cut.png").write_bytes((tmp_path / "a.png").read_bytes()[:2000])
+    out = tmp_path / "cut"
+    cut = [*base[:1], str(tmp_path / "a.png"), str(tmp_path / "cut.png"), str(tmp_path / "b.png"), *base[4:]]
+    assert main([*cut, "--out", str(out), "--track"]) == 1
+    std = capsys.readouterr()
+    assert "craternav: error: image: expected a decodable image file, could not decode" in std.err
+    assert std.out.splitlines()[-1] == f"2 of 3 images posed (1 could not be read) -> {out}/"
+    assert sorted(p.name for p in out.iterdir()) == ["a.json", "b.json"]
+    assert json.loads((out / "b.json").read_text())["mode"] == "prior"
 
 
 def test_cli_sun_azimuth_is_the_contracts_turned_into_the_image():
@@ -540,6 +551,14 @@ def test_cli_detect_several_images_into_a_folder(tmp_path, capsys):
         assert err.startswith("craternav: error: ") and word in err
     # The bad image is found before any image is worked on: nothing of the good ones is written either.
     assert not (tmp_path / "d.csv").exists() and not (tmp_path / "o2").exists() and not (tmp_path / "o3").exists()
+    # Damaged past its header, one of several is named and passed over; the others' CSVs are written, status 1.
+    (tmp_path / "cut.png").write_bytes((tmp_path / "f1.png").read_bytes()[:1000])
+    assert main(["detect", images[0], str(tmp_path / "cut.png"), images[1], *sun, "--out", str(tmp_path / "o4")]) == 1
+    std = capsys.readouterr()
+    assert "craternav: error: image: expected a decodable image file, could not decode" in std.err
+    assert std.out.splitlines()[-1] == f"2 of 3 images (1 could not be read) -> {tmp_path / 'o4'}/"
+    assert sorted(p.name for p in (tmp_path / "o4").iterdir()) == ["f0.csv", "f1.csv"]
+    assert main(["detect", str(tmp_path / "cut.png"), *sun, "--out", str(tmp_path / "o5.csv")]) == 2
 
 
 def test_cli_adapt_then_detect_with_the_adapted_verifier(tmp_path, capsys):
