@@ -194,6 +194,15 @@ def test_random_frames_are_deterministic_and_within_ranges():
     alt = np.array([s.position[2] for s in a])
     assert alt.min() >= 1500 and alt.max() <= 2500
     assert 10 <= min(s.sun_elevation_deg for s in a) and max(s.sun_elevation_deg for s in a) <= 70
+    # Uniform over the ranges the scene gives (xy within 150 m, azimuths 0-360 deg), each axis turned by N(0, 2 deg):
+    # the optical axis then leaves nadir by an RMS of 2 sqrt(2) deg.
+    many = frame_specs(model, 400)
+    xy = np.array([s.position[:2] for s in many])
+    assert np.abs(xy).max() <= 150.0 and np.abs(xy).max() > 140.0
+    az = np.array([s.sun_azimuth_deg for s in many])
+    assert az.min() >= 0.0 and az.max() <= 360.0 and np.std(az) == pytest.approx(360 / np.sqrt(12), rel=0.1)
+    tilt = np.degrees([np.arccos(-(s.R_cw.T @ [0, 0, 1.0])[2]) for s in many])
+    assert np.sqrt(np.mean(tilt ** 2)) == pytest.approx(2 * np.sqrt(2), rel=0.1)
 
 
 @pytest.mark.parametrize("trajectory, sun, message", [

@@ -50,11 +50,65 @@ def test_visible_craters_inside_frame_and_unoccluded():
     assert list(visible_craters(*args, hidden, min_diameter_px=20, whole_rim=False)[0]) == [1, 2]
 
 
+def _rim_pixels(center, radius, R, t, n=720):
+    """Pixels of ``n`` points on a level rim circle (independent of the code under test)."""
+    phi = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    pts = np.asarray(center) + radius * np.column_stack([np.cos(phi), np.sin(phi), np.zeros(n)])
+    uvw = (pts @ R.T + t) @ K.T
+    return uvw[:, :2] / uvw[:, 2:]
+
+
+def test_visible_craters_of_an_oblique_view_are_those_whose_whole_rim_is_in_the_image():
+    """Seen at 40 deg off nadir the rims are ellipses of axis ratio ~0.77: the image's bounds must be tested against
+    each axis's own extent, as the rim's own points show it."""
+    R = attitude_to_R_cw(40.0, 0.0, 15.0)
+    t = -R @ np.array([0.0, 0.0, 2000.0])
+    depth = _flat_depth(R, t)
+    axis_w, camera_w = R.T @ [0, 0, 1.0], np.array([0.0, 0.0, 2000.0])
+    look = camera_w - axis_w * camera_w[2] / axis_w[2]        # where the optical axis meets the ground
+    rng = np.random.default_rng(3)
+    centers = np.column_stack([look[:2] + rng.uniform(-1400, 1400, (400, 2)), np.zeros(400)])
+    radii = rng.uniform(20, 120, 400)
+    ids, _ = visible_craters(np.arange(400), centers, np.tile([0, 0, 1.0], (400, 1)), radii, K, R, t, 1024, 1024,
+                             depth)
+    uv = np.array([_rim_pixels(c, r, R, t) for c, r in zip(centers, radii)])
+    margin = np.minimum(uv.min(1), 1023 - uv.max(1)).min(1)   # the rim's nearest approach to the border (px)
+    clear = np.abs(margin) > 0.5                               # leave out the sampling's own half pixel
+    assert 40 < np.sum(clear & (margin > 0)) < 360              # both kinds are tested
+    np.testing.assert_array_equal(np.isin(np.arange(400), ids)[clear], (margin > 0)[clear])
+
+
+def test_a_rim_barely_reaching_into_the_image_is_no_rim_cut_by_the_border():
+    """With ``whole_rim=False`` a rim cut by the border counts when at least 4 of its 16 points are on the image:
+    a sliver of 0.05 of its radius holds at most 2 of them, 0.6 of its radius at least 5."""
+    R = attitude_to_R_cw(0, 0, 0)
+    t = -R @ np.array([0, 0, 2000.0])
+    m_per_px = 2000 / K[0, 0]
+    r = 60 * m_per_px                                           # 60 px
+    x_edge = -511.5 * m_per_px                                  # world x of the left border (u = 0)
+    centers = np.array([[x_edge - r + 0.05 * r, 0, 0], [x_edge - r + 0.6 * r, 0, 0]])
+    ids, _ = visible_craters(np.array([1, 2]), centers, np.tile([0, 0, 1.0], (2, 1)), np.full(2, r), K, R, t,
+                             1024, 1024, _flat_depth(R, t), whole_rim=False)
+    assert list(ids) == [2]
+
+
 def test_match_ellipses_one_to_one_with_gates():
     truth = np.array([[100, 100, 20, 18, 0], [300, 300, 40, 40, 0], [500, 500, 10, 10, 0.0]])
     found = np.array([[101, 99, 21, 18, 0], [100, 100, 60, 60, 0], [330, 300, 40, 40, 0], [500.5, 500, 9, 9, 0.0]])
     it, jf = match_ellipses(truth, found)
     assert dict(zip(it.tolist(), jf.tolist())) == {0: 0, 2: 3}
+    # Too small a rim is no match either: a ratio beyond 1.4 either way.
+    assert len(match_ellipses(truth[:1], np.array([[100, 100, 8, 8, 0.0]]))[0]) == 0
+    assert len(match_ellipses(truth[:1], np.array([[100, 100, 14.5, 14, 0.0]]))[0]) == 1
+
+
+def test_attitude_matches_the_independent_euler_convention():
+    """The turns compose about the camera's own axes in the order x, y, z (intrinsic XYZ): tests/table1.py writes
+    the same convention with scipy's Rotation, and with all three angles non-zero the order shows."""
+    import table1
+
+    for angles in ([5.73, 5.73, 11.46], [35.0, 10.0, 20.0], [-3.0, 4.0, 80.0]):
+        np.testing.assert_allclose(attitude_to_R_cw(*angles), table1.attitude_R_cw(angles), atol=1e-12)
 
 
 def test_attitude_turns_the_camera_about_its_own_axes():
@@ -93,6 +147,19 @@ def test_degraded_map_statistics_and_determinism():
     dxy = out.centers[real, :2] - cat.centers[idx, :2]
     assert np.std(dxy) == pytest.approx(3.0, rel=0.05)
     assert np.std(out.radii[real] / cat.radii[idx] - 1) == pytest.approx(0.05, rel=0.1)
+
+
+def test_degraded_map_leaves_out_small_craters_and_spreads_spurious_ones_over_the_extent():
+    cat = _catalogue(2000)
+    small = degrade_catalogue(cat, MapSpec(min_diameter_m=50.0), seed=2)
+    np.testing.assert_array_equal(small.ids, cat.ids[2 * cat.radii >= 50.0])
+    fake = degrade_catalogue(cat, MapSpec(spurious_frac=0.5), seed=2, extent_m=1000.0)
+    new = ~np.isin(fake.ids, cat.ids)
+    assert new.sum() == 1000
+    xy = fake.centers[new, :2]
+    assert np.abs(xy).max() <= 500.0 and np.abs(xy).max() > 490.0   # uniform over the whole extent, not beyond
+    np.testing.assert_array_equal(fake.normals[new], np.tile([0, 0, 1.0], (1000, 1)))
+    assert set(fake.radii[new]) <= set(cat.radii)                  # drawn from the catalogue's own sizes
 
 
 def test_atomic_write_leaves_nothing_on_failure(tmp_path, monkeypatch):
@@ -137,6 +204,58 @@ def test_score_counts_real_but_uncatalogued_craters_as_true_detections():
     assert row["recall"] == 1.0 and row["precision"] == pytest.approx(2 / 3)
     assert row["n_correct_ids"] == 1 and row["pose_ok"] is False and row["status"] == "test"
     assert score_frame(spec, np.array([7]), truth, nav, 20.0)["precision"] == pytest.approx(1 / 3)
+    # The matched rim's centre is 0.5 px off; identification used the 40 px detection.
+    assert row["centre_rms_px"] == pytest.approx(0.5) and row["median_crater_px"] == pytest.approx(40.0)
+    assert row["wrong_pose"] is False and "position_error_m" not in row
+    # A true rim of 24 px (a = 12) that no detection finds counts against the recall; one of 18 px does not.
+    more = np.vstack([truth, [[600, 200, 12, 11, 0.0]], [[800, 200, 9, 9, 0.0]]])
+    row = score_frame(spec, np.array([7, 8, 9]), more, nav, 20.0, real)
+    assert row["n_truth"] == 2 and row["recall"] == 0.5
+
+
+@pytest.mark.parametrize("offset_m, turn_deg, wrong", [(100.0, 0.0, True), (20.0, 0.5, False), (0.0, 1.5, True)])
+def test_score_measures_a_pose_against_the_truth(offset_m, turn_deg, wrong):
+    """Errors in metres, per cent of altitude and degrees; wrong beyond 3 % of altitude or 1 deg."""
+    from types import SimpleNamespace
+
+    from craternav.nav.crlb import so3_exp
+    from craternav.nav.pose import PoseEstimate
+    from craternav.scenes.frames import FrameSpec
+    from craternav.scenes.pipeline import score_frame
+
+    R = attitude_to_R_cw(3.0, -2.0, 40.0)
+    position = np.array([150.0, -60.0, 2000.0])
+    spec = FrameSpec(0, R, -R @ position, 45.0, 30.0, 1)
+    R_est = so3_exp(np.radians([0.0, turn_deg, 0.0])) @ R
+    pose = PoseEstimate(R=R_est, t=-R_est @ (position + [0.0, offset_m, 0.0]))
+    nav = {"detections": SimpleNamespace(ellipses=np.zeros((0, 5))),
+           "identification": SimpleNamespace(matches={}, pose=pose, reason=None), "t_detect_s": 0.0,
+           "t_identify_s": 0.0}
+    row = score_frame(spec, np.zeros(0, int), np.zeros((0, 5)), nav, 20.0)
+    assert row["pose_ok"] is True and row["status"] == "ok"
+    assert row["position_error_m"] == pytest.approx(offset_m, abs=1e-6)
+    assert row["position_error_pct_alt"] == pytest.approx(100 * offset_m / 2000, abs=1e-6)
+    assert row["attitude_error_deg"] == pytest.approx(turn_deg, abs=1e-6)
+    assert row["wrong_pose"] is wrong
+
+
+def test_summary_counts_wrong_poses_and_averages_each_figure_of_its_own():
+    from types import SimpleNamespace
+
+    from craternav.scenes.runner import summarise
+
+    rows = [{"frame": k, "status": s, "sun_elevation_deg": el, "pose_ok": ok, "wrong_pose": w, "recall": rc,
+             "precision": pr, "position_error_m": pe} for k, (s, el, ok, w, rc, pr, pe) in enumerate([
+                 ("ok", 30.0, True, False, 0.9, 0.5, 2.0), ("ok", 30.0, True, True, 0.7, 0.7, 400.0),
+                 ("no pose", 5.0, False, False, 0.1, 0.9, None), ("error: boom", 30.0, False, False, None, None, None)])]
+    summary = summarise(rows, 2.0, SimpleNamespace(name="s", seed=1))
+    assert summary["failed_frames"] == 1 and summary["frames_per_s"] == 2.0
+    every, band = summary["all"], summary["sun_elevation_15_60"]
+    assert (every["frames"], every["pose_rate"], every["wrong_poses"]) == (4, 0.5, 1)
+    assert every["mean_recall"] == pytest.approx(1.7 / 3) and every["mean_precision"] == pytest.approx(2.1 / 3)
+    assert every["median_position_error_m"] == pytest.approx(201.0)
+    assert (band["frames"], band["pose_rate"], band["wrong_poses"]) == (3, pytest.approx(2 / 3), 1)
+    assert band["mean_precision"] == pytest.approx(0.6)
 
 
 def test_pose_prior_is_drawn_around_the_truth_with_its_sigmas():
