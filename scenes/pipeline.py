@@ -273,6 +273,7 @@ def score_frame(spec: FrameSpec, truth_ids, truth_ellipses, nav: dict | None, mi
     pose = ident.pose
     row["pose_ok"] = pose is not None
     row["status"] = "ok" if pose is not None else (ident.reason or "no pose")
+    row["mode"] = ident.mode
     if pose is not None:
         pos_err = float(np.linalg.norm(pose.position - spec.position))
         att_err = math.degrees(float(rotation_angle(pose.R, spec.R_cw)))
@@ -338,7 +339,7 @@ def _id(value):
 
 
 def write_results(out_dir: Path, rows: list[dict]) -> Path:
-    columns = ["frame", "status", "altitude_m", "sun_azimuth_deg", "sun_elevation_deg", "n_truth", "n_detected",
+    columns = ["frame", "status", "mode", "altitude_m", "sun_azimuth_deg", "sun_elevation_deg", "n_truth", "n_detected",
                "recall", "precision", "centre_rms_px", "n_identified", "n_correct_ids", "median_crater_px",
                "pose_ok",
                "position_error_m", "position_error_pct_alt", "attitude_error_deg", "wrong_pose",

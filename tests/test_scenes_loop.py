@@ -106,6 +106,50 @@ def test_run_writes_contract_outputs(ran):
     assert "data:image/png;base64," in page and "http://" not in page and "https://" not in page
 
 
+SMALL = TINY.replace("size_px = 160", "size_px = 560").replace("width = 128", "width = 512").replace(
+    "height = 128", "height = 512").replace("[0.0, 0.0, 300.0]", "[0.0, 0.0, 700.0]").replace(
+    "[10.0, 5.0, 280.0]", "[15.0, 5.0, 680.0]").replace("[90.0, 200.0]", "[200.0]").replace(
+    "min_truth_diameter_px = 8.0", 'min_truth_diameter_px = 12.0\nprior = "previous"')
+
+
+@pytest.fixture(scope="module")
+def posed(tmp_path_factory):
+    """A scene small enough for the suite whose two frames get their poses: the first lost in space, the second
+    tracked from it."""
+    path = tmp_path_factory.mktemp("scene") / "small.toml"
+    path.write_text(SMALL)
+    out = tmp_path_factory.mktemp("posed")
+    return out, run_scene(path, out, progress=False)
+
+
+def test_a_posed_run_writes_its_estimates_and_truth_consistently(posed):
+    """The frame JSON's truth and estimate are CONTRACT.md's (x_cam = R_cw x_world + t_cw, the Sun's azimuth
+    clockwise from north), results.csv's errors are those of that estimate, and the image is lit from the Sun
+    the JSON names."""
+    from craternav.nav.crlb import rotation_angle
+    from craternav.nav.detect import estimate_sun_azimuth_image_deg, image_sun_azimuth_deg
+
+    out, summary = posed
+    rows = list(csv.DictReader((out / "results.csv").open()))
+    assert [(r["pose_ok"], r["wrong_pose"], r["mode"]) for r in rows] == [("True", "False", "lost_in_space"),
+                                                                          ("True", "False", "prior")]
+    assert summary["all"]["pose_rate"] == 1.0 and summary["all"]["wrong_poses"] == 0
+    for row, path in zip(rows, sorted((out / "frames").glob("??????.json"))):
+        meta = json.loads(path.read_text())
+        R, t, position = (np.array(meta[k]) for k in ("R_cw", "t_cw", "position_w"))
+        np.testing.assert_allclose(position, -R.T @ t, atol=1e-9)
+        R_est, t_est = np.array(meta["estimate"]["R_cw"]), np.array(meta["estimate"]["t_cw"])
+        error_m = np.linalg.norm(-R_est.T @ t_est - position)
+        assert error_m == pytest.approx(float(row["position_error_m"]), rel=1e-6) and error_m < 0.01 * position[2]
+        assert np.degrees(rotation_angle(R_est, R)) == pytest.approx(float(row["attitude_error_deg"]), abs=1e-6)
+        az, el = np.radians(meta["sun_azimuth_deg"]), np.radians(meta["sun_elevation_deg"])
+        np.testing.assert_allclose(meta["sun_direction_w"], [np.sin(az) * np.cos(el), np.cos(az) * np.cos(el),
+                                                             np.sin(el)], atol=1e-9)
+        image = cv2.imread(str(path.parent / meta["image"]), cv2.IMREAD_UNCHANGED)
+        lit = image_sun_azimuth_deg(meta["sun_direction_w"], np.array(meta["K"]), R, t, position * [1, 1, 0])
+        assert abs((estimate_sun_azimuth_image_deg(image) - lit + 180) % 360 - 180) < 15
+
+
 def test_coco_labels_hold_every_rim_of_the_run(ran, tmp_path, capsys):
     from craternav.scenes.coco import write_coco
 

@@ -198,7 +198,7 @@ def test_score_counts_real_but_uncatalogued_craters_as_true_detections():
     real = np.array([[100, 100, 20, 18, 0.0], [400, 400, 15, 15, 0.0]])     # the second is 'obscured'
     det = np.array([[100.5, 100, 20, 18, 0.0], [400, 400.5, 15, 14, 0.0], [700, 700, 30, 30, 0.0]])
     nav = {"detections": SimpleNamespace(ellipses=det),
-           "identification": SimpleNamespace(matches={0: 7}, pose=None, reason="test"),
+           "identification": SimpleNamespace(matches={0: 7}, pose=None, reason="test", mode="lost_in_space"),
            "t_detect_s": 0.0, "t_identify_s": 0.0}
     row = score_frame(spec, np.array([7]), truth, nav, 20.0, real)
     assert row["recall"] == 1.0 and row["precision"] == pytest.approx(2 / 3)
@@ -229,10 +229,10 @@ def test_score_measures_a_pose_against_the_truth(offset_m, turn_deg, wrong):
     R_est = so3_exp(np.radians([0.0, turn_deg, 0.0])) @ R
     pose = PoseEstimate(R=R_est, t=-R_est @ (position + [0.0, offset_m, 0.0]))
     nav = {"detections": SimpleNamespace(ellipses=np.zeros((0, 5))),
-           "identification": SimpleNamespace(matches={}, pose=pose, reason=None), "t_detect_s": 0.0,
+           "identification": SimpleNamespace(matches={}, pose=pose, reason=None, mode="prior"), "t_detect_s": 0.0,
            "t_identify_s": 0.0}
     row = score_frame(spec, np.zeros(0, int), np.zeros((0, 5)), nav, 20.0)
-    assert row["pose_ok"] is True and row["status"] == "ok"
+    assert row["pose_ok"] is True and row["status"] == "ok" and row["mode"] == "prior"
     assert row["position_error_m"] == pytest.approx(offset_m, abs=1e-6)
     assert row["position_error_pct_alt"] == pytest.approx(100 * offset_m / 2000, abs=1e-6)
     assert row["attitude_error_deg"] == pytest.approx(turn_deg, abs=1e-6)
