@@ -21,7 +21,7 @@ def write_png16(path, image) -> Path:
     ValueError
         If ``image`` is not a 2-D uint16 array.
     OSError
-        If encoding or writing fails (no file is left behind).
+        Naming ``path`` (not the temporary file) where encoding or writing fails; no file is left behind.
     """
     image = np.asarray(image)
     if image.ndim != 2 or image.dtype != np.uint16 or image.size == 0:
@@ -38,7 +38,9 @@ def write_png16(path, image) -> Path:
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         tmp.unlink(missing_ok=True)
+        if isinstance(exc, OSError):
+            raise OSError(f"{path}: cannot write the PNG ({exc.strerror or exc})") from exc
         raise
     return path

@@ -171,7 +171,7 @@ def test_atomic_write_leaves_nothing_on_failure(tmp_path, monkeypatch):
         raise OSError("disk full")
 
     monkeypatch.setattr(os, "replace", boom)
-    with pytest.raises(OSError):
+    with pytest.raises(OSError, match=r"b\.bin: cannot write .*disk full"):
         atomic_write_bytes(tmp_path / "b.bin", b"123")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json"]
 

@@ -127,6 +127,6 @@ def test_write_png16_roundtrip_and_atomic(tmp_path):
     assert os.listdir(tmp_path) == ["frame.png"]
     with pytest.raises(ValueError, match="image"):
         write_png16(tmp_path / "bad.png", img.astype(np.float32))
-    with pytest.raises(OSError):
+    with pytest.raises(OSError, match=r"missing/x\.png: cannot write the PNG \(No such file or directory\)$"):
         write_png16(tmp_path / "missing" / "x.png", img)
     assert os.listdir(tmp_path) == ["frame.png"]
