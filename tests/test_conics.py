@@ -285,6 +285,21 @@ def test_shrunk_shapes_draw_shapes_to_their_median_and_keep_centres_and_sizes():
     np.testing.assert_allclose(shrunk_shapes(one, 0.3), one, rtol=1e-12, atol=1e-12)
     assert shrunk_shapes(np.zeros((0, 5)), 0.3).shape == (0, 5)
 
+
+def test_shrunk_shapes_use_the_median_not_the_mean():
+    """Axis ratios 1.1, 1.2 and 3 at one tilt: the median log-ratio is log 1.2 (the mean would give (1.1 1.2 3)^(1/3),
+    about 1.58), so one badly measured shape does not set everyone's."""
+    e = np.array([[0.0, 0.0, 11.0, 10.0, 0.2], [50.0, 0.0, 12.0, 10.0, 0.2], [0.0, 80.0, 30.0, 10.0, 0.2]])
+    out = shrunk_shapes(e, 0.0)
+    np.testing.assert_allclose(out[:, 2] / out[:, 3], 1.2, rtol=1e-12)
+    np.testing.assert_allclose(out[:, 4], 0.2, atol=1e-12)
+    np.testing.assert_allclose(out[:, 2] * out[:, 3], e[:, 2] * e[:, 3], rtol=1e-12)
+    # Halfway: each log-ratio halves its distance to the median's.
+    half = shrunk_shapes(e, 0.5)
+    expected = 0.5 * (np.log([1.1, 1.2, 3.0]) + np.log(1.2))
+    np.testing.assert_allclose(np.log(half[:, 2] / half[:, 3]), expected, rtol=1e-12)
+
+
 def test_read_catalogue_csv(tmp_path):
     path = tmp_path / "craters.csv"
     path.write_text("id,x,y,z,diameter,nx,ny,nz,depth\n7,1,2,3,40,0,0,2,8\n9,-5,6,0,10,0.1,0,1,2\n")

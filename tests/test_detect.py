@@ -526,6 +526,19 @@ def test_rim_size_calibration_recovers_a_labelling_scale(frames):
         rim_scale_from_labels(det, centres, -diameters)
 
 
+def test_rim_scale_from_labels_takes_a_plus_b_as_the_detected_diameter():
+    """An oblique rim's detection is an ellipse: its diameter is a + b (the labels' convention in the frames'
+    calibration above), so labels 1.5 x that give 1.5 whatever the elongation; labels too far off a centre
+    (over max_offset x their diameter) do not count."""
+    e = np.array([[100.0, 100.0, 12.0, 8.0, 0.3], [300.0, 100.0, 30.0, 10.0, -1.0], [100.0, 400.0, 9.0, 9.0, 0.0]])
+    det = Detections(e, np.full((3, 5), 0.5), np.ones(3))
+    centres = e[:, :2] + [[1.0, -1.0], [0.0, 2.0], [0.5, 0.0]]
+    assert rim_scale_from_labels(det, centres, 1.5 * (e[:, 2] + e[:, 3])) == pytest.approx(1.5, rel=1e-12)
+    # The median of the three ratios 1.0, 1.2 and 0.9; a fourth label 180 px from any detection is ignored.
+    labels = np.r_[centres, [[200.0, 250.0]]]
+    assert rim_scale_from_labels(det, labels, [20.0, 48.0, 16.2, 30.0]) == pytest.approx(1.0, rel=1e-12)
+
+
 def test_verifier_failed_write_names_the_file_and_keeps_the_old_model(tmp_path, monkeypatch):
     from craternav.nav.verifier import load_verifier, save_verifier
 

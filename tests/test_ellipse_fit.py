@@ -3,7 +3,7 @@
 import numpy as np
 
 from craternav.nav.ellipse_fit import (canonical, conics_to_ellipses, fit_conics_direct, geometric_fit,
-                                       radial_jacobian, radial_residuals)
+                                       radial_jacobian, radial_residuals, weighted_median)
 
 TRUE = np.array([[40.0, -12.0, 25.0, 14.0, 0.6], [300.0, 210.0, 9.0, 8.5, -1.2], [0.0, 0.0, 60.0, 30.0, 1.5]])
 
@@ -48,6 +48,26 @@ def test_geometric_fit_ignores_an_outlying_arc():
     py[0, :6] += 8.0  # a neighbour's edge on a tenth of the rays
     e = geometric_fit(TRUE[:1] + [1.0, 1.0, 0.5, 0.5, 0.0], px, py, np.ones_like(px))[0]
     np.testing.assert_allclose(e, TRUE[:1], atol=0.1)
+
+
+def test_zero_weight_points_do_not_set_the_robust_scale():
+    """The Cauchy scale is the weighted median of |r|: points of weight 0 (another rim's edge) neither pull the fit
+    nor widen the scale, so an outlying arc of the rim's own points is still weighted down."""
+    px, py = _points(TRUE[:1], n=64, noise=0.2, seed=3)
+    py[0, :6] += 6.0
+    qx, qy = _points(TRUE[:1] * [1, 1, 1.6, 1.6, 1], n=96)  # 8-15 px outside, more points than the rim has
+    w = np.c_[np.ones_like(px), np.zeros_like(qx)]
+    e, _, _, wr = geometric_fit(TRUE[:1] + [0.5, 0.5, 0.3, 0.3, 0.02], np.c_[px, qx], np.c_[py, qy], w)
+    # Measured: the arc's weights 0.014-0.03, the fit within 0.06 px (an unweighted scale: weights ~1, 1.4 px off).
+    assert np.all(wr[0, :6] < 0.1)
+    np.testing.assert_allclose(e[:, :4], TRUE[:1, :4], atol=0.15)
+
+
+def test_weighted_median_is_the_lower_weighted_median():
+    """The first sorted value whose cumulative weight reaches half the total."""
+    np.testing.assert_array_equal(weighted_median(np.array([[4.0, 1.0, 3.0, 2.0]]), np.ones((1, 4))), [2.0])
+    x = np.array([[0.0, 10.0], [0.0, 10.0], [5.0, 1.0]])
+    np.testing.assert_array_equal(weighted_median(x, np.array([[1.0, 3.0], [3.0, 1.0], [0.0, 1.0]])), [10.0, 0.0, 1.0])
 
 
 def test_radial_jacobian_matches_finite_differences():

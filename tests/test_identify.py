@@ -352,6 +352,67 @@ def test_gaussian_angle_distance_properties():
     assert 0 < gaussian_angle_distance(e[:1], shifted)[0, 0] < gaussian_angle_distance(e[:1], more)[0, 0]
 
 
+def _gaussian_density(e, X, Y):
+    c, s = np.cos(e[4]), np.sin(e[4])
+    u, v = (X - e[0]) * c + (Y - e[1]) * s, (Y - e[1]) * c - (X - e[0]) * s
+    return np.exp(-0.5 * ((u / e[2]) ** 2 + (v / e[3]) ** 2))
+
+
+def test_gaussian_angle_distance_is_the_angle_between_the_densities():
+    """d = arccos(<f1, f2> / (|f1| |f2|)) for the densities f_i of mean y_i and covariance Y_i^-1: here integrated
+    on a grid. For equal circles of radius r offset by s the closed form is arccos(exp(-s^2 / (4 r^2)))
+    (Y = I / r^2, Y (2 Y)^-1 Y = I / (2 r^2), the exponent -1/2 of that quadratic form)."""
+    e = np.array([[100.0, 100.0, 20.0, 15.0, 0.3], [112.0, 93.0, 25.0, 12.0, -0.4]])
+    X, Y = np.meshgrid(np.arange(-100, 300, 0.5), np.arange(-100, 300, 0.5))
+    f1, f2 = _gaussian_density(e[0], X, Y), _gaussian_density(e[1], X, Y)
+    cos = np.sum(f1 * f2) / np.sqrt(np.sum(f1 * f1) * np.sum(f2 * f2))
+    assert gaussian_angle_distance(e[:1], e[1:])[0, 0] == pytest.approx(np.arccos(cos), abs=1e-9)
+    circles = np.array([[0.0, 0.0, 10.0, 10.0, 0.0], [3.0, 4.0, 10.0, 10.0, 1.0]])
+    assert gaussian_angle_distance(circles[:1], circles[1:])[0, 0] == pytest.approx(np.arccos(np.exp(-25 / 400)),
+                                                                                   rel=1e-12)
+
+
+def test_prior_predicted_ellipse_covariance_is_the_first_order_propagation_of_the_pose_covariance():
+    """S_i = J_i P J_i^T with J_i = dE_i / d(p, w) (the analytic Jacobian of nav.crlb; the prediction takes it
+    by central differences)."""
+    import craternav.nav.identify as identify_module
+    from craternav.nav.conics import rim_plane_bases
+    from craternav.nav.crlb import ellipse_jacobian
+
+    rng = np.random.default_rng(0)
+    R = Rotation.from_euler("xyz", [20.0, -10.0, 30.0], degrees=True).as_matrix() @ np.diag([1.0, -1.0, -1.0])
+    pos = np.array([0.0, 0.0, 3000.0])
+    ground = pos - R[2] * (pos[2] / R[2, 2])
+    c = np.c_[ground[:2] + rng.uniform(-500, 500, (6, 2)), rng.uniform(-30, 30, 6)]
+    normals = np.c_[rng.normal(0, 0.1, (6, 2)), np.ones(6)]
+    cat = Catalogue(np.arange(6), c, normals / np.linalg.norm(normals, axis=1, keepdims=True), rng.uniform(40, 90, 6))
+    B = rng.normal(size=(6, 6))
+    scale = np.r_[[5.0] * 3, [1e-3] * 3]  # m, rad
+    P = scale[:, None] * (B @ B.T / 6 + np.eye(6)) * scale[None, :]
+    E, S, ok = identify_module._predict_with_cov(cat, np.arange(6), K, R, -R @ pos, P)
+    u, v = rim_plane_bases(cat.normals)
+    E_ref, J, ok_ref = ellipse_jacobian(K, R, pos, cat.centers, u, v, cat.radii)
+    assert ok.all() and ok_ref.all()
+    np.testing.assert_allclose(E, E_ref, rtol=0, atol=1e-9)
+    S_ref = np.einsum("nik,kl,njl->nij", J, P, J)
+    for k in range(6):  # measured: 1e-9 of each crater's largest entry
+        np.testing.assert_allclose(S[k], S_ref[k], rtol=0, atol=1e-6 * np.abs(S_ref[k]).max())
+
+
+def test_effective_sigma_floor_is_in_quadrature_and_the_tilt_floor_is_estimate_poses_rule():
+    """sigma_floor_px f joins each axis sigma in quadrature, and the tilt's floor is what f px on the axes give by
+    estimate_pose's default-sigma rule, sqrt(2) f / (a - b) rad; a near-circle's tilt sigma is capped at pi."""
+    import craternav.nav.identify as identify_module
+
+    e = np.array([[100.0, 100.0, 30.0, 20.0, 0.3], [300.0, 200.0, 20.0, 19.0, -1.0], [500.0, 500.0, 15.0, 15.0, 0.0]])
+    s = np.array([[0.3, 0.4, 0.5, 0.6, 0.02], [0.2, 0.2, 0.3, 0.3, 0.5], [0.5, 0.5, 0.5, 0.5, 1.0]])
+    sig = identify_module._effective_sigma(Detections(e, s, np.ones(3)), 0.5)
+    np.testing.assert_allclose(sig[:, :4], np.sqrt(s[:, :4] ** 2 + 0.25), rtol=1e-12)
+    tilt_floor = np.sqrt(2.0) * 0.5 / np.array([10.0, 1.0])
+    np.testing.assert_allclose(sig[:2, 4], np.sqrt(s[:2, 4] ** 2 + tilt_floor**2), rtol=1e-12)
+    assert sig[2, 4] == np.pi
+
+
 def test_ellipse_chi2_reads_swapped_axes_of_near_circles():
     pred = np.array([[10.0, 10, 20.0, 19.9, 0.0]])
     meas = np.array([[10.0, 10, 20.0, 19.9, np.pi / 2 - 1e-3]])  # axes swapped by noise: same ellipse

@@ -2,11 +2,14 @@
 
 import csv
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from craternav.nav.ellipse_fit import ellipse_radius
+from craternav.nav.types import wrap_angle
 from craternav.scenes import montecarlo
 from craternav.scenes.montecarlo import MAX_TRIAL_CONDITIONS, SOLVERS, load_study, run_study
 
@@ -45,6 +48,52 @@ def test_run_study_writes_its_outputs_deterministically(tmp_path):
         assert cond["crlb_pos_rms_m"] > 0 and set(cond["solvers"]) == set(SOLVERS)
     c = run_study(SCENE, tmp_path / "c", trials=2, seed=8, progress=False, workers=1)
     assert c["conditions"][0]["crlb_pos_rms_m"] != a["conditions"][0]["crlb_pos_rms_m"]
+
+
+def test_mle_reaches_the_crlb_on_a_small_study():
+    """30 trials of one size (100 m) and one altitude (2000 m) condition, Table 1's noise: the MLE's RMSE is the
+    CRLB's (measured 0.94-1.09 at this seed), no MLE trial fails or is an outlier (> 5 CRLB RMS), and the seed's
+    linear method is far off (measured 32-72 x)."""
+    cfg = replace(load_study(SCENE), trials=30, seed=2015, workers=1, size_radius_m=(100.0,), alt_altitude_m=(2000.0,))
+    rows, _ = montecarlo.simulate(cfg, progress=False)
+    conditions = montecarlo.summarise(rows, cfg)
+    assert [(c["sweep"], c["trials"]) for c in conditions] == [("size", 30), ("altitude", 30)]
+    for cond in conditions:
+        mle = cond["solvers"]["mle"]
+        assert 0.7 < mle["pos_rmse_over_crlb"] < 1.5 and 0.7 < mle["att_rmse_over_crlb"] < 1.5
+        assert mle["outliers"] == 0 and mle["failures"] == 0
+        assert cond["solvers"]["linear"]["pos_rmse_over_crlb"] > 10
+
+
+def test_measurement_noise_is_the_noise_the_mle_and_the_bound_are_told():
+    """Each of (x, y, a, b, theta) gets Gaussian noise of the sigma that _sigma gives the MLE and the CRLB: Table 1's
+    for the size sweep, and for the altitude sweep eq. 19's tilt d_theta = asin((l + dl) / b) - asin(l / b),
+    dl ~ N(0, s), whose linearised sd is s / sqrt(b^2 - l^2) (l = 30 px, b = 40 px here; small s, so linear)."""
+    cfg = replace(load_study(SCENE), tilt_arc_px=30.0, tilt_arc_noise_px=1.0)
+    rng = np.random.default_rng(0)
+    e = np.tile([500.0, 400.0, 80.0, 40.0, 0.3], (20000, 1))  # a - b = 8 axis sigmas: the axes never swap
+    for sweep in ("size", "altitude"):
+        d = montecarlo._measure(e, sweep, cfg, rng) - e
+        d[:, 4] = wrap_angle(d[:, 4])
+        told = montecarlo._sigma(e, sweep, cfg)
+        np.testing.assert_allclose(told, told[:1].repeat(len(e), 0))
+        # Centre and axes unbiased (eq. 19's asin is not quite: 3 standard errors here, at second order).
+        assert np.all(np.abs(d[:, :4].mean(axis=0)) < 4 * told[0, :4] / np.sqrt(len(e)))
+        np.testing.assert_allclose(d.std(axis=0), told[0], rtol=0.03)  # sampling: 0.5 %
+    assert told[0, 4] == pytest.approx(1.0 / np.sqrt(40.0**2 - 30.0**2), rel=1e-12)
+
+
+def test_swapped_axes_still_describe_the_noisy_ellipse():
+    """A near-circle's noisy axes often come out in the wrong order; reported as (b, a, theta + pi/2), the
+    ellipse is the same, so its radius along the true major axis is still a plus N(0, axis_px) noise (reporting
+    (b, a, theta) would make it max(a', b'), biased by about +2.4 px here)."""
+    cfg = load_study(SCENE)
+    e = np.tile([500.0, 400.0, 40.0, 39.0, 0.3], (20000, 1))
+    m = montecarlo._measure(e, "size", cfg, np.random.default_rng(1))
+    assert 0.3 < np.mean(np.abs(wrap_angle(m[:, 4] - 0.3)) > np.pi / 4) < 0.6  # many swaps
+    for phi, axis in ((0.3, 40.0), (0.3 + np.pi / 2, 39.0)):
+        r = ellipse_radius(m, np.full((len(m), 1), phi))[:, 0] - axis
+        assert abs(r.mean()) < 4 * cfg.axis_px / np.sqrt(len(m)) and r.std() == pytest.approx(cfg.axis_px, rel=0.03)
 
 
 ATTITUDE = "attitude_deg = [5.73, 5.73, 11.46]"

@@ -162,6 +162,10 @@ def test_mle_covariance_matches_the_crlb_on_easy_cases(R, p, seed, sigma):
         est = estimate_pose(noisy(e, sigma, rng), cat, K, sigma=sigma)
         w = Rotation.from_matrix(est.R @ R.T).as_rotvec()  # est = exp([w]_x) true, as p_est = p + dp
         err.append(np.r_[est.position - p, w])
+        # The reported covariance is the inverse Fisher information at the estimate: in this smooth regime the
+        # CRLB's at the truth, to about 2 % (a Fisher information off by a constant factor would not be).
+        for block in (slice(0, 3), slice(3, 6)):
+            assert 0.9 < np.trace(est.covariance[block, block]) / np.trace(bound[block, block]) < 1.1
     err = np.array(err)
     emp = err.T @ err / len(err)
     for block in (slice(0, 3), slice(3, 6)):
@@ -169,6 +173,26 @@ def test_mle_covariance_matches_the_crlb_on_easy_cases(R, p, seed, sigma):
         assert 0.75 < ratio < 1.33
     maha = np.einsum("ni,ij,nj->n", err, np.linalg.inv(bound), err)
     assert 4.8 < maha.mean() < 7.4  # chi-square with 6 dof
+
+
+def test_estimate_pose_default_sigma_is_the_documented_one():
+    """Without ``sigma``: 1 px on centre and axes, ``sqrt(2) / (a - b)`` rad on the tilt (estimate_pose's docstring)."""
+    cat, e = scene(5, seed=11, flat=False, R=R_OBLIQUE, p=np.array([0.0, 0.0, 2000.0]), spread=500.0)
+    m = noisy(e, np.array([1.0, 1.0, 1.0, 1.0, np.radians(2.0)]), np.random.default_rng(4))
+    documented = np.c_[np.ones((5, 4)), np.sqrt(2.0) / (m[:, 2] - m[:, 3])]
+    default, given = estimate_pose(m, cat, K), estimate_pose(m, cat, K, sigma=documented)
+    # The tilts are noisy, so their weight shows in the cost (a tilt sigma of 1 / (a - b) gives 4 % more).
+    assert default.cost == pytest.approx(given.cost, rel=1e-9)
+    np.testing.assert_allclose(default.covariance, given.covariance, rtol=1e-9, atol=0.0)
+
+
+def test_rms_bounds_are_the_roots_of_the_block_traces():
+    """``(sqrt(tr C_pp), sqrt(tr C_ww))``: position (m) from the first block, attitude (rad) from the second."""
+    pos, att = rms_bounds(np.diag([1.0, 1.0, 1.0, 4.0, 4.0, 4.0]))
+    assert pos == pytest.approx(np.sqrt(3.0), rel=1e-15) and att == pytest.approx(np.sqrt(12.0), rel=1e-15)
+    C = np.diag([4.0, 9.0, 36.0, 1e-6, 4e-6, 4e-6])
+    C[0, 3] = C[3, 0] = 1e-4  # off the diagonal blocks: part of neither RMS
+    assert rms_bounds(C) == pytest.approx((7.0, 3e-3), rel=1e-12)
 
 
 def test_estimate_pose_beats_the_linear_method_on_table1_noise():
