@@ -227,6 +227,19 @@ def test_truth_ellipses_match_catalogue_projection(ran):
             np.testing.assert_allclose([float(r[k]) for k in "x y a b theta".split()], ell[where[cid]], rtol=1e-9)
 
 
+def test_a_degraded_map_spreads_its_spurious_craters_over_the_whole_tile(ran, tmp_path):
+    """[nav.map] spurious craters are placed uniformly over the tile (160 px of 2 m, centred on the origin), as an
+    orbital survey's false entries would lie anywhere on it."""
+    out, _ = ran
+    scene = tmp_path / "spurious.toml"
+    scene.write_text(TINY.replace("[nav]\n", "[nav.map]\nspurious_frac = 2.0\n[nav]\n"))
+    world = load_world(scene, out / "terrain")
+    fake = ~np.isin(world.nav_map.ids, world.truth.ids)
+    assert fake.sum() == 2 * len(world.truth.ids) > 20
+    xy = world.nav_map.centers[fake, :2]
+    assert np.abs(xy).max() <= 160.0 and np.all(np.abs(xy).max(axis=0) > 140.0)
+
+
 def _frame_bytes(out: Path) -> dict:
     return {p.name: p.read_bytes() for p in sorted((out / "frames").iterdir()) if not p.name.startswith(".")}
 
@@ -283,9 +296,19 @@ def test_dataset_redoes_a_frame_whose_json_is_missing(tiny, tmp_path, capsys):
     assert "got a run's (results.csv)" in capsys.readouterr().err
     (tmp_path / "frames" / "000001.json").unlink()
     (tmp_path / "frames" / "000001.png").write_bytes(b"half")
+    done = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "frames").glob("000000.*")}
     build_dataset(tiny, tmp_path, 2, progress=False)
     assert (tmp_path / "frames" / "000001.json").is_file()
     assert cv2.imread(str(tmp_path / "frames" / "000001.png"), cv2.IMREAD_UNCHANGED).shape == (128, 128)
+    # Only the missing frame was rendered: the finished one's files were left as they were.
+    assert {p.name: p.stat().st_mtime_ns for p in (tmp_path / "frames").glob("000000.*")} == done
+    # The index names each frame's own files and Sun, as its JSON does.
+    for entry in json.loads((tmp_path / "index.json").read_text())["frames"]:
+        meta = json.loads((tmp_path / entry["json"]).read_text())
+        assert (entry["image"], entry["depth"]) == (f"frames/{meta['image']}", f"frames/{meta['depth']}")
+        assert (entry["sun_azimuth_deg"], entry["sun_elevation_deg"]) == (meta["sun_azimuth_deg"],
+                                                                          meta["sun_elevation_deg"])
+        assert entry["altitude_m"] == pytest.approx(meta["position_w"][2])
 
 
 def test_failed_frame_is_recorded_and_the_run_goes_on(tmp_path, capsys):

@@ -256,6 +256,10 @@ def test_summary_counts_wrong_poses_and_averages_each_figure_of_its_own():
     assert every["median_position_error_m"] == pytest.approx(201.0)
     assert (band["frames"], band["pose_rate"], band["wrong_poses"]) == (3, pytest.approx(2 / 3), 1)
     assert band["mean_precision"] == pytest.approx(0.6)
+    # The band holds its ends: the default scene's 15 and 60 deg frames are in it.
+    ends = summarise([dict(rows[0], sun_elevation_deg=el) for el in (14.9, 15.0, 60.0, 60.1)], 1.0,
+                     SimpleNamespace(name="s", seed=1))
+    assert ends["sun_elevation_15_60"]["frames"] == 2
 
 
 def test_pose_prior_is_drawn_around_the_truth_with_its_sigmas():
