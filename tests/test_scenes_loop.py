@@ -472,6 +472,14 @@ def test_cli_navigate_poses_an_image_against_a_catalogue(tmp_path, capsys):
     ids = {c["id"]: np.array(c["ellipse"]) for c in pose["craters"]}
     for cid, e in ids.items():
         assert np.hypot(*(e[:2] - fr.ellipses[cid - 100, :2])) < 0.25 * fr.ellipses[cid - 100, 2]
+    # A wide image (its middle 400 rows: the principal point stays at its centre) with --fov-deg: the field of
+    # view is the width's, the principal point the image's centre.
+    cv2.imwrite(str(tmp_path / "wide.png"), (fr.image[56:456] * 65535).astype(np.uint16))
+    assert main(["navigate", str(tmp_path / "wide.png"), *base[2:], "--fov-deg", "45",
+                 "--out", str(tmp_path / "wide.json")]) == 0
+    wide = json.loads((tmp_path / "wide.json").read_text())
+    np.testing.assert_allclose(wide["K"], [[fr.K[0, 0], 0, 255.5], [0, fr.K[0, 0], 199.5], [0, 0, 1]])
+    assert np.linalg.norm(np.array(wide["position"]) - true_position) < 0.005 * 1500
     # Its output is a prior for the next: with it, the same frame is identified in prior mode.
     assert main([*base, "--fov-deg", "45", "--prior", str(tmp_path / "pose.json"),
                  "--out", str(tmp_path / "again.json")]) == 0
