@@ -207,7 +207,8 @@ def test_random_frames_are_deterministic_and_within_ranges():
 
 @pytest.mark.parametrize("trajectory, sun, message", [
     ({"kind": "poses", "steps": 5}, {}, '[trajectory.steps] not used by kind = "poses"; it reads kind, poses'),
-    ({"kind": "descent", "poses": [{"position_m": [0, 0, 900]}]}, {}, '[trajectory.poses] not used by kind = "descent"'),
+    ({"kind": "descent", "poses": [{"position_m": [0, 0, 900]}]}, {},
+     '[trajectory.poses] not used by kind = "descent"'),
     ({"kind": "random", "end_altitude_m": 400.0}, {}, '[trajectory.end_altitude_m] not used by kind = "random"'),
 ])
 def test_a_trajectory_key_its_kind_ignores_is_refused(trajectory, sun, message):

@@ -247,7 +247,8 @@ def test_summary_counts_wrong_poses_and_averages_each_figure_of_its_own():
     rows = [{"frame": k, "status": s, "sun_elevation_deg": el, "pose_ok": ok, "wrong_pose": w, "recall": rc,
              "precision": pr, "position_error_m": pe} for k, (s, el, ok, w, rc, pr, pe) in enumerate([
                  ("ok", 30.0, True, False, 0.9, 0.5, 2.0), ("ok", 30.0, True, True, 0.7, 0.7, 400.0),
-                 ("no pose", 5.0, False, False, 0.1, 0.9, None), ("error: boom", 30.0, False, False, None, None, None)])]
+                 ("no pose", 5.0, False, False, 0.1, 0.9, None),
+                 ("error: boom", 30.0, False, False, None, None, None)])]
     summary = summarise(rows, 2.0, SimpleNamespace(name="s", seed=1))
     assert summary["failed_frames"] == 1 and summary["frames_per_s"] == 2.0
     every, band = summary["all"], summary["sun_elevation_15_60"]
