@@ -140,6 +140,10 @@ def _plane_fit(old, dxv, dyv, radius) -> tuple[float, float, float]:
     reach = REPLACE_RADIUS * radius
     cols = np.flatnonzero(np.abs(dxv) < reach)
     rows = np.flatnonzero(np.abs(dyv) < reach)
+    if not (cols.size and rows.size):
+        # A crater centred off the tile whose ejecta reach it, but not its bowl: it replaces no cell here, so the
+        # plane is weighted by zero wherever it would be used.
+        return float(old.mean()), 0.0, 0.0
     dx = dxv[cols[0]:cols[-1] + 1]
     ata, atb = np.zeros((3, 3)), np.zeros(3)
     strip = max(1, _STRIP_CELLS // dx.shape[0])

@@ -612,3 +612,80 @@ def test_sun_integrator_agrees_with_stock_direct_integrator_and_directional_emit
     assert 0.02 < shadowed.mean() < 0.6  # the scene does have cast shadows
     assert np.mean(np.abs(ours - theirs)) < 0.02 * np.mean(theirs)
     assert abs(np.mean(ours) / np.mean(theirs) - 1) < 0.005
+
+
+# -- Second-round checks: the crater mask's height limit, hole filling, vertex rays under a wide Sun ----------------
+
+
+def _plane_depth(K, R, t, z_plane, width, height):
+    """z-depth image of the horizontal plane z = z_plane (NaN where a pixel's ray does not reach it)."""
+    rays_w = homogeneous_pixels(width, height) @ np.linalg.inv(K).T @ R  # world directions with camera z = 1
+    s = (z_plane - (-R.T @ t)[2]) / rays_w[..., 2]
+    return np.where(s > 0, s, np.nan)
+
+
+def test_crater_id_mask_takes_points_within_a_radius_of_the_rim_plane_only():
+    """crater_id_mask's definition: a surface point belongs to a crater when it lies within r of the axis through the
+    rim centre along the normal, and within +-r of the rim plane along it. Seen from nadir and at a grazing 22 deg,
+    planes 0.95 r above and below the rim are inside over the disc of radius r, planes 1.5 r away nowhere."""
+    K = np.array([[50.0, 0, 31.5], [0, 50.0, 31.5], [0, 0, 1]])
+    center, r = np.array([5.0, -3.0, 0.0]), 40.0
+    for eye in ([5.0, -3.0, 200.0], [5.0, -203.0, 80.0]):
+        R, t = look_at(eye, center, up=(0.0, 1.0, 0.0) if eye[2] == 200.0 else (0.0, 0.0, 1.0))
+        for dz, near in [(0.95 * r, True), (-0.95 * r, True), (1.5 * r, False), (-1.5 * r, False)]:
+            depth = _plane_depth(K, R, t, dz, 64, 64)
+            mask = crater_id_mask(depth, K, R, t, [3], [center], [[0.0, 0.0, 1.0]], [r])
+            points = backproject_depth(depth, K, R, t)
+            axial = np.hypot(points[..., 0] - center[0], points[..., 1] - center[1])
+            if near:
+                clear = np.isfinite(axial) & (np.abs(axial - r) > 1e-6 * r)
+                assert (axial <= r).sum() > 50
+                np.testing.assert_array_equal((mask == 3)[clear], (axial <= r)[clear])
+            else:
+                assert np.all(mask == -1), (eye, dz)
+
+
+def test_fill_holes_traces_isolated_misses_again_at_their_own_pixels(bumpy):
+    """`_fill_holes` re-traces isolated misses 1e-3 px away: on a frame that sees terrain everywhere, misses punched
+    at (v, u) in a non-square image come back as that pixel's depth and normal, and no other pixel changes."""
+    vertices, faces = bumpy
+    renderer = Renderer(vertices, faces, width=20, height=12, spp=1)
+    K = np.array([[30.0, 0, 9.5], [0, 30.0, 5.5], [0, 0, 1]])
+    R, t = look_at([-20.0, -60.0, 250.0], [0.0, 0.0, 0.0])
+    full = renderer.render(K, R, t, sun_direction(100, 40))
+    assert np.isfinite(full.depth).all()
+    depth, normals = full.depth.astype(float), full.normals.astype(float)
+    holes = ([3, 7, 9, 0], [10, 2, 15, 19])  # (v, u): row 3, column 10 etc.
+    depth[holes], normals[holes] = np.nan, np.nan
+    renderer._fill_holes(R.T @ np.linalg.inv(K), -R.T @ t, depth, normals)
+    np.testing.assert_allclose(depth, full.depth, rtol=1e-4)
+    np.testing.assert_allclose(normals, full.normals, atol=1e-2)
+
+
+def test_vertex_rays_decide_cells_right_under_a_wide_sun_disk():
+    """Under a 16 deg solar disk the penumbrae are many cells wide: a cell is LIT only where its vertices see the
+    disk's lowest point, so the frame still equals the one with every shadow ray traced. On a non-square grid
+    (columns east, rows north) seen off-centre, every surface point of the frame lies in the traced vertex block."""
+    xs, ys = np.linspace(-500.0, 500.0, 101), np.linspace(-300.0, 300.0, 61)
+    X, Y = np.meshgrid(xs, ys)
+    z = (40 * np.exp(-((X - 100) ** 2 + (Y - 60) ** 2) / (2 * 30.0 ** 2)) + bowl_heights(X, Y, (200, 0), 60.0, 20.0)
+         + 3 * np.sin(X / 37) * np.cos(Y / 23))
+    mesh = grid_mesh(xs, ys, z)
+    K = np.array([[50.0, 0, 23.5], [0, 50.0, 15.5], [0, 0, 1]])
+    R, t = look_at([60.0, -180.0, 260.0], [150.0, 30.0, 0.0])
+    every = Renderer(*mesh, width=48, height=32, spp=16, sun_angular_diameter_deg=16.0)
+    cells = Renderer(*mesh, width=48, height=32, spp=16, sun_angular_diameter_deg=16.0, heightfield_shape=z.shape)
+    m, center = R.T @ np.linalg.inv(K), -R.T @ t
+    i0, i1, j0, j1 = cells._view_block(m, center)
+    for azimuth, elevation in [(250.0, 25.0), (60.0, 18.0)]:
+        sun = sun_direction(azimuth, elevation)
+        reference = every.render(K, R, t, sun, seed=4).radiance
+        frame = cells.render(K, R, t, sun, seed=4)
+        assert np.mean(reference == 0) > 0.01
+        assert np.mean(np.abs(frame.radiance - reference) > 1e-5 * reference.max()) < 2e-3
+    depth = frame.depth
+    assert np.isfinite(depth).all()
+    x, y = backproject_depth(depth, K, R, t)[..., :2].reshape(-1, 2).T
+    rows, cols = np.floor((y - ys[0]) / (ys[1] - ys[0])), np.floor((x - xs[0]) / (xs[1] - xs[0]))
+    assert rows.min() >= i0 and rows.max() < i1 - 1 and cols.min() >= j0 and cols.max() < j1 - 1
+    assert (i1 - i0) * (j1 - j0) < 0.6 * z.size

@@ -130,3 +130,53 @@ def test_write_png16_roundtrip_and_atomic(tmp_path):
     with pytest.raises(OSError, match=r"missing/x\.png: cannot write the PNG \(No such file or directory\)$"):
         write_png16(tmp_path / "missing" / "x.png", img)
     assert os.listdir(tmp_path) == ["frame.png"]
+
+
+# --- second-round checks: what acts on the dark signal, saturation, auto-exposure with a PSF ---------------------
+
+@pytest.mark.parametrize("prnu, dsnu_e", [(0.3, 0.0), (0.0, 20.0)])
+def test_dark_frame_variance_has_dsnu_in_electrons_and_no_prnu(prnu, dsnu_e):
+    """With no light, EMVA 1288's spatio-temporal variance of one frame is K^2 (sigma_r^2 + mu_d + s_dsnu^2) + 1/12:
+    DSNU is a per-pixel offset in electrons (whatever the exposure), and PRNU, a photo-response non-uniformity,
+    does not act on the dark signal."""
+    p = _params(prnu=prnu, dsnu_e=dsnu_e, dark_current_e_s=2e5)  # mu_d = 200 e- in the 1 ms exposure
+    y = expose(np.zeros((256, 256)), p, seed=5).astype(float)
+    mu_d = p.dark_current_e_s * p.exposure_s
+    var_want = p.gain_dn_per_e**2 * (p.read_noise_e**2 + mu_d + dsnu_e**2) + 1 / 12
+    assert y.mean() == pytest.approx(p.gain_dn_per_e * mu_d + p.dark_offset_dn, abs=0.15)
+    assert y.var() == pytest.approx(var_want, rel=0.05)
+
+
+def test_a_full_well_still_carries_the_read_noise():
+    """The well clips the collected electrons; the read noise comes after it, so saturated pixels (below the ADC's
+    top) have mean K full_well + offset and variance K^2 sigma_r^2 + 1/12."""
+    p = _params(read_noise_e=8.0)
+    y = expose(np.full((128, 128), _radiance_for_electrons(1e6, p)), p, seed=6).astype(float)
+    assert y.max() < p.max_dn
+    assert y.mean() == pytest.approx(p.gain_dn_per_e * p.full_well_e + p.dark_offset_dn, abs=0.1)
+    assert y.var() == pytest.approx(p.gain_dn_per_e**2 * p.read_noise_e**2 + 1 / 12, rel=0.05)
+
+
+def test_adc_limited_saturation_and_auto_exposure_level():
+    """Where the ADC fills before the well, saturation is the signal at which K e + offset reaches 2^bits - 1; auto-
+    exposure of a uniform scene then puts its mean at offset + auto_fraction (2^bits - 1 - offset) DN."""
+    p = _params(exposure_s=None, gain_dn_per_e=2.0, bit_depth=12, dark_offset_dn=100.0, full_well_e=30000.0,
+                read_noise_e=1.0, dark_current_e_s=0.0, auto_fraction=0.8)
+    assert p.saturation_e == pytest.approx((4095 - 100) / 2.0)
+    y = expose(np.full((64, 64), 3.0), p, seed=1).astype(float)
+    want = 100 + 0.8 * (4095 - 100)
+    # Shot noise of ~1600 e-: 80 DN per pixel, 1.3 DN on the mean of 4096 pixels.
+    assert y.mean() == pytest.approx(want, abs=6.0)
+    assert y.max() < p.max_dn
+
+
+def test_auto_exposure_in_expose_is_auto_exposure_s_with_a_psf():
+    """expose's automatic exposure is `auto_exposure_s` of the same radiance, whose percentile is taken after the
+    PSF: with a blur and a few point-like bright pixels, the two must give the same image."""
+    p = _params(exposure_s=None, psf_sigma_px=1.5, auto_percentile=99.5)
+    rng = np.random.default_rng(3)
+    radiance = rng.gamma(2.0, 5.0, (96, 96))
+    radiance[rng.integers(0, 96, 60), rng.integers(0, 96, 60)] = 5000.0
+    t = auto_exposure_s(radiance, p)
+    fixed = SensorParams(**{**p.__dict__, "exposure_s": t})
+    np.testing.assert_array_equal(expose(radiance, p, seed=4), expose(radiance, fixed, seed=4))

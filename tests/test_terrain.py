@@ -346,3 +346,121 @@ def test_bad_generate_arguments():
         generate(TerrainParams(**SMALL, max_craters=10), seed=1)
     with pytest.raises(ValueError, match="^age_myr: expected"):
         Population([10.0, 10.0], [0.0, 0.0], [0.0, 0.0], [1.0, 2.0])
+
+
+# --- second-round checks: stamping geometry, flags and laws against closed forms ------------------------------
+
+def _cell_grid(n, sp):
+    x0, y0 = grid_origin((n, n), sp)
+    return np.meshgrid(x0 + np.arange(n) * sp, y0 - np.arange(n) * sp)
+
+
+def test_crater_on_an_inclined_plane_is_its_fresh_profile_laid_on_that_plane():
+    """A fresh crater on the plane z = p0 + gx x + gy y (no relief) replaces the plane with itself, so the DEM is the
+    plane plus ``fresh_profile(r / R)`` at every cell, where the tile's east edge cuts its 3 R window too; its rim
+    plane's normal is the plane's, (-gx, -gy, 1) normalised, and its z the plane's height at the rim centre plus the
+    rim height (the crest lies on a plane parallel to the ground), less what the grid's sampling of the crest takes."""
+    params = TerrainParams(size_px=128, relief_rms_m=0.0)
+    X, Y = _cell_grid(128, params.spacing_m)
+    gx, gy, p0 = 0.06, -0.04, 3.0
+    plane = p0 + gx * X + gy * Y
+    dem = plane.astype(np.float32)
+    # The window (3 R = 60 m) reaches past the east edge (x = 127 m); the rim (R = 20 m) stays on the tile.
+    d, cx, cy = 40.0, 90.3, -20.6
+    cat = stamp_craters(dem, Population([d], [cx], [cy], [0.0]), params)
+    s = crater_shapes(np.array([d]), params)[0]
+    want = plane + fresh_profile(np.hypot(X - cx, Y - cy) / (d / 2), s)
+    np.testing.assert_allclose(dem, want, rtol=0, atol=2e-3)
+    assert cat.in_tile[0] and not cat.destroyed[0] and cat.surviving[0]
+    n = np.array([-gx, -gy, 1.0]) / np.linalg.norm([-gx, -gy, 1.0])
+    assert np.degrees(np.arccos(np.clip(cat.normals[0] @ n, -1, 1))) < 0.2
+    # The DEM's 2 m cells sample the sharp crest (R = 10 cells) below its peak: z is within the rim height's top 40 %.
+    ground, h = p0 + gx * cx + gy * cy, float(s.rim_height_m)
+    assert ground + 0.6 * h < cat.z[0] <= ground + h
+
+
+def test_destroyed_flag_looks_where_the_old_rim_is():
+    """An old crater whose whole rim lies inside a later, larger crater is destroyed; the test looks at the old rim's
+    own place (x east, y north), so the pair is placed off the diagonals where a swap of x and y would go unseen."""
+    params = TerrainParams(**SMALL, relief_rms_m=0.0)
+    dem = np.zeros((params.size_px,) * 2, np.float32)
+    # Old D = 30 m at (95, -30): its rim spans 40-70 m from the young crater's centre (40, -30), inside the 75 m
+    # (1.25 R) where the young crater replaces more than half of the old surface.
+    cat = stamp_craters(dem, Population([30.0, 120.0], [95.0, 40.0], [-30.0, -30.0], [0.0, 0.0]), params)
+    assert cat.destroyed.tolist() == [True, False] and cat.surviving.tolist() == [False, True]
+    # The same old crater with the young one far away survives.
+    dem = np.zeros((params.size_px,) * 2, np.float32)
+    cat = stamp_craters(dem, Population([30.0, 120.0], [95.0, -150.0], [-30.0, 120.0], [0.0, 0.0]), params)
+    assert cat.destroyed.tolist() == [False, False]
+
+
+def test_fresh_exterior_is_rim_uplift_plus_mcgetchin_ejecta():
+    """Outside the rim and up to 2 R the fresh profile is ``(h - e) rho^-4.2 + e rho^-3`` (uplift and ejecta, the
+    module's references), with McGetchin et al.'s ejecta thickness at the rim ``e = 0.14 R^0.74`` m (R the rim
+    radius in metres), capped at half the rim height."""
+    params = TerrainParams()
+    d = np.array([1000.0, 3000.0, 10000.0])
+    s = crater_shapes(d, params)
+    rim = 0.036 * (d / 1e3) ** 1.014 * 1e3
+    np.testing.assert_allclose(s.ejecta_m, np.minimum(0.14 * (d / 2) ** 0.74, 0.5 * rim), rtol=1e-12)
+    assert np.all(s.ejecta_m < 0.5 * rim)  # the law itself, not the cap, at these sizes
+    rho = np.array([1.2, 1.5, 2.0])
+    for k in range(len(d)):
+        h, e = rim[k], s.ejecta_m[k]
+        np.testing.assert_allclose(fresh_profile(rho, s[k]), (h - e) * rho ** -4.2 + e * rho ** -3.0, rtol=1e-12)
+
+
+def test_texture_is_the_surface_high_passed_at_its_wavelength_in_metres():
+    """The texture is the fBm surface filtered by ``1 - exp(-(k lambda)^2 / 2)`` with k in cycles per metre and
+    lambda = texture_wavelength_m: the ratio of the two spectra is that filter, whatever the cell size."""
+    n, sp, lam = 128, 2.5, 16.0
+    relief, texture = fractal_relief(n, sp, 0.8, 0.5, 16.0, np.random.default_rng(2), texture_wavelength_m=lam)
+    whole = np.fft.rfft2((relief + texture).astype(float))
+    part = np.fft.rfft2(texture.astype(float))
+    k2 = np.fft.fftfreq(n, d=sp)[:, None] ** 2 + np.fft.rfftfreq(n, d=sp)[None, :] ** 2
+    want = 1 - np.exp(-k2 * lam ** 2 / 2)
+    big = np.abs(whole) > 1e-3 * np.abs(whole).max()
+    assert big.sum() > 1000
+    np.testing.assert_allclose((part / whole)[big].real, want[big], atol=2e-3)
+    np.testing.assert_allclose((part / whole)[big].imag, 0.0, atol=2e-3)
+
+
+def test_craters_drawn_no_deeper_than_twice_the_relief_at_their_diameter_are_obscured():
+    """A crater is a map crater only if its depth exceeds RELIEF_PROMINENCE (2) times the base relief's RMS
+    deviation at its diameter, ``nu(D) = relief_rms_m (D / relief_baseline_m)^H``: here, on flat ground, only that
+    rule changes between two relief settings on either side of it."""
+    from craternav.terrain.generate import RELIEF_PROMINENCE
+
+    d = 40.0
+    depth = float(crater_shapes(np.array([d]), TerrainParams()).depth_m[0])
+    flags = {}
+    for factor in (0.8, 1.25):  # depth = factor x 2 nu(D): 0.8 hides it, 1.25 keeps it
+        rms = depth / (RELIEF_PROMINENCE * factor * (d / 17.0) ** 0.8)
+        params = TerrainParams(**SMALL, relief_rms_m=rms, relief_baseline_m=17.0, hurst=0.8)
+        cat = stamp_craters(np.zeros((params.size_px,) * 2, np.float32), Population([d], [3.0], [-7.0], [0.0]), params)
+        flags[factor] = (bool(cat.obscured[0]), bool(cat.surviving[0]))
+    assert flags == {0.8: (True, False), 1.25: (False, True)}
+
+
+def test_crater_centres_are_uniform_over_the_tile():
+    """sample_population draws centres uniformly over the tile, which is centred on world (0, 0): x and y lie in
+    [-W/2, W/2], reach to within 2 % of its edges and pass a Kolmogorov-Smirnov test against the uniform law."""
+    params = TerrainParams(size_px=512, spacing_m=2.0, min_diameter_m=8.0, max_diameter_m=100.0)
+    pop = sample_population(params, np.random.default_rng(1), lambda d: np.full(d.shape, 1.0))
+    half, n = params.width_m / 2, len(pop)
+    assert n > 500
+    for c in (pop.x_m, pop.y_m):
+        assert -half <= c.min() < -0.98 * half and 0.98 * half < c.max() <= half
+        u = np.sort((c + half) / (2 * half))
+        ks = max(np.max(np.arange(1, n + 1) / n - u), np.max(u - np.arange(n) / n))
+        assert ks < 1.63 / np.sqrt(n)
+
+
+def test_a_crater_beside_the_tile_lays_its_ejecta_on_it():
+    """A crater centred about 1.5 radii beyond the tile's edge excavates no cell of it, but its ejecta reach the
+    edge and thin away from it; nothing of the tile is replaced (it used to raise IndexError)."""
+    params = TerrainParams(size_px=128, relief_rms_m=0)
+    dem = np.zeros((128, 128), np.float32)
+    cat = stamp_craters(dem, Population([20.0], [143.0], [0.0], [0.0]), params)
+    assert not cat.in_tile[0] and np.isfinite(dem).all()
+    assert dem.min() >= 0 and dem[64, -1] > 0.05 and dem[64, -1] > dem[64, -4] > 0 == dem[64, 0]

@@ -134,3 +134,49 @@ def test_height_at_is_bilinear(tile):
     mid = tile.height_at(x0 + 3.5 * sp, y0 - 5.5 * sp)
     assert mid == pytest.approx(tile.dem[5:7, 3:5].astype(float).mean(), rel=1e-6)
     assert np.isnan(tile.height_at(x0 - sp, y0))
+
+
+# --- second-round checks: the preview's Sun, the PLY's row blocks, the tile's extent -----------------------------
+
+@pytest.mark.parametrize("azimuth_deg", [0.0, 90.0, 200.0, 315.0])
+def test_hillshade_is_lambert_under_a_sun_clockwise_from_north(azimuth_deg):
+    """On planes facing north, east, south and west (row 0 north, columns east), hillshade is Lambert's n . s,
+    with s = (sin az cos el, cos az cos el, sin el): azimuth clockwise from north, as CONTRACT.md's Sun."""
+    sp, slope, el = 2.0, 0.4, 30.0
+    n = 24
+    x = np.arange(n) * sp                      # east along a row
+    y = -np.arange(n)[:, None] * sp            # north: rows run south
+    az, e = np.radians(azimuth_deg), np.radians(el)
+    sun = np.array([np.sin(az) * np.cos(e), np.cos(az) * np.cos(e), np.sin(e)])
+    for fx, fy in [(0, 1), (1, 0), (0, -1), (-1, 0)]:
+        dem = (-slope * (fx * x[None, :] + fy * y)).astype(np.float32)  # descends towards (fx, fy)
+        normal = np.array([slope * fx, slope * fy, 1.0]) / np.hypot(slope, 1.0)
+        want = np.clip(normal @ sun, 0, 1) * 255
+        got = terrain_io.hillshade(dem, sp, azimuth_deg, el).astype(float)
+        assert np.all(np.abs(got - want) <= 1.0), (fx, fy, got[5, 5], want)
+
+
+def test_ply_written_in_several_row_blocks_is_the_mesh(tile, tmp_path, monkeypatch):
+    """The PLY is streamed a block of DEM rows at a time (256 on real tiles): with blocks of 5 rows over this
+    128-row tile it must still be `Terrain.mesh_arrays`' vertices and faces exactly."""
+    monkeypatch.setattr(terrain_io, "_PLY_BLOCK_ROWS", 5)
+    terrain_io._write_ply(tmp_path / "blocks.ply", tile)
+    mesh = trimesh.load(tmp_path / "blocks.ply", process=False)
+    v, f = tile.mesh_arrays()
+    np.testing.assert_array_equal(np.asarray(mesh.vertices, np.float32), v)
+    np.testing.assert_array_equal(mesh.faces, f)
+
+
+def test_extent_is_the_hull_of_the_cell_centres(tile):
+    """``extent_m`` is (xmin, xmax, ymin, ymax) of the cell centres, i.e. of the mesh's vertices; height_at is
+    defined on all of it, corners and last row and column included, and NaN just beyond."""
+    v, _ = tile.mesh_arrays()
+    x_lo, x_hi, y_lo, y_hi = tile.extent_m
+    np.testing.assert_allclose([x_lo, x_hi, y_lo, y_hi], [v[:, 0].min(), v[:, 0].max(), v[:, 1].min(), v[:, 1].max()],
+                               rtol=0, atol=1e-4)
+    corners = tile.height_at([x_lo, x_hi, x_lo, x_hi], [y_hi, y_hi, y_lo, y_lo])
+    np.testing.assert_allclose(corners, tile.dem[[0, 0, -1, -1], [0, -1, 0, -1]], rtol=1e-6)
+    sp = tile.spacing_m
+    assert tile.height_at(x_hi - 0.25 * sp, y_lo) == pytest.approx(0.75 * tile.dem[-1, -1] + 0.25 * tile.dem[-1, -2])
+    beyond = tile.height_at([x_hi + 1e-3, x_lo, x_lo - 1e-3, x_lo], [y_lo, y_lo - 1e-3, y_hi, y_hi + 1e-3])
+    assert np.all(np.isnan(beyond))
