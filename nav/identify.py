@@ -385,7 +385,7 @@ def ellipse_chi2(measured, predicted, sigma) -> np.ndarray:
     """Per-ellipse chi-square (dof 5) of measured against predicted ellipses, whitened by ``sigma``.
 
     A measured ``(a, b, theta)`` is also read as ``(b, a, theta + pi/2)`` (the axes of a near-circle can
-    swap under noise); the closer reading counts, and the tilt residual is wrapped to (-pi/2, pi/2].
+    swap under noise); the closer reading counts, and the tilt residual is wrapped to [-pi/2, pi/2).
     """
     m = np.asarray(measured, dtype=float).reshape(-1, 5)
     p = np.asarray(predicted, dtype=float).reshape(-1, 5)
@@ -879,12 +879,12 @@ def _prior_gated(det, sig, predictions, params, min_semi_major: float = 0.0):
     cj, di = near["i"].astype(int), near["j"].astype(int)
     if len(di) == 0:
         return None, None, None, None, "no detection falls within the prior's predicted rims"
-    S = S_pred[cj] + np.eye(4) * (sig[di, :4] ** 2)[:, None, :]
-    Sinv = np.linalg.inv(S)
-    # Both axis readings of a detection; the gate uses the closer one.
-    dlt = m[di, :4] - E0[cj, :4]
-    dlt_sw = m[di][:, [0, 1, 3, 2]] - E0[cj, :4]
-    q = np.minimum(np.einsum("ni,nij,nj->n", dlt, Sinv, dlt), np.einsum("ni,nij,nj->n", dlt_sw, Sinv, dlt_sw))
+    # Both axis readings of a detection, each with its own axes' sigmas (as ellipse_chi2); the closer one counts.
+    q = np.full(len(di), np.inf)
+    for perm in ([0, 1, 2, 3], [0, 1, 3, 2]):
+        S = S_pred[cj] + np.eye(4) * (sig[di][:, perm] ** 2)[:, None, :]
+        dlt = m[di][:, perm] - E0[cj, :4]
+        q = np.minimum(q, np.einsum("ni,nij,nj->n", dlt, np.linalg.inv(S), dlt))
     keep = q <= gate
     if not np.any(keep):
         return None, None, None, None, "no detection falls within the prior's predicted rims"

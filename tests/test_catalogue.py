@@ -163,3 +163,23 @@ def test_csv_tables_take_a_byte_order_mark_and_name_a_file_that_is_not_text(tmp_
     (tmp_path / "bin.csv").write_bytes(b"id,x\n\xf9\xfa,1\n")
     with pytest.raises(ValueError, match=r"bin\.csv: expected CSV text, got bytes that are not UTF-8"):
         read_rows(tmp_path / "bin.csv", ("id", "x"))
+
+
+def test_max_distance_is_the_great_circle_distance_from_the_site():
+    """Rows beyond max_distance_m along the sphere from the site are left out: craters due north and due east at 0.97
+    and 1.03 times that distance (an arc of distance / R) are kept and dropped."""
+    limit = 20_000.0
+    arc = np.degrees(np.array([0.97, 1.03]) * limit / MOON)
+    site_lat, site_lon = 30.0, 200.0
+    # Due east along the great circle through the site: on the sphere, not along the parallel of latitude.
+    site = np.array([math.cos(math.radians(site_lat)), 0.0, math.sin(math.radians(site_lat))])  # at lon 0 + site_lon
+    lats, lons = [], []
+    for a in np.radians(arc):
+        v = np.cos(a) * site + np.sin(a) * np.array([0.0, 1.0, 0.0])  # turned from the site towards east
+        lats.append(math.degrees(math.asin(v[2])))
+        lons.append(site_lon + math.degrees(math.atan2(v[1], v[0])))
+    lat = np.r_[site_lat + arc, lats]
+    lon = np.r_[[site_lon, site_lon], lons]
+    cat = catalogue_from_latlon(lat, lon, [100.0] * 4, site_lat, site_lon, MOON, ids=["n97", "n103", "e97", "e103"],
+                                max_distance_m=limit)
+    assert cat.ids.tolist() == ["n97", "e97"]

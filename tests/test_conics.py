@@ -332,3 +332,17 @@ def test_read_catalogue_csv_errors_name_the_file(tmp_path, text, match):
     with pytest.raises(ValueError, match=match) as info:
         read_catalogue_csv(path)
     assert str(path) in str(info.value)
+
+
+def test_rims_behind_the_camera_are_not_valid():
+    """rim_ellipses' ok: the whole rim in front of the camera. A rim straight behind it projects to a real ellipse
+    of the same conic as the one in front (a conic has no sign), and must still be refused."""
+    R, t = np.eye(3), np.zeros(3)  # camera at the origin looking along +z
+    c = np.array([[0.0, 0.0, 100.0], [0.0, 0.0, -100.0]])
+    n = np.tile([0.0, 0.0, 1.0], (2, 1))
+    u, v = rim_plane_bases(n)
+    E, ok = rim_ellipses(K, R, t, c, u, v, np.array([10.0, 10.0]))
+    assert ok.tolist() == [True, False]
+    np.testing.assert_allclose(E[1], E[0], atol=1e-9)  # the same image ellipse: only the depth tells them apart
+    _, J, ok_j = ellipse_jacobian(K, R, np.zeros(3), c, u, v, np.array([10.0, 10.0]))
+    assert ok_j.tolist() == [True, False]

@@ -738,3 +738,68 @@ def test_a_large_image_with_a_frame_budget_is_warned_about():
         warnings.simplefilter("error")
         detect_craters(img, 30.0, min_diameter_px=40.0, max_candidates=1288)
         detect_craters(img[:1024, :1024], 30.0, min_diameter_px=40.0)
+
+
+def test_detections_csv_round_trip_is_exact(tmp_path):
+    """Every value comes back bit for bit (repr of a float reads as the same float)."""
+    rng = np.random.default_rng(7)
+    a = rng.uniform(5, 60, 20)
+    e = np.c_[rng.uniform(0, 1023, (20, 2)), a, a * rng.uniform(0.5, 1.0, 20), rng.uniform(-np.pi / 2, np.pi / 2, 20)]
+    det = Detections(e, rng.uniform(0.01, 3.0, (20, 5)), rng.uniform(0, 1, 20))
+    write_detections_csv(tmp_path / "d.csv", det)
+    back = read_detections_csv(tmp_path / "d.csv")
+    np.testing.assert_array_equal(back.ellipses, det.ellipses)
+    np.testing.assert_array_equal(back.sigma, det.sigma)
+    np.testing.assert_array_equal(back.score, det.score)
+
+
+def test_detections_csv_defaults_and_swapped_axes_keep_their_sigmas(tmp_path):
+    """read_detections_csv: missing sigmas read as 1 px and 0.1 rad, a missing score as 1; a row with b > a is read
+    with its axes (and their sigmas) exchanged and theta turned by pi/2."""
+    p = tmp_path / "d.csv"
+    p.write_text("x,y,a,b,theta\n1,2,5,3,0.5\n")
+    d = read_detections_csv(p)
+    np.testing.assert_array_equal(d.sigma, [[1.0, 1.0, 1.0, 1.0, 0.1]])
+    np.testing.assert_array_equal(d.score, [1.0])
+    p.write_text("x,y,a,b,theta,sigma_x,sigma_y,sigma_a,sigma_b,sigma_theta,score\n"
+                 "1,2,3,5,0.5,0.1,0.2,0.3,0.6,0.05,0.9\n")
+    d = read_detections_csv(p)
+    np.testing.assert_allclose(d.ellipses, [[1.0, 2.0, 5.0, 3.0, 0.5 + math.pi / 2 - math.pi]], rtol=1e-15)
+    np.testing.assert_array_equal(d.sigma, [[0.1, 0.2, 0.6, 0.3, 0.05]])
+    np.testing.assert_array_equal(d.score, [0.9])
+
+
+def test_read_image_converts_colour_with_the_bt601_weights_of_bgr_files(tmp_path):
+    """OpenCV's image files hold colour as B, G, R: gray = 0.114 B + 0.587 G + 0.299 R (ITU-R BT.601)."""
+    import cv2
+
+    for bgr, gray in (((200, 0, 0), 0.114 * 200), ((0, 0, 200), 0.299 * 200), ((0, 200, 0), 0.587 * 200)):
+        cv2.imwrite(str(tmp_path / "c.png"), np.full((8, 12, 3), bgr, np.uint8))
+        np.testing.assert_allclose(read_image(tmp_path / "c.png"), gray, atol=0.6)
+
+
+def test_pixel_helpers_read_shapes_as_rows_then_columns():
+    """Images are (rows, columns) = (height, width): on a wide image, a point at u = 300 lies inside it, and the
+    no-data clearance is read at its own column."""
+    from craternav.nav.detect import _clear_of_nodata, _in_image
+
+    shape = (100, 400)
+    inside = _in_image(np.array([300.0, 10.0, 300.0]), np.array([50.0, 99.0, 100.0]), shape)
+    assert inside.tolist() == [True, True, False]
+    nodata = np.zeros(shape, bool)
+    nodata[:, 290:295] = True
+    e = np.array([[300.0, 50.0, 10.0, 10.0, 0.0], [99.0, 50.0, 10.0, 10.0, 0.0]])
+    assert _clear_of_nodata(e, nodata).tolist() == [False, True]
+
+
+def test_detections_on_a_reduced_image_are_enlarged_with_their_sigmas():
+    """_enlarged: centres, semi-axes and their sigmas in the full image's pixels (f times the reduced image's);
+    the tilt, its sigma and the scores as they are."""
+    from craternav.nav.detect import _enlarged
+
+    det = Detections(np.array([[10.0, 20.0, 6.0, 4.0, 0.3]]), np.array([[0.2, 0.3, 0.4, 0.5, 0.06]]), np.array([0.9]),
+                     30.0)
+    big = _enlarged(det, 4)
+    np.testing.assert_allclose(big.ellipses, [[40.0, 80.0, 24.0, 16.0, 0.3]])
+    np.testing.assert_allclose(big.sigma, [[0.8, 1.2, 1.6, 2.0, 0.06]])
+    assert big.score.tolist() == [0.9] and big.sun_azimuth_image_deg == 30.0

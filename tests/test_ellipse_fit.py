@@ -85,3 +85,21 @@ def test_canonical_swaps_axes_with_their_sigmas():
     e, sig = canonical(np.array([[1.0, 2.0, 3.0, 5.0, 1.2]]), np.array([[0.1, 0.2, 0.3, 0.5, 0.01]]))
     np.testing.assert_allclose(e, [[1.0, 2.0, 5.0, 3.0, 1.2 + np.pi / 2 - np.pi]])
     np.testing.assert_allclose(sig, [[0.1, 0.2, 0.5, 0.3, 0.01]])
+
+
+def test_geometric_fit_covariance_is_calibrated_on_few_points():
+    """The covariance is the residual variance per unit weight (the residuals' sum of squares over the points less
+    the five fitted parameters) times the inverse normal matrix: on 10 points a rim, where leaving out the five
+    would halve it, the mean squared error of 400 fits over their mean predicted variance is 1 (measured 1.0-1.2)."""
+    rng = np.random.default_rng(0)
+    n, m, noise = 400, 10, 0.3
+    true = np.c_[rng.uniform(-50, 50, (n, 2)), rng.uniform(15, 30, n), np.zeros(n), rng.uniform(-1.5, 1.5, n)]
+    true[:, 3] = true[:, 2] * rng.uniform(0.6, 0.9, n)
+    phi = np.linspace(0, 2 * np.pi, m, endpoint=False)[None, :] + rng.uniform(0, 2 * np.pi, (n, 1))
+    x, y = true[:, 2:3] * np.cos(phi), true[:, 3:4] * np.sin(phi)
+    c, s = np.cos(true[:, 4:5]), np.sin(true[:, 4:5])
+    px = true[:, 0:1] + c * x - s * y + noise * rng.standard_normal(x.shape)
+    py = true[:, 1:2] + s * x + c * y + noise * rng.standard_normal(x.shape)
+    e, cov, _, _ = geometric_fit(true + [0.3, -0.2, 0.2, -0.2, 0.02], px, py, np.ones_like(px))
+    ratio = np.mean((e - true)[:, :4] ** 2, axis=0) / np.mean(np.diagonal(cov, axis1=1, axis2=2)[:, :4], axis=0)
+    assert np.all((0.8 < ratio) & (ratio < 1.5)), ratio

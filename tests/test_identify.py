@@ -636,3 +636,389 @@ def test_tracking_prior_extrapolates_at_constant_velocity():
         tracking_prior(track, 1, step)
     with pytest.raises(ValueError, match="^track: expected at least one"):
         tracking_prior([], 0, step)
+
+
+# ------------------------------------------------------- conventions and gates checked by value (mutation round 2)
+
+
+def _small_frame():
+    """A 400-crater site seen from 6000 m, tilted 10 deg: ~100 detections, all true (identified in ~0.1 s)."""
+    cat = synthetic_catalogue(400, half_extent_m=5000.0, seed=3)
+    R, _ = nadir_pose(6000.0, 10.0, 30.0)
+    pos = np.array([200.0, -300.0, 6000.0])
+    det, truth = synthetic_detections(cat, K, R, -R @ pos, sigma_px=0.5, min_diameter_px=12, seed=1)
+    return CatalogueIndex(cat), det, truth, R, pos
+
+
+def test_verification_gates_are_the_documented_chi_square_quantiles():
+    """IdentifyParams: ``alpha_each`` is the false-rejection rate of each match's chi-square test of dof 5, ``alpha``
+    that of the summed residuals, dof 5 N - 6. With each rate set so that the measured worst (or summed) chi-square
+    lies between the quantiles of dof 4.5 and 5 (5 N - 6.5 and 5 N - 6), the matches pass; between those of 5 and
+    5.5 (5 N - 6 and 5 N - 5.5), they are refused."""
+    from dataclasses import replace
+
+    from scipy.stats import chi2
+
+    import craternav.nav.identify as identify_module
+
+    index, det, truth, R, pos = _small_frame()
+    d_idx = np.flatnonzero(truth >= 0)[:10]
+    c_idx = truth[d_idx]
+    n = len(d_idx)
+    # Every match in the one fit (no widening, no refinement), one solve, gates far out.
+    base = IdentifyParams(max_pose_craters=n, max_verifications=1, alpha=1e-12, alpha_each=1e-12)
+    sig = identify_module._effective_sigma(det, base.sigma_floor_px)
+
+    def verify(**kw):
+        return identify_module._verify(det, sig, index, K, d_idx, c_idx, replace(base, **kw), initial=(R, -R @ pos))
+
+    pose, _, _, c2, _ = verify()
+    assert pose is not None and len(c2) == n
+    worst, total = float(c2.max()), float(c2.sum())
+    assert verify(alpha_each=chi2.sf(worst, 4.5))[0] is not None
+    refused = verify(alpha_each=chi2.sf(worst, 5.5))
+    assert refused[0] is None and "chi-square test failed" in refused[-1]
+    assert verify(alpha=chi2.sf(total, 5 * n - 6.5))[0] is not None
+    refused = verify(alpha=chi2.sf(total, 5 * n - 5.5))
+    assert refused[0] is None and "chi-square test failed" in refused[-1]
+
+
+def test_prior_gate_is_the_four_dimensional_chi_square_of_centre_and_axes():
+    """_prior_gated: a pair passes where ``d^T (S_pred + diag(sigma^2))^-1 d`` over centre and axes is within the
+    chi-square quantile of dof 4 at ``prior_alpha``. Two detections off the predicted rim along x, at squared
+    Mahalanobis distances between the quantiles of dof 3 and 4, and of 4 and 5: only the first passes."""
+    from scipy.stats import chi2
+
+    import craternav.nav.identify as identify_module
+
+    params = IdentifyParams()
+    E0 = np.array([[500.0, 400.0, 20.0, 15.0, 0.3]])
+    S_pred = np.diag([4.0, 4.0, 1.0, 1.0])[None]
+    sig = np.ones((2, 5))  # var_x = 4 + 1
+    q = [np.mean(chi2.isf(params.prior_alpha, [3, 4])), np.mean(chi2.isf(params.prior_alpha, [4, 5]))]
+    dx = np.sqrt(np.array(q) * 5.0) * [1.0, -1.0]
+    det = Detections(np.c_[500.0 + dx, [400.0, 400.0], [20.0, 20.0], [15.0, 15.0], [0.3, 0.3]], sig, np.ones(2))
+    di, rows, E, cj, reason = identify_module._prior_gated(det, sig, (np.array([7]), E0, S_pred, ""), params)
+    assert reason == "" and di.tolist() == [0] and cj.tolist() == [0] and rows.tolist() == [7]
+
+
+def test_prior_gate_whitens_the_swapped_axis_reading_with_the_swapped_sigmas():
+    """A measured (a, b) = (24, 20) read as (20, 24) against a predicted (20, 19): its residual of 5 px lies on the
+    axis measured to 0.5 px, so that reading is as far outside the gate as the direct one ((5 / 0.5)^2 = 100 and
+    (4 / 0.5)^2 + (1 / 3)^2 against 23.5), as ellipse_chi2 whitens it; the sigma of the other axis (3 px) would
+    let it through."""
+    import craternav.nav.identify as identify_module
+
+    E0 = np.array([[500.0, 400.0, 20.0, 19.0, 0.3]])
+    S_pred = np.zeros((1, 4, 4))
+    sig = np.array([[0.5, 0.5, 0.5, 3.0, 0.1]])
+    det = Detections(np.array([[500.0, 400.0, 24.0, 20.0, 0.3]]), sig, np.ones(1))
+    gated = identify_module._prior_gated(det, sig, (np.array([7]), E0, S_pred + 1e-9 * np.eye(4), ""),
+                                         IdentifyParams())
+    assert gated[0] is None and gated[-1] == "no detection falls within the prior's predicted rims"
+    # Measured 1 px long on its well-measured axis, the pair passes.
+    det = Detections(np.array([[500.0, 400.0, 21.0, 19.0, 0.3]]), sig, np.ones(1))
+    assert identify_module._prior_gated(det, sig, (np.array([7]), E0, S_pred + 1e-9 * np.eye(4), ""),
+                                        IdentifyParams())[0].tolist() == [0]
+
+
+def test_a_pose_is_refused_outside_its_prior_at_the_six_dof_quantile():
+    """_verified_prior refuses a pose whose prior_distance exceeds the chi-square quantile of dof 6 at
+    ``prior_alpha`` (IdentifyParams.prior_alpha): the same verified pose against priors moved so that its distance
+    lies between the quantiles of dof 5 and 6 (accepted), and of 6 and 7 (refused)."""
+    from scipy.stats import chi2
+
+    import craternav.nav.identify as identify_module
+    from craternav.nav.identify import prior_distance
+
+    index, det, truth, R, pos = _small_frame()
+    params = IdentifyParams()
+    sig = identify_module._effective_sigma(det, params.sigma_floor_px)
+    d_idx = np.flatnonzero(truth >= 0)
+    P = np.diag([20.0**2] * 3 + [np.radians(0.2) ** 2] * 3)
+
+    def prior_at(R0, position):
+        return PosePrior(R_cw=R0, t_cw=-R0 @ position, covariance=P)
+
+    def run(prior):
+        # The pose depends on the matches and the start (R, t) only; the prior is the check.
+        return identify_module._verified_prior(det, sig, index, K, d_idx, truth[d_idx], (R, -R @ pos), params, None,
+                                               prior)
+
+    res = run(prior_at(R, pos))
+    assert res.ok, res.reason
+    # With the prior's attitude that of the pose, prior_distance is quadratic in the prior's position offset.
+    along = np.array([30.0, -20.0, 10.0])
+    d0 = prior_distance(res.pose, prior_at(res.pose.R, res.pose.position + along))
+    for dof, ok in ((5.5, True), (6.5, False)):
+        target = chi2.isf(params.prior_alpha, dof)
+        prior = prior_at(res.pose.R, res.pose.position + along * np.sqrt(target / d0))
+        assert prior_distance(res.pose, prior) == pytest.approx(target, rel=1e-9)
+        res_k = run(prior)
+        assert res_k.ok is ok, res_k.reason
+        if ok:
+            np.testing.assert_array_equal(res_k.pose.t, res.pose.t)
+        else:
+            assert "outside its prior" in res_k.reason
+
+
+def test_prior_distance_turns_the_prior_on_the_left_as_the_covariance_does():
+    """PoseEstimate.covariance's rotation is ``R_true = exp([w]_x) R``: prior_distance takes w from
+    ``R_pose R_prior^T``. With an attitude covariance that differs by axis (roll well known, heading not), the
+    distance is that of the left increment; the right one (``R_prior^T R_pose``) is a different vector."""
+    from craternav.nav.crlb import perturbed_poses
+    from craternav.nav.identify import prior_distance
+
+    R, _ = nadir_pose(5000.0, 20.0, 50.0)
+    p = np.array([100.0, -200.0, 5000.0])
+    delta = np.r_[10.0, -5.0, 3.0, np.radians([0.3, -0.1, 0.2])]
+    R1, p1 = perturbed_poses(R, p, delta)
+    P = np.diag([30.0**2] * 3 + list(np.radians([0.05, 0.5, 2.0]) ** 2))
+    d2 = prior_distance(PoseEstimate(R=R1, t=-R1 @ p1), (R, -R @ p, P))
+    assert d2 == pytest.approx(delta @ np.linalg.solve(P, delta), rel=1e-9)
+    right = np.r_[delta[:3], Rotation.from_matrix(R.T @ R1).as_rotvec()]
+    assert abs(right @ np.linalg.solve(P, right) - d2) > 0.5 * d2  # the two conventions differ here
+
+
+def test_tracking_prior_extrapolates_per_frame_across_a_gap():
+    """Constant velocity per frame: poses tracked at frames 0 and 2 predict frame 3 half a step on (k = 1 / 2), in
+    position and rotation; the covariance grows by one step for the one frame ahead."""
+    from craternav.nav.identify import tracking_prior
+
+    R0, _ = nadir_pose(3000.0, 5.0, 10.0)
+    turn = Rotation.from_rotvec([0.0, 0.02, 0.04])  # over two frames
+    R2 = turn.as_matrix() @ R0
+    p0, p2 = np.array([0.0, 0.0, 3000.0]), np.array([80.0, -20.0, 2600.0])
+    C, step = np.diag([4.0] * 3 + [1e-6] * 3), np.diag([25.0] * 3 + [1e-4] * 3)
+    track = [(0, PoseEstimate(R=R0, t=-R0 @ p0, covariance=C)), (2, PoseEstimate(R=R2, t=-R2 @ p2, covariance=C))]
+    prior = tracking_prior(track, 3, step)
+    np.testing.assert_allclose(-prior.R_cw.T @ prior.t_cw, [120.0, -30.0, 2400.0], atol=1e-9)
+    np.testing.assert_allclose(prior.R_cw, Rotation.from_rotvec([0.0, 0.03, 0.06]).as_matrix() @ R0, atol=1e-12)
+    np.testing.assert_allclose(prior.covariance, C + step)
+
+
+def test_pose_prior_from_sigmas_squares_them():
+    """PosePrior(position_sigma_m, attitude_sigma_rad): the covariance holds their squares (variances)."""
+    R, t = nadir_pose(3000.0)
+    prior = PosePrior(R_cw=R, t_cw=t, position_sigma_m=30.0, attitude_sigma_rad=0.002)
+    np.testing.assert_allclose(prior.covariance, np.diag([900.0] * 3 + [4e-6] * 3), rtol=1e-12)
+
+
+def test_ellipse_chi2_whitens_the_swapped_reading_by_the_measured_axes_sigmas():
+    """The measured (a, b, theta) read as (b, a, theta + pi/2): each measured value keeps its own sigma (as
+    estimate_pose's model does). Measured (19, 18.5, pi/2 - 0.01) against predicted (20, 18, 0), sigmas a 0.5 and
+    b 1: the swapped reading's residuals (18.5 - 20) / 1, (19 - 18) / 0.5 and 0.01 / 0.1 give 2.25 + 4 + 0.01."""
+    pred = np.array([[10.0, 10.0, 20.0, 18.0, 0.0]])
+    meas = np.array([[10.0, 10.0, 19.0, 18.5, np.pi / 2 - 0.01]])
+    sig = np.array([[0.5, 0.5, 0.5, 1.0, 0.1]])
+    assert ellipse_chi2(meas, pred, sig)[0] == pytest.approx(2.25 + 4.0 + 0.01, rel=1e-9)
+
+
+def test_the_chance_test_is_the_probability_of_at_least_as_many_matches():
+    """IdentifyParams.chance_alpha: a pose is refused where its n matches could arise by chance with probability above
+    it, P(N >= n) for N Poisson at the chance level. With the chance level set where P(N >= n) > chance_alpha >
+    P(N > n) the pose is refused; where P(N >= n) is half of chance_alpha it is accepted."""
+    from scipy.optimize import brentq
+    from scipy.stats import poisson
+
+    import craternav.nav.identify as identify_module
+
+    index, det, truth, R, pos = _small_frame()
+    params = dict(retry_triad_neighbours=0)
+    res = identify(det, index, K, **params)
+    assert res.ok, res.reason
+    n, alpha = len(res.detection_index), IdentifyParams().chance_alpha
+    between = brentq(lambda lam: poisson.logsf(n - 1, lam) + poisson.logsf(n, lam) - 2 * np.log(alpha), 1.0, n)
+    below = brentq(lambda lam: poisson.sf(n - 1, lam) - 0.5 * alpha, 1.0, n)
+    assert poisson.sf(n - 1, between) > alpha > poisson.sf(n, between)
+    for lam, ok in ((between, False), (below, True)):
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(identify_module, "_chance_level", lambda *args, **kw: lam)
+            again = identify(det, index, K, **params)
+        assert again.ok is ok, again.reason
+        if not ok:
+            assert "are not significant" in again.reason
+
+
+def test_identification_is_deterministic_under_a_seed(frame2):
+    """The same detections, catalogue and seed give the same Identification: matches, pose and reason (on this frame
+    the chance level, which the reason states, is 1.0 to 2.4 as the seed varies its shifts)."""
+    index, K, R, t, seed, cases = frame2
+    det, _ = cases["a"]
+    a, b = (identify(det, index, K, seed=seed) for _ in range(2))
+    assert a.ok and a.reason == b.reason and a.status == b.status
+    np.testing.assert_array_equal(a.detection_index, b.detection_index)
+    np.testing.assert_array_equal(a.catalogue_index, b.catalogue_index)
+    np.testing.assert_array_equal(a.pose.R, b.pose.R)
+    np.testing.assert_array_equal(a.pose.t, b.pose.t)
+    np.testing.assert_array_equal(a.chi2_each, b.chi2_each)
+
+
+def test_chance_level_is_a_function_of_the_seed():
+    """The chance level (the null test's mean count of gated detections over shifted predictions) draws its shifts
+    from the seed: in a dense field (400 predicted rims, 400 detections), the same seed gives the same level and
+    another seed another."""
+    from scipy.stats import chi2
+
+    import craternav.nav.identify as identify_module
+
+    rng = np.random.default_rng(3)
+
+    def field(n):
+        a = rng.uniform(10.0, 14.0, n)
+        return np.c_[rng.uniform(0, 1023, (n, 2)), a, 0.9 * a, rng.uniform(-1.5, 1.5, n)]
+
+    E, e = field(400), field(400)
+    sig = np.tile([2.0, 2.0, 2.0, 2.0, np.pi], (400, 1))
+    det = Detections(e, sig, np.ones(400))
+    gate = chi2.isf(1e-4, 5)
+    lam = [identify_module._chance_level(det, sig, E, gate, s) for s in (0, 0, 1)]
+    assert lam[0] > 5.0 and lam[0] == lam[1] != lam[2]
+
+
+def test_larger_neighbours_are_the_nearest_of_at_least_the_size_ratio():
+    """CatalogueIndex's neighbours: per crater, its k nearest other craters of radius >= min_size_ratio x its own,
+    in order of distance (-1 where fewer exist), against a brute-force search over radii spanning six octaves."""
+    from craternav.nav.identify import _larger_neighbours
+
+    rng = np.random.default_rng(12)
+    n, k, ratio = 300, 6, 0.7
+    xy = rng.uniform(-5000, 5000, (n, 2))
+    r = 50.0 * 2.0 ** rng.uniform(0, 6, n)
+    got = _larger_neighbours(xy, r, k, ratio)
+    d = np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1))
+    for i in range(n):
+        ok = (r >= ratio * r[i]) & (np.arange(n) != i)
+        want = np.flatnonzero(ok)[np.argsort(d[i, ok], kind="stable")][:k]
+        np.testing.assert_array_equal(got[i], np.r_[want, [-1] * (k - len(want))])
+
+
+def test_refined_pose_is_kept_only_where_every_match_passes_both_gates():
+    """_refine_verified: the pose refined from more matches replaces the verified one only where every match still
+    passes its own gate and their sum passes the sum's."""
+    import craternav.nav.identify as identify_module
+
+    index, det, truth, R, pos = _small_frame()
+    params = IdentifyParams()
+    sig = identify_module._effective_sigma(det, params.sigma_floor_px)
+    d_idx = np.flatnonzero(truth >= 0)
+    c_idx = truth[d_idx]
+    pose = identify_module._verify(det, sig, index, K, d_idx, c_idx, IdentifyParams(max_refine_craters=12),
+                                   initial=(R, -R @ pos))[0]
+    assert pose is not None
+    c2 = np.zeros(len(d_idx))
+
+    def refined(gate_each, gate_total):
+        return identify_module._refine_verified(det, sig, index.catalogue, K, d_idx, c_idx, pose, c2, params,
+                                                gate_each, gate_total)[0]
+
+    assert refined(np.inf, np.inf) is not pose
+    assert refined(0.0, np.inf) is pose and refined(np.inf, 0.0) is pose
+
+
+def test_growth_gives_a_detection_to_the_nearest_predicted_rim():
+    """_grow: a detection within the gate of two predicted rims (a crater listed twice, 8 m apart) is matched to the
+    nearer one."""
+    import craternav.nav.identify as identify_module
+
+    R, t = nadir_pose(3000.0)
+    xy = np.array([[0.0, 0.0], [8.0, 0.0], [-400.0, 300.0], [350.0, 250.0], [100.0, -400.0]])
+    cat = Catalogue(np.arange(5), np.c_[xy, np.zeros(5)], np.tile([0.0, 0.0, 1.0], (5, 1)), np.full(5, 50.0))
+    index = CatalogueIndex(cat)
+    e, ok = cat.project(K, R, t)
+    assert ok.all()
+    keep = [0, 2, 3, 4]  # crater 1 (8 m from crater 0) has no detection of its own
+    det = Detections(e[keep], np.full((4, 5), 0.5), np.ones(4))
+    d_idx, c_idx = identify_module._grow(det, index, K, R, t, (1024.0, 1024.0), IdentifyParams(),
+                                         identify_module.cKDTree(det.ellipses[:, :2]))
+    assert dict(zip(d_idx.tolist(), c_idx.tolist())) == {0: 0, 1: 2, 2: 3, 3: 4}
+
+
+def test_a_wide_image_is_width_by_height_in_growth_and_prediction():
+    """image_size is (width, height): on a 1024 x 512 camera, growth from the true pose explains every detection
+    (also those right of u = 511), and the rims predicted in the image are those whose centres project inside
+    [0, 1023] x [0, 511] (and at least half the smallest detection), as the catalogue's own projection puts them."""
+    import craternav.nav.identify as identify_module
+
+    Kw = np.array([[1236.1, 0, 511.5], [0, 1236.1, 255.5], [0, 0, 1]])
+    cat = synthetic_catalogue(400, half_extent_m=5000.0, seed=3)
+    index = CatalogueIndex(cat)
+    R, _ = nadir_pose(6000.0, 10.0, 30.0)
+    pos = np.array([200.0, -300.0, 6000.0])
+    t = -R @ pos
+    det, truth = synthetic_detections(cat, Kw, R, t, image_size=(1024, 512), sigma_px=0.3, min_diameter_px=12, seed=1)
+    assert np.sum(det.ellipses[:, 0] > 600) >= 10 and det.ellipses[:, 1].max() < 512
+    params = IdentifyParams()
+    size = identify_module._image_size(Kw, params)
+    assert size == (1024.0, 512.0)
+    tree = identify_module.cKDTree(det.ellipses[:, :2])
+    d_idx, c_idx = identify_module._grow(det, index, Kw, R, t, size, params, tree)
+    assert sorted(zip(d_idx.tolist(), c_idx.tolist())) == sorted(enumerate(truth.tolist()))
+    rows, E = identify_module._predicted_in_image(det, index, Kw, R, t, params)
+    e, ok = cat.project(Kw, R, t)
+    inside = ok & (e[:, 0] >= 0) & (e[:, 0] <= 1023) & (e[:, 1] >= 0) & (e[:, 1] <= 511) \
+        & (e[:, 2] >= 0.5 * det.ellipses[:, 2].min())
+    np.testing.assert_array_equal(np.sort(rows), np.flatnonzero(inside))
+    res = identify(det, index, Kw)
+    assert res.ok and not _is_wrong(res, R, pos) and np.all(truth[res.detection_index] == res.catalogue_index)
+
+
+def test_weak_pose_guards_compare_each_sigma_in_its_own_unit():
+    """A consistent pose is refused where its position sigma (largest axis, m) exceeds max_position_sigma_frac x the
+    range, or its attitude sigma exceeds max_attitude_sigma_deg (degrees): with each limit set at 1.5 times and at
+    1 / 1.5 of the pose's own sigma, the pose is accepted and refused."""
+    from dataclasses import replace
+
+    import craternav.nav.identify as identify_module
+
+    index, det, truth, R, pos = _small_frame()
+    d_idx = np.flatnonzero(truth >= 0)[:8]
+    c_idx = truth[d_idx]
+    base = IdentifyParams(max_pose_craters=len(d_idx), max_verifications=1, max_position_sigma_frac=1.0,
+                          max_attitude_sigma_deg=90.0)
+    sig = identify_module._effective_sigma(det, base.sigma_floor_px)
+
+    def verify(**kw):
+        return identify_module._verify(det, sig, index, K, d_idx, c_idx, replace(base, **kw), initial=(R, -R @ pos))
+
+    pose = verify()[0]
+    assert pose is not None
+    P = pose.covariance
+    rng = np.linalg.norm(pose.position - index.catalogue.centers[c_idx].mean(axis=0))
+    frac = np.sqrt(np.linalg.eigvalsh(P[:3, :3]).max()) / rng
+    att_deg = np.degrees(np.sqrt(np.linalg.eigvalsh(P[3:, 3:]).max()))
+    assert verify(max_position_sigma_frac=1.5 * frac)[0] is not None
+    assert verify(max_attitude_sigma_deg=1.5 * att_deg)[0] is not None
+    for kw in (dict(max_position_sigma_frac=frac / 1.5), dict(max_attitude_sigma_deg=att_deg / 1.5)):
+        refused = verify(**kw)
+        assert refused[0] is None and "pose too uncertain" in refused[-1], kw
+
+
+def test_bounded_descriptor_search_gives_the_matches_of_an_unbounded_one(index, monkeypatch):
+    """The k-d tree query stops at max_descriptor_distance / nndr, which cannot change the distance or the ratio test
+    (_lost_search): on a noisy frame with 30 % false detections, the triad matches that pass both tests are those of
+    the same four-neighbour query without a bound."""
+    from craternav.nav.identify import _nearest_in_each_order
+
+    tree, calls = index.tree, []
+
+    class Spy:
+        def query(self, x, **kw):
+            out = tree.query(x, **kw)
+            calls.append((x, out))
+            return out
+
+    monkeypatch.setattr(index, "tree", Spy())
+    _, R, t, pos = next(_views(1, seed=1))
+    det, _ = synthetic_detections(index.catalogue, K, R, t, sigma_px=1.5, false_fraction=0.3, seed=0)
+    assert identify(det, index, K, seed=0, workers=1).ok
+    params, n = IdentifyParams(), len(index)
+
+    def passing(dist, j):
+        good = _nearest_in_each_order(dist, j // n, params)
+        return set(zip(np.nonzero(good)[0].tolist(), j[good].tolist()))
+
+    assert calls
+    for x, (dist, j) in calls:
+        found = passing(dist, j)
+        assert len(found) > 100 and found == passing(*tree.query(x, k=4, workers=1))

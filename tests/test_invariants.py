@@ -132,3 +132,12 @@ def test_adjugate_matches_det_times_inverse_and_handles_singular():
 def test_degenerate_conic_is_refused():
     with pytest.raises(ValueError, match="conic"):
         pair_invariant(np.zeros((3, 3)), np.eye(3))
+
+
+def test_collinearity_test_is_scale_free():
+    """ordered_triads drops triads whose doubled area is below min_area_ratio x the longest side squared: a ratio of
+    two areas, so the same triangle is kept or dropped alike in pixels, in metres or in kilometres."""
+    p = np.array([[0.0, 0.0], [1.0, 0.0], [0.5, 0.04], [0.5, 0.06]])  # area ratios 0.04 (dropped), 0.06 (kept)
+    triads = np.array([[0, 1, 2], [0, 1, 3]])
+    for scale in (1e-3, 1.0, 1e4):
+        np.testing.assert_array_equal(ordered_triads(p * scale, triads, +1.0), [[0, 1, 3]])
