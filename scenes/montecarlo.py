@@ -49,9 +49,14 @@ MAX_SWEEP_VALUES = 1000
 OUTLIER_FACTOR = 5.0
 
 
+def _finite_number(x) -> bool:
+    """Whether ``x`` is a finite int or float; not a bool, which TOML's ``true`` would give."""
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
 def _finite_tuple(v) -> bool:
     """Whether ``v`` is a tuple (a list in the scene file, not a single number) of finite numbers."""
-    return isinstance(v, tuple) and all(isinstance(x, (int, float)) and math.isfinite(x) for x in v)
+    return isinstance(v, tuple) and all(map(_finite_number, v))
 
 
 @dataclass(frozen=True)
@@ -88,9 +93,9 @@ class StudyConfig:
                     "tilt_arc_noise_px")
         for name in positive:
             v = getattr(self, name)
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v <= 0:
+            if not _finite_number(v) or v <= 0:
                 raise ValueError(f"{name}: expected a number > 0, got {v!r}")
-        if not _finite_tuple((self.tilt_arc_px,)) or self.tilt_arc_px < 0:
+        if not _finite_number(self.tilt_arc_px) or self.tilt_arc_px < 0:
             raise ValueError(f"tilt_arc_px: expected a number >= 0, got {self.tilt_arc_px!r}")
         for name, n in (("attitude_deg", 3), ("position_m", 3)):
             v = getattr(self, name)

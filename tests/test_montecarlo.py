@@ -217,3 +217,60 @@ def test_run_refuses_frames_for_a_study(tmp_path, capsys):
 
     assert main(["run", str(SCENE), "--out", str(tmp_path / "o"), "--frames", "2"]) == 2
     assert "--frames: " in capsys.readouterr().err and not (tmp_path / "o").exists()
+
+
+# --- mutation round C: the bounds of a study, its summary's figures and which figure plots what -----------------
+
+
+def test_sweeps_and_trials_may_reach_their_documented_limits_but_not_pass_them(monkeypatch):
+    cfg = load_study(SCENE)
+    monkeypatch.setattr(montecarlo, "_geometry", lambda *a, **k: None)  # 1000 conditions' layouts: not the point
+    radii = tuple(float(r) for r in np.linspace(40.0, 150.0, montecarlo.MAX_SWEEP_VALUES))
+    replace(cfg, size_radius_m=radii, trials=1)
+    with pytest.raises(ValueError, match="size_radius_m: expected a non-empty list of at most 1000"):
+        replace(cfg, size_radius_m=radii + (151.0,), trials=1)
+    most = MAX_TRIAL_CONDITIONS // len(cfg.conditions())
+    assert replace(cfg, trials=most).trials == most
+    with pytest.raises(ValueError, match=f"trials: expected an integer from 1 to {most}"):
+        replace(cfg, trials=most + 1)
+
+
+def _fake_rows(cfg):
+    """Rows of one condition (index 0): 4 trials per solver, CRLB position RMS 2 m; the pnp solver fails once and
+    is once off by more than 5 x the bound."""
+    rows = []
+    for t in range(4):
+        for name in SOLVERS:
+            ok = not (name == "pnp" and t == 0)
+            err = {"linear": [1.0, 2.0, 3.0, 10.0], "pnp": [0.0, 1.0, 11.0, 2.0], "mle": [1.0, 1.0, 1.0, 1.0]}[name][t]
+            rows.append({"condition": 0, "solver": name, "ok": ok, "pos_err_m": err if ok else float("nan"),
+                         "att_err_deg": 0.1, "crlb_pos_m": 2.0, "crlb_att_deg": 0.1, "solve_ms": 1.0})
+    return rows
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")  # the other conditions have no rows: means of none
+def test_summary_counts_failures_as_outliers_and_takes_the_median_of_the_good_trials():
+    cfg = load_study(SCENE)
+    c = montecarlo.summarise(_fake_rows(cfg), cfg)[0]
+    assert c["trials"] == 4 and c["crlb_pos_rms_m"] == 2.0
+    lin, pnp, mle = (c["solvers"][n] for n in SOLVERS)
+    assert (lin["failures"], lin["outliers"]) == (0, 0)  # 10 m is not more than 5 x 2 m
+    assert (pnp["failures"], pnp["outliers"]) == (1, 2)  # the failure, and 11 m > 10 m
+    assert (mle["failures"], mle["outliers"]) == (0, 0)
+    assert lin["pos_median_m"] == 2.5 and pnp["pos_median_m"] == 2.0 and pnp["pos_max_m"] == 11.0
+    assert lin["pos_rmse_m"] == pytest.approx(np.sqrt((1 + 4 + 9 + 100) / 4))
+
+
+def test_each_figure_plots_the_error_and_the_bound_its_name_says(monkeypatch, tmp_path):
+    calls = []
+    monkeypatch.setattr(montecarlo, "_plot", lambda *args: calls.append(args))
+    montecarlo.write_figures([], tmp_path)
+    names = {Path(c[-1]).name: c for c in calls}
+    assert set(names) == {"size_position.png", "size_attitude.png", "altitude_position.png", "altitude_attitude.png"}
+    for name, (conditions, sweep, key, crlb_key, claim, ylabel, xlabel, title, path) in names.items():
+        what = name.removesuffix(".png").split("_")
+        assert sweep == what[0]
+        if what[1] == "position":
+            assert (key, crlb_key, claim) == ("pos_rmse_m", "crlb_pos_rms_m", 100.0) and "position" in ylabel
+        else:
+            assert (key, crlb_key, claim) == ("att_rmse_deg", "crlb_att_rms_deg", 1.0) and "attitude" in ylabel

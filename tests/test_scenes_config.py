@@ -111,6 +111,10 @@ def _study_copy(tmp_path, old, new):
                                             "kind, noise, pose, size_sweep, study"),
     ("radius_m = [50.0, 75.0, 100.0, 150.0, 200.0, 250.0]", "radius_m = 50.0",
      "[size_sweep.radius_m] expected a non-empty list of at most 1000 numbers > 0, got 50.0"),
+    # TOML's true is no number (Python's bool is an int): not 1 px, nor a crater of 1 m.
+    ("tilt_arc_px = 0.0", "tilt_arc_px = true", "[altitude_sweep.tilt_arc_px] expected a number >= 0, got True"),
+    ("radius_m = [50.0, 75.0, 100.0, 150.0, 200.0, 250.0]", "radius_m = [true, 75.0]",
+     "[size_sweep.radius_m] expected a non-empty list of at most 1000 numbers > 0, got (True, 75.0)"),
 ])
 def test_study_files_are_checked_like_scenes(tmp_path, old, new, message):
     path = _study_copy(tmp_path, old, new)
@@ -241,3 +245,41 @@ def test_nadir_attitude_and_image_sun_direction():
     # A sun in the east lights from image right (0 deg); in the north, from image top (-90 deg).
     assert image_sun_azimuth_deg(np.array([1.0, 0, 1]) / 2**0.5, K, R, t, np.zeros(3)) == pytest.approx(0, abs=1e-6)
     assert image_sun_azimuth_deg(np.array([0, 1.0, 1]) / 2**0.5, K, R, t, np.zeros(3)) == pytest.approx(-90, abs=1e-6)
+
+
+# --- mutation round C: sweeps, the camera's intrinsics and the inclusive bounds of the rules -----------------------
+
+
+def test_a_range_sweep_gives_num_values_from_start_to_stop_inclusive():
+    sun = parse_scene({"sun": {"elevation_deg": {"start": 10, "stop": 50, "num": 5},
+                               "azimuth_deg": {"start": 0, "stop": 90, "num": 1}}}).model.sun
+    assert sun.elevations() == [10.0, 20.0, 30.0, 40.0, 50.0]
+    assert sun.azimuths() == [0.0]  # one value: the start
+
+
+def test_a_range_sweep_of_no_values_is_refused():
+    with pytest.raises(SceneError, match=r"\[sun\.azimuth_deg\.num\]"):
+        parse_scene({"sun": {"azimuth_deg": {"start": 0, "stop": 90, "num": 0}}})
+
+
+def test_sun_elevations_of_exactly_plus_and_minus_90_are_in_range():
+    assert parse_scene({"sun": {"elevation_deg": [90, -90]}}).model.sun.elevations() == [90.0, -90.0]
+    with pytest.raises(SceneError, match=r"\[sun\.elevation_deg\] expected elevations in \[-90, 90\]"):
+        parse_scene({"sun": {"elevation_deg": [90.001]}})
+
+
+def test_an_altitude_range_may_be_a_single_altitude():
+    traj = parse_scene({"trajectory": {"kind": "random", "altitude_range_m": [2000, 2000]}}).model.trajectory
+    assert traj.altitude_range_m == (2000.0, 2000.0)
+    with pytest.raises(SceneError, match="low <= high"):
+        parse_scene({"trajectory": {"kind": "random", "altitude_range_m": [2001, 2000]}})
+
+
+def test_intrinsics_of_a_non_square_camera():
+    # fx from the horizontal field of view over the width, fy = fx (square pixels), centre at ((w-1)/2, (h-1)/2).
+    K = parse_scene({"camera": {"width": 640, "height": 480, "fov_deg": 60}}).model.camera.K()
+    fx = 320 / math.tan(math.radians(30))
+    np.testing.assert_allclose(K, [[fx, 0, 319.5], [0, fx, 239.5], [0, 0, 1]], rtol=1e-12)
+    K = parse_scene({"camera": {"width": 640, "height": 480, "fx": 500, "fy": 510, "cx": 300, "cy": 200}}
+                    ).model.camera.K()
+    np.testing.assert_array_equal(K, [[500, 0, 300], [0, 510, 200], [0, 0, 1]])

@@ -1,0 +1,174 @@
+"""The command line's argument types and checks, and the runner's bookkeeping, against their documented rules."""
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from craternav.scenes import cli
+from craternav.scenes.cli import main
+from craternav.scenes.runner import _remove_old_frames, run_scene
+
+
+@pytest.mark.parametrize("text", ["inf", "-inf", "nan", "-Infinity", "ten"])
+def test_finite_float_refuses_what_is_not_a_finite_number(text):
+    with pytest.raises(argparse.ArgumentTypeError, match="finite"):
+        cli._finite_float(text)
+
+
+def test_finite_float_takes_finite_numbers_of_either_sign():
+    assert cli._finite_float("-12.5") == -12.5 and cli._finite_float("1e300") == 1e300
+
+
+def test_output_folder_refuses_an_existing_file_and_takes_a_folder(tmp_path):
+    (tmp_path / "a_file").write_text("x")
+    with pytest.raises(argparse.ArgumentTypeError, match="expected a folder, got the file"):
+        cli._output_folder(str(tmp_path / "a_file"))
+    assert cli._output_folder(str(tmp_path)) == tmp_path
+    assert cli._output_folder(str(tmp_path / "new" / "deeper")) == tmp_path / "new" / "deeper"
+
+
+def test_an_output_is_refused_when_it_is_an_input_however_it_is_spelt(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "in.csv").write_text("x")
+    for out in ("in.csv", "./in.csv", str(tmp_path / "sub" / ".." / "in.csv")):
+        with pytest.raises(ValueError, match="one of this command's inputs"):
+            cli._not_inputs([out], tmp_path / "in.csv", None)
+    cli._not_inputs(["other.csv"], tmp_path / "in.csv", None)  # another name is fine
+
+
+def test_outputs_one_image_into_a_name_ending_in_a_separator_is_a_folder(tmp_path):
+    out = str(tmp_path / "new_folder") + "/"
+    assert cli._outputs([Path("x/img.png")], out, ".json") == [tmp_path / "new_folder" / "img.json"]
+    assert cli._outputs([Path("x/img.png")], str(tmp_path / "pose.json"), ".json") == [tmp_path / "pose.json"]
+
+
+def test_outputs_of_images_with_the_same_stem_are_refused(tmp_path):
+    with pytest.raises(ValueError, match="would overwrite that of"):
+        cli._outputs([Path("a/img.png"), Path("b/img.tif")], str(tmp_path / "o"), ".json")
+    assert cli._outputs([Path("a/one.png"), Path("b/two.png")], str(tmp_path / "o"), ".csv") == \
+        [tmp_path / "o" / "one.csv", tmp_path / "o" / "two.csv"]
+
+
+def _latlon_table(tmp_path, site=(10.0, 120.0)):
+    """Three craters: at the site, 30 km north of it and 100 km north (km along the Moon's surface)."""
+    r_km = 1737.4
+    lat0, lon0 = site
+    rows = ["id,lat,lon,diameter_km"]
+    for cid, north_km in ((1, 0.0), (2, 30.0), (3, 100.0)):
+        rows.append(f"{cid},{lat0 + math.degrees(north_km / r_km)},{lon0},2.0")
+    path = tmp_path / "latlon.csv"
+    path.write_text("\n".join(rows) + "\n")
+    return path
+
+
+def test_catalogue_checks_the_site_latitude_not_its_longitude_and_keeps_craters_within_km(tmp_path, capsys):
+    table, out = _latlon_table(tmp_path), tmp_path / "craters.csv"
+    code = main(["catalogue", str(table), "--site", "10", "120", "--body", "moon", "--within-km", "50",
+                 "--out", str(out)])
+    assert code == 0, capsys.readouterr().err
+    ids = [line.split(",")[0] for line in out.read_text().splitlines()[1:]]
+    assert sorted(ids) == ["1", "2"]  # 0 and 30 km within 50 km; 100 km not
+    capsys.readouterr()
+    assert main(["catalogue", str(table), "--site", "95", "120", "--body", "moon", "--within-km", "50",
+                 "--out", str(out)]) == 2
+    assert "--site: expected a latitude" in capsys.readouterr().err
+
+
+def test_catalogue_refuses_a_radius_beyond_sixty_degrees_of_arc(tmp_path, capsys):
+    table, out = _latlon_table(tmp_path), tmp_path / "craters.csv"
+    reach_km = 1737.4 * math.pi / 3  # 60 deg of arc on the Moon: 1819 km
+    assert main(["catalogue", str(table), "--site", "10", "120", "--body", "moon", "--within-km",
+                 f"{1.01 * reach_km}", "--out", str(out)]) == 2
+    assert "--within-km: expected at most 1819 km" in capsys.readouterr().err
+    assert not out.exists()
+
+
+class _Built(Exception):
+    pass
+
+
+def _navigate_prior(tmp_path, monkeypatch, prior: dict, extra=()):
+    """Run ``craternav navigate`` up to the pose prior it builds from ``prior`` (a JSON object); returns the
+    PosePrior's keyword arguments, or the command's exit status and error line where it refused the file."""
+    import craternav.nav.identify as identify
+
+    img = tmp_path / "img.png"
+    cv2.imwrite(str(img), np.full((64, 64), 100, np.uint8))
+    cat = tmp_path / "craters.csv"
+    cat.write_text("id,x,y,z,diameter,nx,ny,nz\n1,0,0,0,100,0,0,1\n2,500,0,0,100,0,0,1\n3,0,500,0,100,0,0,1\n")
+    (tmp_path / "prior.json").write_text(json.dumps(prior))
+    seen = {}
+
+    def fake(**kwargs):
+        seen.update(kwargs)
+        raise _Built
+
+    monkeypatch.setattr(identify, "PosePrior", fake)
+    try:
+        code = main(["navigate", str(img), "--catalogue", str(cat), "--fov-deg", "45", "--out",
+                     str(tmp_path / "pose.json"), "--prior", str(tmp_path / "prior.json"), *extra])
+    except _Built:
+        return seen
+    return code
+
+
+_R = np.diag([1.0, -1.0, -1.0]).tolist()
+
+
+def test_navigate_prior_without_covariance_takes_the_loop_sigmas_in_radians(tmp_path, monkeypatch):
+    kw = _navigate_prior(tmp_path, monkeypatch, {"R_cw": _R, "t_cw": [0, 0, 2000], "covariance": None})
+    assert isinstance(kw, dict), kw
+    assert kw["position_sigma_m"] == 50.0 and kw["attitude_sigma_rad"] == pytest.approx(math.radians(1.0))
+    np.testing.assert_array_equal(kw["t_cw"], [0, 0, 2000])
+    kw = _navigate_prior(tmp_path, monkeypatch, {"R_cw": _R, "t_cw": [0, 0, 2000]},
+                         ["--prior-position-sigma", "7", "--prior-attitude-sigma", "2"])
+    assert kw["position_sigma_m"] == 7.0 and kw["attitude_sigma_rad"] == pytest.approx(math.radians(2.0))
+
+
+def test_navigate_prior_that_holds_no_pose_is_named_as_such(tmp_path, monkeypatch, capsys):
+    code = _navigate_prior(tmp_path, monkeypatch, {"R_cw": None, "t_cw": None, "reason": "too few craters"})
+    assert code == 2
+    assert "holds no pose (too few craters)" in capsys.readouterr().err
+
+
+def test_remove_old_frames_removes_only_frame_files_and_temporaries(tmp_path):
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    names = ["000000.png", "000001.json", "000012.mask.png", "x.tmp", "000003_notes.txt", "1234567.png",
+             "notes.txt", "00001.png"]
+    for n in names:
+        (frames / n).write_text("x")
+    (frames / "000004.d").mkdir()  # a folder is never removed
+    _remove_old_frames(tmp_path)
+    assert sorted(p.name for p in frames.iterdir()) == sorted(["000003_notes.txt", "1234567.png", "notes.txt",
+                                                               "00001.png", "000004.d"])
+
+
+def test_tracking_scene_refuses_several_workers_before_any_work(tmp_path):
+    scene = tmp_path / "track.toml"
+    scene.write_text('name = "t"\n[nav]\nprior = "previous"\n')
+    with pytest.raises(ValueError, match="expected 1 worker and no scheduler, got 2 workers"):
+        run_scene(scene, tmp_path / "out", workers=2, progress=False)
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("n_failed, cut", [(50, False), (51, True)])
+def test_report_says_a_failure_list_is_cut_only_beyond_fifty(tmp_path, n_failed, cut):
+    from craternav.scenes.report import _NEEDED, write_report
+
+    (tmp_path / "summary.json").write_text(json.dumps({"scene": "s", "frames": n_failed}))
+    lines = [",".join(_NEEDED)]
+    for i in range(n_failed):
+        row = {k: "" for k in _NEEDED}
+        row.update(frame=str(i), status="no pose", pose_ok="False", altitude_m="2000", sun_azimuth_deg="90",
+                   sun_elevation_deg="30")
+        lines.append(",".join(row[k] for k in _NEEDED))
+    (tmp_path / "results.csv").write_text("\n".join(lines) + "\n")
+    page = write_report(tmp_path).read_text()
+    assert (f"the first 50 of {n_failed}." in page) is cut
+    assert page.count("<td>no pose</td>") == 50
