@@ -339,9 +339,9 @@ def _id(value):
 
 
 def write_results(out_dir: Path, rows: list[dict]) -> Path:
-    columns = ["frame", "status", "mode", "altitude_m", "sun_azimuth_deg", "sun_elevation_deg", "n_truth", "n_detected",
-               "recall", "precision", "centre_rms_px", "n_identified", "n_correct_ids", "median_crater_px",
-               "pose_ok",
+    columns = ["frame", "status", "mode", "altitude_m", "sun_azimuth_deg", "sun_elevation_deg", "n_truth",
+               "n_detected", "recall", "precision", "centre_rms_px", "n_identified", "n_correct_ids",
+               "median_crater_px", "pose_ok",
                "position_error_m", "position_error_pct_alt", "attitude_error_deg", "wrong_pose",
                "t_render_s", "t_detect_s", "t_identify_s", "t_total_s"]
     return write_csv(Path(out_dir) / "results.csv", sorted(rows, key=lambda r: r["frame"]), columns)
