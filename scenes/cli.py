@@ -408,25 +408,13 @@ def _json_matrix(path: Path, obj: dict, key: str, shape: tuple[int, ...]):
 def _pinhole_K(path: Path):
     """The intrinsic matrix ``K`` of a camera JSON: a pinhole camera's, ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]``
     with fx, fy > 0 (up to scale), or a ValueError naming the file and key."""
-    K = _json_matrix(path, _read_json_object(path), "K", (3, 3))
+    from .io import read_json_object
+
+    K = _json_matrix(path, read_json_object(path), "K", (3, 3))
     if not (K[2, 2] > 0 and K[0, 0] > 0 and K[1, 1] > 0 and K[1, 0] == K[2, 0] == K[2, 1] == 0):
         raise ValueError(f"{path}: key 'K': expected a pinhole camera's [[fx, s, cx], [0, fy, cy], [0, 0, 1]] "
                          f"with fx, fy > 0, got {K.tolist()}")
     return K / K[2, 2]
-
-
-def _read_json_object(path: Path) -> dict:
-    import json
-
-    try:
-        obj = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: not valid JSON ({exc})") from None
-    except UnicodeDecodeError as exc:  # a ValueError whose message names no file
-        raise ValueError(f"{path}: expected JSON text, got bytes that are not UTF-8 ({exc.reason})") from None
-    if not isinstance(obj, dict):
-        raise ValueError(f"{path}: expected a JSON object, got {type(obj).__name__}")
-    return obj
 
 
 def _cmd_navigate(args) -> int:
@@ -441,7 +429,7 @@ def _cmd_navigate(args) -> int:
     from craternav.nav.types import Camera
 
     from .config import NavSpec
-    from .io import write_json
+    from .io import read_json_object, write_json
 
     # Unset options take the loop's defaults, so that the command and a scene identify alike.
     loop = NavSpec()
@@ -459,7 +447,7 @@ def _cmd_navigate(args) -> int:
     K = None if args.camera is None else _pinhole_K(args.camera)
     prior = None
     if args.prior is not None:
-        obj = _read_json_object(args.prior)
+        obj = read_json_object(args.prior)
         if "R_cw" in obj and obj["R_cw"] is None:  # a POSE.json of an image that got none
             raise ValueError(f"{args.prior}: expected a pose prior, but it holds no pose ({obj.get('reason')})")
         R, t = _json_matrix(args.prior, obj, "R_cw", (3, 3)), _json_matrix(args.prior, obj, "t_cw", (3,))

@@ -13,11 +13,12 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-import json
 import math
 from pathlib import Path
 
 import numpy as np
+
+from .io import read_json
 
 __all__ = ["R_NADIR", "FrameSpec", "attitude_to_R_cw", "frame_specs", "frame_seed", "visible_craters", "frame_jsons",
            "read_frame_json"]
@@ -218,15 +219,7 @@ def read_frame_json(path: Path) -> dict:
     ValueError
         Naming the file, the key and what was expected.
     """
-    try:
-        meta = json.loads(path.read_bytes().decode())
-    except UnicodeDecodeError as exc:  # a ValueError, but its message names no file
-        raise ValueError(f"{path}: expected JSON text, got bytes that are not UTF-8 ({exc.reason} at byte "
-                         f"{exc.start})") from None
-    except (json.JSONDecodeError, RecursionError) as exc:
-        raise ValueError(f"{path}: not valid JSON ({exc})") from None
-    except OSError as exc:  # a folder of that name, or a file that cannot be read
-        raise ValueError(f"{path}: cannot read it ({exc.strerror or exc})") from None
+    meta = read_json(path)
     if not isinstance(meta, dict) or "image" not in meta:
         raise ValueError(f"{path}: expected the key 'image' (the frame's image file, relative to the JSON)")
     if not isinstance(meta["image"], str) or not (path.parent / meta["image"]).is_file():

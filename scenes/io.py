@@ -1,4 +1,5 @@
-"""Writing files whole or not at all: each writer fills a temporary name beside the target, then renames."""
+"""Writing files whole or not at all (each writer fills a temporary name beside the target, then renames), and
+reading JSON back with errors that name the file."""
 
 from __future__ import annotations
 
@@ -12,7 +13,8 @@ import numpy as np
 
 from craternav.nav.csvfile import atomic_file
 
-__all__ = ["atomic_write_bytes", "write_json", "write_npy", "write_csv", "to_jsonable"]
+__all__ = ["atomic_write_bytes", "write_json", "read_json", "read_json_object", "write_npy", "write_csv",
+           "to_jsonable"]
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
@@ -55,6 +57,28 @@ def to_jsonable(value):
 
 def write_json(path: str | Path, obj) -> Path:
     return atomic_write_bytes(path, (json.dumps(to_jsonable(obj), indent=1) + "\n").encode())
+
+
+def read_json(path: Path):
+    """The JSON value in ``path``; a ValueError naming the file where it cannot be read, is not UTF-8 text or is
+    not valid JSON (json's own errors name no file)."""
+    try:
+        return json.loads(path.read_bytes().decode())
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: expected JSON text, got bytes that are not UTF-8 ({exc.reason} at byte "
+                         f"{exc.start})") from None
+    except (json.JSONDecodeError, RecursionError) as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc})") from None
+    except OSError as exc:  # a folder of that name, or a file that cannot be read
+        raise ValueError(f"{path}: cannot read it ({exc.strerror or exc})") from None
+
+
+def read_json_object(path: Path) -> dict:
+    """:func:`read_json` of a file that must hold a JSON object."""
+    obj = read_json(path)
+    if not isinstance(obj, dict):
+        raise ValueError(f"{path}: expected a JSON object, got {type(obj).__name__}")
+    return obj
 
 
 def write_npy(path: str | Path, array: np.ndarray) -> Path:

@@ -6,14 +6,13 @@ import base64
 import csv
 import html
 import io
-import json
 import math
 from pathlib import Path
 
 import numpy as np
 
 from .frames import frame_jsons, read_frame_json
-from .io import atomic_write_bytes
+from .io import atomic_write_bytes, read_json_object
 
 __all__ = ["write_report", "read_results", "pose_rate_by"]
 
@@ -76,14 +75,7 @@ def read_results(path: Path) -> list[dict]:
 
 def _read_summary(path: Path) -> dict:
     """``summary.json``, checked for the kinds of the entries the report formats; ValueError naming the file."""
-    try:
-        summary = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: not valid JSON ({exc})") from None
-    except UnicodeDecodeError as exc:
-        raise ValueError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
-    if not isinstance(summary, dict):
-        raise ValueError(f"{path}: expected a JSON object, got {type(summary).__name__}")
+    summary = read_json_object(path)
     for key in ("all", "sun_elevation_15_60", "targets", "time_per_frame_s"):
         if not isinstance(summary.get(key, {}), dict):
             raise ValueError(f"{path}: {key}: expected an object, got {type(summary[key]).__name__}")
