@@ -1293,8 +1293,9 @@ def adapt_verifier(image, centres_xy, diameters, sun_azimuth_image_deg: float | 
     img, nodata = _prepared(image)
     if img is None:
         raise ValueError("image: expected an image with contrast, got an empty, constant or all no-data one")
-    if _too_large(params, img.shape):
-        raise ValueError(f"params: {_too_large(params, img.shape)}")
+    too_large = _too_large(params, img.shape)
+    if too_large:
+        raise ValueError(f"params: {too_large}")
     sun_az = _checked_azimuth(sun_azimuth_image_deg)
     sun_az = _estimate_sun(img, params, model, nodata) if sun_az is None else sun_az
     if sun_az is None:
