@@ -13,6 +13,7 @@ import trimesh
 
 from craternav.render import (Renderer, backproject_depth, crater_id_mask, mitsuba_camera_to_world, select_variant,
                                sun_direction)
+from plane_view import plane_depth
 
 # -- Test scenes ------------------------------------------------------------------------------------------------
 
@@ -617,13 +618,6 @@ def test_sun_integrator_agrees_with_stock_direct_integrator_and_directional_emit
 # -- Second-round checks: the crater mask's height limit, hole filling, vertex rays under a wide Sun ----------------
 
 
-def _plane_depth(K, R, t, z_plane, width, height):
-    """z-depth image of the horizontal plane z = z_plane (NaN where a pixel's ray does not reach it)."""
-    rays_w = homogeneous_pixels(width, height) @ np.linalg.inv(K).T @ R  # world directions with camera z = 1
-    s = (z_plane - (-R.T @ t)[2]) / rays_w[..., 2]
-    return np.where(s > 0, s, np.nan)
-
-
 def test_crater_id_mask_takes_points_within_a_radius_of_the_rim_plane_only():
     """crater_id_mask's definition: a surface point belongs to a crater when it lies within r of the axis through the
     rim centre along the normal, and within +-r of the rim plane along it. Seen from nadir and at a grazing 22 deg,
@@ -633,7 +627,7 @@ def test_crater_id_mask_takes_points_within_a_radius_of_the_rim_plane_only():
     for eye in ([5.0, -3.0, 200.0], [5.0, -203.0, 80.0]):
         R, t = look_at(eye, center, up=(0.0, 1.0, 0.0) if eye[2] == 200.0 else (0.0, 0.0, 1.0))
         for dz, near in [(0.95 * r, True), (-0.95 * r, True), (1.5 * r, False), (-1.5 * r, False)]:
-            depth = _plane_depth(K, R, t, dz, 64, 64)
+            depth = plane_depth(K, R, t, 64, 64, z_plane=dz)
             mask = crater_id_mask(depth, K, R, t, [3], [center], [[0.0, 0.0, 1.0]], [r])
             points = backproject_depth(depth, K, R, t)
             axial = np.hypot(points[..., 0] - center[0], points[..., 1] - center[1])

@@ -11,24 +11,15 @@ from craternav.scenes.config import MapSpec
 from craternav.scenes.frames import attitude_to_R_cw, visible_craters
 from craternav.scenes.io import atomic_write_bytes, write_json
 from craternav.scenes.pipeline import degrade_catalogue, match_ellipses
+from plane_view import plane_depth
 
 K = np.array([[1236.1, 0, 511.5], [0, 1236.1, 511.5], [0, 0, 1]])
-
-
-def _flat_depth(R, t, width=1024, height=1024):
-    """z-depth of the plane z = 0 seen by the camera (independent of the code under test)."""
-    u, v = np.meshgrid(np.arange(width), np.arange(height))
-    rays_c = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u, float)], -1)
-    rays_w = rays_c @ R          # R.T @ d for each ray
-    centre_w = -R.T @ t
-    s = -centre_w[2] / rays_w[..., 2]
-    return np.where(s > 0, s, np.nan).astype(np.float32)   # z-depth = s since rays_c has unit z
 
 
 def test_visible_craters_inside_frame_and_unoccluded():
     R = attitude_to_R_cw(0, 0, 0)
     t = -R @ np.array([0, 0, 2000.0])
-    depth = _flat_depth(R, t)
+    depth = plane_depth(K, R, t, 1024, 1024)
     centers = np.array([[0, 0, 0], [800, 0, 0], [100, 100, 0], [-200, 50, 0.0]])
     normals = np.tile([0, 0, 1.0], (4, 1))
     radii = np.array([50.0, 50.0, 5.0, 60.0])
@@ -63,7 +54,7 @@ def test_visible_craters_of_an_oblique_view_are_those_whose_whole_rim_is_in_the_
     each axis's own extent, as the rim's own points show it."""
     R = attitude_to_R_cw(40.0, 0.0, 15.0)
     t = -R @ np.array([0.0, 0.0, 2000.0])
-    depth = _flat_depth(R, t)
+    depth = plane_depth(K, R, t, 1024, 1024)
     axis_w, camera_w = R.T @ [0, 0, 1.0], np.array([0.0, 0.0, 2000.0])
     look = camera_w - axis_w * camera_w[2] / axis_w[2]        # where the optical axis meets the ground
     rng = np.random.default_rng(3)
@@ -88,7 +79,7 @@ def test_a_rim_barely_reaching_into_the_image_is_no_rim_cut_by_the_border():
     x_edge = -511.5 * m_per_px                                  # world x of the left border (u = 0)
     centers = np.array([[x_edge - r + 0.05 * r, 0, 0], [x_edge - r + 0.6 * r, 0, 0]])
     ids, _ = visible_craters(np.array([1, 2]), centers, np.tile([0, 0, 1.0], (2, 1)), np.full(2, r), K, R, t,
-                             1024, 1024, _flat_depth(R, t), whole_rim=False)
+                             1024, 1024, plane_depth(K, R, t, 1024, 1024), whole_rim=False)
     assert list(ids) == [2]
 
 
