@@ -16,17 +16,13 @@ References
 
 from __future__ import annotations
 
-import itertools
 import os
 import struct
 from pathlib import Path
 
 import numpy as np
 
-from craternav.nav.catalogue import id_column
-from craternav.nav.csvfile import numbers, read_rows
-
-from .frames import frame_jsons, read_frame_json
+from .frames import frame_jsons, read_drawn_rims, read_frame_json
 from .io import write_json
 
 __all__ = ["write_coco", "ellipse_polygon", "RIMS"]
@@ -72,18 +68,7 @@ def _rims(frame_json: Path, meta: dict, rims: str) -> list[tuple[object, list[fl
     path = frame_json.parent / name
     if not path.is_file():
         raise ValueError(f"{frame_json}: expected its drawn rims in {path.name}, which is missing; use --rims truth")
-    columns = ("x", "y", "a", "b", "theta")
-    rows = read_rows(path, ("id", *columns, "surviving"))
-    ellipses = numbers(path, rows, columns, finite=True, positive=("a", "b"))
-    for line, r, e in zip(itertools.count(2), rows, ellipses):  # lines as the file counts them, header first
-        for column, expected, ok in (("id", "an id", bool((r["id"] or "").strip())),
-                                     ("b", "a number <= a", e[3] <= e[2]),
-                                     ("surviving", "0 or 1", r["surviving"] in ("0", "1"))):
-            if not ok:
-                raise ValueError(f"{path}: row {line}, column {column}: expected {expected}, got {r[column]!r}")
-    # The ids as the catalogue reads them: all integers, or its text ids.
-    ids = id_column(rows, "id").tolist()
-    return [(i, e.tolist(), r["surviving"] == "1") for i, r, e in zip(ids, rows, ellipses)]
+    return read_drawn_rims(path)
 
 
 def write_coco(run_dir: str | Path, *, rims: str = "truth", min_diameter_px: float = 0.0,

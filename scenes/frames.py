@@ -1,5 +1,5 @@
 """The frames of a scene: each frame's camera pose, Sun and seed, and the truth that goes beside it (and its
-JSON read back, `read_frame_json`).
+JSON and drawn rims read back, `read_frame_json` and `read_drawn_rims`).
 
 Attitude convention (stated once, and used by every study): the reference attitude is nadir-looking with the
 image's up pointing north, i.e. camera x = east, camera y = south, camera z = down. ``attitude_deg = (roll,
@@ -18,10 +18,13 @@ from pathlib import Path
 
 import numpy as np
 
+from craternav.nav.catalogue import id_column
+from craternav.nav.csvfile import numbers, read_rows
+
 from .io import read_json
 
 __all__ = ["R_NADIR", "FrameSpec", "attitude_to_R_cw", "frame_specs", "frame_seed", "visible_craters", "frame_jsons",
-           "read_frame_json"]
+           "read_frame_json", "read_drawn_rims"]
 
 R_NADIR = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
 
@@ -244,6 +247,29 @@ def read_frame_json(path: Path) -> dict:
         i = meta["detections"].index(None)
         raise ValueError(f"{path}: detections[{i}]: expected {_ELLIPSE}, got {_shown(detections[i])}")
     return meta
+
+
+def read_drawn_rims(path: Path) -> list[tuple[object, list[float], bool]]:
+    """(crater id, ellipse, surviving) of each row of a frame's ``NNNNNN.drawn.csv`` (its JSON's ``craters_drawn``):
+    every rim drawn on the DEM in view.
+
+    Raises
+    ------
+    ValueError
+        Naming the file, the row, the column and what was expected.
+    """
+    columns = ("x", "y", "a", "b", "theta")
+    rows = read_rows(path, ("id", *columns, "surviving"))
+    ellipses = numbers(path, rows, columns, finite=True, positive=("a", "b"))
+    for line, r, e in zip(itertools.count(2), rows, ellipses):  # lines as the file counts them, header first
+        for column, expected, ok in (("id", "an id", bool((r["id"] or "").strip())),
+                                     ("b", "a number <= a", e[3] <= e[2]),
+                                     ("surviving", "0 or 1", r["surviving"] in ("0", "1"))):
+            if not ok:
+                raise ValueError(f"{path}: row {line}, column {column}: expected {expected}, got {r[column]!r}")
+    # The ids as the catalogue reads them: all integers, or its text ids.
+    ids = id_column(rows, "id").tolist()
+    return [(i, e.tolist(), r["surviving"] == "1") for i, r, e in zip(ids, rows, ellipses)]
 
 
 def _shown(value, limit: int = 80) -> str:

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .frames import frame_jsons, read_frame_json
+from .frames import frame_jsons, read_drawn_rims, read_frame_json
 from .io import atomic_write_bytes, read_json_object
 
 __all__ = ["write_report", "read_results", "pose_rate_by"]
@@ -187,12 +187,27 @@ def _stage_times(rows):
     return _png(fig)
 
 
-def _frame_overlay(out_dir: Path, frame_json: Path, min_diameter_px: float = 10.0) -> str:
-    """A frame with the true rims (green) and the detections (red) drawn over it, as inline PNG.
+#: The sample frames show rims of this diameter (px) and more: the size a run scores by default
+#: (``[nav] min_truth_diameter_px``); the thousands of smaller ones would hide the image.
+OVERLAY_MIN_DIAMETER_PX = 20.0
+#: The sample frames' colours (OpenCV's BGR): the frame truth, the rims drawn on the DEM that it leaves out (flagged
+#: obscured, or cut by the border: precision counts them too), and the detections on one of those rims or on none.
+OVERLAY_COLOURS = {"frame truth": (60, 200, 60), "other drawn rim": (0, 170, 255),
+                   "detection on a drawn rim": (230, 140, 40), "detection on none": (40, 40, 230)}
+OVERLAY_LEGEND = ("green: the frame truth (the catalogue's surviving rims in view); orange, thin: the other rims drawn "
+                  "on the DEM in view (flagged obscured, or cut by the border), which precision counts too; blue: "
+                  "detections on a drawn rim; red: detections on none")
 
-    Rims smaller than ``min_diameter_px`` are left out: drawn, the thousands of tiny ones hide the image.
+
+def _frame_overlay(out_dir: Path, frame_json: Path, min_diameter_px: float = OVERLAY_MIN_DIAMETER_PX) -> str:
+    """A frame with its rims and detections drawn over it, as inline PNG (colours: :data:`OVERLAY_LEGEND`).
+
+    Rims smaller than ``min_diameter_px`` are left out. A frame without its drawn rims (``craters_drawn``, from an
+    earlier version's render) shows the frame truth alone, and its detections matched to that.
     """
     import cv2
+
+    from .pipeline import match_ellipses
 
     meta = read_frame_json(frame_json)
     img = cv2.imread(str(frame_json.parent / meta["image"]), cv2.IMREAD_UNCHANGED)
@@ -202,20 +217,28 @@ def _frame_overlay(out_dir: Path, frame_json: Path, min_diameter_px: float = 10.
     lo, hi = np.percentile(img, [0.5, 99.5])
     rgb = cv2.cvtColor(np.clip((img - lo) / max(hi - lo, 1e-9) * 255, 0, 255).astype(np.uint8), cv2.COLOR_GRAY2BGR)
 
-    def draw(ellipse, color):
+    def draw(ellipse, color, width=2):
         x, y, a, b, th = ellipse
         # OpenCV takes 32-bit integer pixels: a rim that far out is nowhere near the frame anyway.
-        if max(abs(x), abs(y), a) > 1e6:
+        if max(abs(x), abs(y), a) > 1e6 or 2 * a < min_diameter_px:
             return
         cv2.ellipse(rgb, (int(round(x)), int(round(y))), (max(int(round(a)), 1), max(int(round(b)), 1)),
-                    float(np.degrees(th)), 0, 360, color, 2, cv2.LINE_AA)
+                    float(np.degrees(th)), 0, 360, color, width, cv2.LINE_AA)
 
+    name = meta.get("craters_drawn")
+    drawn_csv = frame_json.parent / name if isinstance(name, str) and name else None
+    drawn = read_drawn_rims(drawn_csv) if drawn_csv is not None and drawn_csv.is_file() else None
+    for _, ellipse, surviving in drawn or ():
+        if not surviving:
+            draw(ellipse, OVERLAY_COLOURS["other drawn rim"], 1)
     for c in meta["craters"]:
-        if 2 * c["ellipse"][2] >= min_diameter_px:
-            draw(c["ellipse"], (60, 200, 60))
-    for e in meta["detections"]:
-        if 2 * e[2] >= min_diameter_px:
-            draw(e, (40, 40, 230))
+        draw(c["ellipse"], OVERLAY_COLOURS["frame truth"])
+    found = np.array(meta["detections"], float).reshape(-1, 5)
+    rims = [e for _, e, _ in drawn] if drawn is not None else [c["ellipse"] for c in meta["craters"]]
+    on_rim = np.zeros(len(found), bool)
+    on_rim[match_ellipses(np.array(rims, float).reshape(-1, 5), found)[1]] = True
+    for e, ok in zip(found, on_rim):
+        draw(e, OVERLAY_COLOURS["detection on a drawn rim" if ok else "detection on none"])
     scale = 512 / max(rgb.shape[:2])
     small = cv2.resize(rgb, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA) if scale < 1 else rgb
     ok, buf = cv2.imencode(".png", small)
@@ -291,7 +314,7 @@ td,th{{border:1px solid #ccc;padding:3px 8px;text-align:right}} img{{margin:4px}
 wall time {wall} ({rate} frames/s); median seconds per frame: {html.escape(timing or 'n/a')}.</p>
 {_table(summary)}
 <h2>Pose rate, errors and detection</h2><div class="g">{''.join(f'<img src="data:image/png;base64,{p}">' for p in plots)}</div>
-<h2>Sample frames</h2><p>green: true rims of visible catalogue craters; red: detections.</p>
+<h2>Sample frames</h2><p>{OVERLAY_LEGEND} (rims of {OVERLAY_MIN_DIAMETER_PX:g} px and more).</p>
 <div class="g">{''.join(f'<figure><img src="data:image/png;base64,{b}"><figcaption>frame {s}</figcaption></figure>' for s, b in overlays if b)}</div>
 <h2>Frames without a pose</h2>{fails}
 </body></html>"""

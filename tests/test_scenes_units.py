@@ -537,6 +537,44 @@ def test_coco_and_report_take_a_whole_frame_with_text_ids_and_far_rims(tmp_path)
     assert [(a["crater_id"], a["ellipse"]) for a in drawn] == [(7, [40, 30, 12, 8, 0.3]), (8, [70, 10, 20, 6, -0.5])]
 
 
+def test_report_sample_frames_colour_each_rim_and_detection_by_what_it_is(tmp_path):
+    """The frame truth green; the other drawn rims (obscured, cut by the border) orange; a detection blue on a drawn
+    rim and red on none. Without its drawn rims a frame's detections are matched to the frame truth."""
+    import base64
+
+    import cv2
+
+    from craternav.scenes.report import OVERLAY_COLOURS, _frame_overlay
+
+    truth, obscured, nothing = [20.0, 20.0, 10.0, 9.0, 0.0], [58.0, 20.0, 11.0, 10.0, 0.0], [40.0, 48.0, 10.0, 10.0, 0.0]
+    drawn = "id,x,y,a,b,theta,surviving\n7,20,20,10,9,0,1\n8,58,20,11,10,0,0\n"
+
+    def colours(out, where):
+        png = base64.b64decode(_frame_overlay(out, out / "frames" / "000000.json"))
+        rgb = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR).astype(int)
+        names = list(OVERLAY_COLOURS)
+        palette = np.array([OVERLAY_COLOURS[n] for n in names])
+        # The colour nearest the brightest pixel about each rim's rightmost point (the line is 1-2 px wide).
+        got = []
+        for x, y, a, _, _ in where:
+            patch = rgb[int(y) - 1:int(y) + 2, int(x + a) - 1:int(x + a) + 2].reshape(-1, 3)
+            pixel = patch[np.argmax(patch.sum(axis=1))]
+            got.append(names[int(np.argmin(np.abs(palette - pixel).sum(axis=1)))])
+        return got
+
+    for name in "abc":
+        (tmp_path / name).mkdir()
+    out = _frame_run(tmp_path / "a", {"craters": [{"id": 7, "ellipse": truth}], "detections": [obscured, nothing]},
+                     drawn)
+    assert colours(out, [truth, obscured, nothing]) == ["frame truth", "detection on a drawn rim", "detection on none"]
+    out = _frame_run(tmp_path / "b", {"craters": [{"id": 7, "ellipse": truth}], "detections": [nothing]}, drawn)
+    assert colours(out, [obscured]) == ["other drawn rim"]
+    # An earlier render's frame has no drawn rims: the detection on the truth is on a rim, the other on none.
+    out = _frame_run(tmp_path / "c", {"craters": [{"id": 7, "ellipse": truth}], "detections": [truth, obscured],
+                                "craters_drawn": None})
+    assert colours(out, [truth, obscured]) == ["detection on a drawn rim", "detection on none"]
+
+
 @pytest.mark.parametrize("cell, match", [
     ("x=", r"row 2, column x: expected a number, got ''"),
     ("a=wide", r"row 2, column a: expected a number, got 'wide'"),
