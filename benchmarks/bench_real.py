@@ -29,6 +29,9 @@ adapts it to the imagery, two-fold in the same way (``nav.detect.adapt_verifier`
 measures the rim scale; the other half scored), and searches down to 12 px (:data:`ADAPTED`): what a user with
 one labelled image of a new kind of imagery gets. CNN detectors learn from such labels too.
 
+It also draws the tile's top-left quarter with the labels and the detections as shipped, coloured by that
+matching, into ``out/bench/real_mars_tile.jpg`` (README's figure).
+
 Run: .venv/bin/python benchmarks/bench_real.py
 """
 
@@ -142,6 +145,8 @@ def main():
             p, r, f1 = scores(as_xyd(det), truth, cut)
             cells.append(f"D >= {cut:.0f} px: P {p:.3f} R {r:.3f} F1 {f1:.3f}")
         print(f"  {name:<58s} {len(det):4d} det   " + "   ".join(cells))
+    print(f"  {write_figure(image, truth, estimated)}: the tile's top-left quarter, labels of D >= "
+          f"{SIZE_CUTS_PX[0]:.0f} px green, the detections as shipped blue where they match one and red where not")
     # The candidate budget is the whole image's and acts as a rank threshold (DetectorParams.max_candidates).
     density = frame_density_budget(image.shape)
     sweep = {n: scores(as_xyd(detect_craters(image, estimated.sun_azimuth_image_deg, max_candidates=n)), truth,
@@ -179,6 +184,26 @@ def main():
             pooled[cut] += counts(as_xyd(other), truth[~own], cut)
     _print_pooled(f"... verifier adapted two-fold, from 12 px ({np.mean(ms):.0f} ms)", pooled, found)
     print("  target (issue 5): F1 about 0.7 for D >= 10 px, as open CNN detectors (DOMAIN.md: 0.6-0.7; 0.77 for D >= 20)")
+
+
+def write_figure(image: np.ndarray, truth: np.ndarray, det) -> Path:
+    """``out/bench/real_mars_tile.jpg``: the tile's top-left quarter with the labels of D >= the smaller size cut
+    and the detections ``det``, coloured by PyCDA's matching (:func:`match`); returns its path."""
+    import cv2
+
+    matched_det, matched_label = match(as_xyd(det), truth)
+    rgb = cv2.cvtColor(np.clip(image, 0, 255).astype(np.uint8), cv2.COLOR_GRAY2BGR)
+    for (x, y, d), found in zip(truth, matched_label):
+        if d >= SIZE_CUTS_PX[0]:
+            cv2.circle(rgb, (round(x), round(y)), round(d / 2), (60, 200, 60), 2, cv2.LINE_AA)
+    for (x, y, a, b, theta), ok in zip(det.ellipses, matched_det):
+        cv2.ellipse(rgb, ((float(x), float(y)), (float(2 * a), float(2 * b)), float(np.degrees(theta))),
+                    (230, 140, 40) if ok else (40, 40, 230), 2, cv2.LINE_AA)
+    h, w = image.shape
+    path = DATA.parent / "bench" / "real_mars_tile.jpg"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), rgb[: h // 2, : w // 2], [cv2.IMWRITE_JPEG_QUALITY, 88])
+    return path
 
 
 def _print_pooled(name: str, pooled: dict, n_det: int) -> None:
