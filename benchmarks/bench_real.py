@@ -191,11 +191,10 @@ def write_figure(image: np.ndarray, truth: np.ndarray, det) -> Path:
     and the detections ``det``, coloured by PyCDA's matching (:func:`match`); returns its path."""
     import cv2
 
-    matched_det, matched_label = match(as_xyd(det), truth)
+    matched_det, _ = match(as_xyd(det), truth)
     rgb = cv2.cvtColor(np.clip(image, 0, 255).astype(np.uint8), cv2.COLOR_GRAY2BGR)
-    for (x, y, d), found in zip(truth, matched_label):
-        if d >= SIZE_CUTS_PX[0]:
-            cv2.circle(rgb, (round(x), round(y)), round(d / 2), (60, 200, 60), 2, cv2.LINE_AA)
+    for x, y, d in truth[truth[:, 2] >= SIZE_CUTS_PX[0]]:
+        cv2.circle(rgb, (round(x), round(y)), round(d / 2), (60, 200, 60), 2, cv2.LINE_AA)
     for (x, y, a, b, theta), ok in zip(det.ellipses, matched_det):
         cv2.ellipse(rgb, ((float(x), float(y)), (float(2 * a), float(2 * b)), float(np.degrees(theta))),
                     (230, 140, 40) if ok else (40, 40, 230), 2, cv2.LINE_AA)

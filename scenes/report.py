@@ -199,7 +199,7 @@ OVERLAY_LEGEND = ("green: the frame truth (the catalogue's surviving rims in vie
                   "detections on a drawn rim; red: detections on none")
 
 
-def _frame_overlay(out_dir: Path, frame_json: Path, min_diameter_px: float = OVERLAY_MIN_DIAMETER_PX) -> str:
+def _frame_overlay(frame_json: Path, min_diameter_px: float = OVERLAY_MIN_DIAMETER_PX) -> str:
     """A frame with its rims and detections drawn over it, as inline PNG (colours: :data:`OVERLAY_LEGEND`).
 
     Rims smaller than ``min_diameter_px`` are left out. A frame without its drawn rims (``craters_drawn``, from an
@@ -294,7 +294,7 @@ def write_report(out_dir: str | Path, *, sample_frames: int = 4) -> Path:
         plots.append(_lighting_grid(rows))
     picks = [frames[i] for i in np.linspace(0, len(frames) - 1, min(sample_frames, len(frames))).astype(int)] \
         if frames else []
-    overlays = [(p.stem, _frame_overlay(out_dir, p)) for p in picks]
+    overlays = [(p.stem, _frame_overlay(p)) for p in picks]
     failed = [r for r in rows if not r.get("pose_ok")]
     fail_rows = "".join(f"<tr><td>{int(r['frame'])}</td><td>{html.escape(str(r.get('status')))}</td></tr>"
                         for r in failed[:50])

@@ -550,7 +550,7 @@ def test_report_sample_frames_colour_each_rim_and_detection_by_what_it_is(tmp_pa
     drawn = "id,x,y,a,b,theta,surviving\n7,20,20,10,9,0,1\n8,58,20,11,10,0,0\n"
 
     def colours(out, where):
-        png = base64.b64decode(_frame_overlay(out, out / "frames" / "000000.json"))
+        png = base64.b64decode(_frame_overlay(out / "frames" / "000000.json"))
         rgb = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR).astype(int)
         names = list(OVERLAY_COLOURS)
         palette = np.array([OVERLAY_COLOURS[n] for n in names])
@@ -571,7 +571,7 @@ def test_report_sample_frames_colour_each_rim_and_detection_by_what_it_is(tmp_pa
     assert colours(out, [obscured]) == ["other drawn rim"]
     # An earlier render's frame has no drawn rims: the detection on the truth is on a rim, the other on none.
     out = _frame_run(tmp_path / "c", {"craters": [{"id": 7, "ellipse": truth}], "detections": [truth, obscured],
-                                "craters_drawn": None})
+                                      "craters_drawn": None})
     assert colours(out, [truth, obscured]) == ["detection on a drawn rim", "detection on none"]
 
 
