@@ -27,7 +27,8 @@ from craternav.nav.detect import detect_craters  # noqa: E402
 from craternav.nav.synthetic import synthetic_frame  # noqa: E402
 from craternav.nav.verifier import MODEL_PATH, default_verifier  # noqa: E402
 from test_detect import score  # noqa: E402
-from train_detect import main as train_main, match_gate, rendered_frames  # noqa: E402
+from craternav.scenes.pipeline import match_ellipses, match_gate  # noqa: E402
+from train_detect import main as train_main, rendered_frames  # noqa: E402
 
 #: Diameter bands (px) of the rendered frames' recall and precision.
 BANDS_PX = (20.0, 30.0, 45.0, 70.0, np.inf)
@@ -93,20 +94,6 @@ def main():
         rendered(Path(run))
 
 
-def _match(truth, found):
-    """The scenes room's rule (scenes.pipeline.match_ellipses): centre within 0.25 a (>= 2 px), a within
-    1.4x, one to one by least total centre distance."""
-    from scipy.optimize import linear_sum_assignment
-
-    if len(truth) == 0 or len(found) == 0:
-        return np.zeros(0, int), np.zeros(0, int)
-    d = np.hypot(truth[:, None, 0] - found[None, :, 0], truth[:, None, 1] - found[None, :, 1])
-    ok = match_gate(found, truth).T
-    i, j = linear_sum_assignment(np.where(ok, d, 1e9))
-    keep = ok[i, j]
-    return i[keep], j[keep]
-
-
 def rendered(run_dir: Path):
     """Score one rendered run (sun azimuth known): recall against the frame truth, precision against
     every drawn rim (not destroyed or erased), centre RMS and the centre sigmas' calibration."""
@@ -123,12 +110,12 @@ def rendered(run_dir: Path):
         name, img, az, truth, drawn = frame[:5]
         det, dt = _timed(lambda: detect_craters(img, az), repeats=1)
         e = det.ellipses
-        it, jf_ = _match(truth, e)
+        it, jf_ = match_ellipses(truth, e)
         big_t, big_f = 2 * truth[:, 2] >= 20, 2 * e[:, 2] >= 20
         mt, mf = np.isin(np.arange(len(truth)), it), np.isin(np.arange(len(e)), jf_)
         recs.append(mt[big_t].mean())
         precs.append(mf[big_f].mean())
-        _, ja = _match(drawn, e)
+        _, ja = match_ellipses(drawn, e)
         on_drawn = np.isin(np.arange(len(e)), ja)
         precs_all.append(on_drawn[big_f].mean())
         for k, v in false_rim_causes(e[big_f & ~on_drawn], frame).items():

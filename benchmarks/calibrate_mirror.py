@@ -24,7 +24,8 @@ import numpy as np
 
 from craternav.nav import detect
 from craternav.nav.detect import DetectorParams, candidate_ellipses, mirror_symmetry_shift
-from train_detect import match_gate, rendered_frames
+from craternav.scenes.pipeline import match_gate
+from train_detect import rendered_frames
 
 
 def cross_sun_errors(runs):

@@ -35,6 +35,7 @@ from craternav.nav.conics import project_crater_ellipses
 from craternav.nav.detect import (FEATURE_NAMES, DetectorParams, candidate_ellipses, corrected_rims,
                                   image_sun_azimuth_deg, read_image)
 from craternav.nav.synthetic import synthetic_frame
+from craternav.scenes.pipeline import match_gate
 from craternav.nav.verifier import (MODEL_PATH, Verifier, fit_log_variance, fit_logistic, fit_ridge, quadratic_terms,
                                     save_verifier, standardisation)
 
@@ -78,15 +79,6 @@ def rendered_frames(run_dir):
             drawn, obscured, destroyed = E[ok & live], flag["obscured"][ok & live], E[ok & ~live]
         yield RenderedFrame(Path(jf).stem, read_image(Path(jf).parent / meta["image"]), az, truth, drawn, obscured,
                             destroyed)
-
-
-def match_gate(found: np.ndarray, rims: np.ndarray, centre_frac=0.25, size_ratio=1.4) -> np.ndarray:
-    """(N_found, N_rims) booleans: the scenes room's matching gate (not one-to-one)."""
-    if len(found) == 0 or len(rims) == 0:
-        return np.zeros((len(found), len(rims)), bool)
-    d = np.hypot(found[:, None, 0] - rims[None, :, 0], found[:, None, 1] - rims[None, :, 1])
-    ratio = found[:, None, 2] / rims[None, :, 2]
-    return (d <= np.maximum(centre_frac * rims[None, :, 2], 2.0)) & (ratio < size_ratio) & (ratio > 1 / size_ratio)
 
 
 def size_targets(found: np.ndarray, rims: np.ndarray) -> np.ndarray:

@@ -19,8 +19,8 @@ from .config import Scene, load_scene
 from .frames import FrameSpec, visible_craters
 from .io import write_csv, write_json, write_npy
 
-__all__ = ["World", "prepare_terrain", "load_world", "render_frame", "navigate_frame", "score_frame",
-           "degrade_catalogue", "write_frame", "frame_paths"]
+__all__ = ["World", "prepare_terrain", "load_world", "render_frame", "navigate_frame", "score_frame", "match_gate",
+           "match_ellipses", "degrade_catalogue", "write_frame", "frame_paths"]
 
 # An accepted pose this far from the truth counts as a wrong pose: far outside what any verified pose's own
 # covariance allows at these altitudes, yet small enough to catch a twin solution or a mismatched crater set.
@@ -210,20 +210,31 @@ def navigate_frame(world: World, spec: FrameSpec, image: np.ndarray, sun_directi
             "t_detect_s": t1 - t0, "t_identify_s": t2 - t1}
 
 
+def match_gate(found: np.ndarray, rims: np.ndarray, *, centre_frac: float = 0.25,
+               size_ratio: float = 1.4) -> np.ndarray:
+    """(N_found, N_rims) booleans: which found ellipses may match which rims (not yet one to one).
+
+    A pair may match when the centres lie within ``centre_frac`` of the rim's semi-major axis (at least 2 px) and
+    the semi-major axes differ by less than the factor ``size_ratio``.
+    """
+    found, rims = np.asarray(found, float).reshape(-1, 5), np.asarray(rims, float).reshape(-1, 5)
+    d = np.hypot(found[:, None, 0] - rims[None, :, 0], found[:, None, 1] - rims[None, :, 1])
+    ratio = found[:, None, 2] / rims[None, :, 2]
+    return (d <= np.maximum(centre_frac * rims[None, :, 2], 2.0)) & (ratio < size_ratio) & (ratio > 1 / size_ratio)
+
+
 def match_ellipses(truth: np.ndarray, found: np.ndarray, *, centre_frac: float = 0.25, size_ratio: float = 1.4):
     """One-to-one matching of found ellipses to true ones: ``(i_truth, j_found)`` index arrays.
 
-    A pair may match when the centres lie within ``centre_frac`` of the true semi-major axis (at least 2 px) and
-    the semi-major axes differ by less than the factor ``size_ratio``; pairs are then assigned by least centre
-    distance (`scipy.optimize.linear_sum_assignment`).
+    The pairs that :func:`match_gate` allows are assigned by least centre distance
+    (`scipy.optimize.linear_sum_assignment`).
     """
     from scipy.optimize import linear_sum_assignment
 
     if len(truth) == 0 or len(found) == 0:
         return np.zeros(0, int), np.zeros(0, int)
     d = np.hypot(truth[:, None, 0] - found[None, :, 0], truth[:, None, 1] - found[None, :, 1])
-    ratio = found[None, :, 2] / truth[:, None, 2]
-    ok = (d <= np.maximum(centre_frac * truth[:, None, 2], 2.0)) & (ratio < size_ratio) & (ratio > 1 / size_ratio)
+    ok = match_gate(found, truth, centre_frac=centre_frac, size_ratio=size_ratio).T
     cost = np.where(ok, d, 1e9)
     i, j = linear_sum_assignment(cost)
     keep = ok[i, j]

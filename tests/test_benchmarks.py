@@ -1,0 +1,53 @@
+"""The benchmarks' own scoring: the rules by which `make bench` counts what it prints (it runs only there)."""
+
+import importlib
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+sys.path.insert(0, str(BENCHMARKS))
+
+
+@pytest.mark.parametrize("name", sorted(p.stem for p in BENCHMARKS.glob("*.py")))
+def test_every_benchmark_imports(name):
+    """A benchmark reads names from the suite and from the rooms: a rename there must not break `make bench`."""
+    assert callable(importlib.import_module(name).main)
+
+
+def test_real_tile_matching_is_pycda_rule_one_to_one_nearest_first():
+    from bench_real import counts, match, prf
+
+    labels = np.array([[100.0, 100.0, 20.0], [300.0, 300.0, 40.0], [500.0, 500.0, 12.0]])
+    found = np.array([[101.0, 100.0, 20.0],    # on label 0
+                      [104.0, 100.0, 22.0],    # also near label 0, but farther: one to one, so unmatched
+                      [300.0, 300.0 + 0.41 * 40, 40.0],  # 0.41 D' from label 1: beyond PyCDA's 0.4
+                      [700.0, 700.0, 8.0]])    # on nothing, below a 10 px cut
+    matched_found, matched_labels = match(found, labels)
+    assert matched_found.tolist() == [True, False, False, False]
+    assert matched_labels.tolist() == [True, False, False]
+    # Recall over the labels of D >= the cut; false positives among the detections of D >= the cut.
+    assert counts(found, labels, 10.0).tolist() == [1, 2, 2]
+    assert counts(found, labels, 15.0).tolist() == [1, 1, 2]
+    assert prf(1, 2, 2) == pytest.approx((1 / 3, 1 / 3, 1 / 3))
+    assert prf(0, 0, 0) == (0.0, 0.0, 0.0)
+
+
+def test_false_rims_are_told_apart_by_what_lies_under_them():
+    from bench_detect import false_rim_causes
+
+    drawn = np.array([[100.0, 100.0, 20.0, 20.0, 0.0], [300.0, 300.0, 20.0, 20.0, 0.0]])
+    frame = SimpleNamespace(drawn=drawn, drawn_obscured=np.array([True, False]),
+                            destroyed=np.array([[500.0, 500.0, 15.0, 15.0, 0.0]]))
+    false = np.array([[102.0, 100.0, 30.0, 30.0, 0.0],   # concentric with the obscured rim, 1.5 x its size
+                      [100.0, 110.0, 21.0, 21.0, 0.0],   # its size, half a radius off
+                      [300.0, 312.0, 40.0, 40.0, 0.0],   # off the surviving rim and twice its size: neither
+                      [301.0, 300.0, 10.0, 10.0, 0.0],   # concentric with it, half its size
+                      [501.0, 500.0, 15.0, 15.0, 0.0],   # on the destroyed crater's rim
+                      [800.0, 800.0, 15.0, 15.0, 0.0]])  # on nothing
+    assert false_rim_causes(false, frame) == {
+        "obscured rim, wrong size": 1, "obscured rim, off centre": 1, "surviving rim, wrong size": 1,
+        "surviving rim, off centre": 0, "destroyed or erased rim": 1, "no rim": 2}
