@@ -28,7 +28,11 @@ opposite sign at the rims. The default detector
    crest lies far outside its steepest wall), a shift of the centre along the sun (the two arcs' edges
    lie inside their crests by different amounts) and the centre's error variance, which raises the
    fit's sigmas where the rim departs from the shading model; rejects candidates below ``min_score``
-   or whose interior does not darken towards the Sun, and suppresses duplicates.
+   or whose interior does not darken towards the Sun, and suppresses duplicates,
+6. moves each detection's centre halfway towards the point about which its interior's shading is
+   point-antisymmetric (:func:`point_symmetry_shift`: to first order a bowl's shading is odd about its centre),
+   a measure of the centre from the bowl rather than its rim, where little of the interior lies in cast shadow
+   and the shading is near that linear model.
 
 The candidate budget (``max_candidates``) bounds the time. Blobs are ranked by their response over the square
 root of its local RMS (``rank_window``), so that faint craters on smooth ground are not crowded out by the
@@ -91,6 +95,7 @@ __all__ = [
     "rescale_rims",
     "frame_density_budget",
     "mirror_symmetry_shift",
+    "point_symmetry_shift",
     "FEATURE_NAMES",
     "read_image",
     "METHODS",
@@ -130,6 +135,24 @@ MIRROR_STEP = 0.04
 #: (benchmarks/calibrate_mirror.py; the verifier's centre variance later calibrates the final sigmas).
 MIRROR_SIGMA_FACTOR = 0.36
 FIT_CROSS_SUN_SIGMA_FACTOR = 2.67
+#: Point-symmetry centres (:func:`point_symmetry_shift`): the disk compared (fraction of the rim's radius), the
+#: samples across it, the search stages' steps (fractions of the radius, two shifts a side each), the brightness,
+#: as a fraction of the disk's median, below which a pixel is taken as cast shadow, and the semi-major axis (px) from
+#: which a rim is sampled on a coarser pyramid level (so that it spans 1-2 x this there).
+SYMMETRY_REACH = 0.9
+SYMMETRY_GRID = 13
+SYMMETRY_STEPS = (0.08, 0.03, 0.01)
+SYMMETRY_SHADOW = 0.4
+SYMMETRY_LEVEL_PX = 10.0
+#: Weight of the point-symmetry centre in each detection's centre: full below the first shadow fraction and the
+#: first even-to-odd ratio (:func:`point_symmetry_shift`), none above the second of either. Chosen on the rendered
+#: runs 5151, 6262, 7373 and 8484 (matched rims of 20 px and more) and the synthetic frames: the blend takes 10-20 %
+#: off the centre error of the rims with less than 15 % of their disk in shadow, at every size (weights 0.25 / 0.5 /
+#: 0.75: 0.5 best), and adds to it with more shadow; on the fresh, steep bowls of synthetic frames it adds to it too,
+#: and the ratio's ramp leaves them as they were (centre RMS 0.509 px against 0.503).
+POINT_SYMMETRY_WEIGHT = 0.5
+POINT_SYMMETRY_SHADOW = (0.15, 0.25)
+POINT_SYMMETRY_EVEN = (0.03, 0.1)
 # Hard gate before the verifier: the interior's shading must point to the Sun to within ~78 deg (cos > 0.2).
 # (A gate on the rim cover of each side, 0.15, cost 0.024 of the recall on rendered frames for 0.002 of
 # precision: the verifier weighs the two covers itself.)
@@ -195,6 +218,9 @@ class DetectorParams:
         every size on the full image.
     mirror_symmetry : bool
         Blend each centre across the sun with its mirror-symmetry estimate (:func:`mirror_symmetry_shift`).
+    point_symmetry : bool
+        Blend each detection's centre with the centre about which its interior's shading is point-antisymmetric
+        (:func:`point_symmetry_shift`), where little of it lies in shadow.
     """
 
     min_diameter_px: float = 16.0
@@ -208,6 +234,7 @@ class DetectorParams:
     rank_window: float | None = 24.0
     coarse_above_px: float | None = 96.0
     mirror_symmetry: bool = True
+    point_symmetry: bool = True
 
     def __post_init__(self):
         if not (math.isfinite(self.min_diameter_px) and self.min_diameter_px >= 4):
@@ -235,8 +262,9 @@ class DetectorParams:
                                                      and self.coarse_above_px >= 16 * COARSE_FACTOR):
             raise ValueError(f"coarse_above_px: expected None or a number >= {16 * COARSE_FACTOR}, "
                              f"got {self.coarse_above_px!r}")
-        if not isinstance(self.mirror_symmetry, (bool, np.bool_)):
-            raise ValueError(f"mirror_symmetry: expected True or False, got {self.mirror_symmetry!r}")
+        for name in ("mirror_symmetry", "point_symmetry"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ValueError(f"{name}: expected True or False, got {getattr(self, name)!r}")
 
 
 #: The image area (px) that the default candidate budget suits: one 1024 x 1024 frame.
@@ -613,12 +641,31 @@ def _detect_illumination(img, sun_az, params, model=None, nodata=None) -> Detect
     parts = [_enlarged(_verified(im, sun_az, p, *_fit_candidates(im, sun_az, p), model), f)
              for f, im, p in _passes(img, params)]
     det = _joined(parts, float(sun_az))
-    if len(parts) == 1:
+    if len(parts) > 1:
+        # A rim near the passes' boundary can be found by both.
+        order = np.argsort(-det.score, kind="stable")
+        det = det.subset(order[_greedy_nms(det.ellipses[order, :2], det.ellipses[order, 2],
+                                           centre_frac=NMS_CENTRE_FRACTION, size_ratio=NMS_SIZE_RATIO)])
+    return _point_symmetric(img, det) if params.point_symmetry else det
+
+
+def _ramp_down(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """1 up to ``lo``, 0 from ``hi``, linear between."""
+    return np.clip((hi - x) / (hi - lo), 0.0, 1.0)
+
+
+def _point_symmetric(img, det: Detections) -> Detections:
+    """The detections with each centre moved towards its point-symmetry centre (:func:`point_symmetry_shift`) by
+    :data:`POINT_SYMMETRY_WEIGHT`, less where the disk holds cast shadow (:data:`POINT_SYMMETRY_SHADOW`) or its
+    shading departs from the linear model (:data:`POINT_SYMMETRY_EVEN`). The sigmas stay the fit's: the verifier's
+    centre variance, learned before the blend, already covers the smaller errors after it."""
+    if len(det) == 0:
         return det
-    # A rim near the passes' boundary can be found by both.
-    order = np.argsort(-det.score, kind="stable")
-    return det.subset(order[_greedy_nms(det.ellipses[order, :2], det.ellipses[order, 2],
-                                        centre_frac=NMS_CENTRE_FRACTION, size_ratio=NMS_SIZE_RATIO)])
+    shift, shadow, even = point_symmetry_shift(img, det.ellipses)
+    weight = POINT_SYMMETRY_WEIGHT * _ramp_down(shadow, *POINT_SYMMETRY_SHADOW) * _ramp_down(even, *POINT_SYMMETRY_EVEN)
+    e = det.ellipses.copy()
+    e[:, :2] += weight[:, None] * shift
+    return Detections(e, det.sigma, det.score, det.sun_azimuth_image_deg)
 
 
 def _joined(parts, sun_az: float | None = None) -> Detections:
@@ -756,6 +803,114 @@ def mirror_symmetry_shift(image, ellipses, sun_azimuth_image_deg: float) -> tupl
     steps = np.sqrt(np.where(interior, 2.0 * cost[rows, k] / np.where(interior, curvature, 1.0), np.inf))
     sd = MIRROR_SIGMA_FACTOR * MIRROR_STEP * steps * np.linalg.norm(L_p, axis=1)
     return ((k - n_shift + frac) * MIRROR_STEP)[:, None] * L_p, sd
+
+
+def point_symmetry_shift(image, ellipses) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Image shift (px) of each rim's centre onto the centre about which its interior's shading is point-antisymmetric,
+    with the fraction of the interior in cast shadow and how far the shading departs from that model.
+
+    To first order in the slopes, a surface lit from a distant Sun shades as ``I = I0 + k (grad h . s)`` [1]_. Inside
+    a rotationally symmetric bowl ``grad h`` is odd about the centre ``c``, so every pair of points mirrored through
+    it sums to the same ``I(c + p) + I(c - p) = 2 I0``, whatever the Sun's azimuth. The variance of those sums over the
+    disk (``SYMMETRY_REACH`` of the rim, in the rim's own frame, ``SYMMETRY_GRID`` samples across) is therefore least
+    at the centre; it is searched over shifts in stages (``SYMMETRY_STEPS``, five a side) and refined parabolically.
+    The sums move with the centre only where the slope is not linear in the radius (a paraboloid's pairs sum to a
+    constant about any point); a crater's slope rises from its floor and falls to 0 at its rim. This measures the
+    centre along the sun as well as across it, and from the bowl's shading rather than from its rim.
+
+    Cast shadows are not linear shading: the pairs with a pixel darker than ``SYMMETRY_SHADOW`` x the disk's median
+    are left out, and the fraction of such pixels is returned to weigh the estimate by. So is the variance of the
+    pairs' sums at the centre over that of their differences, the shading's even part over its odd part: a median
+    0.03 for the degraded bowls of rendered frames, 0.1-0.2 for the fresh, steep bowls of synthetic ones, whose
+    shading is far from linear. Each rim is sampled on the pyramid level where its semi-major axis is 1-2 x
+    ``SYMMETRY_LEVEL_PX``, smoothed by 1 px there.
+
+    Parameters
+    ----------
+    image : ndarray, shape (H, W), float32
+        The image.
+    ellipses : ndarray, shape (N, 5)
+        Rims ``(x, y, a, b, theta)`` (px, rad).
+
+    Returns
+    -------
+    shift : ndarray, shape (N, 2)
+        ``(du, dv)`` that moves each centre onto its point-symmetry centre (0 where too little of the disk is lit).
+    shadow : ndarray, shape (N,)
+        Fraction of each disk's pixels in shadow.
+    even : ndarray, shape (N,)
+        The even part's variance over the odd part's at the centre found (inf where too little of the disk is lit).
+
+    References
+    ----------
+    .. [1] A. P. Pentland, "Linear shape from shading", IJCV 4(2):153-162, 1990 (shading linear in the slopes).
+    """
+    e = np.asarray(ellipses, dtype=float).reshape(-1, 5)
+    shift, shadow, even = np.zeros((len(e), 2)), np.zeros(len(e)), np.zeros(len(e))
+    if len(e) == 0:
+        return shift, shadow, even
+    u = np.linspace(-SYMMETRY_REACH, SYMMETRY_REACH, SYMMETRY_GRID)
+    U, V = np.meshgrid(u, u)
+    # One of each mirrored pair: the half disk v > 0, and u > 0 on its diameter.
+    half = (U**2 + V**2 <= SYMMETRY_REACH**2) & ((V > 0) | ((V == 0) & (U > 0)))
+    Z = np.stack([U[half], V[half]], -1)
+    ct, st = np.cos(e[:, 4]), np.sin(e[:, 4])
+    # L maps the unit circle onto the ellipse: x = centre + L z.
+    L = np.stack([np.stack([ct * e[:, 2], -st * e[:, 3]], -1), np.stack([st * e[:, 2], ct * e[:, 3]], -1)], -2)
+    levels = np.clip(np.floor(np.log2(np.maximum(e[:, 2], 1.0) / SYMMETRY_LEVEL_PX)), 0, None).astype(int)
+    pyramid = [cv2.GaussianBlur(np.asarray(image, dtype=np.float32), (0, 0), 1.0)]
+    while len(pyramid) <= levels.max() and min(pyramid[-1].shape) >= 16:
+        pyramid.append(cv2.GaussianBlur(cv2.pyrDown(pyramid[-1]), (0, 0), 1.0))
+    levels = np.minimum(levels, len(pyramid) - 1)
+    k = np.arange(-2, 3)
+    grid = np.stack(np.meshgrid(k, k), -1).reshape(-1, 2).astype(float)  # (25, 2): u fastest
+    for level in np.unique(levels):
+        rows = np.flatnonzero(levels == level)
+        img = pyramid[level]
+        Lf = L[rows] / 2.0**level
+        c = e[rows, :2] / 2.0**level
+        P = np.einsum("nij,mj->nmi", Lf, Z)  # (n, M, 2) offsets of the half disk's points (px at this level)
+        disk = _sample(img, c[:, None, 0] + np.concatenate([P[..., 0], -P[..., 0]], 1),
+                       c[:, None, 1] + np.concatenate([P[..., 1], -P[..., 1]], 1))
+        dark = SYMMETRY_SHADOW * np.median(disk, axis=1)
+        shadow[rows] = np.mean(disk < dark[:, None], axis=1)
+        found = np.zeros((len(rows), 2))
+        P32 = P.astype(np.float32)
+        for step in SYMMETRY_STEPS:
+            trial = found[:, None, :] + step * grid[None]  # (n, 25, 2) in the rim's frame
+            centre = (c[:, None, :] + np.einsum("nij,nkj->nki", Lf, trial)).astype(np.float32)
+            plus = _sample(img, centre[:, :, None, 0] + P32[:, None, :, 0], centre[:, :, None, 1] + P32[:, None, :, 1])
+            minus = _sample(img, centre[:, :, None, 0] - P32[:, None, :, 0], centre[:, :, None, 1] - P32[:, None, :, 1])
+            lit = ((plus > dark[:, None, None]) & (minus > dark[:, None, None])).astype(np.float32)
+            n_lit = np.maximum(lit.sum(axis=2), 1.0)
+            pair = plus + minus
+            pair *= lit
+            mean = pair.sum(axis=2) / n_lit
+            cost = np.einsum("nkm,nkm->nk", pair, pair) / n_lit - mean * mean
+            cost = np.where(n_lit > 0.25 * len(Z), cost, np.inf)
+            best = np.argmin(cost, axis=1)
+            found = trial[np.arange(len(rows)), best]
+        # Parabolic refinement on the last stage's grid, along each axis through the least cost.
+        C = cost.reshape(len(rows), 5, 5)  # [v, u]
+        iv, iu = np.divmod(best, 5)
+        n = np.arange(len(rows))
+        for axis, i in enumerate((iu, iv)):
+            i1 = np.clip(i, 1, 3)
+            left, mid, right = (C[n, iv, i1 + d] if axis == 0 else C[n, i1 + d, iu] for d in (-1, 0, 1))
+            finite = np.isfinite(left) & np.isfinite(mid) & np.isfinite(right)
+            left, mid, right = (np.where(finite, v, 0.0) for v in (left, mid, right))
+            curvature = left - 2 * mid + right
+            ok = (i == i1) & finite & (curvature > 0)
+            vertex = 0.5 * (left - right) / np.where(ok, curvature, 1.0)
+            found[:, axis] += SYMMETRY_STEPS[-1] * np.where(ok, vertex, 0.0)
+        # How far the shading departs from the model: the even part's variance (the least cost) over the odd part's.
+        odd = (plus - minus)[n, best] * lit[n, best]
+        odd_mean = odd.sum(axis=1) / n_lit[n, best]
+        odd_var = (odd * odd).sum(axis=1) / n_lit[n, best] - odd_mean * odd_mean
+        lit_enough = np.isfinite(cost[n, best])
+        even[rows] = np.where(lit_enough, cost[n, best] / np.maximum(odd_var, 1e-12), np.inf)
+        shift[rows] = np.where(lit_enough[:, None], np.einsum("nij,nj->ni", L[rows], found), 0.0)
+    return shift, shadow, even
 
 
 #: Radii, as fractions of the fitted rim's, of the rim-evidence profile among the verification features.

@@ -14,6 +14,7 @@ from craternav.nav.detect import (
     estimate_sun_azimuth_image_deg,
     image_sun_azimuth_deg,
     mirror_symmetry_shift,
+    point_symmetry_shift,
     rescale_rims,
     rim_scale_from_labels,
 )
@@ -392,8 +393,12 @@ def test_candidates_features_and_verifier_agree_with_detect(frames):
     assert np.any(np.hypot(*move.T) > 0.05)
     np.testing.assert_array_equal(e2[:, 4], e[:, 4])
     assert np.all(sig2[:, :2] >= sig[:, :2] - 1e-12)  # the learned error only adds to the fit's
-    # Every detection is a verified, corrected candidate.
-    det = detect_craters(fr.image, fr.sun_azimuth_image_deg)
+    # Every detection is a verified, corrected candidate (before the point-symmetry blend, which moves centres only).
+    det = detect_craters(fr.image, fr.sun_azimuth_image_deg, point_symmetry=False)
+    blended = detect_craters(fr.image, fr.sun_azimuth_image_deg)
+    np.testing.assert_array_equal(blended.ellipses[:, 2:], det.ellipses[:, 2:])
+    np.testing.assert_array_equal(blended.sigma, det.sigma)
+    assert np.any(blended.ellipses[:, :2] != det.ellipses[:, :2])
     d = np.hypot(det.ellipses[:, None, 0] - e2[None, :, 0], det.ellipses[:, None, 1] - e2[None, :, 1])
     j = np.argmin(d, axis=1)
     assert np.allclose(d[np.arange(len(det)), j], 0) and np.all(p[j] >= DetectorParams().min_score)
@@ -457,6 +462,55 @@ def test_mirror_symmetry_shift_finds_the_axis_across_the_sun(ellipse, sun_local)
     shift, _ = mirror_symmetry_shift(img, along[None], az)
     assert np.hypot(*shift[0]) < 0.3
     assert mirror_symmetry_shift(img, np.zeros((0, 5)), az)[0].shape == (0, 2)
+
+
+def _lambert_bowl(size, centre, radius, depth, sun_azimuth_deg, sun_elevation_deg, shadow_side=False):
+    """A bowl ``h = -depth (1 - r^2 / R^2)^2`` on flat ground under Lambert's law, without cast shadows (and with the
+    half of its interior towards the Sun black, as a deep bowl's shadow, where ``shadow_side``). Its slope rises from
+    the floor and falls to 0 at the rim, as a crater's does (a paraboloid's grows linearly: point_symmetry_shift's
+    docstring)."""
+    v, u = np.mgrid[:size, :size].astype(float)
+    du, dv = u - centre[0], v - centre[1]
+    q = (du**2 + dv**2) / radius**2
+    inside = q < 1
+    k = np.where(inside, 4 * depth / radius**2 * (1 - q), 0.0)  # dh/du = k du, dh/dv = k dv
+    hx, hy = k * du, k * dv
+    az, el = math.radians(sun_azimuth_deg), math.radians(sun_elevation_deg)
+    s = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+    img = np.maximum((-hx * s[0] - hy * s[1] + s[2]) / np.sqrt(1 + hx**2 + hy**2), 0.0)
+    if shadow_side:
+        img[inside & (du * s[0] + dv * s[1] > 0)] = 0.0
+    return img.astype(np.float32)
+
+
+@pytest.mark.parametrize("sun_az", [0.0, 130.0, -70.0])
+def test_point_symmetry_shift_finds_a_bowls_centre_along_and_across_the_sun(sun_az):
+    """Linear shading is odd about a bowl's centre: from a centre 4-6 px off in any direction, the shift brings it
+    back, its even part is small, and no pixel is shadow."""
+    truth = np.array([100.0, 96.0, 30.0, 30.0, 0.0])
+    img = _lambert_bowl(200, truth[:2], 30.0, 3.0, sun_az, 45.0)
+    moved = np.repeat(truth[None], 3, axis=0)
+    moved[:, :2] += [[5.0, -4.0], [-6.0, 0.0], [0.0, 4.5]]
+    shift, shadow, even = point_symmetry_shift(img, moved)
+    np.testing.assert_allclose(moved[:, :2] + shift, np.repeat(truth[None, :2], 3, axis=0), atol=0.3)
+    assert np.all(shadow == 0) and np.all(even < 0.03)
+    assert [a.shape for a in point_symmetry_shift(img, np.zeros((0, 5)))] == [(0, 2), (0,), (0,)]
+
+
+def test_point_symmetry_blend_moves_a_lit_bowls_centre_halfway_and_leaves_a_shadowed_one():
+    from craternav.nav.detect import _point_symmetric
+
+    truth = np.array([100.0, 96.0, 30.0, 30.0, 0.0])
+    moved = truth + [4.0, -3.0, 0.0, 0.0, 0.0]
+    det = Detections(moved[None], np.ones((1, 5)), np.ones(1), 30.0)
+    lit = _point_symmetric(_lambert_bowl(200, truth[:2], 30.0, 3.0, 30.0, 45.0), det)
+    np.testing.assert_allclose(lit.ellipses[0, :2], moved[:2] + 0.5 * (truth[:2] - moved[:2]), atol=0.2)
+    np.testing.assert_array_equal(lit.ellipses[0, 2:], moved[2:])
+    img = _lambert_bowl(200, truth[:2], 30.0, 3.0, 30.0, 45.0, shadow_side=True)
+    assert point_symmetry_shift(img, moved[None])[1][0] > 0.25
+    np.testing.assert_array_equal(_point_symmetric(img, det).ellipses, det.ellipses)
+    with pytest.raises(ValueError, match="point_symmetry"):
+        DetectorParams(point_symmetry=1)
 
 
 def test_verifier_fit_separates_and_round_trips(tmp_path):
