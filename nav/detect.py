@@ -29,10 +29,10 @@ opposite sign at the rims. The default detector
    lie inside their crests by different amounts) and the centre's error variance, which raises the
    fit's sigmas where the rim departs from the shading model; rejects candidates below ``min_score``
    or whose interior does not darken towards the Sun, and suppresses duplicates,
-6. moves each detection's centre halfway towards the point about which its interior's shading is
-   point-antisymmetric (:func:`point_symmetry_shift`: to first order a bowl's shading is odd about its centre),
-   a measure of the centre from the bowl rather than its rim, where little of the interior lies in cast shadow
-   and the shading is near that linear model.
+6. blends each detection's centre with the point about which its interior's shading is point-antisymmetric
+   (:func:`point_symmetry_shift`: to first order a bowl's shading is odd about its centre), a measure of the
+   centre from the bowl rather than its rim, by inverse variance, where little of the interior lies in cast
+   shadow.
 
 The candidate budget (``max_candidates``) bounds the time. Blobs are ranked by their response over the square
 root of its local RMS (``rank_window``), so that faint craters on smooth ground are not crowded out by the
@@ -144,15 +144,16 @@ SYMMETRY_GRID = 13
 SYMMETRY_STEPS = (0.08, 0.03, 0.01)
 SYMMETRY_SHADOW = 0.4
 SYMMETRY_LEVEL_PX = 10.0
-#: Weight of the point-symmetry centre in each detection's centre: full below the first shadow fraction and the
-#: first even-to-odd ratio (:func:`point_symmetry_shift`), none above the second of either. Chosen on the rendered
-#: runs 5151, 6262, 7373 and 8484 (matched rims of 20 px and more) and the synthetic frames: the blend takes 10-20 %
-#: off the centre error of the rims with less than 15 % of their disk in shadow, at every size (weights 0.25 / 0.5 /
-#: 0.75: 0.5 best), and adds to it with more shadow; on the fresh, steep bowls of synthetic frames it adds to it too,
-#: and the ratio's ramp leaves them as they were (centre RMS 0.509 px against 0.503).
-POINT_SYMMETRY_WEIGHT = 0.5
+#: The point-symmetry centre's error variance, ``POINT_SYMMETRY_VARIANCE x a^2 x even`` (a the semi-major axis, even
+#: the shading's even-to-odd ratio of :func:`point_symmetry_shift`), against which each detection's centre variance
+#: weighs it; none where the shadow fraction reaches the second of POINT_SYMMETRY_SHADOW, all of that from the first.
+#: Fitted on the verifier's training runs 5151 and 6262 (matched rims of 20 px and more: centre RMS 1.03 -> 0.92 and
+#: 1.28 -> 1.09 px; factors 0.01 / 0.03 / 0.05 / 0.07: 0.03 best); on the held-out runs 7373 and 8484 1.32 -> 1.21
+#: and 1.55 -> 1.29 px, on the synthetic frames' fresh, steep bowls (even parts of 0.1-0.2) 0.66 -> 0.63 px. A fixed
+#: weight does worse (0.5, gated by the even part: 0.94, 1.15, 1.23, 1.35, 0.66 px), and so does a variance from the
+#: cost's curvature. With more shadow the estimate adds to the error.
+POINT_SYMMETRY_VARIANCE = 0.03
 POINT_SYMMETRY_SHADOW = (0.15, 0.25)
-POINT_SYMMETRY_EVEN = (0.03, 0.1)
 # Hard gate before the verifier: the interior's shading must point to the Sun to within ~78 deg (cos > 0.2).
 # (A gate on the rim cover of each side, 0.15, cost 0.024 of the recall on rendered frames for 0.002 of
 # precision: the verifier weighs the two covers itself.)
@@ -655,14 +656,16 @@ def _ramp_down(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
 
 
 def _point_symmetric(img, det: Detections) -> Detections:
-    """The detections with each centre moved towards its point-symmetry centre (:func:`point_symmetry_shift`) by
-    :data:`POINT_SYMMETRY_WEIGHT`, less where the disk holds cast shadow (:data:`POINT_SYMMETRY_SHADOW`) or its
-    shading departs from the linear model (:data:`POINT_SYMMETRY_EVEN`). The sigmas stay the fit's: the verifier's
-    centre variance, learned before the blend, already covers the smaller errors after it."""
+    """The detections with each centre blended with its point-symmetry centre (:func:`point_symmetry_shift`) by
+    inverse variance (:data:`POINT_SYMMETRY_VARIANCE`), less where the disk holds cast shadow
+    (:data:`POINT_SYMMETRY_SHADOW`). The sigmas stay as they were: the verifier's centre variance, learned before the
+    blend, covers the smaller errors after it (the variance model weighs, it is not calibrated)."""
     if len(det) == 0:
         return det
     shift, shadow, even = point_symmetry_shift(img, det.ellipses)
-    weight = POINT_SYMMETRY_WEIGHT * _ramp_down(shadow, *POINT_SYMMETRY_SHADOW) * _ramp_down(even, *POINT_SYMMETRY_EVEN)
+    var_fit = 0.5 * (det.sigma[:, 0] ** 2 + det.sigma[:, 1] ** 2)
+    var_symmetry = POINT_SYMMETRY_VARIANCE * det.ellipses[:, 2] ** 2 * even
+    weight = _ramp_down(shadow, *POINT_SYMMETRY_SHADOW) * var_fit / np.maximum(var_fit + var_symmetry, 1e-12)
     e = det.ellipses.copy()
     e[:, :2] += weight[:, None] * shift
     return Detections(e, det.sigma, det.score, det.sun_azimuth_image_deg)

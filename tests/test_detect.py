@@ -497,18 +497,29 @@ def test_point_symmetry_shift_finds_a_bowls_centre_along_and_across_the_sun(sun_
     assert [a.shape for a in point_symmetry_shift(img, np.zeros((0, 5)))] == [(0, 2), (0,), (0,)]
 
 
-def test_point_symmetry_blend_moves_a_lit_bowls_centre_halfway_and_leaves_a_shadowed_one():
+def test_point_symmetry_blend_weighs_by_the_fits_sigma_and_leaves_a_shadowed_bowl():
+    """Inverse variance: a loose fit (sigma 1 px) moves nearly onto the bowl's centre, a tight one (0.02 px) barely;
+    the rest of each rim stays. A bowl half in shadow keeps its fitted centre."""
     from craternav.nav.detect import _point_symmetric
 
     truth = np.array([100.0, 96.0, 30.0, 30.0, 0.0])
     moved = truth + [4.0, -3.0, 0.0, 0.0, 0.0]
+    img = _lambert_bowl(200, truth[:2], 30.0, 3.0, 30.0, 45.0)
+    off = np.hypot(*(moved[:2] - truth[:2]))
+    for sigma, most in ((1.0, 0.15), (0.02, None)):
+        det = Detections(moved[None], np.full((1, 5), sigma), np.ones(1), 30.0)
+        out = _point_symmetric(img, det)
+        left = np.hypot(*(out.ellipses[0, :2] - truth[:2]))
+        if most is not None:
+            assert left < most * off
+        else:
+            assert 0.7 * off < left < off
+        np.testing.assert_array_equal(out.ellipses[0, 2:], moved[2:])
+        np.testing.assert_array_equal(out.sigma, det.sigma)
+    shadowed = _lambert_bowl(200, truth[:2], 30.0, 3.0, 30.0, 45.0, shadow_side=True)
+    assert point_symmetry_shift(shadowed, moved[None])[1][0] > 0.25
     det = Detections(moved[None], np.ones((1, 5)), np.ones(1), 30.0)
-    lit = _point_symmetric(_lambert_bowl(200, truth[:2], 30.0, 3.0, 30.0, 45.0), det)
-    np.testing.assert_allclose(lit.ellipses[0, :2], moved[:2] + 0.5 * (truth[:2] - moved[:2]), atol=0.2)
-    np.testing.assert_array_equal(lit.ellipses[0, 2:], moved[2:])
-    img = _lambert_bowl(200, truth[:2], 30.0, 3.0, 30.0, 45.0, shadow_side=True)
-    assert point_symmetry_shift(img, moved[None])[1][0] > 0.25
-    np.testing.assert_array_equal(_point_symmetric(img, det).ellipses, det.ellipses)
+    np.testing.assert_array_equal(_point_symmetric(shadowed, det).ellipses, det.ellipses)
     with pytest.raises(ValueError, match="point_symmetry"):
         DetectorParams(point_symmetry=1)
 
