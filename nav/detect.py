@@ -147,11 +147,11 @@ SYMMETRY_LEVEL_PX = 10.0
 #: The point-symmetry centre's error variance, ``POINT_SYMMETRY_VARIANCE x a^2 x even`` (a the semi-major axis, even
 #: the shading's even-to-odd ratio of :func:`point_symmetry_shift`), against which each detection's centre variance
 #: weighs it; none where the shadow fraction reaches the second of POINT_SYMMETRY_SHADOW, all of that from the first.
-#: Fitted on the verifier's training runs 5151 and 6262 (matched rims of 20 px and more: centre RMS 1.03 -> 0.92 and
-#: 1.28 -> 1.09 px; factors 0.01 / 0.03 / 0.05 / 0.07: 0.03 best); on the held-out runs 7373 and 8484 1.32 -> 1.21
-#: and 1.55 -> 1.29 px, on the synthetic frames' fresh, steep bowls (even parts of 0.1-0.2) 0.66 -> 0.63 px. A fixed
-#: weight does worse (0.5, gated by the even part: 0.94, 1.15, 1.23, 1.35, 0.66 px), and so does a variance from the
-#: cost's curvature. With more shadow the estimate adds to the error.
+#: Fitted on the verifier's training runs 5151 and 6262 (the same matched rims of 20 px and more before and after:
+#: centre RMS 1.03 -> 0.92 and 1.28 -> 1.09 px; factors 0.01 / 0.03 / 0.05 / 0.07: 0.03 best); on the held-out runs
+#: 7373 and 8484 1.32 -> 1.21 and 1.55 -> 1.29 px, on the synthetic frames' fresh, steep bowls (even parts of 0.1-0.2)
+#: 0.66 -> 0.63 px. A fixed weight does worse on the same five (0.5, gated by the even part: 0.94, 1.15, 1.23, 1.35,
+#: 0.66 px), and so does a variance from the cost's curvature. With more shadow the estimate adds to the error.
 POINT_SYMMETRY_VARIANCE = 0.03
 POINT_SYMMETRY_SHADOW = (0.15, 0.25)
 # Hard gate before the verifier: the interior's shading must point to the Sun to within ~78 deg (cos > 0.2).
@@ -816,7 +816,8 @@ def point_symmetry_shift(image, ellipses) -> tuple[np.ndarray, np.ndarray, np.nd
     a rotationally symmetric bowl ``grad h`` is odd about the centre ``c``, so every pair of points mirrored through
     it sums to the same ``I(c + p) + I(c - p) = 2 I0``, whatever the Sun's azimuth. The variance of those sums over the
     disk (``SYMMETRY_REACH`` of the rim, in the rim's own frame, ``SYMMETRY_GRID`` samples across) is therefore least
-    at the centre; it is searched over shifts in stages (``SYMMETRY_STEPS``, five a side) and refined parabolically.
+    at the centre; it is searched over shifts in stages (``SYMMETRY_STEPS``, a 5 x 5 grid each) and refined
+    parabolically.
     The sums move with the centre only where the slope is not linear in the radius (a paraboloid's pairs sum to a
     constant about any point); a crater's slope rises from its floor and falls to 0 at its rim. This measures the
     centre along the sun as well as across it, and from the bowl's shading rather than from its rim.
