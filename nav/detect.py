@@ -662,7 +662,7 @@ def _point_symmetric(img, det: Detections) -> Detections:
     blend, covers the smaller errors after it (the variance model weighs, it is not calibrated)."""
     if len(det) == 0:
         return det
-    shift, shadow, even = point_symmetry_shift(img, det.ellipses)
+    shift, shadow, even = point_symmetry_shift(img, det.ellipses, max_shadow=POINT_SYMMETRY_SHADOW[1])
     var_fit = 0.5 * (det.sigma[:, 0] ** 2 + det.sigma[:, 1] ** 2)
     var_symmetry = POINT_SYMMETRY_VARIANCE * det.ellipses[:, 2] ** 2 * even
     weight = _ramp_down(shadow, *POINT_SYMMETRY_SHADOW) * var_fit / np.maximum(var_fit + var_symmetry, 1e-12)
@@ -808,7 +808,7 @@ def mirror_symmetry_shift(image, ellipses, sun_azimuth_image_deg: float) -> tupl
     return ((k - n_shift + frac) * MIRROR_STEP)[:, None] * L_p, sd
 
 
-def point_symmetry_shift(image, ellipses) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def point_symmetry_shift(image, ellipses, max_shadow: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Image shift (px) of each rim's centre onto the centre about which its interior's shading is point-antisymmetric,
     with the fraction of the interior in cast shadow and how far the shading departs from that model.
 
@@ -835,6 +835,9 @@ def point_symmetry_shift(image, ellipses) -> tuple[np.ndarray, np.ndarray, np.nd
         The image.
     ellipses : ndarray, shape (N, 5)
         Rims ``(x, y, a, b, theta)`` (px, rad).
+    max_shadow : float
+        Rims with more of their disk in shadow are not searched (shift 0, even part inf): the detector does not use
+        them, and the search is most of the cost.
 
     Returns
     -------
@@ -878,6 +881,11 @@ def point_symmetry_shift(image, ellipses) -> tuple[np.ndarray, np.ndarray, np.nd
                        c[:, None, 1] + np.concatenate([P[..., 1], -P[..., 1]], 1))
         dark = SYMMETRY_SHADOW * np.median(disk, axis=1)
         shadow[rows] = np.mean(disk < dark[:, None], axis=1)
+        even[rows] = np.inf
+        searched = shadow[rows] <= max_shadow
+        rows, Lf, c, P, dark = rows[searched], Lf[searched], c[searched], P[searched], dark[searched]
+        if len(rows) == 0:
+            continue
         found = np.zeros((len(rows), 2))
         P32 = P.astype(np.float32)
         for step in SYMMETRY_STEPS:

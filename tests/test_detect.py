@@ -518,6 +518,9 @@ def test_point_symmetry_blend_weighs_by_the_fits_sigma_and_leaves_a_shadowed_bow
         np.testing.assert_array_equal(out.sigma, det.sigma)
     shadowed = _lambert_bowl(200, truth[:2], 30.0, 3.0, 30.0, 45.0, shadow_side=True)
     assert point_symmetry_shift(shadowed, moved[None])[1][0] > 0.25
+    # Beyond max_shadow a rim is not searched.
+    shift, shadow, even = point_symmetry_shift(shadowed, np.stack([moved, moved]), max_shadow=0.2)
+    assert np.all(shift == 0) and np.all(np.isinf(even)) and np.all(shadow > 0.25)
     det = Detections(moved[None], np.ones((1, 5)), np.ones(1), 30.0)
     np.testing.assert_array_equal(_point_symmetric(shadowed, det).ellipses, det.ellipses)
     with pytest.raises(ValueError, match="point_symmetry"):
