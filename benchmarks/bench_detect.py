@@ -27,8 +27,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from craternav.nav.detect import detect_craters  # noqa: E402
 from craternav.nav.synthetic import synthetic_frame  # noqa: E402
 from craternav.nav.verifier import MODEL_PATH, default_verifier  # noqa: E402
-from test_detect import score  # noqa: E402
 from craternav.scenes.pipeline import match_ellipses, match_gate  # noqa: E402
+from test_detect import score  # noqa: E402
 from train_detect import main as train_main, rendered_frames  # noqa: E402
 
 #: Diameter bands (px) of the rendered frames' recall and precision.

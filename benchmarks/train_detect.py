@@ -35,9 +35,9 @@ from craternav.nav.conics import project_crater_ellipses
 from craternav.nav.detect import (FEATURE_NAMES, DetectorParams, candidate_ellipses, corrected_rims,
                                   image_sun_azimuth_deg, read_image)
 from craternav.nav.synthetic import synthetic_frame
-from craternav.scenes.pipeline import match_gate
 from craternav.nav.verifier import (MODEL_PATH, Verifier, fit_log_variance, fit_logistic, fit_ridge, quadratic_terms,
                                     save_verifier, standardisation)
+from craternav.scenes.pipeline import match_gate
 
 # Candidates below this diameter (px) are left out: the targets score rims of 20 px and more.
 TRAIN_MIN_DIAMETER_PX = 16.0
