@@ -218,7 +218,16 @@ def match_gate(found: np.ndarray, rims: np.ndarray, *, centre_frac: float = 0.25
     the semi-major axes differ by less than the factor ``size_ratio``.
     """
     found, rims = np.asarray(found, float).reshape(-1, 5), np.asarray(rims, float).reshape(-1, 5)
-    d = np.hypot(found[:, None, 0] - rims[None, :, 0], found[:, None, 1] - rims[None, :, 1])
+    return _gate(_centre_distances(found, rims), found, rims, centre_frac, size_ratio)
+
+
+def _centre_distances(found: np.ndarray, rims: np.ndarray) -> np.ndarray:
+    """(N_found, N_rims) distances between the ellipses' centres."""
+    return np.hypot(found[:, None, 0] - rims[None, :, 0], found[:, None, 1] - rims[None, :, 1])
+
+
+def _gate(d, found, rims, centre_frac: float, size_ratio: float) -> np.ndarray:
+    """:func:`match_gate` from the centre distances ``d`` (N_found, N_rims), which matching needs too."""
     ratio = found[:, None, 2] / rims[None, :, 2]
     return (d <= np.maximum(centre_frac * rims[None, :, 2], 2.0)) & (ratio < size_ratio) & (ratio > 1 / size_ratio)
 
@@ -233,9 +242,9 @@ def match_ellipses(truth: np.ndarray, found: np.ndarray, *, centre_frac: float =
 
     if len(truth) == 0 or len(found) == 0:
         return np.zeros(0, int), np.zeros(0, int)
-    d = np.hypot(truth[:, None, 0] - found[None, :, 0], truth[:, None, 1] - found[None, :, 1])
-    ok = match_gate(found, truth, centre_frac=centre_frac, size_ratio=size_ratio).T
-    cost = np.where(ok, d, 1e9)
+    d = _centre_distances(found, truth)
+    ok = _gate(d, found, truth, centre_frac, size_ratio).T
+    cost = np.where(ok, d.T, 1e9)
     i, j = linear_sum_assignment(cost)
     keep = ok[i, j]
     return i[keep], j[keep]
