@@ -736,6 +736,12 @@ def _verified(img, sun_az, params, e, sig, feats, model=None) -> Detections:
     return Detections(e[keep], sig[keep], score[keep], float(sun_az))
 
 
+def _circle_to_ellipse(e: np.ndarray) -> np.ndarray:
+    """(N, 2, 2) linear parts L of the maps from the unit circle onto the rims ``e`` (N, 5): x = centre + L z."""
+    ct, st = np.cos(e[:, 4]), np.sin(e[:, 4])
+    return np.stack([np.stack([ct * e[:, 2], -st * e[:, 3]], -1), np.stack([st * e[:, 2], ct * e[:, 3]], -1)], -2)
+
+
 def mirror_symmetry_shift(image, ellipses, sun_azimuth_image_deg: float) -> tuple[np.ndarray, np.ndarray]:
     """Image shift (px) of each rim's centre, across the sun, onto its interior's axis of mirror symmetry.
 
@@ -774,9 +780,7 @@ def mirror_symmetry_shift(image, ellipses, sun_azimuth_image_deg: float) -> tupl
     if len(e) == 0:
         return np.zeros((0, 2)), np.zeros(0)
     az = math.radians(sun_azimuth_image_deg)
-    ct, st = np.cos(e[:, 4]), np.sin(e[:, 4])
-    # L maps the unit circle onto the ellipse: x = centre + L z.
-    L = np.stack([np.stack([ct * e[:, 2], -st * e[:, 3]], -1), np.stack([st * e[:, 2], ct * e[:, 3]], -1)], -2)
+    L = _circle_to_ellipse(e)
     s_z = np.linalg.solve(L, np.broadcast_to([math.cos(az), math.sin(az)], (len(e), 2))[..., None])[..., 0]
     s_z /= np.linalg.norm(s_z, axis=1, keepdims=True)
     L_s = np.einsum("nij,nj->ni", L, s_z)
@@ -861,9 +865,7 @@ def point_symmetry_shift(image, ellipses, max_shadow: float = 1.0) -> tuple[np.n
     # One of each mirrored pair: the half disk v > 0, and u > 0 on its diameter.
     half = (U**2 + V**2 <= SYMMETRY_REACH**2) & ((V > 0) | ((V == 0) & (U > 0)))
     Z = np.stack([U[half], V[half]], -1)
-    ct, st = np.cos(e[:, 4]), np.sin(e[:, 4])
-    # L maps the unit circle onto the ellipse: x = centre + L z.
-    L = np.stack([np.stack([ct * e[:, 2], -st * e[:, 3]], -1), np.stack([st * e[:, 2], ct * e[:, 3]], -1)], -2)
+    L = _circle_to_ellipse(e)
     levels = np.clip(np.floor(np.log2(np.maximum(e[:, 2], 1.0) / SYMMETRY_LEVEL_PX)), 0, None).astype(int)
     pyramid = [cv2.GaussianBlur(np.asarray(image, dtype=np.float32), (0, 0), 1.0)]
     while len(pyramid) <= levels.max() and min(pyramid[-1].shape) >= 16:
