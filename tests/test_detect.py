@@ -2,6 +2,7 @@
 
 import math
 import os
+import re
 
 import numpy as np
 import pytest
@@ -263,6 +264,16 @@ def test_bad_parameters_raise():
     assert whole == DetectorParams() and type(whole.max_candidates) is int and type(whole.n_rays) is int
 
 
+@pytest.mark.parametrize("field, value", [
+    ("max_diameter_px", 10.0), ("min_score", 1.5), ("min_axis_ratio", 0.0), ("response_threshold", 0.0),
+    ("smoothing_px", 6.0), ("n_rays", 8), ("n_rays", 32.5), ("max_candidates", 0), ("rank_window", 2.0),
+    ("rank_window", float("inf"))])
+def test_each_bad_parameter_is_named(field, value):
+    """Every out-of-range detector parameter is refused with its own name and the value it got."""
+    with pytest.raises(ValueError, match=rf"^{field}: expected .*, got {re.escape(repr(value))}$"):
+        DetectorParams(**{field: value})
+
+
 def test_unreadable_files_raise_a_clear_error(tmp_path):
     with pytest.raises(ValueError, match="existing"):
         read_image(tmp_path / "missing.png")
@@ -355,6 +366,19 @@ def test_detections_validate_their_arrays():
         Detections(np.zeros((2, 5)) + [1, 1, 2, 1, 0], np.zeros((3, 5)), np.zeros(2))
     with pytest.raises(ValueError, match="a >= b"):
         Detections(np.array([[1.0, 1, 1, 2, 0]]), np.zeros((1, 5)), np.zeros(1))
+    with pytest.raises(ValueError, match="finite"):
+        Detections(np.array([[1.0, np.nan, 2, 1, 0]]), np.zeros((1, 5)), np.zeros(1))
+    with pytest.raises(ValueError, match="non-negative"):
+        Detections(np.array([[1.0, 1, 2, 1, 0]]), -np.ones((1, 5)), np.zeros(1))
+    with pytest.raises(ValueError, match="sun_azimuth_image_deg"):
+        Detections(np.array([[1.0, 1, 2, 1, 0]]), np.zeros((1, 5)), np.zeros(1), float("inf"))
+
+
+def test_detections_csv_with_an_impossible_rim_names_the_file(tmp_path):
+    p = tmp_path / "zero.csv"
+    p.write_text("x,y,a,b,theta\n1,2,3,0,0\n")
+    with pytest.raises(ValueError, match=r"zero\.csv: ellipses: expected semi-axes a >= b > 0"):
+        read_detections_csv(p)
 
 
 def test_read_image_is_exported_where_the_cli_imports_it():

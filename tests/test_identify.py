@@ -1,5 +1,6 @@
 """Crater identification: lost in space, with a prior, under noise and false detections; never a wrong pose."""
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -448,6 +449,26 @@ def test_bad_input_raises(index):
         identify(det, index, K, descriptor_shape_weight=1.5)
     with pytest.raises(ValueError, match="catalogue"):
         CatalogueIndex(Catalogue(np.arange(2), np.zeros((2, 3)), np.tile([0, 0, 1.0], (2, 1)), np.ones(2)))
+
+
+@pytest.mark.parametrize("field, value", [
+    ("max_hypotheses", 0), ("max_refine_craters", 2.5), ("alpha", 1.0), ("chance_alpha", 0.0),
+    ("gate_px", -1.0), ("max_attitude_sigma_deg", float("nan")), ("nndr", 0.0), ("image_size", (1024,)),
+    ("image_size", (0, 1024))])
+def test_each_bad_identification_parameter_is_named(field, value):
+    """Every out-of-range identification parameter is refused with its own name and the value it got."""
+    with pytest.raises(ValueError, match=rf"^{field}: expected .*, got {re.escape(repr(value))}$"):
+        IdentifyParams(**{field: value})
+
+
+@pytest.mark.parametrize("kw, message", [
+    ({"neighbours": 1}, "neighbours: expected an integer >= 2, got 1"),
+    ({"min_size_ratio": 1.5}, r"min_size_ratio: expected a value in \(0, 1\], got 1.5")])
+def test_bad_index_parameters_are_named(index, kw, message):
+    with pytest.raises(ValueError, match=message):
+        CatalogueIndex(index.catalogue, **kw)
+    with pytest.raises(ValueError, match="catalogue: expected a Catalogue, got list"):
+        CatalogueIndex([1, 2, 3])
 
 
 def test_pose_prior_from_sigmas(index):
