@@ -8,7 +8,8 @@ sun elevations 15-60 deg, azimuths all round, nadir and tilted views. Scored for
 ``terrain/craters_all.csv``), are scored with the scenes room's matching rule against the frame truth,
 and their precision also against every drawn rim that is not destroyed or erased (the frame truth leaves
 out rims flagged "obscured"); the false rims are counted by what lies under them (:func:`false_rim_causes`), and
-the time per frame is also given without the point-symmetry centres (``DetectorParams.point_symmetry``).
+the centre RMS and the time per frame are also given without the two refinements of the centres, from the bowl's
+point symmetry and from the learned centre model (``DetectorParams.point_symmetry``, ``learned_centres``).
 With ``CRATERNAV_TRAIN_FRAMES`` (rendered runs, never the scored ones) the shipped verifier
 nav/detect_verifier.npz is retrained first (benchmarks/train_detect.py).
 """
@@ -103,15 +104,19 @@ def rendered(run_dir: Path):
         print(f"no rendered frames under {run_dir} (run `make run` or set CRATERNAV_FRAMES)")
         return
     print(f"rendered frames in {run_dir} (D >= 20 px, sun azimuth known):")
-    recs, precs, precs_all, errs, zs, ms, ms_plain = [], [], [], [], [], [], []
+    recs, precs, precs_all, errs, zs, ms, ms_plain, errs_plain = [], [], [], [], [], [], [], []
     # Counts per diameter band: true rims, those found; detections, those on a drawn rim.
     bands = np.zeros((4, len(BANDS_PX) - 1), int)
     causes = dict.fromkeys(FALSE_RIM_CAUSES, 0)
     for frame in frames:
         name, img, az, truth, drawn = frame[:5]
         det, dt = _timed(lambda: detect_craters(img, az), repeats=1)
-        # What the point-symmetry centres cost, timed beside the rest on the same machine at the same moment.
-        ms_plain.append(_timed(lambda: detect_craters(img, az, point_symmetry=False), repeats=1)[1])
+        # What the centres' refinements cost and give, timed beside the rest on the same machine at the same moment.
+        plain, dt_plain = _timed(lambda: detect_craters(img, az, point_symmetry=False, learned_centres=False),
+                                 repeats=1)
+        ms_plain.append(dt_plain)
+        ip, jp = match_ellipses(truth, plain.ellipses)
+        errs_plain.append(np.hypot(*(plain.ellipses[jp, :2] - truth[ip, :2]).T)[2 * truth[ip, 2] >= 20])
         e = det.ellipses
         it, jf_ = match_ellipses(truth, e)
         big_t, big_f = 2 * truth[:, 2] >= 20, 2 * e[:, 2] >= 20
@@ -136,8 +141,9 @@ def rendered(run_dir: Path):
     rms = [np.sqrt(np.mean(err[band_of == k] ** 2)) if np.any(band_of == k) else np.nan for k in range(len(BANDS_PX) - 1)]
     print(f"  mean: recall {np.mean(recs):.3f}, precision against the frame truth {np.mean(precs):.3f} (it leaves out "
           f"the rims flagged obscured; against all drawn rims {np.mean(precs_all):.3f}), "
-          f"centre RMS {np.sqrt(np.mean(err ** 2)):.2f} px, centre error / sigma RMS {np.sqrt(np.mean(z ** 2)):.2f} "
-          f"(1 = calibrated), {np.median(ms):.0f} ms/frame ({np.median(ms_plain):.0f} without the point-symmetry centres)")
+          f"centre RMS {np.sqrt(np.mean(err ** 2)):.3f} px, centre error / sigma RMS {np.sqrt(np.mean(z ** 2)):.2f} "
+          f"(1 = calibrated), {np.median(ms):.0f} ms/frame; without the point-symmetry and learned centres: centre "
+          f"RMS {np.sqrt(np.mean(np.concatenate(errs_plain) ** 2)):.3f} px, {np.median(ms_plain):.0f} ms/frame")
     print("  by rim diameter (px): " + ", ".join(
         f"{lo:.0f}-{hi:.0f}: recall {t_found / max(t_all, 1):.2f} of {t_all}, precision {d_ok / max(d_all, 1):.2f} of "
         f"{d_all}, centre RMS {r:.2f} px"

@@ -32,7 +32,11 @@ opposite sign at the rims. The default detector
 6. blends each detection's centre with the point about which its interior's shading is point-antisymmetric
    (:func:`point_symmetry_shift`: to first order a bowl's shading is odd about its centre), a measure of the
    centre from the bowl rather than its rim, by inverse variance, where little of the interior lies in cast
-   shadow.
+   shadow,
+7. moves each centre by the offset that a learned model predicts from the rim's image patch, read in the rim's own
+   frame along the sun (:func:`centre_inputs`; ``nav.verifier.CentreModel``, trained on rendered frames by
+   ``benchmarks/train_centres.py``): overprinted, degraded rims leave each crater an offset of its own that the
+   shading's symmetries do not see.
 
 The candidate budget (``max_candidates``) bounds the time. Blobs are ranked by their response over the square
 root of its local RMS (``rank_window``), so that faint craters on smooth ground are not crowded out by the
@@ -68,6 +72,7 @@ import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from functools import lru_cache
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -79,7 +84,7 @@ from .ellipse_fit import (canonical, conics_to_ellipses, ellipse_radius, fit_con
                           peak_offsets, radial_residuals)
 from .imageio import as_gray_float, read_image
 from .types import wrap_angle
-from .verifier import Verifier, default_verifier, load_verifier, recalibrated
+from .verifier import CentreModel, Verifier, default_centre_model, default_verifier, load_verifier, recalibrated
 
 __all__ = [
     "Detections",
@@ -96,6 +101,8 @@ __all__ = [
     "frame_density_budget",
     "mirror_symmetry_shift",
     "point_symmetry_shift",
+    "centre_inputs",
+    "CentreInputs",
     "FEATURE_NAMES",
     "read_image",
     "METHODS",
@@ -154,6 +161,16 @@ SYMMETRY_LEVEL_PX = 10.0
 #: 0.66 px), and so does a variance from the cost's curvature. With more shadow the estimate adds to the error.
 POINT_SYMMETRY_VARIANCE = 0.03
 POINT_SYMMETRY_SHADOW = (0.15, 0.25)
+#: The learned centres' patch (:func:`centre_inputs`): samples across it, its reach in rim radii, and the least
+#: spacing (px) of its samples on the pyramid level it is read from.
+CENTRE_GRID = 16
+CENTRE_REACH = 1.2
+CENTRE_SPACING_PX = 1.5
+#: The scalar inputs of :func:`centre_inputs`, and their signs in the rim's mirror image about the sun axis.
+CENTRE_SCALARS = ("log_a", "ellipticity", "ellipticity_cos", "ellipticity_sin", "score_logit", "log_sigma")
+CENTRE_SCALARS_MIRRORED = np.array([1.0, 1.0, 1.0, -1.0, 1.0, 1.0])
+#: Bound on a learned centre offset, in the rim frame's units: the largest of the training targets.
+CENTRE_MAX_OFFSET = 0.3
 # Hard gate before the verifier: the interior's shading must point to the Sun to within ~78 deg (cos > 0.2).
 # (A gate on the rim cover of each side, 0.15, cost 0.024 of the recall on rendered frames for 0.002 of
 # precision: the verifier weighs the two covers itself.)
@@ -222,6 +239,9 @@ class DetectorParams:
     point_symmetry : bool
         Blend each detection's centre with the centre about which its interior's shading is point-antisymmetric
         (:func:`point_symmetry_shift`), where little of it lies in shadow.
+    learned_centres : bool
+        Move each centre, last, by the offset that the shipped centre model (``nav.verifier.CentreModel``)
+        predicts from the rim's image (:func:`centre_inputs`).
     """
 
     min_diameter_px: float = 16.0
@@ -236,6 +256,7 @@ class DetectorParams:
     coarse_above_px: float | None = 96.0
     mirror_symmetry: bool = True
     point_symmetry: bool = True
+    learned_centres: bool = True
 
     def __post_init__(self):
         if not (math.isfinite(self.min_diameter_px) and self.min_diameter_px >= 4):
@@ -263,7 +284,7 @@ class DetectorParams:
                                                      and self.coarse_above_px >= 16 * COARSE_FACTOR):
             raise ValueError(f"coarse_above_px: expected None or a number >= {16 * COARSE_FACTOR}, "
                              f"got {self.coarse_above_px!r}")
-        for name in ("mirror_symmetry", "point_symmetry"):
+        for name in ("mirror_symmetry", "point_symmetry", "learned_centres"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"{name}: expected True or False, got {getattr(self, name)!r}")
 
@@ -647,7 +668,9 @@ def _detect_illumination(img, sun_az, params, model=None, nodata=None) -> Detect
         order = np.argsort(-det.score, kind="stable")
         det = det.subset(order[_greedy_nms(det.ellipses[order, :2], det.ellipses[order, 2],
                                            centre_frac=NMS_CENTRE_FRACTION, size_ratio=NMS_SIZE_RATIO)])
-    return _point_symmetric(img, det) if params.point_symmetry else det
+    if params.point_symmetry:
+        det = _point_symmetric(img, det)
+    return _learned_centres(img, det, default_centre_model()) if params.learned_centres else det
 
 
 def _ramp_down(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
@@ -926,6 +949,95 @@ def point_symmetry_shift(image, ellipses, max_shadow: float = 1.0) -> tuple[np.n
         shift[rows] = np.where(lit_enough[:, None], np.einsum("nij,nj->ni", L[rows], found), 0.0)
     return shift, shadow, even
 
+
+
+class CentreInputs(NamedTuple):
+    """What the learned centre model (``nav.verifier.CentreModel``) reads of each rim (:func:`centre_inputs`)."""
+
+    patches: np.ndarray  # (N, g, g): rows along the sun axis of the rim's frame, columns across; each mean 0, SD 1
+    scalars: np.ndarray  # (N, len(CENTRE_SCALARS))
+    frames: np.ndarray  # (N, 2, 2): the rim frame's axes (columns, image px); an offset t moves a centre by frames @ t
+
+
+def centre_inputs(image, detections: Detections, grid: int = CENTRE_GRID, reach: float = CENTRE_REACH) -> CentreInputs:
+    """The inputs of the learned centre model for each detection: its rim's image patch in the rim's own frame, and
+    a few scalars.
+
+    The frame maps the unit circle onto the rim (as :func:`point_symmetry_shift`'s), turned so that its first axis
+    points along the image's sun direction: a bowl's shading, and the rim fit's errors, are ordered by the sun. The
+    patch samples ``grid`` x ``grid`` points over ``[-reach, reach]^2`` of that frame, bilinearly, on the pyramid
+    level where they lie at least :data:`CENTRE_SPACING_PX` apart, and is standardised. The scalars
+    (:data:`CENTRE_SCALARS`) are the log semi-major axis, the ellipticity ``1 - b/a`` and its orientation to the sun
+    (times the cosine and sine of ``2 (theta - sun)``), the score's logit and the log of the centre sigma over ``a``.
+
+    Parameters
+    ----------
+    image : array_like, shape (H, W)
+        The image the detections were found in.
+    detections : Detections
+        With their ``sun_azimuth_image_deg``.
+    grid, reach : int, float
+        The patch's samples across and extent (rim radii).
+
+    Returns
+    -------
+    CentreInputs
+    """
+    img = _normalise(image)
+    if img is None:
+        raise ValueError("image: expected the image the detections were found in, got an empty or constant one")
+    if len(detections) and detections.sun_azimuth_image_deg is None:
+        raise ValueError("detections: expected their sun_azimuth_image_deg, got None")
+    return _centre_inputs(img, detections, grid, reach)
+
+
+def _centre_inputs(img, det: Detections, grid: int, reach: float) -> CentreInputs:
+    e = det.ellipses
+    n = len(e)
+    if n == 0:
+        return CentreInputs(np.zeros((0, grid, grid)), np.zeros((0, len(CENTRE_SCALARS))), np.zeros((0, 2, 2)))
+    az = math.radians(det.sun_azimuth_image_deg)
+    L = _circle_to_ellipse(e)
+    # The sun axis in the rim's unit-circle frame, and the axis across it.
+    along = np.linalg.solve(L, np.broadcast_to([math.cos(az), math.sin(az)], (n, 2))[..., None])[..., 0]
+    along /= np.linalg.norm(along, axis=1, keepdims=True)
+    frames = L @ np.stack([along, np.stack([-along[:, 1], along[:, 0]], 1)], -1)
+    g = np.linspace(-reach, reach, grid)
+    U, V = np.meshgrid(g, g, indexing="ij")
+    offsets = frames @ np.stack([U.ravel(), V.ravel()])  # (N, 2, g^2) px
+    spacing = 2 * reach / (grid - 1) * e[:, 2]
+    levels = np.floor(np.log2(np.maximum(spacing / CENTRE_SPACING_PX, 1.0))).astype(int)
+    pyramid = _pyramid(img, int(levels.max()))
+    levels = np.minimum(levels, len(pyramid) - 1)
+    patches = np.empty((n, grid * grid), np.float32)
+    for level in np.unique(levels):
+        rows = levels == level
+        f = 2.0**-level
+        patches[rows] = _sample(pyramid[level], (e[rows, 0, None] + offsets[rows, 0]) * f,
+                                (e[rows, 1, None] + offsets[rows, 1]) * f)
+    patches -= patches.mean(axis=1, keepdims=True)
+    patches /= patches.std(axis=1, keepdims=True) + 1e-6
+    ellipticity = 1.0 - e[:, 3] / e[:, 2]
+    turn = 2.0 * (e[:, 4] - az)
+    score = np.clip(det.score, 1e-6, 1 - 1e-6)
+    scalars = np.column_stack([np.log(e[:, 2]), ellipticity, ellipticity * np.cos(turn), ellipticity * np.sin(turn),
+                               np.log(score / (1 - score)),
+                               np.log(np.maximum(np.hypot(det.sigma[:, 0], det.sigma[:, 1]), 1e-6) / e[:, 2])])
+    return CentreInputs(patches.reshape(n, grid, grid), scalars, frames)
+
+
+def _learned_centres(img, det: Detections, model: CentreModel) -> Detections:
+    """The detections with each centre moved by the offset ``model`` predicts (bounded to
+    :data:`CENTRE_MAX_OFFSET`), where the rim is no larger than the model's training rims."""
+    use = np.flatnonzero(det.ellipses[:, 2] <= model.max_axis_px)
+    if len(use) == 0:
+        return det
+    inputs = _centre_inputs(img, det.subset(use), model.grid, model.reach)
+    t = model.offsets(inputs.patches, inputs.scalars)
+    t *= np.minimum(1.0, CENTRE_MAX_OFFSET / np.maximum(np.hypot(t[:, 0], t[:, 1]), 1e-12))[:, None]
+    e = det.ellipses.copy()
+    e[use, :2] += np.einsum("nij,nj->ni", inputs.frames, t)
+    return Detections(e, det.sigma, det.score, det.sun_azimuth_image_deg)
 
 #: Radii, as fractions of the fitted rim's, of the rim-evidence profile among the verification features.
 PROFILE_RADII = (0.45, 0.6, 0.75, 0.9, 1.05, 1.2, 1.35, 1.5, 1.7, 1.9)

@@ -16,6 +16,11 @@ different amounts, which moves the fitted centre along the sun: a second ridge r
 that shift. A third predicts the log variance of the centre error that remains, so that the reported
 sigmas hold on rendered rims as well as on sharp synthetic ones.
 
+What a rim's edges cannot tell, a rim's whole image can: a fourth, separate model (:class:`CentreModel`, shipped
+as ``nav/detect_centres.npz`` and trained by ``benchmarks/train_centres.py``) regresses the offset that remains
+between each detection's centre and its crater's on the image patch of the rim, sampled in the rim's own frame
+along the sun (``nav.detect.centre_inputs``).
+
 Real imagery is not rendered imagery: :func:`recalibrated` adapts a model to another kind of image from
 labelled craters (Platt scaling of its logit with a linear correction in the features, and the labels'
 rim scale), which ``nav.detect.adapt_verifier`` prepares from a labelled image.
@@ -30,6 +35,7 @@ References
 
 from __future__ import annotations
 
+import math
 import os
 import zipfile
 from dataclasses import dataclass
@@ -41,6 +47,7 @@ import numpy as np
 from .csvfile import atomic_file
 
 MODEL_PATH = Path(__file__).with_name("detect_verifier.npz")
+CENTRE_MODEL_PATH = Path(__file__).with_name("detect_centres.npz")
 
 
 @dataclass(frozen=True, eq=False)
@@ -252,26 +259,139 @@ def load_verifier(path=MODEL_PATH) -> Verifier:
     ValueError
         The file is missing, unreadable or not a verifier model.
     """
+    keys = "mean, scale, weights, feature_names, size_weights, size_sd, centre_weights, shift_weights[, rim_scale]"
+
+    def build(z):
+        # Optional: 1 where absent, as in the shipped model.
+        rim_scale = float(z["rim_scale"]) if "rim_scale" in z.files else 1.0
+        return Verifier(z["mean"], z["scale"], z["weights"], tuple(str(n) for n in z["feature_names"]),
+                        z["size_weights"], float(z["size_sd"]), z["centre_weights"], z["shift_weights"], rim_scale)
+
+    return _load_npz(path, f"a verifier model (.npz with {keys})", build)
+
+
+def _load_npz(path, expected: str, build):
+    """``build(z)`` of the ``.npz`` archive ``z`` at ``path``; any failure is a ValueError naming the file and
+    ``expected``."""
     try:
         z = np.load(os.fspath(path), allow_pickle=False)
         if not isinstance(z, np.lib.npyio.NpzFile):  # a .npy holds one array, a model many
             raise ValueError("not an .npz archive but one array")
         with z:
-            # Optional: 1 where absent, as in the shipped model.
-            rim_scale = float(z["rim_scale"]) if "rim_scale" in z.files else 1.0
-            return Verifier(z["mean"], z["scale"], z["weights"], tuple(str(n) for n in z["feature_names"]),
-                            z["size_weights"], float(z["size_sd"]), z["centre_weights"], z["shift_weights"],
-                            rim_scale)
+            return build(z)
     # np.load raises EOFError on an empty file, BadZipFile on a damaged .npz and ValueError on any other file
-    # (it will not unpickle); arrays of the wrong shapes raise TypeError or the Verifier's ValueError.
+    # (it will not unpickle); arrays of the wrong shapes raise TypeError or the model's ValueError.
     except (OSError, KeyError, EOFError, TypeError, ValueError, zipfile.BadZipFile) as exc:
         # np.load's own words for a file that is no .npz read as advice to unpickle it: say what it is not.
         why = "not an .npz archive" if isinstance(exc, ValueError) and "pickle" in str(exc) else str(exc)
-        raise ValueError(f"{path}: expected a verifier model (.npz with mean, scale, weights, feature_names, "
-                         f"size_weights, size_sd, centre_weights, shift_weights[, rim_scale]): {why}") from None
+        raise ValueError(f"{path}: expected {expected}: {why}") from None
 
 
 @lru_cache(maxsize=1)
 def default_verifier() -> Verifier:
     """The shipped model, ``nav/detect_verifier.npz`` (read once)."""
     return load_verifier(MODEL_PATH)
+
+
+@dataclass(frozen=True, eq=False)
+class CentreModel:
+    """A ridge regression from a detection's centre inputs to the offset of its crater's centre.
+
+    The inputs (``nav.detect.centre_inputs``) are the rim's image patch, sampled on a ``grid`` x ``grid`` lattice
+    over ``reach`` of the rim in the rim's own frame with its first axis along the sun, and a few scalars; the
+    output is the offset in that frame, in units of the frame's axes (:meth:`offsets`). The model is applied to
+    rims of semi-major axis up to ``max_axis_px``, the largest it was trained on: beyond, it would extrapolate.
+
+    Attributes
+    ----------
+    weights : ndarray, shape (grid * grid + S, 2)
+        Coefficients of :func:`centre_design`.
+    intercept : ndarray, shape (2,)
+    scalar_mean, scalar_scale : ndarray, shape (S,)
+        Standardisation of the scalar inputs.
+    grid : int
+    reach : float
+    max_axis_px : float
+    """
+
+    weights: np.ndarray
+    intercept: np.ndarray
+    scalar_mean: np.ndarray
+    scalar_scale: np.ndarray
+    grid: int
+    reach: float
+    max_axis_px: float
+
+    def __post_init__(self):
+        s = np.shape(self.scalar_mean)
+        if len(s) != 1 or np.shape(self.scalar_scale) != s or np.shape(self.intercept) != (2,) \
+                or np.shape(self.weights) != (self.grid * self.grid + s[0], 2):
+            raise ValueError(f"weights, intercept, scalar_mean, scalar_scale: expected shapes "
+                             f"(grid * grid + S, 2), (2,), (S,), (S,) with grid {self.grid}")
+        if not np.all(np.asarray(self.scalar_scale) > 0):
+            raise ValueError("scalar_scale: expected positive scales")
+        if not (self.reach > 0 and self.max_axis_px > 0):
+            raise ValueError(f"reach, max_axis_px: expected numbers > 0, got {self.reach!r}, {self.max_axis_px!r}")
+
+    def offsets(self, patches: np.ndarray, scalars: np.ndarray) -> np.ndarray:
+        """Predicted ``(along, across)`` offsets (N, 2) of the craters' centres in each rim's frame."""
+        return centre_design(patches, scalars, self.scalar_mean, self.scalar_scale) @ self.weights + self.intercept
+
+
+def centre_design(patches, scalars, mean, scale) -> np.ndarray:
+    """Design matrix of :class:`CentreModel`: each patch (N, g, g), standardised to unit norm (its g^2 values
+    weigh together about as one scalar), and the standardised scalars (N, S)."""
+    p = np.asarray(patches, dtype=float)
+    size = int(np.prod(p.shape[1:]))
+    return np.hstack([p.reshape(len(p), size) / math.sqrt(size), (np.asarray(scalars, dtype=float) - mean) / scale])
+
+
+def fit_centre_model(patches, scalars, targets, weights, *, reach: float, max_axis_px: float,
+                     l2: float = 1.0) -> CentreModel:
+    """Weighted ridge regression of the centre offsets ``targets`` (N, 2) on :func:`centre_design`, the
+    intercept unpenalised; ``weights`` (N,) weigh the samples."""
+    patches = np.asarray(patches, dtype=float)
+    mean, scale = standardisation(scalars)
+    X = centre_design(patches, scalars, mean, scale)
+    y = np.asarray(targets, dtype=float).reshape(-1, 2)
+    w = np.asarray(weights, dtype=float).reshape(-1)
+    if not (len(X) == len(y) == len(w) > X.shape[1]):
+        raise ValueError(f"targets, weights: expected one per patch and more than {X.shape[1]} patches, got "
+                         f"{len(y)} and {len(w)} for {len(X)}")
+    if not l2 > 0:
+        raise ValueError(f"l2: expected a number > 0, got {l2!r}")
+    w = w / w.mean()
+    mx, my = w @ X / w.sum(), w @ y / w.sum()
+    Xc = X - mx
+    coef = np.linalg.solve(Xc.T @ (Xc * w[:, None]) + l2 * np.eye(X.shape[1]), Xc.T @ ((y - my) * w[:, None]))
+    return CentreModel(coef, my - mx @ coef, mean, scale, patches.shape[1], float(reach), float(max_axis_px))
+
+
+def save_centre_model(path, model: CentreModel) -> None:
+    """Write the model as ``.npz`` atomically (:func:`craternav.nav.csvfile.atomic_file`)."""
+    with atomic_file(path, "centre model", "wb") as fh:
+        np.savez(fh, weights=model.weights, intercept=model.intercept, scalar_mean=model.scalar_mean,
+                 scalar_scale=model.scalar_scale, grid=np.array(model.grid), reach=np.array(model.reach),
+                 max_axis_px=np.array(model.max_axis_px))
+
+
+def load_centre_model(path=CENTRE_MODEL_PATH) -> CentreModel:
+    """Read a model written by :func:`save_centre_model`.
+
+    Raises
+    ------
+    ValueError
+        The file is missing, unreadable or not a centre model.
+    """
+    def build(z):
+        return CentreModel(z["weights"], z["intercept"], z["scalar_mean"], z["scalar_scale"], int(z["grid"]),
+                           float(z["reach"]), float(z["max_axis_px"]))
+
+    return _load_npz(path, "a centre model (.npz with weights, intercept, scalar_mean, scalar_scale, grid, reach, "
+                           "max_axis_px)", build)
+
+
+@lru_cache(maxsize=1)
+def default_centre_model() -> CentreModel:
+    """The shipped model, ``nav/detect_centres.npz`` (read once)."""
+    return load_centre_model(CENTRE_MODEL_PATH)

@@ -417,8 +417,9 @@ def test_candidates_features_and_verifier_agree_with_detect(frames):
     assert np.any(np.hypot(*move.T) > 0.05)
     np.testing.assert_array_equal(e2[:, 4], e[:, 4])
     assert np.all(sig2[:, :2] >= sig[:, :2] - 1e-12)  # the learned error only adds to the fit's
-    # Every detection is a verified, corrected candidate (before the point-symmetry blend, which moves centres only).
-    det = detect_craters(fr.image, fr.sun_azimuth_image_deg, point_symmetry=False)
+    # Every detection is a verified, corrected candidate (before the point-symmetry blend and the learned centres,
+    # which move centres only).
+    det = detect_craters(fr.image, fr.sun_azimuth_image_deg, point_symmetry=False, learned_centres=False)
     blended = detect_craters(fr.image, fr.sun_azimuth_image_deg)
     np.testing.assert_array_equal(blended.ellipses[:, 2:], det.ellipses[:, 2:])
     np.testing.assert_array_equal(blended.sigma, det.sigma)
@@ -550,6 +551,90 @@ def test_point_symmetry_blend_weighs_by_the_fits_sigma_and_leaves_a_shadowed_bow
     with pytest.raises(ValueError, match="point_symmetry"):
         DetectorParams(point_symmetry=1)
 
+
+def test_centre_inputs_turn_with_the_image_and_its_sun():
+    """The learned centres read each rim in its own frame along the sun: the image and its Sun turned by 90 deg give
+    the same patches and scalars, and each frame's first axis points along the sun."""
+    from scipy.ndimage import gaussian_filter
+
+    from craternav.nav.detect import centre_inputs
+
+    # Odd sides: the turned image's pyramid keeps the same pixels (pyrDown keeps the even ones).
+    img = gaussian_filter(np.random.default_rng(5).random((121, 161)), 2.0)
+    e = np.array([[60.0, 50.0, 20.0, 14.0, 0.4], [100.0, 70.0, 12.0, 11.0, -1.0], [40.0, 80.0, 6.0, 6.0, 0.0]])
+    det = Detections(e, np.full((3, 5), 0.3), np.array([0.9, 0.8, 0.7]), 30.0)
+    a = centre_inputs(img, det)
+    assert a.patches.shape == (3, 16, 16) and a.scalars.shape == (3, 6) and a.frames.shape == (3, 2, 2)
+    np.testing.assert_allclose(a.patches.mean(axis=(1, 2)), 0, atol=1e-5)
+    np.testing.assert_allclose(a.patches.std(axis=(1, 2)), 1, atol=1e-3)
+    sun = np.array([math.cos(math.radians(30)), math.sin(math.radians(30))])
+    first = a.frames[:, :, 0]
+    np.testing.assert_allclose(first[:, 0] * sun[1] - first[:, 1] * sun[0], 0, atol=1e-9)
+    assert np.all(first @ sun > 0)
+    # np.rot90: (x, y) -> (y, W - 1 - x), directions turn by -90 deg.
+    turned = e.copy()
+    turned[:, 0], turned[:, 1], turned[:, 4] = e[:, 1], img.shape[1] - 1 - e[:, 0], e[:, 4] - math.pi / 2
+    b = centre_inputs(np.rot90(img), Detections(turned, det.sigma, det.score, 30.0 - 90.0))
+    np.testing.assert_allclose(b.patches, a.patches, atol=1e-4)
+    np.testing.assert_allclose(b.scalars, a.scalars, atol=1e-9)
+    assert centre_inputs(img, Detections.empty(30.0)).patches.shape == (0, 16, 16)
+    with pytest.raises(ValueError, match="sun_azimuth_image_deg"):
+        centre_inputs(img, Detections(e, det.sigma, det.score))
+
+
+def test_centre_model_fit_recovers_a_linear_offset_and_round_trips(tmp_path):
+    from craternav.nav.verifier import (CentreModel, centre_design, fit_centre_model, load_centre_model,
+                                        save_centre_model, standardisation)
+
+    rng = np.random.default_rng(8)
+    patches, scalars = rng.normal(size=(800, 4, 4)), rng.normal(2.0, 3.0, size=(800, 2))
+    truth = rng.normal(size=(18, 2)) * 0.05
+    mean, scale = standardisation(scalars)
+    targets = centre_design(patches, scalars, mean, scale) @ truth + [0.02, -0.01] + rng.normal(size=(800, 2)) * 1e-3
+    model = fit_centre_model(patches, scalars, targets, rng.uniform(1, 3, 800), reach=1.2, max_axis_px=40.0, l2=1e-3)
+    assert model.grid == 4 and model.max_axis_px == 40.0
+    np.testing.assert_allclose(model.weights, truth, atol=2e-3)
+    np.testing.assert_allclose(model.intercept, [0.02, -0.01], atol=2e-3)
+    path = tmp_path / "centres.npz"
+    save_centre_model(path, model)
+    back = load_centre_model(path)
+    np.testing.assert_array_equal(back.offsets(patches, scalars), model.offsets(patches, scalars))
+    assert (back.grid, back.reach, back.max_axis_px) == (4, 1.2, 40.0)
+    path.write_text("not a model")
+    with pytest.raises(ValueError, match=r"centres\.npz: expected a centre model \(\.npz with weights"):
+        load_centre_model(path)
+    with pytest.raises(ValueError, match="grid 4"):
+        CentreModel(model.weights[:-1], model.intercept, mean, scale, 4, 1.2, 40.0)
+    with pytest.raises(ValueError, match="more than 18 patches"):
+        fit_centre_model(patches[:10], scalars[:10], targets[:10], np.ones(10), reach=1.2, max_axis_px=40.0)
+
+
+def test_learned_centres_move_centres_only_and_only_within_the_models_sizes(frames, monkeypatch):
+    """The detector moves each centre, last, by the model's offset in the rim's frame (bounded to
+    CENTRE_MAX_OFFSET), where the rim is no larger than the model's training rims; nothing else changes."""
+    import craternav.nav.detect as detect
+    from craternav.nav.detect import CENTRE_MAX_OFFSET, centre_inputs
+    from craternav.nav.verifier import CentreModel
+
+    fr = frames[0]
+    plain = detect_craters(fr.image, fr.sun_azimuth_image_deg, learned_centres=False)
+    frame_axes = centre_inputs(fr.image, plain).frames
+    cut = float(np.median(plain.ellipses[:, 2]))
+    n = 16 * 16
+    for offset in ([0.1, -0.05], [0.6, 0.0]):
+        model = CentreModel(np.zeros((n + 6, 2)), np.array(offset), np.zeros(6), np.ones(6), 16, 1.2, cut)
+        monkeypatch.setattr(detect, "default_centre_model", lambda model=model: model)
+        det = detect_craters(fr.image, fr.sun_azimuth_image_deg)
+        np.testing.assert_array_equal(det.ellipses[:, 2:], plain.ellipses[:, 2:])
+        np.testing.assert_array_equal(det.sigma, plain.sigma)
+        np.testing.assert_array_equal(det.score, plain.score)
+        t = np.array(offset) * min(1.0, CENTRE_MAX_OFFSET / np.hypot(*offset))
+        small = plain.ellipses[:, 2] <= cut
+        np.testing.assert_allclose(det.ellipses[small, :2] - plain.ellipses[small, :2], frame_axes[small] @ t,
+                                   atol=1e-9)
+        np.testing.assert_array_equal(det.ellipses[~small, :2], plain.ellipses[~small, :2])
+    with pytest.raises(ValueError, match="learned_centres"):
+        DetectorParams(learned_centres="no")
 
 def test_verifier_fit_separates_and_round_trips(tmp_path):
     from craternav.nav.verifier import (Verifier, fit_log_variance, fit_logistic, fit_ridge, load_verifier,
