@@ -15,15 +15,16 @@ Usage (training frames are never the ones reported on)::
 
     python benchmarks/train_centres.py RUN [RUN ...] [--out nav/detect_centres.npz]
 
-The shipped model was trained on eight runs of 24 frames, each a copy of scenes/dataset.toml with sun
-``elevation_deg = [12, 65]``: ``seed`` 4141, 5151, 5252, 6262, 9191 and 9292 with ``altitude_range_m = [1700, 2300]``
-(as the verifier's), 3131 and 3232 with ``[900, 1500]`` (larger rims). It was scored on other runs (seeds 7373 and
-8484, and the default scene: ``benchmarks/bench_detect.py``).
+The shipped model was trained on sixteen runs of 24 frames, each a copy of scenes/dataset.toml with sun
+``elevation_deg = [12, 65]``: ``seed`` 1212, 2323, 3434, 4141, 4545, 5151, 5252, 5656, 6262, 6767, 9191 and 9292
+with ``altitude_range_m = [1700, 2300]`` (as the verifier's), 3131, 3232, 7878 and 8989 with ``[900, 1500]`` (larger
+rims). It was scored on other runs (seeds 7373 and 8484, and the default scene: ``benchmarks/bench_detect.py``).
 """
 
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 from pathlib import Path
 from typing import NamedTuple
 
@@ -39,7 +40,7 @@ from train_detect import rendered_frames
 MAX_OFFSET = 0.3
 #: Detections below this diameter (px) are left out: the targets score rims of 20 px and more.
 TRAIN_MIN_DIAMETER_PX = 16.0
-PENALTIES = (0.3, 1.0, 3.0, 10.0)
+PENALTIES = (1.0, 3.0, 10.0)
 #: Percentiles of the training rims' semi-major axes tried as the largest rim the model is applied to.
 AXIS_PERCENTILES = (99.0, 99.5, 99.9, 100.0)
 #: The cross-validation scores detections of this diameter (px) and more, as the targets.
@@ -72,15 +73,19 @@ def run_samples(run) -> Samples:
     return Samples(*(np.concatenate(arrays) for arrays in zip(*parts)))
 
 
-def fitted(runs: list[Samples], l2: float, axis_percentile: float) -> CentreModel:
-    """The model fitted on ``runs``, each sample also mirrored about the sun axis, applied up to the semi-major
-    axis at ``axis_percentile`` of theirs."""
+def fitted(runs: list[Samples], l2: float) -> CentreModel:
+    """The model fitted on ``runs``, each sample also mirrored about the sun axis, applied up to their largest rim."""
     s = Samples(*(np.concatenate(arrays) for arrays in zip(*runs)))
     patches = np.concatenate([s.patches, s.patches[:, :, ::-1]])
     scalars = np.concatenate([s.scalars, s.scalars * CENTRE_SCALARS_MIRRORED])
     targets = np.concatenate([s.targets, s.targets * [1.0, -1.0]])
     return fit_centre_model(patches, scalars, targets, np.tile(s.axes, 2), reach=CENTRE_REACH,
-                            max_axis_px=float(np.percentile(s.axes, axis_percentile)), l2=l2)
+                            max_axis_px=float(s.axes.max()), l2=l2)
+
+
+def up_to(model: CentreModel, runs: list[Samples], axis_percentile: float) -> CentreModel:
+    """``model`` applied up to the semi-major axis at ``axis_percentile`` of those of ``runs``."""
+    return replace(model, max_axis_px=float(np.percentile(np.concatenate([r.axes for r in runs]), axis_percentile)))
 
 
 def rms_px(s: Samples, model: CentreModel | None) -> float:
@@ -111,11 +116,15 @@ def main(argv=None):
           f"{pooled([rms_px(r, None) for r in runs]):.3f}:")
     scores = {}
     for l2 in PENALTIES:
-        for q in AXIS_PERCENTILES:
-            scores[l2, q] = pooled([rms_px(r, fitted(runs[:k] + runs[k + 1:], l2, q)) for k, r in enumerate(runs)])
+        rms = np.zeros((len(runs), len(AXIS_PERCENTILES)))
+        for k, r in enumerate(tqdm(runs, desc=f"l2 {l2:g}, each run left out", unit="run", leave=False)):
+            others = runs[:k] + runs[k + 1:]
+            model = fitted(others, l2)
+            rms[k] = [rms_px(r, up_to(model, others, q)) for q in AXIS_PERCENTILES]
+        scores.update({(l2, q): pooled(rms[:, i]) for i, q in enumerate(AXIS_PERCENTILES)})
         print(f"  l2 {l2:g}: " + ", ".join(f"{scores[l2, q]:.4f} up to the {q:g}th percentile" for q in AXIS_PERCENTILES))
     l2, q = min(scores, key=scores.get)
-    model = fitted(runs, l2, q)
+    model = up_to(fitted(runs, l2), runs, q)
     save_centre_model(args.out, model)
     print(f"{sum(len(r.axes) for r in runs)} matched detections from {len(runs)} runs, l2 {l2:g}, applied up to a = "
           f"{model.max_axis_px:.0f} px (the {q:g}th percentile) -> {args.out}")

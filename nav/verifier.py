@@ -293,22 +293,36 @@ def default_verifier() -> Verifier:
     return load_verifier(MODEL_PATH)
 
 
+#: Principal components of the patch whose second-order terms (with the scalars') join the patch's first-order ones
+#: in :func:`centre_design`, and the factor on those terms, which penalises each 1 / factor^2 times as much as a
+#: first-order term (four-fold cross-validation by run on the 16 training runs: centre RMS 1.170 px with the
+#: first-order terms alone, 1.127 px with these, 1.139 / 1.149 px with 20 / 50 components, 1.123-1.130 px with
+#: factors of 0.03-1, 1.218 px without the patch's first-order terms).
+CENTRE_COMPONENTS = 30
+CENTRE_QUADRATIC_WEIGHT = 0.1
+
+
 @dataclass(frozen=True, eq=False)
 class CentreModel:
     """A ridge regression from a detection's centre inputs to the offset of its crater's centre.
 
     The inputs (``nav.detect.centre_inputs``) are the rim's image patch, sampled on a ``grid`` x ``grid`` lattice
     over ``reach`` of the rim in the rim's own frame with its first axis along the sun, and a few scalars; the
-    output is the offset in that frame, in units of the frame's axes (:meth:`offsets`). The model is applied to
-    rims of semi-major axis up to ``max_axis_px``, the largest it was trained on: beyond, it would extrapolate.
+    output is the offset in that frame, in units of the frame's axes (:meth:`offsets`). The terms
+    (:func:`centre_design`) are the patch's values, and the second-order terms of the patch's leading principal
+    components and the scalars: the offset is not linear in the shading. The model is applied to rims of
+    semi-major axis up to ``max_axis_px``: beyond the rims it was trained on, it would extrapolate.
 
     Attributes
     ----------
-    weights : ndarray, shape (grid * grid + S, 2)
-        Coefficients of :func:`centre_design`.
+    weights : ndarray, shape (T, 2)
+        Coefficients of :func:`centre_design`'s T terms.
     intercept : ndarray, shape (2,)
     scalar_mean, scalar_scale : ndarray, shape (S,)
         Standardisation of the scalar inputs.
+    basis : ndarray, shape (grid * grid, K)
+        The patch's principal axes, and ``basis_scale`` (K,) the standard deviations along them.
+    basis_scale : ndarray, shape (K,)
     grid : int
     reach : float
     max_axis_px : float
@@ -318,61 +332,77 @@ class CentreModel:
     intercept: np.ndarray
     scalar_mean: np.ndarray
     scalar_scale: np.ndarray
+    basis: np.ndarray
+    basis_scale: np.ndarray
     grid: int
     reach: float
     max_axis_px: float
 
     def __post_init__(self):
-        s = np.shape(self.scalar_mean)
+        s, k = np.shape(self.scalar_mean), np.shape(self.basis_scale)
+        terms = self.grid * self.grid + (k[0] + s[0]) * (k[0] + s[0] + 3) // 2 if len(s) == len(k) == 1 else -1
         if len(s) != 1 or np.shape(self.scalar_scale) != s or np.shape(self.intercept) != (2,) \
-                or np.shape(self.weights) != (self.grid * self.grid + s[0], 2):
-            raise ValueError(f"weights, intercept, scalar_mean, scalar_scale: expected shapes "
-                             f"(grid * grid + S, 2), (2,), (S,), (S,) with grid {self.grid}")
-        if not np.all(np.asarray(self.scalar_scale) > 0):
-            raise ValueError("scalar_scale: expected positive scales")
+                or np.shape(self.basis) != (self.grid * self.grid, k[0]) or np.shape(self.weights) != (terms, 2):
+            raise ValueError(f"weights, intercept, scalar_mean, scalar_scale, basis, basis_scale: expected shapes "
+                             f"(grid^2 + (K + S)(K + S + 3) / 2, 2), (2,), (S,), (S,), (grid^2, K), (K,) with grid "
+                             f"{self.grid}")
+        if not (np.all(np.asarray(self.scalar_scale) > 0) and np.all(np.asarray(self.basis_scale) > 0)):
+            raise ValueError("scalar_scale, basis_scale: expected positive scales")
         if not (self.reach > 0 and self.max_axis_px > 0):
             raise ValueError(f"reach, max_axis_px: expected numbers > 0, got {self.reach!r}, {self.max_axis_px!r}")
 
     def offsets(self, patches: np.ndarray, scalars: np.ndarray) -> np.ndarray:
         """Predicted ``(along, across)`` offsets (N, 2) of the craters' centres in each rim's frame."""
-        return centre_design(patches, scalars, self.scalar_mean, self.scalar_scale) @ self.weights + self.intercept
+        return centre_design(patches, scalars, self.scalar_mean, self.scalar_scale, self.basis,
+                             self.basis_scale) @ self.weights + self.intercept
 
 
-def centre_design(patches, scalars, mean, scale) -> np.ndarray:
-    """Design matrix of :class:`CentreModel`: each patch (N, g, g), standardised to unit norm (its g^2 values
-    weigh together about as one scalar), and the standardised scalars (N, S)."""
+def centre_design(patches, scalars, scalar_mean, scalar_scale, basis, basis_scale) -> np.ndarray:
+    """Design matrix of :class:`CentreModel`: each patch (N, g, g) scaled to unit norm (its g^2 values weigh
+    together about as one term), then the second-order terms of its projections on the principal axes ``basis``
+    over their ``basis_scale`` and of the standardised scalars (N, S), times :data:`CENTRE_QUADRATIC_WEIGHT`."""
     p = np.asarray(patches, dtype=float)
     size = int(np.prod(p.shape[1:]))
-    return np.hstack([p.reshape(len(p), size) / math.sqrt(size), (np.asarray(scalars, dtype=float) - mean) / scale])
+    p = p.reshape(len(p), size)
+    z = np.hstack([p @ basis / basis_scale, (np.asarray(scalars, dtype=float) - scalar_mean) / scalar_scale])
+    return np.hstack([p / math.sqrt(size), CENTRE_QUADRATIC_WEIGHT * quadratic_terms(z)[:, 1:]])
 
 
-def fit_centre_model(patches, scalars, targets, weights, *, reach: float, max_axis_px: float,
-                     l2: float = 1.0) -> CentreModel:
+def fit_centre_model(patches, scalars, targets, weights, *, reach: float, max_axis_px: float, l2: float = 1.0,
+                     components: int = CENTRE_COMPONENTS) -> CentreModel:
     """Weighted ridge regression of the centre offsets ``targets`` (N, 2) on :func:`centre_design`, the
-    intercept unpenalised; ``weights`` (N,) weigh the samples."""
+    intercept unpenalised; ``weights`` (N,) weigh the samples, and the basis is the patches' leading
+    ``components`` principal axes."""
     patches = np.asarray(patches, dtype=float)
-    mean, scale = standardisation(scalars)
-    X = centre_design(patches, scalars, mean, scale)
+    flat = patches.reshape(len(patches), int(np.prod(patches.shape[1:])))
     y = np.asarray(targets, dtype=float).reshape(-1, 2)
     w = np.asarray(weights, dtype=float).reshape(-1)
-    if not (len(X) == len(y) == len(w) > X.shape[1]):
-        raise ValueError(f"targets, weights: expected one per patch and more than {X.shape[1]} patches, got "
-                         f"{len(y)} and {len(w)} for {len(X)}")
     if not l2 > 0:
         raise ValueError(f"l2: expected a number > 0, got {l2!r}")
+    if not (int(components) == components and 0 < components <= flat.shape[1]):
+        raise ValueError(f"components: expected an integer from 1 to {flat.shape[1]}, got {components!r}")
+    terms = flat.shape[1] + (components + np.shape(scalars)[-1]) * (components + np.shape(scalars)[-1] + 3) // 2
+    if not (len(flat) == len(y) == len(w) > terms):
+        raise ValueError(f"targets, weights: expected one per patch and more than {terms} patches (the model's "
+                         f"terms), got {len(y)} and {len(w)} for {len(flat)}")
+    _, sv, vt = np.linalg.svd(flat - flat.mean(axis=0), full_matrices=False)
+    basis, basis_scale = vt[:components].T, np.maximum(sv[:components] / math.sqrt(len(flat)), 1e-9)
+    mean, scale = standardisation(scalars)
+    X = centre_design(patches, scalars, mean, scale, basis, basis_scale)
     w = w / w.mean()
     mx, my = w @ X / w.sum(), w @ y / w.sum()
     Xc = X - mx
     coef = np.linalg.solve(Xc.T @ (Xc * w[:, None]) + l2 * np.eye(X.shape[1]), Xc.T @ ((y - my) * w[:, None]))
-    return CentreModel(coef, my - mx @ coef, mean, scale, patches.shape[1], float(reach), float(max_axis_px))
+    return CentreModel(coef, my - mx @ coef, mean, scale, basis, basis_scale, patches.shape[1], float(reach),
+                       float(max_axis_px))
 
 
 def save_centre_model(path, model: CentreModel) -> None:
     """Write the model as ``.npz`` atomically (:func:`craternav.nav.csvfile.atomic_file`)."""
     with atomic_file(path, "centre model", "wb") as fh:
         np.savez(fh, weights=model.weights, intercept=model.intercept, scalar_mean=model.scalar_mean,
-                 scalar_scale=model.scalar_scale, grid=np.array(model.grid), reach=np.array(model.reach),
-                 max_axis_px=np.array(model.max_axis_px))
+                 scalar_scale=model.scalar_scale, basis=model.basis, basis_scale=model.basis_scale,
+                 grid=np.array(model.grid), reach=np.array(model.reach), max_axis_px=np.array(model.max_axis_px))
 
 
 def load_centre_model(path=CENTRE_MODEL_PATH) -> CentreModel:
@@ -384,11 +414,11 @@ def load_centre_model(path=CENTRE_MODEL_PATH) -> CentreModel:
         The file is missing, unreadable or not a centre model.
     """
     def build(z):
-        return CentreModel(z["weights"], z["intercept"], z["scalar_mean"], z["scalar_scale"], int(z["grid"]),
-                           float(z["reach"]), float(z["max_axis_px"]))
+        return CentreModel(z["weights"], z["intercept"], z["scalar_mean"], z["scalar_scale"], z["basis"],
+                           z["basis_scale"], int(z["grid"]), float(z["reach"]), float(z["max_axis_px"]))
 
-    return _load_npz(path, "a centre model (.npz with weights, intercept, scalar_mean, scalar_scale, grid, reach, "
-                           "max_axis_px)", build)
+    return _load_npz(path, "a centre model (.npz with weights, intercept, scalar_mean, scalar_scale, basis, "
+                           "basis_scale, grid, reach, max_axis_px)", build)
 
 
 @lru_cache(maxsize=1)

@@ -56,25 +56,25 @@ def test_false_rims_are_told_apart_by_what_lies_under_them():
 def test_centre_training_is_mirror_symmetric_and_scores_the_scored_rims():
     """train_centres' model, fitted on the samples and their mirror images about the sun axis, predicts the mirror
     of its offset for a mirrored rim; its score counts the rims of 20 px and more, moved where the model applies."""
-    from train_centres import Samples, fitted, rms_px
+    from train_centres import Samples, fitted, rms_px, up_to
 
     from craternav.nav.detect import CENTRE_SCALARS_MIRRORED
 
     rng = np.random.default_rng(2)
-    n = 400
+    n = 1200  # the model's 958 terms need more samples than that (each also mirrored)
     patches, scalars = rng.normal(size=(n, 16, 16)), rng.normal(size=(n, 6))
     targets = np.column_stack([0.05 * patches[:, 3, 5], 0.05 * patches[:, 8, 2]])
     frames = np.tile(np.eye(2), (n, 1, 1)) * rng.uniform(5, 30, n)[:, None, None]
     axes = frames[:, 0, 0]
     s = Samples(patches, scalars, targets, frames, axes)
-    model = fitted([s], 1.0, 100.0)
+    model = fitted([s], 1.0)
     assert model.max_axis_px == axes.max()
     mirrored = model.offsets(patches[:, :, ::-1], scalars * CENTRE_SCALARS_MIRRORED)
-    np.testing.assert_allclose(mirrored, model.offsets(patches, scalars) * [1, -1], atol=1e-9)
+    np.testing.assert_allclose(mirrored, model.offsets(patches, scalars) * [1, -1], atol=1e-7)
     scored = 2 * axes >= 20
     err = np.hypot(*np.einsum("nij,nj->ni", frames, targets).T)[scored]
     assert rms_px(s, None) == pytest.approx(np.sqrt(np.mean(err ** 2)))
     assert rms_px(s, model) < rms_px(s, None)
     # Above its largest rim the model leaves a detection as it is.
-    smallest = fitted([s], 1.0, 0.0)
+    smallest = up_to(model, [s], 0.0)
     assert smallest.max_axis_px == axes.min() and rms_px(s, smallest) == rms_px(s, None)

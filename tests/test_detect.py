@@ -582,19 +582,18 @@ def test_centre_inputs_turn_with_the_image_and_its_sun():
         centre_inputs(img, Detections(e, det.sigma, det.score))
 
 
-def test_centre_model_fit_recovers_a_linear_offset_and_round_trips(tmp_path):
-    from craternav.nav.verifier import (CentreModel, centre_design, fit_centre_model, load_centre_model,
-                                        save_centre_model, standardisation)
+def test_centre_model_fit_recovers_an_offset_and_round_trips(tmp_path):
+    """The ridge recovers an offset that is linear in the patch and quadratic in a scalar, as its terms allow."""
+    from craternav.nav.verifier import CentreModel, fit_centre_model, load_centre_model, save_centre_model
 
     rng = np.random.default_rng(8)
-    patches, scalars = rng.normal(size=(800, 4, 4)), rng.normal(2.0, 3.0, size=(800, 2))
-    truth = rng.normal(size=(18, 2)) * 0.05
-    mean, scale = standardisation(scalars)
-    targets = centre_design(patches, scalars, mean, scale) @ truth + [0.02, -0.01] + rng.normal(size=(800, 2)) * 1e-3
-    model = fit_centre_model(patches, scalars, targets, rng.uniform(1, 3, 800), reach=1.2, max_axis_px=40.0, l2=1e-3)
-    assert model.grid == 4 and model.max_axis_px == 40.0
-    np.testing.assert_allclose(model.weights, truth, atol=2e-3)
-    np.testing.assert_allclose(model.intercept, [0.02, -0.01], atol=2e-3)
+    patches, scalars = rng.normal(size=(3000, 4, 4)), rng.normal(2.0, 3.0, size=(3000, 2))
+    mean = patches.reshape(3000, 16) @ rng.normal(size=(16, 2)) * 0.01 + 0.004 * (scalars[:, :1] - 2.0) ** 2
+    targets = mean + [0.02, -0.01] + rng.normal(size=(3000, 2)) * 1e-3
+    model = fit_centre_model(patches, scalars, targets, rng.uniform(1, 3, 3000), reach=1.2, max_axis_px=40.0,
+                             l2=1e-3, components=3)
+    assert model.grid == 4 and model.max_axis_px == 40.0 and model.basis.shape == (16, 3)
+    np.testing.assert_allclose(model.offsets(patches, scalars), mean + [0.02, -0.01], atol=3e-3)
     path = tmp_path / "centres.npz"
     save_centre_model(path, model)
     back = load_centre_model(path)
@@ -604,9 +603,11 @@ def test_centre_model_fit_recovers_a_linear_offset_and_round_trips(tmp_path):
     with pytest.raises(ValueError, match=r"centres\.npz: expected a centre model \(\.npz with weights"):
         load_centre_model(path)
     with pytest.raises(ValueError, match="grid 4"):
-        CentreModel(model.weights[:-1], model.intercept, mean, scale, 4, 1.2, 40.0)
-    with pytest.raises(ValueError, match="more than 18 patches"):
-        fit_centre_model(patches[:10], scalars[:10], targets[:10], np.ones(10), reach=1.2, max_axis_px=40.0)
+        CentreModel(model.weights[:-1], model.intercept, model.scalar_mean, model.scalar_scale, model.basis,
+                    model.basis_scale, 4, 1.2, 40.0)
+    with pytest.raises(ValueError, match="more than 36 patches"):
+        fit_centre_model(patches[:30], scalars[:30], targets[:30], np.ones(30), reach=1.2, max_axis_px=40.0,
+                         components=3)
 
 
 def test_learned_centres_move_centres_only_and_only_within_the_models_sizes(frames, monkeypatch):
@@ -620,9 +621,10 @@ def test_learned_centres_move_centres_only_and_only_within_the_models_sizes(fram
     plain = detect_craters(fr.image, fr.sun_azimuth_image_deg, learned_centres=False)
     frame_axes = centre_inputs(fr.image, plain).frames
     cut = float(np.median(plain.ellipses[:, 2]))
-    n = 16 * 16
+    terms = 16 * 16 + (1 + 6) * (1 + 6 + 3) // 2  # the patch, and the second-order terms of one component and 6 scalars
     for offset in ([0.1, -0.05], [0.6, 0.0]):
-        model = CentreModel(np.zeros((n + 6, 2)), np.array(offset), np.zeros(6), np.ones(6), 16, 1.2, cut)
+        model = CentreModel(np.zeros((terms, 2)), np.array(offset), np.zeros(6), np.ones(6), np.zeros((256, 1)),
+                            np.ones(1), 16, 1.2, cut)
         monkeypatch.setattr(detect, "default_centre_model", lambda model=model: model)
         det = detect_craters(fr.image, fr.sun_azimuth_image_deg)
         np.testing.assert_array_equal(det.ellipses[:, 2:], plain.ellipses[:, 2:])
