@@ -1,6 +1,7 @@
 """Train the detector's learned centre model (nav/detect_centres.npz) on rendered frames.
 
-Every frame of the runs is searched by the shipped detector without the model (``learned_centres=False``). Each
+Every frame of the runs, and of 48 synthetic frames (``train_detect.synthetic_training_frames``, as the verifier's;
+one more run below), is searched by the shipped detector without the model (``learned_centres=False``). Each
 detection that matches a crater of the frame truth (``scenes.pipeline.match_ellipses``) gives one sample: its
 inputs (``nav.detect.centre_inputs``) and the offset of the crater's centre from its own in the rim's frame,
 samples of more than :data:`MAX_OFFSET` left out as mismatches. Each sample is used twice, as it is and mirrored
@@ -13,7 +14,7 @@ atomically.
 
 Usage (training frames are never the ones reported on)::
 
-    python benchmarks/train_centres.py RUN [RUN ...] [--out nav/detect_centres.npz]
+    python benchmarks/train_centres.py RUN [RUN ...] [--synthetic 48] [--out nav/detect_centres.npz]
 
 The shipped model was trained on sixteen runs of 24 frames, each a copy of scenes/dataset.toml with sun
 ``elevation_deg = [12, 65]``: ``seed`` 1212, 2323, 3434, 4141, 4545, 5151, 5252, 5656, 6262, 6767, 9191 and 9292
@@ -34,7 +35,7 @@ from tqdm import tqdm
 from craternav.nav.detect import CENTRE_REACH, CENTRE_SCALARS_MIRRORED, centre_inputs, detect_craters
 from craternav.nav.verifier import CENTRE_MODEL_PATH, CentreModel, fit_centre_model, save_centre_model
 from craternav.scenes.pipeline import match_ellipses
-from train_detect import rendered_frames
+from train_detect import rendered_frames, synthetic_training_frames
 
 #: Samples whose crater lies further than this from the detection, in the rim frame's units, are left out.
 MAX_OFFSET = 0.3
@@ -57,20 +58,25 @@ class Samples(NamedTuple):
     axes: np.ndarray  # (N,): semi-major axes (px)
 
 
-def run_samples(run) -> Samples:
-    """The training samples of every frame of a rendered run."""
+def samples(frames, name: str) -> Samples:
+    """The training samples of ``frames``, (image, image sun azimuth, rims) each."""
     parts = []
-    for fr in tqdm(list(rendered_frames(run)), desc=f"detect {Path(run).name}", unit="frame"):
-        det = detect_craters(fr.image, fr.sun_azimuth_image_deg, learned_centres=False)
+    for image, az, rims in tqdm(list(frames), desc=f"detect {name}", unit="frame"):
+        det = detect_craters(image, az, learned_centres=False)
         det = det.subset(2 * det.ellipses[:, 2] >= TRAIN_MIN_DIAMETER_PX)
-        it, jf = match_ellipses(fr.truth, det.ellipses)
+        it, jf = match_ellipses(rims, det.ellipses)
         det = det.subset(jf)
-        inputs = centre_inputs(fr.image, det)
-        t = np.linalg.solve(inputs.frames, (fr.truth[it, :2] - det.ellipses[:, :2])[..., None])[..., 0]
+        inputs = centre_inputs(image, det)
+        t = np.linalg.solve(inputs.frames, (rims[it, :2] - det.ellipses[:, :2])[..., None])[..., 0]
         keep = np.hypot(t[:, 0], t[:, 1]) <= MAX_OFFSET
         parts.append(Samples(inputs.patches[keep], inputs.scalars[keep], t[keep], inputs.frames[keep],
                              det.ellipses[keep, 2]))
     return Samples(*(np.concatenate(arrays) for arrays in zip(*parts)))
+
+
+def run_samples(run) -> Samples:
+    """The training samples of every frame of a rendered run, against its frame truth."""
+    return samples(((fr.image, fr.sun_azimuth_image_deg, fr.truth) for fr in rendered_frames(run)), Path(run).name)
 
 
 def fitted(runs: list[Samples], l2: float) -> CentreModel:
@@ -102,11 +108,16 @@ def rms_px(s: Samples, model: CentreModel | None) -> float:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", nargs="+", help="rendered run folders (frames/*.json)")
+    ap.add_argument("--synthetic", type=int, default=48, help="synthetic frames added to the training set, as one "
+                    "more run")
     ap.add_argument("--out", default=str(CENTRE_MODEL_PATH))
     args = ap.parse_args(argv)
     if len(args.runs) < 2:
         ap.error("expected at least two runs (the penalty is chosen by leaving one out)")
     runs = [run_samples(r) for r in args.runs]
+    if args.synthetic:
+        runs.append(samples(((image, az, rims) for _, image, az, rims in synthetic_training_frames(args.synthetic)),
+                            "synthetic"))
     n = [int(np.sum(2 * r.axes >= SCORED_DIAMETER_PX)) for r in runs]
 
     def pooled(rms):

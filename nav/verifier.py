@@ -353,8 +353,8 @@ class CentreModel:
 
     def offsets(self, patches: np.ndarray, scalars: np.ndarray) -> np.ndarray:
         """Predicted ``(along, across)`` offsets (N, 2) of the craters' centres in each rim's frame."""
-        return centre_design(patches, scalars, self.scalar_mean, self.scalar_scale, self.basis,
-                             self.basis_scale) @ self.weights + self.intercept
+        X = centre_design(patches, scalars, self.scalar_mean, self.scalar_scale, self.basis, self.basis_scale)
+        return np.einsum("nk,kj->nj", X, self.weights) + self.intercept
 
 
 def centre_design(patches, scalars, scalar_mean, scalar_scale, basis, basis_scale) -> np.ndarray:
@@ -364,7 +364,10 @@ def centre_design(patches, scalars, scalar_mean, scalar_scale, basis, basis_scal
     p = np.asarray(patches, dtype=float)
     size = int(np.prod(p.shape[1:]))
     p = p.reshape(len(p), size)
-    z = np.hstack([p @ basis / basis_scale, (np.asarray(scalars, dtype=float) - scalar_mean) / scalar_scale])
+    # einsum rather than a BLAS product: the detector calls this between its rim fits' threads, and a threaded BLAS
+    # leaves its own threads spinning against them (on 2 cores, 197 ms a frame against 152 ms).
+    z = np.hstack([np.einsum("nk,kj->nj", p, basis) / basis_scale,
+                   (np.asarray(scalars, dtype=float) - scalar_mean) / scalar_scale])
     return np.hstack([p / math.sqrt(size), CENTRE_QUADRATIC_WEIGHT * quadratic_terms(z)[:, 1:]])
 
 
