@@ -950,7 +950,6 @@ def point_symmetry_shift(image, ellipses, max_shadow: float = 1.0) -> tuple[np.n
     return shift, shadow, even
 
 
-
 class CentreInputs(NamedTuple):
     """What the learned centre model (``nav.verifier.CentreModel``) reads of each rim (:func:`centre_inputs`)."""
 
@@ -1038,6 +1037,7 @@ def _learned_centres(img, det: Detections, model: CentreModel) -> Detections:
     e = det.ellipses.copy()
     e[use, :2] += np.einsum("nij,nj->ni", inputs.frames, t)
     return Detections(e, det.sigma, det.score, det.sun_azimuth_image_deg)
+
 
 #: Radii, as fractions of the fitted rim's, of the rim-evidence profile among the verification features.
 PROFILE_RADII = (0.45, 0.6, 0.75, 0.9, 1.05, 1.2, 1.35, 1.5, 1.7, 1.9)

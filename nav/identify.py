@@ -615,6 +615,36 @@ def _refine_verified(det, sig, cat, K, d_idx, c_idx, pose, c2, params, gate_each
     return pose, c2
 
 
+#: Matches of highest chi-square whose deleted residual :func:`_pulled_matches` tests.
+DELETED_RESIDUAL_CHECKS = 3
+
+
+def _pulled_matches(det, sig, cat, K, d_idx, c_idx, pose, c2, params, gate_each) -> np.ndarray:
+    """Which of the :data:`DELETED_RESIDUAL_CHECKS` matches of highest chi-square fail their gate against the pose
+    solved without them (from up to ``params.max_pose_craters`` well-spread others): their deleted residuals.
+
+    A wrong match can pass its gate against a pose that it pulled towards itself, where few matches constrain a
+    direction of the pose (a nadir view's tilt against its translation): on a lighting-sweep frame at 85 deg sun,
+    two detections 6 and 14 px from their craters' rims passed at chi-square 10 and 14 against a pose 1.1 deg off;
+    without the worst of them, its chi-square is 33 (gate 25.7). A right match's deleted residual is little larger
+    than its residual (frames of 39-104 matches: at most 21).
+    """
+    pulled = np.zeros(len(d_idx), bool)
+    if len(d_idx) <= params.min_matches:
+        return pulled
+    for j in np.argsort(-c2, kind="stable")[:DELETED_RESIDUAL_CHECKS]:
+        others = np.delete(np.arange(len(d_idx)), j)
+        sub = others[_spread_subset(det.ellipses[d_idx[others]], params.max_pose_craters)]
+        try:
+            alone = estimate_pose(det.ellipses[d_idx[sub]], cat.subset(c_idx[sub]), K, sig[d_idx[sub]],
+                                  initial=(pose.R, pose.t), refine_only=True)
+        except ValueError:
+            continue
+        P = alone.covariance if alone.covariance is not None else np.zeros((6, 6))
+        pulled[j] = _match_chi2(det, sig, cat, K, d_idx[j:j + 1], c_idx[j:j + 1], alone.R, alone.t, P)[0] > gate_each
+    return pulled
+
+
 def _verify(det: Detections, sig: np.ndarray, index: CatalogueIndex, K, d_idx, c_idx, params,
             initial=None, min_matches=None):
     """Verify matches: estimate_pose, then a chi-square test of every matched ellipse and of their sum.
@@ -676,6 +706,12 @@ def _verify(det: Detections, sig: np.ndarray, index: CatalogueIndex, K, d_idx, c
                     f"attitude sigma {sig_a:.2f} deg (limit {params.max_attitude_sigma_deg:.2f})")
             if len(d_idx) > len(sub):
                 pose, c2 = _refine_verified(det, sig, cat, K, d_idx, c_idx, pose, c2, params, gate_each, gate_total)
+            pulled = _pulled_matches(det, sig, cat, K, d_idx, c_idx, pose, c2, params, gate_each)
+            if np.any(pulled):
+                d_idx, c_idx = d_idx[~pulled], c_idx[~pulled]
+                initial = (pose.R, pose.t)
+                reason = f"{int(pulled.sum())} of the matches fit only the pose they pulled"
+                continue
             return pose, d_idx, c_idx, c2, f"verified {len(d_idx)} matches, chi2 {float(np.sum(c2)):.1f} <= {gate_total:.1f}"
         reason = (f"chi-square test failed: worst ellipse {float(np.max(c2)):.1f} (gate {gate_each:.1f}), "
                   f"sum {total:.1f} (gate {gate_total:.1f}) over {len(d_idx)} matches")

@@ -16,7 +16,7 @@ different amounts, which moves the fitted centre along the sun: a second ridge r
 that shift. A third predicts the log variance of the centre error that remains, so that the reported
 sigmas hold on rendered rims as well as on sharp synthetic ones.
 
-What a rim's edges cannot tell, a rim's whole image can: a fourth, separate model (:class:`CentreModel`, shipped
+What a rim's edges cannot tell, a rim's whole image can: a separate model (:class:`CentreModel`, shipped
 as ``nav/detect_centres.npz`` and trained by ``benchmarks/train_centres.py``) regresses the offset that remains
 between each detection's centre and its crater's on the image patch of the rim, sampled in the rim's own frame
 along the sun (``nav.detect.centre_inputs``).

@@ -671,17 +671,19 @@ def _small_frame():
     return CatalogueIndex(cat), det, truth, R, pos
 
 
-def test_verification_gates_are_the_documented_chi_square_quantiles():
+def test_verification_gates_are_the_documented_chi_square_quantiles(monkeypatch):
     """IdentifyParams: ``alpha_each`` is the false-rejection rate of each match's chi-square test of dof 5, ``alpha``
     that of the summed residuals, dof 5 N - 6. With each rate set so that the measured worst (or summed) chi-square
     lies between the quantiles of dof 4.5 and 5 (5 N - 6.5 and 5 N - 6), the matches pass; between those of 5 and
-    5.5 (5 N - 6 and 5 N - 5.5), they are refused."""
+    5.5 (5 N - 6 and 5 N - 5.5), they are refused. (The deleted residuals, tested below, are off: at a gate just
+    above the worst chi-square, the worst match's deleted residual, larger, would fail it.)"""
     from dataclasses import replace
 
     from scipy.stats import chi2
 
     import craternav.nav.identify as identify_module
 
+    monkeypatch.setattr(identify_module, "DELETED_RESIDUAL_CHECKS", 0)
     index, det, truth, R, pos = _small_frame()
     d_idx = np.flatnonzero(truth >= 0)[:10]
     c_idx = truth[d_idx]
@@ -1043,3 +1045,31 @@ def test_bounded_descriptor_search_gives_the_matches_of_an_unbounded_one(index, 
     for x, (dist, j) in calls:
         found = passing(dist, j)
         assert len(found) > 100 and found == passing(*tree.query(x, k=4, workers=1))
+
+
+def test_a_match_that_fits_only_the_pose_it_pulled_is_found_by_its_deleted_residual():
+    """Of six right matches, one detection moved by 5.4 px (11 sigmas): the pose fitted to all six bends towards it,
+    so that it passes its gate, but its deleted residual (its chi-square against the pose solved without it) fails
+    the gate; no right match's does."""
+    from scipy.stats import chi2
+
+    import craternav.nav.identify as identify_module
+    from craternav.nav.pose import estimate_pose
+
+    index, det, truth, R, pos = _small_frame()
+    params = IdentifyParams()
+    gate = chi2.ppf(1.0 - params.alpha_each, 5)
+    d_idx = np.flatnonzero(truth >= 0)[:6]
+    c_idx = truth[d_idx]
+    cat = index.catalogue
+    for moved in (None, 2):
+        e = det.ellipses.copy()
+        if moved is not None:
+            e[d_idx[moved], :2] += [5.0, -2.0]
+        d = Detections(e, det.sigma, det.score)
+        sig = identify_module._effective_sigma(d, params.sigma_floor_px)
+        pose = estimate_pose(e[d_idx], cat.subset(c_idx), K, sig[d_idx], initial=(R, -R @ pos), refine_only=True)
+        c2 = identify_module._match_chi2(d, sig, cat, K, d_idx, c_idx, pose.R, pose.t, pose.covariance)
+        assert np.all(c2 <= gate)
+        pulled = identify_module._pulled_matches(d, sig, cat, K, d_idx, c_idx, pose, c2, params, gate)
+        assert pulled.tolist() == [k == moved for k in range(6)]
