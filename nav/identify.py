@@ -631,8 +631,6 @@ def _pulled_matches(det, sig, cat, K, d_idx, c_idx, pose, c2, params, gate_each)
     than its residual (frames of 39-104 matches: at most 21).
     """
     pulled = np.zeros(len(d_idx), bool)
-    if len(d_idx) <= params.min_matches:
-        return pulled
     for j in np.argsort(-c2, kind="stable")[:DELETED_RESIDUAL_CHECKS]:
         others = np.delete(np.arange(len(d_idx)), j)
         sub = others[_spread_subset(det.ellipses[d_idx[others]], params.max_pose_craters)]
