@@ -32,7 +32,8 @@ from typing import NamedTuple
 import numpy as np
 from tqdm import tqdm
 
-from craternav.nav.detect import CENTRE_REACH, CENTRE_SCALARS_MIRRORED, centre_inputs, detect_craters
+from craternav.nav.detect import (CENTRE_REACH, CENTRE_SCALARS_MIRRORED, CentreInputs, centre_inputs, centre_shifts,
+                                  detect_craters)
 from craternav.nav.verifier import CENTRE_MODEL_PATH, CentreModel, fit_centre_model, save_centre_model
 from craternav.scenes.pipeline import match_ellipses
 from train_detect import rendered_frames, synthetic_training_frames
@@ -96,12 +97,12 @@ def up_to(model: CentreModel, runs: list[Samples], axis_percentile: float) -> Ce
 
 def rms_px(s: Samples, model: CentreModel | None) -> float:
     """Centre RMS (px) of the samples' detections of :data:`SCORED_DIAMETER_PX` and more, moved by ``model`` where
-    it applies."""
+    it applies, as the detector moves them (``nav.detect.centre_shifts``)."""
     s = Samples(*(array[2 * s.axes >= SCORED_DIAMETER_PX] for array in s))
     err = np.einsum("nij,nj->ni", s.frames, s.targets)
     if model is not None:
         use = s.axes <= model.max_axis_px
-        err[use] -= np.einsum("nij,nj->ni", s.frames[use], model.offsets(s.patches[use], s.scalars[use]))
+        err[use] -= centre_shifts(model, CentreInputs(s.patches[use], s.scalars[use], s.frames[use]))
     return float(np.sqrt(np.mean(np.sum(err * err, axis=1))))
 
 

@@ -102,6 +102,7 @@ __all__ = [
     "mirror_symmetry_shift",
     "point_symmetry_shift",
     "centre_inputs",
+    "centre_shifts",
     "CentreInputs",
     "FEATURE_NAMES",
     "read_image",
@@ -1025,17 +1026,22 @@ def _centre_inputs(img, det: Detections, grid: int, reach: float) -> CentreInput
     return CentreInputs(patches.reshape(n, grid, grid), scalars, frames)
 
 
+def centre_shifts(model: CentreModel, inputs: CentreInputs) -> np.ndarray:
+    """Image shifts (N, 2) px of the centres of rims read as ``inputs``: ``model``'s offsets in each rim's frame,
+    bounded to :data:`CENTRE_MAX_OFFSET` (what the detector applies, and its training scores)."""
+    t = model.offsets(inputs.patches, inputs.scalars)
+    t *= np.minimum(1.0, CENTRE_MAX_OFFSET / np.maximum(np.hypot(t[:, 0], t[:, 1]), 1e-12))[:, None]
+    return np.einsum("nij,nj->ni", inputs.frames, t)
+
+
 def _learned_centres(img, det: Detections, model: CentreModel) -> Detections:
-    """The detections with each centre moved by the offset ``model`` predicts (bounded to
-    :data:`CENTRE_MAX_OFFSET`), where the rim is no larger than the model's training rims."""
+    """The detections with each centre moved by :func:`centre_shifts`, where the rim is no larger than the model's
+    training rims."""
     use = np.flatnonzero(det.ellipses[:, 2] <= model.max_axis_px)
     if len(use) == 0:
         return det
-    inputs = _centre_inputs(img, det.subset(use), model.grid, model.reach)
-    t = model.offsets(inputs.patches, inputs.scalars)
-    t *= np.minimum(1.0, CENTRE_MAX_OFFSET / np.maximum(np.hypot(t[:, 0], t[:, 1]), 1e-12))[:, None]
     e = det.ellipses.copy()
-    e[use, :2] += np.einsum("nij,nj->ni", inputs.frames, t)
+    e[use, :2] += centre_shifts(model, _centre_inputs(img, det.subset(use), model.grid, model.reach))
     return Detections(e, det.sigma, det.score, det.sun_azimuth_image_deg)
 
 
