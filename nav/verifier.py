@@ -340,7 +340,7 @@ class CentreModel:
 
     def __post_init__(self):
         s, k = np.shape(self.scalar_mean), np.shape(self.basis_scale)
-        terms = self.grid * self.grid + (k[0] + s[0]) * (k[0] + s[0] + 3) // 2 if len(s) == len(k) == 1 else -1
+        terms = _centre_terms(self.grid * self.grid, k[0], s[0]) if len(s) == len(k) == 1 else -1
         if len(s) != 1 or np.shape(self.scalar_scale) != s or np.shape(self.intercept) != (2,) \
                 or np.shape(self.basis) != (self.grid * self.grid, k[0]) or np.shape(self.weights) != (terms, 2):
             raise ValueError(f"weights, intercept, scalar_mean, scalar_scale, basis, basis_scale: expected shapes "
@@ -371,6 +371,13 @@ def centre_design(patches, scalars, scalar_mean, scalar_scale, basis, basis_scal
     return np.hstack([p / math.sqrt(size), CENTRE_QUADRATIC_WEIGHT * quadratic_terms(z)[:, 1:]])
 
 
+def _centre_terms(cells: int, components: int, scalars: int) -> int:
+    """The number of :func:`centre_design`'s terms: a patch's cells, and the second-order terms (without the
+    constant) of its components and the scalars."""
+    z = components + scalars
+    return cells + z * (z + 3) // 2
+
+
 def fit_centre_model(patches, scalars, targets, weights, *, reach: float, max_axis_px: float, l2: float = 1.0,
                      components: int = CENTRE_COMPONENTS) -> CentreModel:
     """Weighted ridge regression of the centre offsets ``targets`` (N, 2) on :func:`centre_design`, the
@@ -384,7 +391,7 @@ def fit_centre_model(patches, scalars, targets, weights, *, reach: float, max_ax
         raise ValueError(f"l2: expected a number > 0, got {l2!r}")
     if not (int(components) == components and 0 < components <= flat.shape[1]):
         raise ValueError(f"components: expected an integer from 1 to {flat.shape[1]}, got {components!r}")
-    terms = flat.shape[1] + (components + np.shape(scalars)[-1]) * (components + np.shape(scalars)[-1] + 3) // 2
+    terms = _centre_terms(flat.shape[1], components, np.shape(scalars)[-1])
     if not (len(flat) == len(y) == len(w) > terms):
         raise ValueError(f"targets, weights: expected one per patch and more than {terms} patches (the model's "
                          f"terms), got {len(y)} and {len(w)} for {len(flat)}")
