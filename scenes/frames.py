@@ -27,6 +27,8 @@ __all__ = ["R_NADIR", "FrameSpec", "attitude_to_R_cw", "frame_specs", "frame_see
            "read_frame_json", "read_drawn_rims"]
 
 R_NADIR = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
+# Points at which a rim's inside is looked at for light (`visible_craters`): a sunflower pattern over the disk.
+_INSIDE_POINTS = 64
 
 
 def _rx(a):
@@ -129,14 +131,18 @@ def _random_spec(model, index: int, poses: list[tuple] | None) -> FrameSpec:
 
 
 def visible_craters(ids, centers, normals, radii, K, R_cw, t_cw, width, height, depth,
-                    min_diameter_px: float = 0.0, occlusion_tol: float = 0.02, whole_rim: bool = True):
-    """Catalogue craters whose whole rim is in the frame and not hidden by terrain.
+                    min_diameter_px: float = 0.0, occlusion_tol: float = 0.02, whole_rim: bool = True,
+                    radiance=None):
+    """Catalogue craters whose whole rim is in the frame, not hidden by terrain and not in the dark.
 
     Returns ``(ids, ellipses (N, 5))``. A rim counts as visible when its projected ellipse lies inside the image,
     its major axis is at least ``min_diameter_px`` long, and at least 3/4 of 16 points along the 3D rim agree with
     the rendered z-depth to ``occlusion_tol`` relative. With ``whole_rim=False`` a rim cut by the border counts
     too (the rims a detector may find, for scoring precision): its ellipse need only reach into the image, and
-    3/4 of the rim points inside the image, at least 4 of the 16, must agree with the depth.
+    3/4 of the rim points inside the image, at least 4 of the 16, must agree with the depth. Given the frame's
+    ``radiance`` (H, W), 0 where no sample of a pixel sees the Sun, a rim whose inside lies wholly in the dark (in
+    the shadow of a larger crater's wall, say) is not visible either: the frame shows nothing of it. Its inside
+    is looked at in points spread over the ellipse, those on the image.
     """
     from craternav.nav.conics import project_crater_ellipses
 
@@ -174,7 +180,23 @@ def visible_craters(ids, centers, normals, radii, K, R_cw, t_cw, width, height, 
     # Every point of a whole rim is on the image: the test is then 3/4 of all 16.
     n_on = on_image.sum(axis=1)
     keep = (agree.sum(axis=1) >= 0.75 * n_on) & (n_on >= 4)
+    if radiance is not None:
+        keep &= _lit_inside(ell[idx], radiance)
     return ids[idx[keep]], ell[idx[keep]]
+
+
+def _lit_inside(ellipses: np.ndarray, radiance: np.ndarray) -> np.ndarray:
+    """Whether ``radiance`` is positive at any of :data:`_INSIDE_POINTS` points inside each ellipse (N, 5) that lie
+    on the image."""
+    k = np.arange(_INSIDE_POINTS) + 0.5
+    r, phi = np.sqrt(k / _INSIDE_POINTS), k * math.pi * (3.0 - math.sqrt(5.0))
+    x, y, a, b, th = (ellipses[:, i, None] for i in range(5))
+    du, dv = a * r * np.cos(phi), b * r * np.sin(phi)
+    u = np.rint(x + du * np.cos(th) - dv * np.sin(th)).astype(int)
+    v = np.rint(y + du * np.sin(th) + dv * np.cos(th)).astype(int)
+    height, width = radiance.shape
+    on = (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    return np.any(on & (radiance[np.clip(v, 0, height - 1), np.clip(u, 0, width - 1)] > 0), axis=1)
 
 
 # A frame JSON (pipeline.write_frame's) read back: ``coco`` and ``report`` read the same keys, checked once here,

@@ -138,12 +138,13 @@ def render_frame(world: World, spec: FrameSpec, with_mask: bool = False) -> dict
     width, height = world.size
     cat = world.truth
     ids, ellipses = visible_craters(cat.ids, cat.centers, cat.normals, cat.radii, world.K, spec.R_cw, spec.t_cw,
-                                    width, height, result.depth)
+                                    width, height, result.depth, radiance=result.radiance)
     mask = (crater_id_mask(result.depth, world.K, spec.R_cw, spec.t_cw, cat.ids, cat.centers, cat.normals,
                            cat.radii) if with_mask else None)
     real = world.on_dem
     real_ids, real_ellipses = visible_craters(real.ids, real.centers, real.normals, real.radii, world.K, spec.R_cw,
-                                              spec.t_cw, width, height, result.depth, whole_rim=False)
+                                              spec.t_cw, width, height, result.depth, whole_rim=False,
+                                              radiance=result.radiance)
     return {
         "image": image, "depth": result.depth, "normals": result.normals, "mask": mask,
         "sun_direction_w": sun_w, "truth_ids": ids, "truth_ellipses": ellipses, "real_ids": real_ids,

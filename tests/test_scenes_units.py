@@ -49,6 +49,29 @@ def _rim_pixels(center, radius, R, t, n=720):
     return uvw[:, :2] / uvw[:, 2:]
 
 
+def test_visible_craters_in_the_dark_are_not_visible():
+    R = attitude_to_R_cw(0, 0, 0)
+    t = -R @ np.array([0, 0, 2000.0])
+    depth = plane_depth(K, R, t, 1024, 1024)
+    centers = np.array([[0, 0, 0], [-200, 50, 0.0], [300, -300, 0.0]])
+    args = (np.array([1, 2, 3]), centers, np.tile([0, 0, 1.0], (3, 1)), np.array([50.0, 60.0, 40.0]), K, R, t,
+            1024, 1024, depth)
+    ids, ell = visible_craters(*args)
+    assert list(ids) == [1, 2, 3]
+    # Crater 2's inside and its surroundings lie in a shadow; crater 3's inside is lit in a patch a third of its
+    # width across, then not at all.
+    radiance = np.ones((1024, 1024), np.float32)
+    x2, y2, a2 = ell[1, :3]
+    x3, y3, a3 = ell[2, :3]
+    radiance[int(y2 - 2 * a2):int(y2 + 2 * a2), int(x2 - 2 * a2):int(x2 + 2 * a2)] = 0.0
+    radiance[int(y3 - 1.5 * a3):int(y3 + 1.5 * a3), int(x3 - 1.5 * a3):int(x3 + 1.5 * a3)] = 0.0
+    radiance[int(y3) - 8:int(y3) + 8, int(x3) - 8:int(x3) + 8] = 0.5
+    assert list(visible_craters(*args, radiance=radiance)[0]) == [1, 3]
+    assert list(visible_craters(*args, whole_rim=False, radiance=radiance)[0]) == [1, 3]
+    radiance[int(y3) - 8:int(y3) + 8, int(x3) - 8:int(x3) + 8] = 0.0
+    assert list(visible_craters(*args, radiance=radiance)[0]) == [1]
+
+
 def test_visible_craters_of_an_oblique_view_are_those_whose_whole_rim_is_in_the_image():
     """Seen at 40 deg off nadir the rims are ellipses of axis ratio ~0.77: the image's bounds must be tested against
     each axis's own extent, as the rim's own points show it."""
