@@ -227,6 +227,30 @@ def test_truth_ellipses_match_catalogue_projection(ran):
             np.testing.assert_allclose([float(r[k]) for k in "x y a b theta".split()], ell[where[cid]], rtol=1e-9)
 
 
+def test_the_truth_leaves_out_rims_in_the_dark(tiny, ran):
+    """Under a sun 2 deg high one of the tiny scene's rims lies wholly in a shadow: the frame truth leaves it out
+    and keeps the others, every one of them lit somewhere inside."""
+    import dataclasses
+
+    from craternav.render import sun_direction
+    from craternav.scenes.frames import _lit_inside, frame_specs, visible_craters
+    from craternav.scenes.pipeline import render_frame
+
+    out, _ = ran
+    world = load_world(tiny, out / "terrain")
+    spec = dataclasses.replace(frame_specs(world.scene.model, 1)[0], sun_elevation_deg=2.0)
+    rendered = render_frame(world, spec)
+    lit = world.renderer.render(world.K, spec.R_cw, spec.t_cw, sun_direction(spec.sun_azimuth_deg, 2.0),
+                                irradiance_w_m2=world.scene.model.sun.irradiance_w_m2, seed=spec.seed)
+    cat = world.truth
+    ids, ell = visible_craters(cat.ids, cat.centers, cat.normals, cat.radii, world.K, spec.R_cw, spec.t_cw,
+                               *world.size, lit.depth)
+    dark = ~_lit_inside(ell, lit.radiance)
+    assert dark.sum() == 1
+    assert sorted(rendered["truth_ids"]) == sorted(ids[~dark])
+    assert not np.isin(ids[dark], rendered["real_ids"]).any()
+
+
 def test_a_degraded_map_spreads_its_spurious_craters_over_the_whole_tile(ran, tmp_path):
     """[nav.map] spurious craters are placed uniformly over the tile (160 px of 2 m, centred on the origin), as an
     orbital survey's false entries would lie anywhere on it."""
