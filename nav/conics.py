@@ -24,6 +24,7 @@ __all__ = [
     "normalize_conic",
     "is_real_ellipse",
     "shrunk_shapes",
+    "unit_circle_maps",
     "plane_conics",
     "rims_seen_from_above",
     "rim_plane_bases",
@@ -80,6 +81,14 @@ def ellipse_to_conic(x, y=None, a=None, b=None, theta=None) -> np.ndarray:
     out[..., :2, 2] = out[..., 2, :2] = m
     out[..., 2, 2] = -np.einsum("...i,...i->...", m, e[..., :2]) - 1.0  # c^T M c - 1
     return out
+
+
+def unit_circle_maps(ellipses) -> np.ndarray:
+    """(N, 2, 2) linear parts ``L`` of the maps from the unit circle onto the ellipses (N, 5): a point ``z`` of the
+    unit disk goes to ``(x, y) + L z``, ``L = R(theta) diag(a, b)``."""
+    e = np.asarray(ellipses, dtype=float).reshape(-1, 5)
+    ct, st = np.cos(e[:, 4]), np.sin(e[:, 4])
+    return np.stack([np.stack([ct * e[:, 2], -st * e[:, 3]], -1), np.stack([st * e[:, 2], ct * e[:, 3]], -1)], -2)
 
 
 def shrunk_shapes(ellipses, weight: float) -> np.ndarray:

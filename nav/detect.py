@@ -79,6 +79,7 @@ import numpy as np
 from scipy.ndimage import distance_transform_edt
 from scipy.spatial import cKDTree
 
+from .conics import unit_circle_maps
 from .detections import Detections
 from .ellipse_fit import (canonical, conics_to_ellipses, ellipse_radius, fit_conics_direct, geometric_fit,
                           peak_offsets, radial_residuals)
@@ -760,12 +761,6 @@ def _verified(img, sun_az, params, e, sig, feats, model=None) -> Detections:
     return Detections(e[keep], sig[keep], score[keep], float(sun_az))
 
 
-def _circle_to_ellipse(e: np.ndarray) -> np.ndarray:
-    """(N, 2, 2) linear parts L of the maps from the unit circle onto the rims ``e`` (N, 5): x = centre + L z."""
-    ct, st = np.cos(e[:, 4]), np.sin(e[:, 4])
-    return np.stack([np.stack([ct * e[:, 2], -st * e[:, 3]], -1), np.stack([st * e[:, 2], ct * e[:, 3]], -1)], -2)
-
-
 def mirror_symmetry_shift(image, ellipses, sun_azimuth_image_deg: float) -> tuple[np.ndarray, np.ndarray]:
     """Image shift (px) of each rim's centre, across the sun, onto its interior's axis of mirror symmetry.
 
@@ -804,7 +799,7 @@ def mirror_symmetry_shift(image, ellipses, sun_azimuth_image_deg: float) -> tupl
     if len(e) == 0:
         return np.zeros((0, 2)), np.zeros(0)
     az = math.radians(sun_azimuth_image_deg)
-    L = _circle_to_ellipse(e)
+    L = unit_circle_maps(e)
     s_z = np.linalg.solve(L, np.broadcast_to([math.cos(az), math.sin(az)], (len(e), 2))[..., None])[..., 0]
     s_z /= np.linalg.norm(s_z, axis=1, keepdims=True)
     L_s = np.einsum("nij,nj->ni", L, s_z)
@@ -889,7 +884,7 @@ def point_symmetry_shift(image, ellipses, max_shadow: float = 1.0) -> tuple[np.n
     # One of each mirrored pair: the half disk v > 0, and u > 0 on its diameter.
     half = (U**2 + V**2 <= SYMMETRY_REACH**2) & ((V > 0) | ((V == 0) & (U > 0)))
     Z = np.stack([U[half], V[half]], -1)
-    L = _circle_to_ellipse(e)
+    L = unit_circle_maps(e)
     levels = np.clip(np.floor(np.log2(np.maximum(e[:, 2], 1.0) / SYMMETRY_LEVEL_PX)), 0, None).astype(int)
     pyramid = [cv2.GaussianBlur(np.asarray(image, dtype=np.float32), (0, 0), 1.0)]
     while len(pyramid) <= levels.max() and min(pyramid[-1].shape) >= 16:
@@ -997,7 +992,7 @@ def _centre_inputs(img, det: Detections, grid: int, reach: float) -> CentreInput
     if n == 0:
         return CentreInputs(np.zeros((0, grid, grid)), np.zeros((0, len(CENTRE_SCALARS))), np.zeros((0, 2, 2)))
     az = math.radians(det.sun_azimuth_image_deg)
-    L = _circle_to_ellipse(e)
+    L = unit_circle_maps(e)
     # The sun axis in the rim's unit-circle frame, and the axis across it.
     along = np.linalg.solve(L, np.broadcast_to([math.cos(az), math.sin(az)], (n, 2))[..., None])[..., 0]
     along /= np.linalg.norm(along, axis=1, keepdims=True)

@@ -188,12 +188,12 @@ def visible_craters(ids, centers, normals, radii, K, R_cw, t_cw, width, height, 
 def _lit_inside(ellipses: np.ndarray, radiance: np.ndarray) -> np.ndarray:
     """Whether ``radiance`` is positive at any of :data:`_INSIDE_POINTS` points inside each ellipse (N, 5) that lie
     on the image."""
+    from craternav.nav.conics import unit_circle_maps
+
     k = np.arange(_INSIDE_POINTS) + 0.5
     r, phi = np.sqrt(k / _INSIDE_POINTS), k * math.pi * (3.0 - math.sqrt(5.0))
-    x, y, a, b, th = (ellipses[:, i, None] for i in range(5))
-    du, dv = a * r * np.cos(phi), b * r * np.sin(phi)
-    u = np.rint(x + du * np.cos(th) - dv * np.sin(th)).astype(int)
-    v = np.rint(y + du * np.sin(th) + dv * np.cos(th)).astype(int)
+    points = ellipses[:, :2, None] + unit_circle_maps(ellipses) @ np.stack([r * np.cos(phi), r * np.sin(phi)])
+    u, v = np.rint(points[:, 0]).astype(int), np.rint(points[:, 1]).astype(int)
     height, width = radiance.shape
     on = (u >= 0) & (u < width) & (v >= 0) & (v < height)
     return np.any(on & (radiance[np.clip(v, 0, height - 1), np.clip(u, 0, width - 1)] > 0), axis=1)

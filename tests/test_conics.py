@@ -22,6 +22,7 @@ from craternav.nav.conics import (
     congruence_map,
     rim_ellipses,
     rim_plane_bases,
+    unit_circle_maps,
 )
 from craternav.nav.crlb import ellipse_jacobian, perturbed_poses, so3_exp
 from craternav.nav.types import Camera, Crater, Ellipse, intrinsic_matrix, wrap_angle
@@ -346,3 +347,14 @@ def test_rims_behind_the_camera_are_not_valid():
     np.testing.assert_allclose(E[1], E[0], atol=1e-9)  # the same image ellipse: only the depth tells them apart
     _, J, ok_j = ellipse_jacobian(K, R, np.zeros(3), c, u, v, np.array([10.0, 10.0]))
     assert ok_j.tolist() == [True, False]
+
+
+def test_unit_circle_maps_put_the_unit_circle_on_each_ellipse():
+    e = np.array([[10.0, -4.0, 7.0, 3.0, 0.6], [0.0, 2.0, 5.0, 5.0, -1.2], [3.0, 3.0, 9.0, 1.5, -1.5]])
+    phi = np.linspace(0, 2 * np.pi, 12, endpoint=False)
+    pts = e[:, :2, None] + unit_circle_maps(e) @ np.stack([np.cos(phi), np.sin(phi)])
+    for A, p in zip(ellipse_to_conic(*e.T), pts):
+        h = np.vstack([p, np.ones(len(phi))])
+        np.testing.assert_allclose(np.einsum("in,ij,jn->n", h, A, h), 0, atol=1e-9)
+    # The first axis is the semi-major one, along theta.
+    np.testing.assert_allclose(unit_circle_maps(e)[0] @ [1, 0], 7.0 * np.array([np.cos(0.6), np.sin(0.6)]))
