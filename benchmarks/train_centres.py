@@ -134,7 +134,8 @@ def main(argv=None):
             model = fitted(others, l2)
             rms[k] = [rms_px(r, up_to(model, others, q)) for q in AXIS_PERCENTILES]
         scores.update({(l2, q): pooled(rms[:, i]) for i, q in enumerate(AXIS_PERCENTILES)})
-        print(f"  l2 {l2:g}: " + ", ".join(f"{scores[l2, q]:.4f} up to the {q:g}th percentile" for q in AXIS_PERCENTILES))
+        print(f"  l2 {l2:g}: "
+              + ", ".join(f"{scores[l2, q]:.4f} up to the {q:g}th percentile" for q in AXIS_PERCENTILES))
     l2, q = min(scores, key=scores.get)
     model = up_to(fitted(runs, l2), runs, q)
     save_centre_model(args.out, model)
