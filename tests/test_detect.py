@@ -615,13 +615,13 @@ def test_learned_centres_move_centres_only_and_only_within_the_models_sizes(fram
     CENTRE_MAX_OFFSET), where the rim is no larger than the model's training rims; nothing else changes."""
     import craternav.nav.detect as detect
     from craternav.nav.detect import CENTRE_MAX_OFFSET, centre_inputs
-    from craternav.nav.verifier import CentreModel
+    from craternav.nav.verifier import CentreModel, _centre_terms
 
     fr = frames[0]
     plain = detect_craters(fr.image, fr.sun_azimuth_image_deg, learned_centres=False)
     frame_axes = centre_inputs(fr.image, plain).frames
     cut = float(np.median(plain.ellipses[:, 2]))
-    terms = 16 * 16 + (1 + 6) * (1 + 6 + 3) // 2  # the patch, and the second-order terms of one component and 6 scalars
+    terms = _centre_terms(16 * 16, 1, 6)  # the patch, and the second-order terms of one component and 6 scalars
     for offset in ([0.1, -0.05], [0.6, 0.0]):
         model = CentreModel(np.zeros((terms, 2)), np.array(offset), np.zeros(6), np.ones(6), np.zeros((256, 1)),
                             np.ones(1), 16, 1.2, cut)
