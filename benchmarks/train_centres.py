@@ -1,24 +1,24 @@
 """Train the detector's learned centre model (nav/detect_centres.npz) on rendered frames.
 
-Every frame of the runs, and of 48 synthetic frames (``train_detect.synthetic_training_frames``, as the verifier's;
-one more run below), is searched by the shipped detector without the model (``learned_centres=False``). Each
-detection that matches a crater of the frame truth (``scenes.pipeline.match_ellipses``) gives one sample: its
-inputs (``nav.detect.centre_inputs``) and the offset of the crater's centre from its own in the rim's frame,
-samples of more than :data:`MAX_OFFSET` left out as mismatches. Each sample is used twice, as it is and mirrored
-about the sun axis (a bowl lit from one side is as likely either way across the sun), weighted by its semi-major
-axis (the scored centre errors are in pixels). The ridge penalty, and the largest rim the model is applied to (a
-percentile of the training rims' semi-major axes: the largest rims are few, and there the model may know less than
-the detector), are chosen by leave-one-run-out cross-validation: the pooled centre RMS (px) of the runs left out, over
-their detections of 20 px and more, is printed for each. The model is then fitted on every run and written
-atomically.
+Every frame of the runs, and of 48 synthetic frames (``train_detect.synthetic_training_frames``, as the verifier's,
+without their opposite-sun copies; one more run below), is searched by the shipped detector without the model
+(``learned_centres=False``). Each detection that matches a crater of the frame truth
+(``scenes.pipeline.match_ellipses``) gives one sample: its inputs (``nav.detect.centre_inputs``) and the offset of
+the crater's centre from its own in the rim's frame, samples of more than :data:`MAX_OFFSET` left out as
+mismatches. Each sample is used twice, as it is and mirrored about the sun axis (a bowl lit from one side is as
+likely either way across the sun), weighted by its semi-major axis (the scored centre errors are in pixels). The
+ridge penalty, and the largest rim the model is applied to (a percentile of the training rims' semi-major axes: the
+largest rims are few, and there the model may know less than the detector), are chosen by leave-one-run-out
+cross-validation: the pooled centre RMS (px) of the runs left out, over their detections of 20 px and more, is
+printed for each. The model is then fitted on every run and written atomically.
 
 Usage (training frames are never the ones reported on)::
 
     python benchmarks/train_centres.py RUN [RUN ...] [--synthetic 48] [--out nav/detect_centres.npz]
 
-The shipped model was trained on sixteen runs of 24 frames, each a copy of scenes/dataset.toml with sun
+The shipped model was trained on the verifier's sixteen runs of 24 frames, each a copy of scenes/dataset.toml with sun
 ``elevation_deg = [12, 65]``: ``seed`` 1212, 2323, 3434, 4141, 4545, 5151, 5252, 5656, 6262, 6767, 9191 and 9292
-with ``altitude_range_m = [1700, 2300]`` (as the verifier's), 3131, 3232, 7878 and 8989 with ``[900, 1500]`` (larger
+with ``altitude_range_m = [1700, 2300]``, 3131, 3232, 7878 and 8989 with ``[900, 1500]`` (larger
 rims). It was scored on other runs (seeds 7373 and 8484, and the default scene: ``benchmarks/bench_detect.py``).
 """
 

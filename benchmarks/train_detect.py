@@ -4,7 +4,8 @@ Every rim candidate the illumination detector fits (``nav.detect.candidate_ellip
 known) is labelled a crater when it matches, by the scenes room's rule (centre within 0.25 a, >= 2 px;
 semi-major axis within a factor 1.4), the projection of a crater whose rim is on the terrain: in a
 rendered run every crater of ``terrain/craters_all.csv`` that is neither destroyed nor erased (also the
-ones the catalogue leaves out as obscured: their rims are drawn), in a synthetic frame every drawn rim.
+ones the catalogue leaves out as obscured: their rims are drawn), in a synthetic frame every drawn rim. Each
+synthetic frame is searched once more under the opposite sun, where every candidate is a negative.
 First the rim-size correction (from each candidate's nearest concentric rim) and the centre's shift along
 the sun (from its match) are fitted, then the quadratic logistic verifier (nav.verifier) to the labels of
 the corrected rims and the centre variance to their remaining errors; the model is written atomically.
@@ -14,10 +15,11 @@ Usage (training frames are never the ones reported on)::
     craternav dataset SCENE.toml --out /tmp/train --frames 24
     python benchmarks/train_detect.py /tmp/train [/tmp/train2 ...] [--synthetic 48] [--out nav/detect_verifier.npz]
 
-The shipped model was trained with the defaults on two such runs of 24 frames, each a copy of
-scenes/dataset.toml with ``seed`` 5151 and 6262, ``altitude_range_m = [1700, 2300]`` and sun
-``elevation_deg = [12, 65]`` (96 frames with the 48 synthetic ones); it was scored on other runs
-(another seed, and the default scene).
+The shipped model was trained with the defaults on the sixteen runs of ``benchmarks/train_centres.py`` (480 frames
+with the 48 synthetic ones and their opposite-sun copies): runs of 24 frames, each a copy of scenes/dataset.toml with
+sun ``elevation_deg = [12, 65]``, ``seed`` 1212, 2323, 3434, 4141, 4545, 5151, 5252, 5656, 6262, 6767, 9191 and 9292
+with ``altitude_range_m = [1700, 2300]``, 3131, 3232, 7878 and 8989 with ``[900, 1500]``. It was scored on other runs
+(seeds 5757, 6868, 7373 and 8484, and the default scene).
 """
 
 from __future__ import annotations
@@ -97,22 +99,40 @@ def size_targets(found: np.ndarray, rims: np.ndarray) -> np.ndarray:
     return out
 
 
-def synthetic_training_frames(n: int, seed: int = 900):
-    """Synthetic frames of varied sun, tilt and size (nav.synthetic), as (name, image, azimuth, rims)."""
+def synthetic_training_frames(n: int, seed: int = 900, opposite_sun: bool = False):
+    """Synthetic frames of varied sun, tilt and size (nav.synthetic), as (name, image, azimuth, rims).
+
+    With ``opposite_sun`` each comes once more under the opposite sun, without rims: there the craters are hills,
+    not bowls, and every candidate is a negative. Without them the verifier never sees a wrong sun, and one
+    trained on sixteen rendered runs passed the outer flanks of rims under it.
+    """
     rng = np.random.default_rng(seed)
-    for k in range(n):
-        fr = synthetic_frame(768, n_craters=60, diameter_px=(14, 160), sun_elevation_deg=float(rng.uniform(12, 65)),
-                             sun_azimuth_deg=float(rng.uniform(0, 360)), tilt_deg=float(rng.uniform(0, 25)),
-                             noise=float(rng.uniform(0.005, 0.03)), seed=seed + k)
+    specs = [dict(sun_elevation_deg=float(rng.uniform(12, 65)), sun_azimuth_deg=float(rng.uniform(0, 360)),
+                  tilt_deg=float(rng.uniform(0, 25)), noise=float(rng.uniform(0.005, 0.03)), seed=seed + k)
+             for k in range(n)]
+    for k, spec in enumerate(specs):
+        fr = synthetic_frame(768, n_craters=60, diameter_px=(14, 160), **spec)
         yield f"synthetic{k}", fr.image, fr.sun_azimuth_image_deg, fr.ellipses
+    # After all the others, so that the even and the odd frames (main's validation split) get half of them each.
+    for k, spec in enumerate(specs if opposite_sun else ()):
+        fr = synthetic_frame(768, n_craters=60, diameter_px=(14, 160), **spec)
+        yield f"synthetic{k}-opposite-sun", fr.image, fr.sun_azimuth_image_deg + 180.0, np.zeros((0, 5))
 
 
 def collect(runs, n_synthetic: int, params: DetectorParams | None = None):
-    """Per training frame: the fitted candidate ellipses, their features, the frame's drawn rims and its
-    image sun azimuth (deg)."""
+    """Per training frame: the fitted candidate ellipses, their features, the frame's drawn rims, its image sun
+    azimuth (deg) and its weight in the fits.
+
+    The synthetic frames (with their opposite-sun copies) weigh as much together as the rendered ones: with many
+    rendered runs they would otherwise be outnumbered, and the verifier would pass flatter false rims on the sharp
+    bowls of synthetic and real images.
+    """
     es, xs, rims, azs = [], [], [], []
     sources = [(f.name, f.image, f.sun_azimuth_image_deg, f.drawn) for run in runs for f in rendered_frames(run)]
-    sources += list(synthetic_training_frames(n_synthetic))
+    n_rendered = len(sources)
+    sources += list(synthetic_training_frames(n_synthetic, opposite_sun=True))
+    n_synthetic_frames = len(sources) - n_rendered
+    weights = [1.0] * n_rendered + [n_rendered / n_synthetic_frames if n_rendered else 1.0] * n_synthetic_frames
 
     for name, img, az, drawn in sources:
         e, _, f = candidate_ellipses(img, az, params)
@@ -123,7 +143,7 @@ def collect(runs, n_synthetic: int, params: DetectorParams | None = None):
         rims.append(drawn)
         azs.append(az)
         print(f"  {name}: {int(keep.sum())} candidates", flush=True)
-    return es, xs, rims, azs
+    return es, xs, rims, azs, weights
 
 
 def labels(model: Verifier, es, xs, rims, azs) -> np.ndarray:
@@ -144,37 +164,41 @@ def nearest_matches(model: Verifier, es, xs, rims, azs):
     it matches, NaN where it matches none."""
     out = []
     for e, f, r, az in zip(es, xs, rims, azs):
-        c = corrected(model, e, f, az)
-        gate = match_gate(c, r)
-        d = r[None, :, :2] - c[:, None, :2] if len(r) else np.zeros((len(e), 0, 2))
-        j = np.argmin(np.where(gate, np.sum(d * d, axis=2), np.inf), axis=1) if len(r) else np.zeros(len(e), int)
         err = np.full((len(e), 2), np.nan)
-        has = gate.any(axis=1)
-        err[has] = d[np.arange(len(e)), j][has]
+        if len(r):
+            c = corrected(model, e, f, az)
+            gate = match_gate(c, r)
+            d = r[None, :, :2] - c[:, None, :2]
+            j = np.argmin(np.where(gate, np.sum(d * d, axis=2), np.inf), axis=1)
+            has = gate.any(axis=1)
+            err[has] = d[np.arange(len(e)), j][has]
         out.append(err)
     return np.concatenate(out)
 
 
-def fit(es, xs, rims, azs, l2: float) -> Verifier:
+def fit(es, xs, rims, azs, l2: float, frame_weights=None) -> Verifier:
     """The size model from concentric candidates, the centre shift along the sun and the verifier on the
-    corrected rims' matches, and the centre variance after the shift."""
+    corrected rims' matches, and the centre variance after the shift; each frame's candidates weighted by its
+    ``frame_weights`` entry (default 1)."""
     x = np.concatenate(xs)
+    sw = np.concatenate([np.full(len(e), 1.0 if frame_weights is None else frame_weights[k])
+                         for k, e in enumerate(es)])
     mean, scale = standardisation(x)
     zeros = np.zeros(len(quadratic_terms(x[:1])[0]))
     target = np.concatenate([size_targets(e, r) for e, r in zip(es, rims)])
     has = np.isfinite(target)
-    size_w, size_sd = fit_ridge(x[has], target[has], mean, scale, l2=l2)
+    size_w, size_sd = fit_ridge(x[has], target[has], mean, scale, l2=l2, sample_weight=sw[has])
     probe = Verifier(mean, scale, zeros, FEATURE_NAMES, size_w, size_sd, zeros, zeros)
     err = nearest_matches(probe, es, xs, rims, azs)
     az = np.radians(np.concatenate([np.full(len(e), a) for e, a in zip(es, azs)]))
     along = (err[:, 0] * np.cos(az) + err[:, 1] * np.sin(az)) / np.concatenate([e[:, 2] for e in es])
     has = np.isfinite(along)
-    shift_w, _ = fit_ridge(x[has], along[has], mean, scale, l2=l2)
+    shift_w, _ = fit_ridge(x[has], along[has], mean, scale, l2=l2, sample_weight=sw[has])
     probe = Verifier(mean, scale, zeros, FEATURE_NAMES, size_w, size_sd, zeros, shift_w)
-    w = fit_logistic(x, labels(probe, es, xs, rims, azs), mean, scale, l2=l2)
+    w = fit_logistic(x, labels(probe, es, xs, rims, azs), mean, scale, l2=l2, sample_weight=sw)
     err = nearest_matches(probe, es, xs, rims, azs)
     has = np.isfinite(err[:, 0])
-    centre_w = fit_log_variance(x[has], np.sum(err[has] ** 2, axis=1), mean, scale, l2=l2)
+    centre_w = fit_log_variance(x[has], np.sum(err[has] ** 2, axis=1), mean, scale, l2=l2, sample_weight=sw[has])
     return Verifier(mean, scale, w, FEATURE_NAMES, size_w, size_sd, centre_w, shift_w)
 
 
@@ -185,16 +209,16 @@ def main(argv=None):
     ap.add_argument("--l2", type=float, default=3.0, help="ridge penalty of the four regressions")
     ap.add_argument("--out", default=str(MODEL_PATH))
     args = ap.parse_args(argv)
-    es, xs, rims, azs = collect(args.runs, args.synthetic)
+    es, xs, rims, azs, weights = collect(args.runs, args.synthetic)
     # Frames with an odd index validate the model fitted on the even ones, then all are used.
-    probe = fit(es[::2], xs[::2], rims[::2], azs[::2], args.l2)
+    probe = fit(es[::2], xs[::2], rims[::2], azs[::2], args.l2, weights[::2])
     p = probe.probability(np.concatenate(xs[1::2]))
     yv = labels(probe, es[1::2], xs[1::2], rims[1::2], azs[1::2])
     for thr in (0.3, 0.5, 0.7):
         tp, fp = np.sum((p >= thr) & (yv == 1)), np.sum((p >= thr) & (yv == 0))
         print(f"validation at p >= {thr}: {tp / max(np.sum(yv == 1), 1):.3f} of true candidates kept, "
               f"precision {tp / max(tp + fp, 1):.3f}")
-    model = fit(es, xs, rims, azs, args.l2)
+    model = fit(es, xs, rims, azs, args.l2, weights)
     y = labels(model, es, xs, rims, azs)
     save_verifier(args.out, model)
     print(f"{len(y)} candidates ({int(y.sum())} craters) from {len(es)} frames, rim size residual "

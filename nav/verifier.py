@@ -145,21 +145,33 @@ def standardisation(features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return x.mean(axis=0), np.maximum(x.std(axis=0), 1e-6)
 
 
-def fit_ridge(features, target, mean, scale, *, l2: float = 1.0) -> tuple[np.ndarray, float]:
+def fit_ridge(features, target, mean, scale, *, l2: float = 1.0, sample_weight=None) -> tuple[np.ndarray, float]:
     """Ridge regression of ``target`` (the size correction ``log(a_rim / a_fitted)``, the centre's shift
-    along the sun) on the quadratic terms; weights and residual SD."""
+    along the sun) on the quadratic terms, each row weighted by ``sample_weight`` (default 1); coefficients and
+    the weighted residual SD."""
     X = quadratic_terms((np.asarray(features, dtype=float) - mean) / scale)
     y = np.asarray(target, dtype=float).reshape(-1)
     if X.shape[0] != y.shape[0] or X.shape[0] < X.shape[1]:
         raise ValueError(f"target: expected one value per feature row and at least {X.shape[1]} rows, "
                          f"got {y.shape[0]}")
+    s = _sample_weights(sample_weight, len(y))
     penalty = np.full(X.shape[1], float(l2))
     penalty[0] = 1e-6
-    w = np.linalg.solve(X.T @ X + np.diag(penalty), X.T @ y)
-    return w, float(np.std(y - X @ w))
+    w = np.linalg.solve((X * s[:, None]).T @ X + np.diag(penalty), X.T @ (s * y))
+    return w, float(np.sqrt(np.average((y - X @ w) ** 2, weights=s)))
 
 
-def fit_log_variance(features, sq_error, mean, scale, *, l2: float = 1.0) -> np.ndarray:
+def _sample_weights(sample_weight, n: int) -> np.ndarray:
+    """``sample_weight`` as n positive row weights (all 1 when None), or a ValueError naming it."""
+    if sample_weight is None:
+        return np.ones(n)
+    s = np.asarray(sample_weight, dtype=float).reshape(-1)
+    if s.shape != (n,) or not np.all(np.isfinite(s) & (s > 0)):
+        raise ValueError(f"sample_weight: expected {n} positive finite weights, one per feature row")
+    return s
+
+
+def fit_log_variance(features, sq_error, mean, scale, *, l2: float = 1.0, sample_weight=None) -> np.ndarray:
     """Ridge regression of the log variance of a 2-D error from its squared norms ``sq_error``.
 
     With ``d^2 / 2`` exponential of mean ``sigma^2`` (two Gaussian coordinates), ``E[log(d^2 / 2)]``
@@ -167,22 +179,23 @@ def fit_log_variance(features, sq_error, mean, scale, *, l2: float = 1.0) -> np.
     one of ``log sigma^2``.
     """
     target = np.log(np.maximum(np.asarray(sq_error, dtype=float) / 2, 1e-6)) + np.euler_gamma
-    return fit_ridge(features, target, mean, scale, l2=l2)[0]
+    return fit_ridge(features, target, mean, scale, l2=l2, sample_weight=sample_weight)[0]
 
 
-def fit_logistic(features, labels, mean, scale, *, l2: float = 1.0, iterations: int = 30) -> np.ndarray:
+def fit_logistic(features, labels, mean, scale, *, l2: float = 1.0, iterations: int = 30,
+                 sample_weight=None) -> np.ndarray:
     """Quadratic logistic regression by penalised Newton iterations [1]_; the weights.
 
     ``l2`` is the ridge penalty on all but the constant coefficient (in units of one sample's
-    log-likelihood).
+    log-likelihood); ``sample_weight`` weighs each row's log-likelihood (default 1).
     """
     X = quadratic_terms((np.asarray(features, dtype=float) - mean) / scale)
     penalty = np.full(X.shape[1], float(l2))
     penalty[0] = 1e-6
-    return _penalised_logistic(X, labels, penalty, l2, iterations)
+    return _penalised_logistic(X, labels, penalty, l2, iterations, sample_weight)
 
 
-def _penalised_logistic(X, labels, penalty, l2, iterations: int = 30) -> np.ndarray:
+def _penalised_logistic(X, labels, penalty, l2, iterations: int = 30, sample_weight=None) -> np.ndarray:
     """Weights of the logistic regression of ``labels`` on the design ``X``, ridge ``penalty`` per column."""
     y = np.asarray(labels, dtype=float).reshape(-1)
     if X.shape[0] != y.shape[0]:
@@ -191,11 +204,12 @@ def _penalised_logistic(X, labels, penalty, l2, iterations: int = 30) -> np.ndar
         raise ValueError("labels: expected both classes present")
     if not l2 > 0:
         raise ValueError(f"l2: expected a number > 0, got {l2!r}")
+    s = _sample_weights(sample_weight, len(y))
     w = np.zeros(X.shape[1])
     for _ in range(iterations):
         p = _sigmoid(X @ w)
-        g = X.T @ (p - y) + penalty * w
-        H = (X * np.maximum(p * (1 - p), 1e-9)[:, None]).T @ X + np.diag(penalty)
+        g = X.T @ (s * (p - y)) + penalty * w
+        H = (X * (s * np.maximum(p * (1 - p), 1e-9))[:, None]).T @ X + np.diag(penalty)
         step = np.linalg.solve(H, g)
         w -= step
         if np.max(np.abs(step)) < 1e-7:

@@ -78,3 +78,21 @@ def test_centre_training_is_mirror_symmetric_and_scores_the_scored_rims():
     # Above its largest rim the model leaves a detection as it is.
     smallest = up_to(model, [s], 0.0)
     assert smallest.max_axis_px == axes.min() and rms_px(s, smallest) == rms_px(s, None)
+
+
+def test_verifier_training_sees_each_synthetic_frame_under_the_opposite_sun_without_rims():
+    """The verifier's negatives of a wrong sun: every synthetic training frame again, after all of them, its sun
+    turned half round and no rim drawn; the centre model's training (opposite_sun off) sees only the frames."""
+    from train_detect import synthetic_training_frames
+
+    plain = list(synthetic_training_frames(2))
+    both = list(synthetic_training_frames(2, opposite_sun=True))
+    assert len(plain) == 2 and len(both) == 4
+    for (_, image, az, rims), (name, flipped, flipped_az, none) in zip(both[:2], both[2:]):
+        assert name.endswith("opposite-sun")
+        np.testing.assert_array_equal(flipped, image)
+        assert flipped_az == pytest.approx(az + 180.0) and len(rims) > 0 and none.shape == (0, 5)
+    for (_, a, az_a, rims_a), (_, b, az_b, rims_b) in zip(plain, both):
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(rims_a, rims_b)
+        assert az_a == az_b

@@ -638,6 +638,28 @@ def test_learned_centres_move_centres_only_and_only_within_the_models_sizes(fram
     with pytest.raises(ValueError, match="learned_centres"):
         DetectorParams(learned_centres="no")
 
+def test_verifier_fit_weights_rows_as_repeats():
+    """A row of weight 2 counts as that row twice, in the logistic fit and the ridge regressions alike."""
+    from craternav.nav.verifier import fit_log_variance, fit_logistic, fit_ridge, standardisation
+
+    rng = np.random.default_rng(5)
+    x = rng.normal(size=(400, 2))
+    y = (x[:, 0] + 0.5 * rng.normal(size=400) > 0).astype(float)
+    t = x[:, 1] + 0.1 * rng.normal(size=400)
+    twice = np.r_[np.arange(400), np.arange(100)]
+    weight = np.r_[np.full(100, 2.0), np.ones(300)]
+    mean, scale = standardisation(x)
+    np.testing.assert_allclose(fit_logistic(x, y, mean, scale, sample_weight=weight),
+                               fit_logistic(x[twice], y[twice], mean, scale), atol=1e-8)
+    for a, b in zip(fit_ridge(x, t, mean, scale, sample_weight=weight), fit_ridge(x[twice], t[twice], mean, scale)):
+        np.testing.assert_allclose(a, b, atol=1e-10)
+    np.testing.assert_allclose(fit_log_variance(x, t * t, mean, scale, sample_weight=weight),
+                               fit_log_variance(x[twice], t[twice] ** 2, mean, scale), atol=1e-10)
+    for bad in (np.ones(399), np.r_[0.0, np.ones(399)], np.r_[np.nan, np.ones(399)]):
+        with pytest.raises(ValueError, match="sample_weight"):
+            fit_logistic(x, y, mean, scale, sample_weight=bad)
+
+
 def test_verifier_fit_separates_and_round_trips(tmp_path):
     from craternav.nav.verifier import (Verifier, fit_log_variance, fit_logistic, fit_ridge, load_verifier,
                                         save_verifier, standardisation)
