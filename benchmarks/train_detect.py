@@ -104,7 +104,8 @@ def synthetic_training_frames(n: int, seed: int = 900, opposite_sun: bool = Fals
 
     With ``opposite_sun`` each comes once more under the opposite sun, without rims: there the craters are hills,
     not bowls, and every candidate is a negative. Without them the verifier never sees a wrong sun, and one
-    trained on sixteen rendered runs passed the outer flanks of rims under it.
+    trained on sixteen rendered runs passed rims beside most craters under it, shifted along the sun by three
+    quarters of the crater's radius (``tests/test_detect.py``, the wrong sun side).
     """
     rng = np.random.default_rng(seed)
     specs = [dict(sun_elevation_deg=float(rng.uniform(12, 65)), sun_azimuth_deg=float(rng.uniform(0, 360)),

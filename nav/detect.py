@@ -156,7 +156,7 @@ SYMMETRY_LEVEL_PX = 10.0
 #: The point-symmetry centre's error variance, ``POINT_SYMMETRY_VARIANCE x a^2 x even`` (a the semi-major axis, even
 #: the shading's even-to-odd ratio of :func:`point_symmetry_shift`), against which each detection's centre variance
 #: weighs it; none where the shadow fraction reaches the second of POINT_SYMMETRY_SHADOW, all of that from the first.
-#: Fitted on the verifier's training runs 5151 and 6262 (the same matched rims of 20 px and more before and after:
+#: Fitted on the training runs 5151 and 6262 (the same matched rims of 20 px and more before and after:
 #: centre RMS 1.03 -> 0.92 and 1.28 -> 1.09 px; factors 0.01 / 0.03 / 0.05 / 0.07: 0.03 best); on the held-out runs
 #: 7373 and 8484 1.32 -> 1.21 and 1.55 -> 1.29 px, on the synthetic frames' fresh, steep bowls (even parts of 0.1-0.2)
 #: 0.66 -> 0.63 px. A fixed weight does worse on the same five (0.5, gated by the even part: 0.94, 1.15, 1.23, 1.35,
@@ -209,7 +209,7 @@ class DetectorParams:
     min_score : float
         Detections with a lower score, the learned verifier's crater probability, are rejected (0-1). On its
         held-out training frames the shipped verifier keeps 0.91 of the true candidates at a precision
-        of 0.945 with 0.7, 0.95 at 0.925 with 0.5 (which also passes false rims on flat relief).
+        of 0.950 with 0.7, 0.955 at 0.931 with 0.5 (which also passes false rims on flat relief).
     min_axis_ratio : float
         Smallest accepted b / a (a crater seen at up to ~70 deg off its rim normal).
     response_threshold : float
@@ -221,8 +221,8 @@ class DetectorParams:
     max_candidates : int
         Best-ranked blob candidates kept for rim fitting, in the whole image (bounds the time on cluttered
         images: 600 keep a 1024 x 1024 rendered frame under 200 ms on two cores). It acts as a rank threshold
-        too: on the real Mars tile of ``benchmarks/bench_real.py`` (1700 x 1700 px) F1 is 0.51 / 0.56 / 0.58 /
-        0.54 / 0.47 / 0.41 with 300 / 450 / 600 / 900 / 1200 / 1654 (a frame's density) candidates, the
+        too: on the real Mars tile of ``benchmarks/bench_real.py`` (1700 x 1700 px) F1 is 0.48 / 0.54 / 0.56 /
+        0.53 / 0.47 / 0.41 with 300 / 450 / 600 / 900 / 1200 / 1654 (a frame's density) candidates, the
         shipped verifier accepting more of the extra ones falsely than rightly. A larger image keeps fewer per
         area: :func:`detect_craters` warns where that loses craters.
     rank_window : float or None
