@@ -1253,8 +1253,8 @@ def _refine_rims(img, gradients, sun_az, params, e, blobs, rays, gnoise):
         sig[:, :2] = np.sqrt(np.maximum(var - shrink, 0.0))
     # A rim that slid off its blob onto other edges no longer encloses the lit/shadow pair that seeded it. Such
     # fits are rare and far out in the features' tails, where the verifier's quadratic terms extrapolate: one
-    # trained on sixteen runs scored such a rim, across several small craters, 0.96. Of the 24,102 candidates of
-    # runs 5151 and 6262 and the 48 synthetic training frames, this drops 100, one of them a crater's.
+    # trained on sixteen runs scored such a rim, across several small craters, 0.96. Of the 24,102 candidates of 16 px
+    # and more of runs 5151 and 6262 and the 48 synthetic training frames, this drops 100, one of them a crater's.
     seeded = radial_residuals(e, cx[:, None], cy[:, None])[:, 0] < 0.0
     return e[seeded], sig[seeded], feats[seeded]
 

@@ -638,6 +638,7 @@ def test_learned_centres_move_centres_only_and_only_within_the_models_sizes(fram
     with pytest.raises(ValueError, match="learned_centres"):
         DetectorParams(learned_centres="no")
 
+
 def test_verifier_fit_weights_rows_as_repeats():
     """A row of weight 2 counts as that row twice, in the logistic fit and the ridge regressions alike."""
     from craternav.nav.verifier import fit_log_variance, fit_logistic, fit_ridge, standardisation
