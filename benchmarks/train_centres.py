@@ -16,9 +16,7 @@ Usage (training frames are never the ones reported on)::
 
     python benchmarks/train_centres.py RUN [RUN ...] [--synthetic 48] [--out nav/detect_centres.npz]
 
-The shipped model was trained on the verifier's sixteen runs of 24 frames, each a copy of scenes/dataset.toml with
-sun ``elevation_deg = [12, 65]``: ``seed`` 1212, 2323, 3434, 4141, 4545, 5151, 5252, 5656, 6262, 6767, 9191 and
-9292 with ``altitude_range_m = [1700, 2300]``, 3131, 3232, 7878 and 8989 with ``[900, 1500]`` (larger rims). It was
+The shipped model was trained on the verifier's eighteen runs (``benchmarks/train_detect.py`` names them). It was
 scored on other runs (seeds 7373 and 8484, and the default scene: ``benchmarks/bench_detect.py``).
 """
 

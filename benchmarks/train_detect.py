@@ -15,10 +15,15 @@ Usage (training frames are never the ones reported on)::
     craternav dataset SCENE.toml --out /tmp/train --frames 24
     python benchmarks/train_detect.py /tmp/train [/tmp/train2 ...] [--synthetic 48] [--out nav/detect_verifier.npz]
 
-The shipped model was trained with the defaults on the sixteen runs of ``benchmarks/train_centres.py`` (480 frames
-with the 48 synthetic ones and their opposite-sun copies): runs of 24 frames, each a copy of scenes/dataset.toml with
-sun ``elevation_deg = [12, 65]``, ``seed`` 1212, 2323, 3434, 4141, 4545, 5151, 5252, 5656, 6262, 6767, 9191 and 9292
-with ``altitude_range_m = [1700, 2300]``, 3131, 3232, 7878 and 8989 with ``[900, 1500]``. It was scored on other runs
+The shipped model was trained with the defaults on eighteen runs of 24 frames (528 frames with the 48 synthetic ones
+and their opposite-sun copies), each a copy of scenes/dataset.toml:
+
+- ``seed`` 1212, 2323, 3434, 4141, 4545, 5151, 5252, 5656, 6262, 6767, 9191 and 9292 with
+  ``altitude_range_m = [1700, 2300]`` and sun ``elevation_deg = [12, 65]``,
+- 3131, 3232, 7878 and 8989 with ``[900, 1500]`` (larger rims) and ``[12, 65]``,
+- 1414 and 2525 with ``[1700, 2300]`` and ``[3, 15]`` (low suns, whose shadows fill the bowls).
+
+The centre model (``benchmarks/train_centres.py``) learned from the same runs. The verifier was scored on other runs
 (seeds 5757, 6868, 7373 and 8484, and the default scene).
 """
 
@@ -133,7 +138,8 @@ def collect(runs, n_synthetic: int, params: DetectorParams | None = None):
     n_rendered = len(sources)
     sources += list(synthetic_training_frames(n_synthetic, opposite_sun=True))
     n_synthetic_frames = len(sources) - n_rendered
-    weights = [1.0] * n_rendered + [n_rendered / n_synthetic_frames if n_rendered else 1.0] * n_synthetic_frames
+    share = n_rendered / n_synthetic_frames if n_rendered and n_synthetic_frames else 1.0
+    weights = [1.0] * n_rendered + [share] * n_synthetic_frames
 
     for name, img, az, drawn in sources:
         e, _, f = candidate_ellipses(img, az, params)
