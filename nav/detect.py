@@ -209,7 +209,7 @@ class DetectorParams:
     min_score : float
         Detections with a lower score, the learned verifier's crater probability, are rejected (0-1). On its
         held-out training frames the shipped verifier keeps 0.91 of the true candidates at a precision
-        of 0.950 with 0.7, 0.955 at 0.931 with 0.5 (which also passes false rims on flat relief).
+        of 0.948 with 0.7, 0.955 at 0.928 with 0.5 (which also passes false rims on flat relief).
     min_axis_ratio : float
         Smallest accepted b / a (a crater seen at up to ~70 deg off its rim normal).
     response_threshold : float
@@ -221,8 +221,8 @@ class DetectorParams:
     max_candidates : int
         Best-ranked blob candidates kept for rim fitting, in the whole image (bounds the time on cluttered
         images: 600 keep a 1024 x 1024 rendered frame under 200 ms on two cores). It acts as a rank threshold
-        too: on the real Mars tile of ``benchmarks/bench_real.py`` (1700 x 1700 px) F1 is 0.48 / 0.54 / 0.56 /
-        0.53 / 0.47 / 0.41 with 300 / 450 / 600 / 900 / 1200 / 1654 (a frame's density) candidates, the
+        too: on the real Mars tile of ``benchmarks/bench_real.py`` (1700 x 1700 px) F1 is 0.49 / 0.54 / 0.56 /
+        0.53 / 0.47 / 0.42 with 300 / 450 / 600 / 900 / 1200 / 1654 (a frame's density) candidates, the
         shipped verifier accepting more of the extra ones falsely than rightly. A larger image keeps fewer per
         area: :func:`detect_craters` warns where that loses craters.
     rank_window : float or None
