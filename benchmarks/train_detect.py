@@ -116,13 +116,15 @@ def synthetic_training_frames(n: int, seed: int = 900, opposite_sun: bool = Fals
     specs = [dict(sun_elevation_deg=float(rng.uniform(12, 65)), sun_azimuth_deg=float(rng.uniform(0, 360)),
                   tilt_deg=float(rng.uniform(0, 25)), noise=float(rng.uniform(0.005, 0.03)), seed=seed + k)
              for k in range(n)]
+    seen = []  # kept for the opposite-sun pass: a frame takes a second to draw
     for k, spec in enumerate(specs):
         fr = synthetic_frame(768, n_craters=60, diameter_px=(14, 160), **spec)
+        if opposite_sun:
+            seen.append((fr.image, fr.sun_azimuth_image_deg))
         yield f"synthetic{k}", fr.image, fr.sun_azimuth_image_deg, fr.ellipses
     # After all the others, so that the even and the odd frames (main's validation split) get half of them each.
-    for k, spec in enumerate(specs if opposite_sun else ()):
-        fr = synthetic_frame(768, n_craters=60, diameter_px=(14, 160), **spec)
-        yield f"synthetic{k}-opposite-sun", fr.image, fr.sun_azimuth_image_deg + 180.0, np.zeros((0, 5))
+    for k, (image, az) in enumerate(seen):
+        yield f"synthetic{k}-opposite-sun", image, az + 180.0, np.zeros((0, 5))
 
 
 def collect(runs, n_synthetic: int, params: DetectorParams | None = None):
