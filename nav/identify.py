@@ -21,15 +21,15 @@ Two entry points, one verification:
   decides whether a right triad is among them, so a frame that gets no pose is searched once more with
   triads of more neighbours.
 
-Every identification is verified with :func:`craternav.nav.pose.estimate_pose` and a chi-square test of
-every matched ellipse's residual against its uncertainty, and of their sum, and of the deleted residuals of the
-worst matches (each against the pose solved without it: a wrong match can pass against a pose it pulled); then
-three guards against a pose that is consistent but wrong: the pose's own covariance must be tight (a weak
-geometry is re-solved from more matches or refused), the number of matches must be far above what chance gives in this field
-(Poisson, chance level measured by shifting the predicted rims across the image), and the large rims the
-pose predicts in view must mostly be detected, also by the doubtful detections that ``min_score`` keeps out
-of matching (negative evidence against a pose in the wrong place or a twin of the right one). With a prior,
-the pose must also lie within it (:func:`prior_distance`). A frame that fails gets no pose
+Every identification is verified with :func:`craternav.nav.pose.estimate_pose` and a chi-square test of every
+matched ellipse's residual against its uncertainty, and of their sum, and of the deleted residuals of the worst
+matches (each against the pose solved without it: a wrong match can pass against a pose it pulled); then three
+guards against a pose that is consistent but wrong: the pose's own covariance must be tight (a weak geometry is
+re-solved from more matches or refused), the number of matches must be far above what chance gives in this
+field (Poisson, chance level measured by shifting the predicted rims across the image), and the large rims the
+pose predicts in view must mostly be detected, also by the doubtful detections that ``min_score`` keeps out of
+matching (negative evidence against a pose in the wrong place or a twin of the right one). With a prior, the
+pose must also lie within it (:func:`prior_distance`). A frame that fails gets no pose
 (``Identification.pose is None`` with the reason), never a wrong one.
 
 References
