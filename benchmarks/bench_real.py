@@ -18,8 +18,9 @@ Drawing detector is the baseline. Figure to compare with (DOMAIN.md): open CNN d
 The candidate budget is the whole image's and acts as a rank threshold as well: a line scores the shipped
 detector with budgets from 300 to a frame's density for this tile's area (``DetectorParams.max_candidates``).
 
-The detector's rims here come out larger than the hand labels (the rim-size model is learned from rendered
-frames), so a third line calibrates the size on labels, two-fold: the factor
+The detector's rims here come out larger than the hand labels: it reports rim crests, the labels follow the
+steepest shading of the inner walls (docs/detection_status.md). A line scores the detections moved to their walls
+(``nav.detect.wall_rims``, which uses no label), and another calibrates the size on labels, two-fold: the factor
 (``nav.detect.rim_scale_from_labels``) is measured on one half of the tile (x below or above its middle) and
 applied (``rescale_rims``) to the detections of the other half, which are scored against that half's labels;
 the two halves' counts are pooled. No label is used to score the detections it calibrated.
@@ -47,7 +48,7 @@ from pathlib import Path
 import numpy as np
 
 from craternav.nav.detect import (DetectorParams, adapt_verifier, detect_craters, frame_density_budget,
-                                  rescale_rims, rim_scale_from_labels)
+                                  rescale_rims, rim_scale_from_labels, wall_rims)
 from craternav.nav.imageio import read_image
 
 DATA = Path(__file__).resolve().parents[1] / "out" / "data"
@@ -138,6 +139,7 @@ def main():
     scan = {az: detect_craters(image, float(az)) for az in range(0, 360, 30)}
     best = max(scan, key=lambda az: scores(as_xyd(scan[az]), truth, SIZE_CUTS_PX[0])[2])
     runs[f"illumination, best fixed azimuth of 12 ({best} deg)"] = scan[best]
+    runs["illumination, sun estimated, rims at the walls (wall_rims)"] = wall_rims(image, estimated)
     runs["edge_drawing (the seed's baseline)"] = detect_craters(image, method="edge_drawing")
     for name, det in runs.items():
         cells = []

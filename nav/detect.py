@@ -99,6 +99,7 @@ __all__ = [
     "rim_scale_from_labels",
     "adapt_verifier",
     "rescale_rims",
+    "wall_rims",
     "frame_density_budget",
     "mirror_symmetry_shift",
     "point_symmetry_shift",
@@ -194,6 +195,12 @@ MAX_SUN_SHIFT = 0.2
 #: rim fits and features read the fill as flat ground. A reach of 1.5 or 1.9 keeps the precision of the rest
 #: (0.919, 0.917 against 0.918; the full frames' detections in the same region: 0.920) and drops more craters.
 NODATA_REACH = 1.0
+#: wall_rims: the walls are searched for between these fractions of the rim's radius along the sun (on the
+#: default frames' true rims they lie at a median 0.83 of the crest, 0.72-0.94 for the middle 80 %), in
+#: profiles averaged over rays WALL_BAND either side of the sun's line and smoothed by WALL_SMOOTHING_PX.
+WALL_SEARCH = (0.5, 1.2)
+WALL_BAND = 0.25  # rad
+WALL_SMOOTHING_PX = 1.0
 
 
 @dataclass(frozen=True)
@@ -1621,4 +1628,71 @@ def rescale_rims(detections: Detections, scale: float) -> Detections:
     e, sig = detections.ellipses.copy(), detections.sigma.copy()
     e[:, 2:4] *= scale
     sig[:, 2:4] *= scale
+    return Detections(e, sig, detections.score, detections.sun_azimuth_image_deg)
+
+
+def wall_rims(image, detections: Detections) -> Detections:
+    """The detections with each rim scaled to its crater's steepest shading edges along the sun.
+
+    The detector reports rim crests, the convention of craternav's catalogues. Craters labelled by eye are often
+    drawn at the inner walls instead, where the shading changes fastest: on PyCDA's Mars tile the steepest edges
+    lie at 1.05 and 0.975 of the labels' radii, while the default frames' true rims keep theirs at a median 0.83
+    of the crest, the more degraded the further in (docs/detection_status.md). Through each centre along the
+    image's sun direction, the brightness (averaged over rays :data:`WALL_BAND` either side of it, smoothed by
+    :data:`WALL_SMOOTHING_PX`) rises most steeply on the sun side, from the dark near wall out, and falls most
+    steeply on the far side, off the lit wall. Both semi-axes and their uncertainties are scaled by the mean
+    of the two distances over the rim's radius along that line, each searched within :data:`WALL_SEARCH` of
+    it. A side whose profile leaves the image is not used; a rim with neither side inside is kept as it was.
+
+    Parameters
+    ----------
+    image : array_like, shape (H, W)
+        The image the detections came from.
+    detections : Detections
+        With their sun azimuth (:func:`detect_craters` sets it, estimated or given).
+
+    Returns
+    -------
+    Detections
+
+    Raises
+    ------
+    ValueError
+        The detections carry no sun azimuth.
+    """
+    if len(detections) == 0:
+        return detections
+    if detections.sun_azimuth_image_deg is None:
+        raise ValueError("detections: expected the sun azimuth they were detected under, got None")
+    img = _normalise(image)
+    if img is None:
+        raise ValueError("image: expected the image the detections came from, got an empty or constant one")
+    e = detections.ellipses
+    rho = np.linspace(*WALL_SEARCH, int(round((WALL_SEARCH[1] - WALL_SEARCH[0]) * 40)) + 1)
+    side = np.array([1.0, -1.0])
+    # Rays from the centre fanning WALL_BAND rad about the sun's line: a round edge lies at one rho on them all.
+    phi = (math.radians(detections.sun_azimuth_image_deg) + np.array([0.0, math.pi])[:, None]
+           + np.linspace(-WALL_BAND, WALL_BAND, 7)[None, :])
+    # The rim's radius along each ray: 1 / r^2 = cos^2 / a^2 + sin^2 / b^2 of its angle from the major axis.
+    ang = phi[None] - e[:, 4, None, None]
+    r = 1.0 / np.sqrt(np.cos(ang) ** 2 / e[:, 2, None, None] ** 2 + np.sin(ang) ** 2 / e[:, 3, None, None] ** 2)
+    reach = rho[None, None, :, None] * r[:, :, None, :]
+    x = e[:, 0, None, None, None] + reach * np.cos(phi)[None, :, None, :]
+    y = e[:, 1, None, None, None] + reach * np.sin(phi)[None, :, None, :]
+    smooth = cv2.GaussianBlur(img, (0, 0), WALL_SMOOTHING_PX)
+    n = len(e)
+    profile = cv2.remap(smooth, x.reshape(n, -1).astype(np.float32), y.reshape(n, -1).astype(np.float32),
+                        cv2.INTER_LINEAR).reshape(x.shape).mean(axis=3)
+    slope = np.gradient(profile, axis=2) * side[None, :, None]  # outward rise on the sun side, fall beyond
+    # The steepest sample, refined to the vertex of the parabola through it and its neighbours.
+    i = np.clip(np.argmax(slope, axis=2), 1, len(rho) - 2)
+    s0, s1, s2 = (np.take_along_axis(slope, (i + d)[..., None], axis=2)[..., 0] for d in (-1, 0, 1))
+    curv = s0 - 2.0 * s1 + s2
+    step = np.where(curv < 0, 0.5 * (s0 - s2) / np.where(curv < 0, curv, -1.0), 0.0)
+    wall = rho[i] + np.clip(step, -0.5, 0.5) * (rho[1] - rho[0])
+    inside = _in_image(x, y, img.shape).all(axis=(2, 3))
+    k = np.where(inside.any(axis=1), np.sum(wall * inside, axis=1) / np.maximum(inside.sum(axis=1), 1), 1.0)
+    e, sig = e.copy(), detections.sigma.copy()
+    e[:, 2:4] *= k[:, None]
+    sig[:, 2:4] *= k[:, None]
     return Detections(e, sig, detections.score, detections.sun_azimuth_image_deg)

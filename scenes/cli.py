@@ -275,7 +275,7 @@ def _read_images(paths: list[Path]):
 def _cmd_detect(args) -> int:
     from tqdm import tqdm
 
-    from craternav.nav.detect import rescale_rims
+    from craternav.nav.detect import rescale_rims, wall_rims
     from craternav.nav.detections import write_detections_csv
     from craternav.nav.imageio import check_image_file
 
@@ -291,6 +291,8 @@ def _cmd_detect(args) -> int:
         if image is None:
             continue
         detections = _detections(args, path, image, _image_sun(args))
+        if args.rims == "wall":
+            detections = wall_rims(image, detections)
         if args.rim_scale != 1.0:
             detections = rescale_rims(detections, args.rim_scale)
         # As the other commands' --out folders: created where missing.
@@ -582,10 +584,13 @@ def _parser() -> argparse.ArgumentParser:
     _detector_options(det)
     det.add_argument("--method", choices=["illumination", "edge_drawing"], default="illumination",
                      help="the illumination detector (default) or the seed paper's Edge Drawing baseline")
+    det.add_argument("--rims", choices=["crest", "wall"], default="crest",
+                     help="report each rim at its crest (default; craternav's catalogues) or at its inner walls' "
+                          "steepest shading, where craters labelled by eye are often drawn (nav.detect.wall_rims)")
     det.add_argument("--rim-scale", type=_number(float, lambda v: 0.1 <= v <= 10, "a factor in [0.1, 10]"),
                      default=1.0, metavar="FACTOR",
-                     help="multiply the rims' semi-axes by this (a size calibration from labelled craters: "
-                          "nav.detect.rim_scale_from_labels)")
+                     help="multiply the rims' semi-axes by this, after --rims (a size calibration from labelled "
+                          "craters: nav.detect.rim_scale_from_labels)")
     det.add_argument("--verifier", type=_input_file, metavar="MODEL.npz",
                      help="a verifier adapted to this kind of imagery (nav.detect.adapt_verifier) instead of the "
                           "shipped one")

@@ -18,6 +18,7 @@ from craternav.nav.detect import (
     point_symmetry_shift,
     rescale_rims,
     rim_scale_from_labels,
+    wall_rims,
 )
 from craternav.nav.detections import Detections, read_detections_csv, read_labels_csv, write_detections_csv
 from craternav.nav.imageio import read_image
@@ -739,6 +740,53 @@ def test_rim_scale_from_labels_takes_a_plus_b_as_the_detected_diameter():
     # The median of the three ratios 1.0, 1.2 and 0.9; a fourth label 180 px from any detection is ignored.
     labels = np.r_[centres, [[200.0, 250.0]]]
     assert rim_scale_from_labels(det, labels, [20.0, 48.0, 16.2, 30.0]) == pytest.approx(1.0, rel=1e-12)
+
+
+def _crescent_crater(size=256, centre=(128.0, 128.0), edge_px=30.0, noise=0.01, seed=0):
+    """A crater under a sun along +u whose shading ends at ``edge_px`` from its centre: its near (sun-side) wall
+    dark, its far wall lit, the ground between."""
+    yy, xx = np.mgrid[0:size, 0:size].astype(float)
+    dx, dy = xx - centre[0], yy - centre[1]
+    img = np.full((size, size), 0.5)
+    inside = np.hypot(dx, dy) < edge_px
+    img[inside & (dx > 0)] = 0.2
+    img[inside & (dx <= 0)] = 0.8
+    return img + noise * np.random.default_rng(seed).standard_normal(img.shape)
+
+
+def test_wall_rims_move_each_rim_to_its_steepest_shading_edges():
+    """A crater whose shading ends at 30 px, given at its crest (40 px) or fitted too large (46 px, or elongated
+    along the sun), comes out at 30 px, its centre, tilt and score kept and its sigmas scaled alike; one cut by
+    the border is measured on its inner side, one with neither side in the image stays as it was."""
+    img = _crescent_crater()
+    e = np.array([[128.0, 128.0, 40.0, 40.0, 0.0], [128.0, 128.0, 46.0, 46.0, 0.0],
+                  [128.0, 128.0, 44.0, 36.0, 0.0]])
+    det = Detections(e, np.full((3, 5), 0.4), np.array([0.9, 0.8, 0.7]), 0.0)
+    out = wall_rims(img, det)
+    radius_along_sun = out.ellipses[:, 2]  # theta 0: a lies along the sun
+    np.testing.assert_allclose(radius_along_sun, 29.5, atol=0.5)
+    k = out.ellipses[:, 2] / e[:, 2]
+    np.testing.assert_allclose(out.ellipses[:, 3], e[:, 3] * k)
+    np.testing.assert_allclose(out.sigma[:, 2:4], 0.4 * np.c_[k, k])
+    np.testing.assert_array_equal(out.ellipses[:, [0, 1, 4]], e[:, [0, 1, 4]])
+    np.testing.assert_array_equal(out.score, det.score)
+    # The sun side (+u) runs off the image: the far side alone measures it.
+    cut = _crescent_crater(size=160, centre=(130.0, 80.0))
+    one = wall_rims(cut, Detections(np.array([[130.0, 80.0, 40.0, 40.0, 0.0]]), np.ones((1, 5)), np.ones(1), 0.0))
+    assert one.ellipses[0, 2] == pytest.approx(29.5, abs=0.5)
+    both = wall_rims(cut, Detections(np.array([[80.0, 80.0, 120.0, 120.0, 0.0]]), np.ones((1, 5)), np.ones(1), 0.0))
+    assert both.ellipses[0, 2] == 120.0
+    assert len(wall_rims(img, Detections.empty(0.0))) == 0
+    with pytest.raises(ValueError, match="sun azimuth"):
+        wall_rims(img, Detections(e, np.ones((3, 5)), np.ones(3)))
+
+
+def test_wall_rims_keep_a_parabolic_bowl_at_its_crest():
+    """A fresh parabolic bowl is steepest at its crest, where its shading steps: its walls are its rim."""
+    fr = synthetic_frame(512, n_craters=30, diameter_px=(16, 90), sun_elevation_deg=30, sun_azimuth_deg=70, seed=3)
+    e = fr.ellipses
+    k = wall_rims(fr.image, Detections(e, np.ones_like(e), np.ones(len(e)), fr.sun_azimuth_image_deg)).ellipses[:, 2]
+    assert 0.95 < np.median(k / e[:, 2]) < 1.02
 
 
 def test_verifier_failed_write_names_the_file_and_keeps_the_old_model(tmp_path, monkeypatch):

@@ -601,7 +601,9 @@ def test_cli_sun_azimuth_is_the_contracts_turned_into_the_image():
 
 
 def test_cli_detect_rim_scale(tmp_path):
-    from craternav.nav.detections import read_detections_csv
+    from craternav.nav.detect import rescale_rims, wall_rims
+    from craternav.nav.detections import Detections, read_detections_csv
+    from craternav.nav.imageio import read_image
     from craternav.nav.synthetic import synthetic_frame
 
     fr = synthetic_frame(256, n_craters=8, diameter_px=(20, 60), sun_elevation_deg=30, sun_azimuth_deg=40, seed=1)
@@ -615,6 +617,14 @@ def test_cli_detect_rim_scale(tmp_path):
     np.testing.assert_allclose(b.ellipses[:, 2:4], 0.8 * a.ellipses[:, 2:4])
     np.testing.assert_allclose(b.ellipses[:, :2], a.ellipses[:, :2])
     assert main([*args, "--out", str(tmp_path / "c.csv"), "--rim-scale", "-1"]) == 2
+    # At the walls: nav.detect.wall_rims of the crest detections, then the scale.
+    assert main([*args, "--out", str(tmp_path / "w.csv"), "--rims", "wall", "--rim-scale", "0.8"]) == 0
+    w = read_detections_csv(tmp_path / "w.csv")
+    crests = Detections(a.ellipses, a.sigma, a.score, -50.0)  # --sun-azimuth 40 on a north-up image
+    expected = rescale_rims(wall_rims(read_image(tmp_path / "f.png"), crests), 0.8)
+    assert np.median(expected.ellipses[:, 2] / b.ellipses[:, 2]) < 1.0  # the walls lie inside the crests
+    np.testing.assert_allclose(w.ellipses, expected.ellipses, rtol=1e-4, atol=1e-3)
+    assert main([*args, "--out", str(tmp_path / "x.csv"), "--rims", "floor"]) == 2
 
 
 def test_cli_detect_several_images_into_a_folder(tmp_path, capsys):
