@@ -20,7 +20,8 @@ detector with budgets from 300 to a frame's density for this tile's area (``Dete
 
 The detector's rims here come out larger than the hand labels: it reports rim crests, the labels follow the
 steepest shading of the inner walls (docs/detection_status.md). A line scores the detections moved to their walls
-(``nav.detect.wall_rims``, which uses no label), and another calibrates the size on labels, two-fold: the factor
+(``nav.detect.wall_rims``, which uses no label), also searched from 12 px (the walls of a 16 px crest lie at about
+13 px, and the score counts labels from 10 px), and another calibrates the size on labels, two-fold: the factor
 (``nav.detect.rim_scale_from_labels``) is measured on one half of the tile (x below or above its middle) and
 applied (``rescale_rims``) to the detections of the other half, which are scored against that half's labels;
 the two halves' counts are pooled. No label is used to score the detections it calibrated.
@@ -140,6 +141,7 @@ def main():
     best = max(scan, key=lambda az: scores(as_xyd(scan[az]), truth, SIZE_CUTS_PX[0])[2])
     runs[f"illumination, best fixed azimuth of 12 ({best} deg)"] = scan[best]
     runs["illumination, sun estimated, rims at the walls (wall_rims)"] = wall_rims(image, estimated)
+    runs["the same, searched from 12 px"] = wall_rims(image, detect_craters(image, min_diameter_px=12.0))
     runs["edge_drawing (the seed's baseline)"] = detect_craters(image, method="edge_drawing")
     for name, det in runs.items():
         cells = []
