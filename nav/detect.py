@@ -1680,9 +1680,10 @@ def wall_rims(image, detections: Detections) -> Detections:
     x = e[:, 0, None, None, None] + reach * np.cos(phi)[None, :, None, :]
     y = e[:, 1, None, None, None] + reach * np.sin(phi)[None, :, None, :]
     smooth = cv2.GaussianBlur(img, (0, 0), WALL_SMOOTHING_PX)
-    n = len(e)
-    profile = cv2.remap(smooth, x.reshape(n, -1).astype(np.float32), y.reshape(n, -1).astype(np.float32),
-                        cv2.INTER_LINEAR).reshape(x.shape).mean(axis=3)
+    # A rim's samples are one row of the maps, in blocks of rows below remap's limit of 32767.
+    mx, my = x.reshape(len(e), -1).astype(np.float32), y.reshape(len(e), -1).astype(np.float32)
+    profile = np.concatenate([cv2.remap(smooth, mx[i:i + 16384], my[i:i + 16384], cv2.INTER_LINEAR)
+                              for i in range(0, len(e), 16384)]).reshape(x.shape).mean(axis=3)
     slope = np.gradient(profile, axis=2) * side[None, :, None]  # outward rise on the sun side, fall beyond
     # The steepest sample, refined to the vertex of the parabola through it and its neighbours.
     i = np.clip(np.argmax(slope, axis=2), 1, len(rho) - 2)
