@@ -27,8 +27,17 @@ __all__ = ["R_NADIR", "FrameSpec", "attitude_to_R_cw", "frame_specs", "frame_see
            "read_frame_json", "read_drawn_rims"]
 
 R_NADIR = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
-# Points at which a rim's inside is looked at for light (`visible_craters`): a sunflower pattern over the disk.
-_INSIDE_POINTS = 64
+
+
+def _sunflower(n: int) -> np.ndarray:
+    """(2, n) points spread evenly over the unit disk (Vogel's sunflower: equal areas, golden-angle turns)."""
+    k = np.arange(n) + 0.5
+    r, phi = np.sqrt(k / n), k * math.pi * (3.0 - math.sqrt(5.0))
+    return np.stack([r * np.cos(phi), r * np.sin(phi)])
+
+
+# Where a rim's inside is looked at for light (`visible_craters`).
+_INSIDE_DISK = _sunflower(64)
 
 
 def _rx(a):
@@ -186,13 +195,11 @@ def visible_craters(ids, centers, normals, radii, K, R_cw, t_cw, width, height, 
 
 
 def _lit_inside(ellipses: np.ndarray, radiance: np.ndarray) -> np.ndarray:
-    """Whether ``radiance`` is positive at any of :data:`_INSIDE_POINTS` points inside each ellipse (N, 5) that lie
-    on the image."""
+    """Whether ``radiance`` is positive at any of the :data:`_INSIDE_DISK` points inside each ellipse (N, 5) that
+    lie on the image."""
     from craternav.nav.conics import unit_circle_maps
 
-    k = np.arange(_INSIDE_POINTS) + 0.5
-    r, phi = np.sqrt(k / _INSIDE_POINTS), k * math.pi * (3.0 - math.sqrt(5.0))
-    points = ellipses[:, :2, None] + unit_circle_maps(ellipses) @ np.stack([r * np.cos(phi), r * np.sin(phi)])
+    points = ellipses[:, :2, None] + unit_circle_maps(ellipses) @ _INSIDE_DISK
     u, v = np.rint(points[:, 0]).astype(int), np.rint(points[:, 1]).astype(int)
     height, width = radiance.shape
     on = (u >= 0) & (u < width) & (v >= 0) & (v < height)
