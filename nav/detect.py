@@ -1649,7 +1649,8 @@ def wall_rims(image, detections: Detections) -> Detections:
     image : array_like, shape (H, W)
         The image the detections came from.
     detections : Detections
-        With their sun azimuth (:func:`detect_craters` sets it, estimated or given).
+        Measured under their sun azimuth (:func:`detect_craters` sets it, estimated or given); without one (the
+        Edge Drawing baseline's), under the image's own (:func:`estimate_sun_azimuth_image_deg`).
 
     Returns
     -------
@@ -1658,20 +1659,24 @@ def wall_rims(image, detections: Detections) -> Detections:
     Raises
     ------
     ValueError
-        The detections carry no sun azimuth.
+        An empty or constant image; no sun azimuth with the detections nor shading in the image to estimate it.
     """
     if len(detections) == 0:
         return detections
-    if detections.sun_azimuth_image_deg is None:
-        raise ValueError("detections: expected the sun azimuth they were detected under, got None")
-    img = _normalise(image)
+    img, nodata = _prepared(image)
     if img is None:
         raise ValueError("image: expected the image the detections came from, got an empty or constant one")
+    sun_az = detections.sun_azimuth_image_deg
+    if sun_az is None:
+        sun_az = _estimate_sun(img, DetectorParams(), nodata=nodata)
+        if sun_az is None:
+            raise ValueError("detections: expected the sun azimuth they were detected under, got None, and the "
+                             "image has no crater shading to estimate it from")
     e = detections.ellipses
     rho = np.linspace(*WALL_SEARCH, int(round((WALL_SEARCH[1] - WALL_SEARCH[0]) * 40)) + 1)
     side = np.array([1.0, -1.0])
     # Rays from the centre fanning WALL_BAND rad about the sun's line: a round edge lies at one rho on them all.
-    phi = (math.radians(detections.sun_azimuth_image_deg) + np.array([0.0, math.pi])[:, None]
+    phi = (math.radians(sun_az) + np.array([0.0, math.pi])[:, None]
            + np.linspace(-WALL_BAND, WALL_BAND, 7)[None, :])
     # The rim's radius along each ray: 1 / r^2 = cos^2 / a^2 + sin^2 / b^2 of its angle from the major axis.
     ang = phi[None] - e[:, 4, None, None]

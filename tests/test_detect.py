@@ -777,8 +777,15 @@ def test_wall_rims_move_each_rim_to_its_steepest_shading_edges():
     both = wall_rims(cut, Detections(np.array([[80.0, 80.0, 120.0, 120.0, 0.0]]), np.ones((1, 5)), np.ones(1), 0.0))
     assert both.ellipses[0, 2] == 120.0
     assert len(wall_rims(img, Detections.empty(0.0))) == 0
+    with pytest.raises(ValueError, match="constant"):
+        wall_rims(np.ones((64, 64)), det)
+    # Without their sun azimuth (Edge Drawing's detections), under the one the image's shading gives.
+    fr = synthetic_frame(384, n_craters=26, diameter_px=(14, 90), sun_elevation_deg=30, sun_azimuth_deg=70, seed=3)
+    given = Detections(fr.ellipses, np.ones_like(fr.ellipses), np.ones(len(fr.ellipses)), fr.sun_azimuth_image_deg)
+    unknown = Detections(fr.ellipses, np.ones_like(fr.ellipses), np.ones(len(fr.ellipses)))
+    np.testing.assert_allclose(wall_rims(fr.image, unknown).ellipses, wall_rims(fr.image, given).ellipses, rtol=0.02)
     with pytest.raises(ValueError, match="sun azimuth"):
-        wall_rims(img, Detections(e, np.ones((3, 5)), np.ones(3)))
+        wall_rims(np.random.default_rng(0).random((64, 64)), Detections(e, np.ones((3, 5)), np.ones(3)))
 
 
 def test_wall_rims_keep_a_parabolic_bowl_at_its_crest():
