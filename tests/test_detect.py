@@ -755,9 +755,10 @@ def _crescent_crater(size=256, centre=(128.0, 128.0), edge_px=30.0, noise=0.01, 
 
 
 def test_wall_rims_move_each_rim_to_its_steepest_shading_edges():
-    """A crater whose shading ends at 30 px, given at its crest (40 px) or fitted too large (46 px, or elongated
-    along the sun), comes out at 30 px, its centre, tilt and score kept and its sigmas scaled alike; one cut by
-    the border is measured on its inner side, one with neither side in the image stays as it was."""
+    """A crater whose shading ends at 30 px (between the pixels at 29 and 30 px), given at its crest (40 px) or
+    fitted too large (46 px, or elongated along the sun), comes out at 29.5 px, its centre, tilt and score kept and
+    its sigmas scaled alike; one cut by the border is measured on its inner side, one with neither side in the
+    image stays as it was."""
     img = _crescent_crater()
     e = np.array([[128.0, 128.0, 40.0, 40.0, 0.0], [128.0, 128.0, 46.0, 46.0, 0.0],
                   [128.0, 128.0, 44.0, 36.0, 0.0]])
