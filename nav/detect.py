@@ -548,12 +548,14 @@ def image_sun_azimuth_deg(sun_direction_w, K, R_cw, t_cw, point_w=(0.0, 0.0, 0.0
 
 
 def _sample(field: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Bilinear samples of ``field`` at float coordinates of any 2-D shape (rows < 32767)."""
+    """Bilinear samples of ``field`` at float coordinates of any shape, 0 off the field."""
     shape = x.shape
     xs = x.reshape(shape[0], -1).astype(np.float32, copy=False)
     ys = y.reshape(shape[0], -1).astype(np.float32, copy=False)
-    out = cv2.remap(field, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
-    return out.reshape(shape)
+    # The first axis becomes the maps' rows, in blocks below remap's limit of 32767.
+    out = [cv2.remap(field, xs[i:i + 16384], ys[i:i + 16384], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                     borderValue=0.0) for i in range(0, len(xs), 16384)]
+    return np.concatenate(out).reshape(shape)
 
 
 def _in_image(x, y, shape) -> np.ndarray:
@@ -1678,24 +1680,13 @@ def wall_rims(image, detections: Detections) -> Detections:
     # Rays from the centre fanning WALL_BAND rad about the sun's line: a round edge lies at one rho on them all.
     phi = (math.radians(sun_az) + np.array([0.0, math.pi])[:, None]
            + np.linspace(-WALL_BAND, WALL_BAND, 7)[None, :])
-    # The rim's radius along each ray: 1 / r^2 = cos^2 / a^2 + sin^2 / b^2 of its angle from the major axis.
-    ang = phi[None] - e[:, 4, None, None]
-    r = 1.0 / np.sqrt(np.cos(ang) ** 2 / e[:, 2, None, None] ** 2 + np.sin(ang) ** 2 / e[:, 3, None, None] ** 2)
+    r = ellipse_radius(e, phi.reshape(1, -1)).reshape(len(e), *phi.shape)  # the rim's radius along each ray
     reach = rho[None, None, :, None] * r[:, :, None, :]
     x = e[:, 0, None, None, None] + reach * np.cos(phi)[None, :, None, :]
     y = e[:, 1, None, None, None] + reach * np.sin(phi)[None, :, None, :]
-    smooth = cv2.GaussianBlur(img, (0, 0), WALL_SMOOTHING_PX)
-    # A rim's samples are one row of the maps, in blocks of rows below remap's limit of 32767.
-    mx, my = x.reshape(len(e), -1).astype(np.float32), y.reshape(len(e), -1).astype(np.float32)
-    profile = np.concatenate([cv2.remap(smooth, mx[i:i + 16384], my[i:i + 16384], cv2.INTER_LINEAR)
-                              for i in range(0, len(e), 16384)]).reshape(x.shape).mean(axis=3)
+    profile = _sample(cv2.GaussianBlur(img, (0, 0), WALL_SMOOTHING_PX), x, y).mean(axis=3)
     slope = np.gradient(profile, axis=2) * side[None, :, None]  # outward rise on the sun side, fall beyond
-    # The steepest sample, refined to the vertex of the parabola through it and its neighbours.
-    i = np.clip(np.argmax(slope, axis=2), 1, len(rho) - 2)
-    s0, s1, s2 = (np.take_along_axis(slope, (i + d)[..., None], axis=2)[..., 0] for d in (-1, 0, 1))
-    curv = s0 - 2.0 * s1 + s2
-    step = np.where(curv < 0, 0.5 * (s0 - s2) / np.where(curv < 0, curv, -1.0), 0.0)
-    wall = rho[i] + np.clip(step, -0.5, 0.5) * (rho[1] - rho[0])
+    wall, _ = peak_offsets(slope, rho)
     inside = _in_image(x, y, img.shape).all(axis=(2, 3))
     k = np.where(inside.any(axis=1), np.sum(wall * inside, axis=1) / np.maximum(inside.sum(axis=1), 1), 1.0)
     e, sig = e.copy(), detections.sigma.copy()
