@@ -8,6 +8,7 @@ sun elevations 15-60 deg, azimuths all round, nadir and tilted views. Scored for
 ``terrain/craters_all.csv``), are scored with the scenes room's matching rule against the frame truth,
 and their precision also against every drawn rim that is not destroyed or erased (the frame truth leaves
 out rims flagged "obscured"); the false rims are counted by what lies under them (:func:`false_rim_causes`), and
+looked for on the DEM beside the others (:func:`dem_bowls`: does the terrain hold a bowl of their size there?), and
 the centre RMS and the time per frame are also given without the two refinements of the centres, from the bowl's
 point symmetry and from the learned centre model (``DetectorParams.point_symmetry``, ``learned_centres``).
 With ``CRATERNAV_TRAIN_FRAMES`` (rendered runs, never the scored ones) the shipped verifier
@@ -16,6 +17,7 @@ nav/detect_verifier.npz is retrained first (benchmarks/train_detect.py).
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 import time
@@ -26,9 +28,13 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from craternav.nav.detect import detect_craters  # noqa: E402
+from craternav.render.geometry import backproject_depth  # noqa: E402
 from craternav.nav.synthetic import synthetic_frame  # noqa: E402
 from craternav.nav.verifier import MODEL_PATH, default_verifier  # noqa: E402
 from craternav.scenes.pipeline import match_ellipses, match_gate  # noqa: E402
+from craternav.terrain import read_terrain  # noqa: E402
+from craternav.terrain.catalogue import measure_rims, rim_planes  # noqa: E402
+from craternav.terrain.generate import prominent  # noqa: E402
 from test_detect import score  # noqa: E402
 from train_detect import main as train_main, rendered_frames  # noqa: E402
 
@@ -105,6 +111,9 @@ def rendered(run_dir: Path):
         return
     print(f"rendered frames in {run_dir} (D >= 20 px, sun azimuth known):")
     recs, precs, precs_all, errs, zs, ms, ms_plain, errs_plain = [], [], [], [], [], [], [], []
+    # The detections of D >= 20 px by what they matched, and random places of their sizes, as ground circles.
+    grounds = {k: [] for k in DEM_CHECK_KINDS}
+    rng = np.random.default_rng(0)
     # Counts per diameter band: true rims, those found; detections, those on a drawn rim.
     bands = np.zeros((4, len(BANDS_PX) - 1), int)
     causes = dict.fromkeys(FALSE_RIM_CAUSES, 0)
@@ -128,6 +137,10 @@ def rendered(run_dir: Path):
         precs_all.append(on_drawn[big_f].mean())
         for k, v in false_rim_causes(e[big_f & ~on_drawn], frame).items():
             causes[k] += v
+        places = e[big_f][rng.integers(0, big_f.sum(), 200)] if big_f.any() else np.zeros((0, 5))
+        places[:, :2] = rng.uniform(0, img.shape[::-1], (len(places), 2))
+        for kind, rims in zip(DEM_CHECK_KINDS, (e[big_f & mf], e[big_f & on_drawn & ~mf], e[big_f & ~on_drawn], places)):
+            grounds[kind].append(ground_circles(run_dir, name, rims))
         for row, d in enumerate((truth[:, 2], truth[mt, 2], e[:, 2], e[on_drawn, 2])):
             bands[row] += np.histogram(2 * d, BANDS_PX)[0]
         sel = big_t[it]
@@ -150,7 +163,47 @@ def rendered(run_dir: Path):
         for lo, hi, t_all, t_found, d_all, d_ok, r in zip(BANDS_PX[:-1], BANDS_PX[1:], *bands, rms)).replace("-inf", "+"))
     print(f"  false rims (D >= 20 px, on no drawn rim): {sum(causes.values())}, by what lies under them: "
           + "; ".join(f"{k} {v}" for k, v in causes.items()))
+    if (run_dir / "terrain" / "dem.tif").is_file():
+        bowls = dem_bowls(read_terrain(run_dir / "terrain"), {k: np.concatenate(v) for k, v in grounds.items()})
+        print("  on the DEM under them (each rim's centre and size carried to the ground by the depth map), a bowl "
+              "deeper than twice the relief at its size (terrain's rule for a surviving crater): "
+              + "; ".join(f"{k} {f:.2f} (median depth / D {r:.3f})" for k, (f, r) in bowls.items()))
     print("  targets: recall >= 0.9, precision >= 0.95 (against all drawn rims), centre RMS <= 1 px, <= 200 ms")
+
+
+#: The detections :func:`dem_bowls` looks under, and the random places it compares them with.
+DEM_CHECK_KINDS = ("on frame-truth rims", "on obscured rims", "false rims", "random places")
+
+
+def ground_circles(run_dir: Path, name: str, ellipses: np.ndarray) -> np.ndarray:
+    """World ``(x, y, radius)`` (m) of each rim: its centre pixel through the frame's depth map, its semi-major
+    axis scaled by depth over focal length; rows whose centre sees no surface are left out."""
+    meta = json.loads((run_dir / "frames" / f"{name}.json").read_text())
+    depth = np.load(run_dir / "frames" / meta["depth"])
+    K = np.array(meta["K"], dtype=float)
+    world = backproject_depth(depth, K, meta["R_cw"], meta["t_cw"])
+    h, w = depth.shape
+    u = np.clip(np.round(ellipses[:, 0]).astype(int), 0, w - 1)
+    v = np.clip(np.round(ellipses[:, 1]).astype(int), 0, h - 1)
+    z = depth[v, u]
+    ok = np.isfinite(z)
+    return np.column_stack([world[v, u, :2], ellipses[:, 2] * z / K[0, 0]])[ok]
+
+
+def dem_bowls(tile, circles: dict[str, np.ndarray]) -> dict[str, tuple[float, float]]:
+    """Per kind of ground circles ``(x, y, radius)`` (m) on the terrain ``tile``: the fraction that lie on a bowl it
+    would call prominent (``terrain.generate.prominent``, of the depth ``terrain.catalogue.measure_rims`` finds
+    about each circle) and their median depth over diameter; kinds with no circle on the tile are left out."""
+    out = {}
+    for kind, c in circles.items():
+        x, y, r = np.asarray(c, dtype=float).reshape(-1, 3).T
+        z, normal, _ = rim_planes(tile.dem, tile.spacing_m, tile.origin_m, x, y, r)
+        depth = measure_rims(tile.dem, tile.spacing_m, tile.origin_m, x, y, r, z, normal)[1]
+        on = np.isfinite(depth)
+        if on.any():
+            out[kind] = (float(np.mean(prominent(depth[on], 2 * r[on], tile.params))),
+                         float(np.median(depth[on] / (2 * r[on]))))
+    return out
 
 
 #: Where a false rim lies, in the order tested. Obscured rims are drawn, but the DEM's rim or depth disagrees with

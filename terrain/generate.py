@@ -36,6 +36,14 @@ _BLOCK = 4096
 _STRIP_CELLS = 1 << 18
 
 
+def prominent(depth_m, diameter_m, params: TerrainParams) -> np.ndarray:
+    """Whether each bowl of ``depth_m`` is deeper than :data:`RELIEF_PROMINENCE` times the base relief's RMS height
+    difference over its ``diameter_m`` (``relief_rms_m (D / relief_baseline_m) ** hurst``): the surviving craters'
+    depth rule, which tells a bowl from the relief's own hollows."""
+    relief = params.relief_rms_m * (np.asarray(diameter_m, float) / params.relief_baseline_m) ** params.hurst
+    return np.asarray(depth_m, float) >= RELIEF_PROMINENCE * relief
+
+
 def grid_origin(shape, spacing_m: float) -> tuple[float, float]:
     """``(x0, y0)`` of cell [0, 0]'s centre for a tile centred on world (0, 0), row 0 north."""
     h, w = shape
@@ -294,8 +302,7 @@ def stamp_craters(dem: np.ndarray, pop: Population, params: TerrainParams, textu
     obscured = np.zeros(n, bool)
     obscured[check] = ~rim_visible(crest[check], depth[check], crest_dem, depth_dem, drop_dem, sp)
     # A crater no deeper than the base relief's roughness at its own scale has no definite rim.
-    relief_at_d = params.relief_rms_m * (2 * crest / params.relief_baseline_m) ** params.hurst
-    obscured[check] |= depth[check] < RELIEF_PROMINENCE * relief_at_d[check]
+    obscured[check] |= ~prominent(depth[check], 2 * crest[check], params)
     # The catalogue's depth is the final surface's: later craters' ejecta and the relief fill older bowls.
     depth[check] = depth_dem
     ids = np.arange(n)

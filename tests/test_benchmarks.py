@@ -53,6 +53,38 @@ def test_false_rims_are_told_apart_by_what_lies_under_them():
         "surviving rim, off centre": 0, "destroyed or erased rim": 1, "no rim": 2}
 
 
+def test_rims_are_carried_to_the_ground_and_their_bowls_measured_on_the_dem(tmp_path):
+    """ground_circles puts a rim's centre pixel where the depth map says and scales its axis by depth over focal
+    length; dem_bowls finds the stamped crater's bowl under a circle on it and none on the flat ground beside it."""
+    import json
+
+    from bench_detect import dem_bowls, ground_circles
+
+    from craternav.terrain import Population, TerrainParams, grid_origin, stamp_craters
+    from craternav.terrain.generate import Terrain
+
+    # A nadir camera 1000 m above (3, -7), its principal point on a pixel: x right is east, y down is south.
+    f, c, height = 500.0, 64.0, 1000.0
+    K, R = [[f, 0, c], [0, f, c], [0, 0, 1]], np.diag([1.0, -1.0, -1.0])
+    t = -R @ np.array([3.0, -7.0, height])
+    (tmp_path / "frames").mkdir()
+    np.save(tmp_path / "frames" / "000000.depth.npy", np.full((128, 128), height, np.float32))
+    (tmp_path / "frames" / "000000.json").write_text(json.dumps(
+        {"depth": "000000.depth.npy", "K": K, "R_cw": R.tolist(), "t_cw": t.tolist()}))
+    rims = np.array([[c + 0.3, c - 0.2, 1.0, 1.0, 0.0], [c + 10, c - 5, 2.0, 1.5, 0.3]])  # the centre pixel counts
+    np.testing.assert_allclose(ground_circles(tmp_path, "000000", rims), [[3.0, -7.0, 2.0], [23.0, 3.0, 4.0]])
+
+    params = TerrainParams(size_px=256)
+    dem = np.zeros((256, 256), np.float32)
+    cat = stamp_craters(dem, Population([40.0], [3.0], [-7.0], [0.0]), params)
+    tile = Terrain(dem, params.spacing_m, grid_origin(dem.shape, params.spacing_m), cat, params, 0)
+    bowls = dem_bowls(tile, {"on it": [[3.0, -7.0, 20.0]], "beside it": [[150.0, 100.0, 20.0]],
+                             "off the tile": [[5000.0, 0.0, 20.0]]})
+    assert set(bowls) == {"on it", "beside it"}
+    assert bowls["on it"][0] == 1.0 and bowls["on it"][1] == pytest.approx(cat.depth[0] / 40.0, rel=0.05)
+    assert bowls["beside it"] == (0.0, 0.0)
+
+
 def test_centre_training_is_mirror_symmetric_and_scores_the_scored_rims():
     """train_centres' model, fitted on the samples and their mirror images about the sun axis, predicts the mirror
     of its offset for a mirrored rim; its score counts the rims of 20 px and more, moved where the model applies."""
