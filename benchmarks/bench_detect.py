@@ -7,10 +7,11 @@ sun elevations 15-60 deg, azimuths all round, nadir and tilted views. Scored for
 (``CRATERNAV_FRAMES``, folders joined by ``os.pathsep``, or ``out/default``: ``frames/*.json`` +
 ``terrain/craters_all.csv``), are scored with the scenes room's matching rule against the frame truth,
 and their precision also against every drawn rim that is not destroyed or erased (the frame truth leaves
-out rims flagged "obscured"); the false rims are counted by what lies under them (:func:`false_rim_causes`), and
-looked for on the DEM beside the others (:func:`dem_bowls`: does the terrain hold a bowl of their size there?), and
-the centre RMS and the time per frame are also given without the two refinements of the centres, from the bowl's
-point symmetry and from the learned centre model (``DetectorParams.point_symmetry``, ``learned_centres``).
+out rims flagged "obscured"); the false rims are counted by what lies under them (:func:`false_rim_causes`) and
+looked for on the DEM beside the right detections (:func:`dem_bowls`: does the terrain hold a bowl of their size
+there?); the centre RMS and the time per frame are also given without the two refinements of the centres, from
+the bowl's point symmetry and from the learned centre model (``DetectorParams.point_symmetry``,
+``learned_centres``).
 With ``CRATERNAV_TRAIN_FRAMES`` (rendered runs, never the scored ones) the shipped verifier
 nav/detect_verifier.npz is retrained first (benchmarks/train_detect.py).
 """
@@ -28,9 +29,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from craternav.nav.detect import detect_craters  # noqa: E402
-from craternav.render.geometry import backproject_depth  # noqa: E402
 from craternav.nav.synthetic import synthetic_frame  # noqa: E402
 from craternav.nav.verifier import MODEL_PATH, default_verifier  # noqa: E402
+from craternav.render.geometry import backproject_depth  # noqa: E402
 from craternav.scenes.pipeline import match_ellipses, match_gate  # noqa: E402
 from craternav.terrain import read_terrain  # noqa: E402
 from craternav.terrain.catalogue import measure_rims, rim_planes  # noqa: E402
@@ -139,7 +140,8 @@ def rendered(run_dir: Path):
             causes[k] += v
         places = e[big_f][rng.integers(0, big_f.sum(), 200)] if big_f.any() else np.zeros((0, 5))
         places[:, :2] = rng.uniform(0, img.shape[::-1], (len(places), 2))
-        for kind, rims in zip(DEM_CHECK_KINDS, (e[big_f & mf], e[big_f & on_drawn & ~mf], e[big_f & ~on_drawn], places)):
+        kinds = (e[big_f & mf], e[big_f & on_drawn & ~mf], e[big_f & ~on_drawn], places)
+        for kind, rims in zip(DEM_CHECK_KINDS, kinds):
             grounds[kind].append(ground_circles(run_dir, name, rims))
         for row, d in enumerate((truth[:, 2], truth[mt, 2], e[:, 2], e[on_drawn, 2])):
             bands[row] += np.histogram(2 * d, BANDS_PX)[0]
@@ -164,7 +166,8 @@ def rendered(run_dir: Path):
     print(f"  false rims (D >= 20 px, on no drawn rim): {sum(causes.values())}, by what lies under them: "
           + "; ".join(f"{k} {v}" for k, v in causes.items()))
     if (run_dir / "terrain" / "dem.tif").is_file():
-        bowls = dem_bowls(read_terrain(run_dir / "terrain"), {k: np.concatenate(v) for k, v in grounds.items()})
+        circles = {k: np.concatenate(v) for k, v in grounds.items()}
+        bowls = dem_bowls(read_terrain(run_dir / "terrain"), circles)
         print("  on the DEM under them (each rim's centre and size carried to the ground by the depth map), a bowl "
               "deeper than twice the relief at its size (terrain's rule for a surviving crater): "
               + "; ".join(f"{k} {f:.2f} (median depth / D {r:.3f})" for k, (f, r) in bowls.items()))
