@@ -11,7 +11,7 @@ out rims flagged "obscured"); the false rims are counted by what lies under them
 looked for on the DEM beside the right detections (:func:`dem_bowls`: does the terrain hold a bowl of their size
 there?); the centre RMS and the time per frame are also given without the two refinements of the centres, from
 the bowl's point symmetry and from the learned centre model (``DetectorParams.point_symmetry``,
-``learned_centres``).
+``learned_centres``), and recall and precision by ``min_score`` are drawn into ``out/bench/detect_pr_rendered.png``.
 With ``CRATERNAV_TRAIN_FRAMES`` (rendered runs, never the scored ones) the shipped verifier
 nav/detect_verifier.npz is retrained first (benchmarks/train_detect.py).
 """
@@ -118,9 +118,11 @@ def rendered(run_dir: Path):
     # Counts per diameter band: true rims, those found; detections, those on a drawn rim.
     bands = np.zeros((4, len(BANDS_PX) - 1), int)
     causes = dict.fromkeys(FALSE_RIM_CAUSES, 0)
-    for frame in frames:
+    curve = np.zeros((len(frames), len(PR_MIN_SCORES), 2))  # per frame and min_score: recall, precision
+    for k, frame in enumerate(frames):
         name, img, az, truth, drawn = frame[:5]
         det, dt = _timed(lambda: detect_craters(img, az), repeats=1)
+        curve[k] = frame_pr_curve(detect_craters(img, az, min_score=PR_MIN_SCORES[0]), truth, drawn)
         # What the centres' refinements cost and give, timed beside the rest on the same machine at the same moment.
         plain, dt_plain = _timed(lambda: detect_craters(img, az, point_symmetry=False, learned_centres=False),
                                  repeats=1)
@@ -171,7 +173,75 @@ def rendered(run_dir: Path):
         print("  on the DEM under them (each rim's centre and size carried to the ground by the depth map), a bowl "
               "deeper than twice the relief at its size (terrain's rule for a surviving crater): "
               + "; ".join(f"{k} {f:.2f} (median depth / D {r:.3f})" for k, (f, r) in bowls.items()))
+    recall, precision = curve.mean(axis=0).T
+    path = write_pr_figure(BENCH_OUT / "detect_pr_rendered.png", "rendered default frames, rims of D >= 20 px",
+                           {"illumination detector": (recall, precision)}, target=(0.9, 0.95))
+    print("  recall / precision (against all drawn rims) by min_score: "
+          + ", ".join(f"{t}: {r:.3f} / {p:.3f}" for t, r, p in zip(PR_MIN_SCORES, recall, precision))
+          + f" (figure: {path})")
     print("  targets: recall >= 0.9, precision >= 0.95 (against all drawn rims), centre RMS <= 1 px, <= 200 ms")
+
+
+#: The verifier thresholds (``DetectorParams.min_score``) of the precision-recall curves.
+PR_MIN_SCORES = (0.3, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.98)
+BENCH_OUT = Path(__file__).resolve().parents[1] / "out" / "bench"
+
+
+def frame_pr_curve(det, truth: np.ndarray, drawn: np.ndarray) -> np.ndarray:
+    """Recall (against ``truth``) and precision (against ``drawn``) of the rims of D >= 20 px at each of
+    :data:`PR_MIN_SCORES`, shape (len(PR_MIN_SCORES), 2), from detections found with the lowest of them.
+
+    Candidates below ``min_score`` are dropped before the duplicates are suppressed, best score first, so a
+    rim below a threshold never suppresses one above it: under a given sun azimuth (an estimated one reads the
+    verified rims too), the detections scoring at least ``t`` are those that ``min_score=t`` gives
+    (``tests/test_detect.py``)."""
+    out = np.zeros((len(PR_MIN_SCORES), 2))
+    big_t = 2 * truth[:, 2] >= 20
+    for i, t in enumerate(PR_MIN_SCORES):
+        e = det.ellipses[det.score >= t]
+        big_f = 2 * e[:, 2] >= 20
+        found = np.isin(np.arange(len(truth)), match_ellipses(truth, e)[0])
+        on_drawn = np.isin(np.arange(len(e)), match_ellipses(drawn, e)[1])
+        out[i] = found[big_t].mean() if big_t.any() else np.nan, on_drawn[big_f].mean() if big_f.any() else np.nan
+    return out
+
+
+def write_pr_figure(path: Path, title: str, curves: dict, *, target=None, f1_levels=(), marks=None) -> Path:
+    """Precision against recall, one line per ``curves`` entry (label: (recall, precision) at
+    :data:`PR_MIN_SCORES`, the shipped 0.7 ringed), with the ``target`` corner (recall, precision) shaded, dashed
+    lines of equal F1 at ``f1_levels`` and single points ``marks`` (label: (recall, precision)); returns ``path``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.2, 4.0))
+    shipped = PR_MIN_SCORES.index(0.7)
+    for label, (recall, precision) in curves.items():
+        line, = ax.plot(recall, precision, "o-", ms=4, label=label)
+        ax.plot(recall[shipped], precision[shipped], "o", ms=11, mfc="none", color=line.get_color())
+        for t, r, p in zip(PR_MIN_SCORES, recall, precision):
+            ax.annotate(f"{t:g}", (r, p), textcoords="offset points", xytext=(4, 3), fontsize=7)
+    for label, (r, p) in (marks or {}).items():
+        ax.plot(r, p, "s", ms=6, label=label)
+    lo = min([np.nanmin(np.r_[r, p]) for r, p in curves.values()] + [v for m in (marks or {}).values() for v in m])
+    lo = max(0.0, np.floor(20 * lo - 1) / 20)
+    if target is not None:
+        ax.fill_between([target[0], 1.0], target[1], 1.0, color="tab:green", alpha=0.15, label="target")
+    r = np.linspace(0.01, 1.0, 200)
+    for f1 in f1_levels:
+        p = f1 * r / np.maximum(2 * r - f1, 1e-9)
+        ok = (2 * r > f1) & (p <= 1.0)
+        ax.plot(r[ok], p[ok], "--", lw=0.8, color="grey")
+        ax.annotate(f"F1 {f1:g}", (r[ok][-1], p[ok][-1]), fontsize=7, color="grey", xytext=(-28, 4),
+                    textcoords="offset points")
+    ax.set(xlim=(lo, 1.0), ylim=(lo, 1.0), xlabel="recall", ylabel="precision", title=title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return path
 
 
 #: The detections :func:`dem_bowls` looks under, and the random places it compares them with.

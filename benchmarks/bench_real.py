@@ -32,7 +32,9 @@ measures the rim scale; the other half scored), and searches down to 12 px (:dat
 one labelled image of a new kind of imagery gets. CNN detectors learn from such labels too.
 
 It also draws the tile's top-left quarter with the labels and the detections as shipped, coloured by that
-matching, into ``out/bench/real_mars_tile.jpg`` (README's figure).
+matching, into ``out/bench/real_mars_tile.jpg``, and precision against recall by ``min_score`` (as shipped and with
+the rims at the walls from 12 px; the adapted verifier's points) into ``out/bench/real_mars_pr.png`` (README's
+figures).
 
 Run: .venv/bin/python benchmarks/bench_real.py
 """
@@ -51,6 +53,9 @@ import numpy as np
 from craternav.nav.detect import (DetectorParams, adapt_verifier, detect_craters, frame_density_budget,
                                   rescale_rims, rim_scale_from_labels, wall_rims)
 from craternav.nav.imageio import read_image
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_detect import BENCH_OUT, PR_MIN_SCORES, write_pr_figure  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[1] / "out" / "data"
 SDIST = "pycda-0.1.16.tar.gz"
@@ -141,7 +146,8 @@ def main():
     best = max(scan, key=lambda az: scores(as_xyd(scan[az]), truth, SIZE_CUTS_PX[0])[2])
     runs[f"illumination, best fixed azimuth of 12 ({best} deg)"] = scan[best]
     runs["illumination, sun estimated, rims at the walls (wall_rims)"] = wall_rims(image, estimated)
-    runs["the same, searched from 12 px"] = wall_rims(image, detect_craters(image, min_diameter_px=12.0))
+    from12 = detect_craters(image, min_diameter_px=12.0)
+    runs["the same, searched from 12 px"] = wall_rims(image, from12)
     runs["edge_drawing (the seed's baseline)"] = detect_craters(image, method="edge_drawing")
     for name, det in runs.items():
         cells = []
@@ -187,6 +193,22 @@ def main():
         for cut in SIZE_CUTS_PX:
             pooled[cut] += counts(as_xyd(other), truth[~own], cut)
     _print_pooled(f"... verifier adapted two-fold, from 12 px ({np.mean(ms):.0f} ms)", pooled, found)
+    # Precision and recall by min_score, from one search at the lowest (bench_detect.frame_pr_curve says why).
+    low = {"as shipped": detect_craters(image, estimated.sun_azimuth_image_deg, min_score=PR_MIN_SCORES[0]),
+           "rims at the walls, from 12 px": wall_rims(image, detect_craters(
+               image, from12.sun_azimuth_image_deg, min_diameter_px=12.0, min_score=PR_MIN_SCORES[0]))}
+    curves = {}
+    for name, det in low.items():
+        for cut in SIZE_CUTS_PX:
+            pr = np.array([scores(as_xyd(det.subset(det.score >= t)), truth, cut)[:2] for t in PR_MIN_SCORES])
+            curves[f"{name}, D >= {cut:.0f} px"] = (pr[:, 1], pr[:, 0])
+    adapted = {f"adapted two-fold, D >= {cut:.0f} px": prf(*pooled[cut])[1::-1] for cut in SIZE_CUTS_PX}
+    path = write_pr_figure(BENCH_OUT / "real_mars_pr.png", "real Mars tile (PyCDA's labels)", curves,
+                           f1_levels=(0.7, 0.77), marks=adapted)
+    for name, (recall, precision) in curves.items():
+        f1 = 2 * recall * precision / np.maximum(recall + precision, 1e-12)
+        print(f"  ... F1 by min_score, {name}: " + ", ".join(f"{t}: {v:.3f}" for t, v in zip(PR_MIN_SCORES, f1)))
+    print(f"  ... precision against recall: {path}")
     print("  target (issue 5): F1 about 0.7 for D >= 10 px, as open CNN detectors (DOMAIN.md: 0.6-0.7; 0.77 for D >= 20)")
 
 

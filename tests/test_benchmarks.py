@@ -85,6 +85,30 @@ def test_rims_are_carried_to_the_ground_and_their_bowls_measured_on_the_dem(tmp_
     assert bowls["beside it"] == (0.0, 0.0)
 
 
+def test_precision_recall_curve_counts_each_threshold_and_the_figure_is_written(tmp_path):
+    """frame_pr_curve: recall over the true rims of D >= 20 px, precision over the detections of D >= 20 px
+    against every drawn rim, at each min_score; write_pr_figure writes a PNG."""
+    from bench_detect import PR_MIN_SCORES, frame_pr_curve, write_pr_figure
+
+    from craternav.nav.detections import Detections
+
+    truth = np.array([[100.0, 100.0, 20.0, 20.0, 0.0], [300.0, 300.0, 15.0, 15.0, 0.0], [50.0, 50.0, 5.0, 5.0, 0.0]])
+    drawn = np.vstack([truth, [[500.0, 500.0, 12.0, 12.0, 0.0]]])
+    found = np.array([[101.0, 100.0, 20.0, 20.0, 0.0],   # on a true rim, score 0.99
+                      [500.0, 501.0, 12.0, 12.0, 0.0],   # on a drawn rim the truth leaves out, 0.85
+                      [700.0, 700.0, 12.0, 12.0, 0.0],   # on nothing, 0.6
+                      [300.0, 300.0, 15.0, 15.0, 0.0],   # on a true rim, 0.4
+                      [52.0, 50.0, 5.0, 5.0, 0.0]])      # below 20 px: neither counted nor counting, 0.9
+    det = Detections(found, np.ones((5, 5)), np.array([0.99, 0.85, 0.6, 0.4, 0.9]), 0.0)
+    curve = frame_pr_curve(det, truth, drawn)
+    expected = {0.3: (1.0, 0.75), 0.5: (0.5, 2 / 3), 0.6: (0.5, 2 / 3), 0.7: (0.5, 1.0), 0.8: (0.5, 1.0),
+                0.9: (0.5, 1.0), 0.95: (0.5, 1.0), 0.98: (0.5, 1.0)}
+    np.testing.assert_allclose(curve, [expected[t] for t in PR_MIN_SCORES])
+    path = write_pr_figure(tmp_path / "pr.png", "test", {"a": tuple(curve.T)}, target=(0.9, 0.95),
+                           f1_levels=(0.7,), marks={"b": (0.6, 0.8)})
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
 def test_centre_training_is_mirror_symmetric_and_scores_the_scored_rims():
     """train_centres' model, fitted on the samples and their mirror images about the sun axis, predicts the mirror
     of its offset for a mirrored rim; its score counts the rims of 20 px and more, moved where the model applies."""

@@ -133,6 +133,19 @@ def test_min_diameter_is_respected(frames):
     assert len(det) > 0 and np.all(2 * det.ellipses[:, 2] >= 0.8 * 30)
 
 
+def test_a_higher_min_score_keeps_exactly_the_detections_that_score_above_it(frames):
+    """Duplicates are suppressed best score first, after the threshold, so a rim below it never suppresses one above
+    it: under a given sun, the detections of ``min_score=0.7`` are those of a lower threshold that score >= 0.7.
+    The benchmarks' precision-recall curves are drawn from one search at the lowest threshold by this."""
+    fr = frames[0]
+    low = detect_craters(fr.image, fr.sun_azimuth_image_deg, min_score=0.05)
+    shipped = detect_craters(fr.image, fr.sun_azimuth_image_deg, min_score=0.7)
+    assert len(low) > len(shipped) > 0
+    kept = low.subset(low.score >= 0.7)
+    for k in ("ellipses", "sigma", "score"):
+        np.testing.assert_array_equal(getattr(kept, k), getattr(shipped, k))
+
+
 def test_edge_drawing_baseline_runs_and_finds_closed_rims(frames):
     fr = frames[5]  # high sun: rims are closed edges, what Edge Drawing can see
     det = detect_craters(fr.image, method="edge_drawing")
