@@ -53,9 +53,7 @@ import numpy as np
 from craternav.nav.detect import (DetectorParams, adapt_verifier, detect_craters, frame_density_budget,
                                   rescale_rims, rim_scale_from_labels, wall_rims)
 from craternav.nav.imageio import read_image
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_detect import BENCH_OUT, PR_MIN_SCORES, write_pr_figure  # noqa: E402
+from bench_detect import BENCH_OUT, PR_MIN_SCORES, write_pr_figure
 
 DATA = Path(__file__).resolve().parents[1] / "out" / "data"
 SDIST = "pycda-0.1.16.tar.gz"
