@@ -72,6 +72,7 @@ import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from functools import lru_cache
+from itertools import chain
 from typing import NamedTuple
 
 import cv2
@@ -385,14 +386,14 @@ def _scales(params: DetectorParams, shape) -> np.ndarray:
     return s0 * 2.0 ** (np.arange(n) / SCALES_PER_OCTAVE)
 
 
-def _dog_levels(pyr: list[np.ndarray], scales: np.ndarray):
-    """Scale-normalised DoG maps: yields (scale, octave, map) with the local sigma in [1.25, 2.5) px."""
-    for sigma in scales:
-        octave = int(min(len(pyr) - 1, max(0, math.floor(math.log2(sigma / LOCAL_SIGMA_MIN)))))
-        local = sigma / 2**octave
-        src = pyr[octave]
-        dog = cv2.GaussianBlur(src, (0, 0), local) - cv2.GaussianBlur(src, (0, 0), DOG_RATIO * local)
-        yield float(sigma), octave, dog * np.float32(sigma)
+def _dog_level(pyr: list[np.ndarray], sigma: float) -> tuple[int, np.ndarray]:
+    """The scale-normalised DoG map of full-resolution scale ``sigma`` (px) and the octave it lies on, where the
+    local sigma is in [1.25, 2.5) px."""
+    octave = int(min(len(pyr) - 1, max(0, math.floor(math.log2(sigma / LOCAL_SIGMA_MIN)))))
+    local = sigma / 2**octave
+    src = pyr[octave]
+    dog = cv2.GaussianBlur(src, (0, 0), local) - cv2.GaussianBlur(src, (0, 0), DOG_RATIO * local)
+    return octave, dog * np.float32(sigma)
 
 
 def _local_maxima(resp: np.ndarray, threshold: float, border: int, radius: int = 1) -> tuple[np.ndarray, np.ndarray]:
@@ -441,7 +442,8 @@ def _sun_axis(gx, gy, params, shape) -> float | None:
     pyr_x = _pyramid(-gx, int(math.log2(scales[-1] / LOCAL_SIGMA_MIN)) + 1)
     pyr_y = _pyramid(-gy, len(pyr_x) - 1)
     total = 0j
-    for (sigma, octave, rx), (_, _, ry) in zip(_dog_levels(pyr_x, scales), _dog_levels(pyr_y, scales)):
+    for sigma in scales:
+        (octave, rx), (_, ry) = _dog_level(pyr_x, sigma), _dog_level(pyr_y, sigma)
         mag2 = rx * rx + ry * ry
         if not np.any(mag2 > 0):
             continue
@@ -552,10 +554,12 @@ def _sample(field: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     shape = x.shape
     xs = x.reshape(shape[0], -1).astype(np.float32, copy=False)
     ys = y.reshape(shape[0], -1).astype(np.float32, copy=False)
-    # The first axis becomes the maps' rows, in blocks below remap's limit of 32767.
-    out = [cv2.remap(field, xs[i:i + 16384], ys[i:i + 16384], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                     borderValue=0.0) for i in range(0, len(xs), 16384)]
-    return np.concatenate(out).reshape(shape)
+    out = np.empty(xs.shape, dtype=field.dtype)
+    # The first axis becomes the maps' rows, in blocks below remap's limit of 32767, each written in place.
+    for i in range(0, len(xs), 16384):
+        cv2.remap(field, xs[i:i + 16384], ys[i:i + 16384], cv2.INTER_LINEAR, dst=out[i:i + 16384],
+                  borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    return out.reshape(shape)
 
 
 def _in_image(x, y, shape) -> np.ndarray:
@@ -597,8 +601,10 @@ def _rim_profiles(gx, gy, cx, cy, phi, radii, sun):
     # Single precision throughout: these are the detector's largest arrays (candidates x rays x radii).
     ux, uy = np.cos(phi).astype(np.float32), np.sin(phi).astype(np.float32)
     radii = np.asarray(radii, dtype=np.float32)
-    X = np.asarray(cx, dtype=np.float32)[:, None, None] + radii * ux[None, :, None]
-    Y = np.asarray(cy, dtype=np.float32)[:, None, None] + radii * uy[None, :, None]
+    X = radii * ux[None, :, None]
+    X += np.asarray(cx, dtype=np.float32)[:, None, None]
+    Y = radii * uy[None, :, None]
+    Y += np.asarray(cy, dtype=np.float32)[:, None, None]
     su = ux * np.float32(sun[0]) + uy * np.float32(sun[1])
     return _sample(gx, X, Y) * (ux * su)[None, :, None] + _sample(gy, X, Y) * (uy * su)[None, :, None]
 
@@ -609,21 +615,21 @@ def _candidates(img, gx, gy, sun, params):
     D = -(gx * np.float32(sun[0]) + gy * np.float32(sun[1]))
     scales = _scales(params, img.shape)
     pyr = _pyramid(D, int(math.log2(scales[-1] / LOCAL_SIGMA_MIN)) + 1)
-    found = []
-    for sigma, octave, dog in _dog_levels(pyr, scales):
-        a0 = sigma / SIGMA_PER_SEMI_AXIS
+
+    def blobs(sigma: float) -> np.ndarray:
+        """(x, y, a0, response, rank) of the blobs at one scale."""
+        octave, dog = _dog_level(pyr, sigma)
         f = 2.0**octave
         ii, jj = _local_maxima(dog, params.response_threshold, 1, max(1, int(round(0.6 * sigma / f))))
-        if len(ii):
-            rank = dog[ii, jj]
-            if params.rank_window is not None:
-                k = max(3, int(round(params.rank_window * sigma / f)) | 1)
-                mean_square = cv2.boxFilter(dog * dog, -1, (k, k))[ii, jj]
-                rank = rank / np.maximum(mean_square, 1e-24) ** 0.25
-            found.append(np.column_stack([jj * f, ii * f, np.full(len(ii), a0), dog[ii, jj], rank]))
-    if not found:
-        return np.zeros((0, 4))
-    cand = np.concatenate(found)
+        rank = dog[ii, jj]
+        if params.rank_window is not None and len(ii):
+            k = max(3, int(round(params.rank_window * sigma / f)) | 1)
+            mean_square = cv2.boxFilter(dog * dog, -1, (k, k))[ii, jj]
+            rank = rank / np.maximum(mean_square, 1e-24) ** 0.25
+        return np.column_stack([jj * f, ii * f, np.full(len(ii), sigma / SIGMA_PER_SEMI_AXIS), dog[ii, jj], rank])
+
+    # The scales are searched at once, as the rim fits are, and joined in order.
+    cand = np.concatenate(list(_fit_pool().map(blobs, scales)))
     h, w = img.shape
     # A rim must fit mostly inside the image to be fitted.
     inside = (cand[:, 0] > -0.3 * cand[:, 2]) & (cand[:, 0] < w - 1 + 0.3 * cand[:, 2]) \
@@ -645,8 +651,8 @@ def _greedy_nms(centres, sizes, centre_frac, size_ratio) -> np.ndarray:
     # A conflicting pair has d < centre_frac max(s) < centre_frac size_ratio min(s): each item's ball
     # of that radius holds all its conflicts.
     near = cKDTree(centres).query_ball_point(centres, centre_frac * size_ratio * sizes)
-    ii = np.repeat(np.arange(n), [len(v) for v in near])
-    jj = np.fromiter((j for v in near for j in v), dtype=int, count=len(ii))
+    ii = np.repeat(np.arange(n), np.fromiter(map(len, near), dtype=int, count=n))
+    jj = np.fromiter(chain.from_iterable(near), dtype=int, count=len(ii))
     later = jj > ii
     ii, jj = ii[later], jj[later]
     d = np.hypot(*(centres[ii] - centres[jj]).T)
@@ -654,16 +660,12 @@ def _greedy_nms(centres, sizes, centre_frac, size_ratio) -> np.ndarray:
     hit = (d < centre_frac * big) & (big / small < size_ratio)
     ii, jj = ii[hit], jj[hit]
     order = np.argsort(ii, kind="stable")
-    ii, jj = ii[order], jj[order]
-    start = np.searchsorted(ii, np.arange(n + 1))
-    alive = np.ones(n, bool)
-    keep = []
-    for i in range(n):
-        if not alive[i]:
-            continue
-        keep.append(i)
-        alive[jj[start[i]:start[i + 1]]] = False
-    return np.array(keep, dtype=int)
+    # Conflicts in the order of their earlier item: when (i, j) comes up, whatever could drop i came before.
+    alive = bytearray(b"\x01") * n
+    for i, j in zip(ii[order].tolist(), jj[order].tolist()):
+        if alive[i]:
+            alive[j] = 0
+    return np.flatnonzero(np.frombuffer(alive, dtype=np.uint8))
 
 
 def _detect_illumination(img, sun_az, params, model=None, nodata=None) -> Detections:
@@ -840,6 +842,13 @@ def mirror_symmetry_shift(image, ellipses, sun_azimuth_image_deg: float) -> tupl
     return ((k - n_shift + frac) * MIRROR_STEP)[:, None] * L_p, sd
 
 
+def _mapped(L: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """``L @ z`` for 2 x 2 maps ``L`` (..., 2, 2) and points ``z`` (..., 2), broadcast: written out, since einsum's
+    loops over axes of length 2 cost more than the products."""
+    return np.stack([L[..., 0, 0] * z[..., 0] + L[..., 0, 1] * z[..., 1],
+                     L[..., 1, 0] * z[..., 0] + L[..., 1, 1] * z[..., 1]], -1)
+
+
 def point_symmetry_shift(image, ellipses, max_shadow: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Image shift (px) of each rim's centre onto the centre about which its interior's shading is point-antisymmetric,
     with the fraction of the interior in cast shadow and how far the shading departs from that model.
@@ -888,6 +897,83 @@ def point_symmetry_shift(image, ellipses, max_shadow: float = 1.0) -> tuple[np.n
     shift, shadow, even = np.zeros((len(e), 2)), np.zeros(len(e)), np.zeros(len(e))
     if len(e) == 0:
         return shift, shadow, even
+    L = unit_circle_maps(e)
+    levels = np.clip(np.floor(np.log2(np.maximum(e[:, 2], 1.0) / SYMMETRY_LEVEL_PX)), 0, None).astype(int)
+    pyramid = [cv2.GaussianBlur(np.asarray(image, dtype=np.float32), (0, 0), 1.0)]
+    while len(pyramid) <= levels.max() and min(pyramid[-1].shape) >= 16:
+        pyramid.append(cv2.GaussianBlur(cv2.pyrDown(pyramid[-1]), (0, 0), 1.0))
+    levels = np.minimum(levels, len(pyramid) - 1)
+    # Each rim's search is its own: a level's rims are searched in parts at once, as the rim fits are.
+    parts = [(level, part) for level in np.unique(levels) for rows in [np.flatnonzero(levels == level)]
+             for part in np.array_split(rows, max(1, min(FIT_THREADS, len(rows) // 32)))]
+
+    def search(job):
+        level, rows = job
+        shift[rows], shadow[rows], even[rows] = _point_symmetry_search(pyramid[level], L[rows] / 2.0**level,
+                                                                       e[rows, :2] / 2.0**level, max_shadow)
+        shift[rows] *= 2.0**level
+
+    list(_fit_pool().map(search, parts) if len(parts) > 1 else map(search, parts))
+    return shift, shadow, even
+
+
+def _point_symmetry_search(img, Lf, c, max_shadow):
+    """:func:`point_symmetry_shift` for rims of unit-circle maps ``Lf`` (n, 2, 2) and centres ``c`` (n, 2) on the
+    pyramid level ``img``, in its pixels: the shifts (n, 2), the shadowed fractions (n,) and the even parts (n,)."""
+    shift, even = np.zeros((len(c), 2)), np.full(len(c), np.inf)
+    u = np.linspace(-SYMMETRY_REACH, SYMMETRY_REACH, SYMMETRY_GRID)
+    U, V = np.meshgrid(u, u)
+    # One of each mirrored pair: the half disk v > 0, and u > 0 on its diameter.
+    half = (U**2 + V**2 <= SYMMETRY_REACH**2) & ((V > 0) | ((V == 0) & (U > 0)))
+    Z = np.stack([U[half], V[half]], -1)
+    k = np.arange(-2, 3)
+    grid = np.stack(np.meshgrid(k, k), -1).reshape(-1, 2).astype(float)  # (25, 2): u fastest
+    P = _mapped(Lf[:, None], Z[None])  # (n, M, 2) offsets of the half disk's points (px at this level)
+    disk = _sample(img, c[:, None, 0] + np.concatenate([P[..., 0], -P[..., 0]], 1),
+                   c[:, None, 1] + np.concatenate([P[..., 1], -P[..., 1]], 1))
+    dark = SYMMETRY_SHADOW * np.median(disk, axis=1)
+    shadow = np.mean(disk < dark[:, None], axis=1)
+    rows = np.flatnonzero(shadow <= max_shadow)
+    if len(rows) == 0:
+        return shift, shadow, even
+    Lf, c, P, dark = Lf[rows], c[rows], P[rows], dark[rows]
+    found = np.zeros((len(rows), 2))
+    P32 = P.astype(np.float32)
+    for step in SYMMETRY_STEPS:
+        trial = found[:, None, :] + step * grid[None]  # (n, 25, 2) in the rim's frame
+        centre = (c[:, None, :] + _mapped(Lf[:, None], trial)).astype(np.float32)
+        plus = _sample(img, centre[:, :, None, 0] + P32[:, None, :, 0], centre[:, :, None, 1] + P32[:, None, :, 1])
+        minus = _sample(img, centre[:, :, None, 0] - P32[:, None, :, 0], centre[:, :, None, 1] - P32[:, None, :, 1])
+        lit = ((plus > dark[:, None, None]) & (minus > dark[:, None, None])).astype(np.float32)
+        n_lit = np.maximum(lit.sum(axis=2), 1.0)
+        pair = plus + minus
+        pair *= lit
+        mean = pair.sum(axis=2) / n_lit
+        cost = np.einsum("nkm,nkm->nk", pair, pair) / n_lit - mean * mean
+        cost = np.where(n_lit > 0.25 * len(Z), cost, np.inf)
+        best = np.argmin(cost, axis=1)
+        found = trial[np.arange(len(rows)), best]
+    # Parabolic refinement on the last stage's grid, along each axis through the least cost.
+    C = cost.reshape(len(rows), 5, 5)  # [v, u]
+    iv, iu = np.divmod(best, 5)
+    n = np.arange(len(rows))
+    for axis, i in enumerate((iu, iv)):
+        i1 = np.clip(i, 1, 3)
+        left, mid, right = (C[n, iv, i1 + d] if axis == 0 else C[n, i1 + d, iu] for d in (-1, 0, 1))
+        finite = np.isfinite(left) & np.isfinite(mid) & np.isfinite(right)
+        left, mid, right = (np.where(finite, v, 0.0) for v in (left, mid, right))
+        curvature = left - 2 * mid + right
+        ok = (i == i1) & finite & (curvature > 0)
+        vertex = 0.5 * (left - right) / np.where(ok, curvature, 1.0)
+        found[:, axis] += SYMMETRY_STEPS[-1] * np.where(ok, vertex, 0.0)
+    # How far the shading departs from the model: the even part's variance (the least cost) over the odd part's.
+    odd = (plus - minus)[n, best] * lit[n, best]
+    odd_mean = odd.sum(axis=1) / n_lit[n, best]
+    odd_var = (odd * odd).sum(axis=1) / n_lit[n, best] - odd_mean * odd_mean
+    lit_enough = np.isfinite(cost[n, best])
+    even[rows] = np.where(lit_enough, cost[n, best] / np.maximum(odd_var, 1e-12), np.inf)
+    shift[rows] = np.where(lit_enough[:, None], _mapped(Lf, found), 0.0)
+    return shift, shadow, even
     u = np.linspace(-SYMMETRY_REACH, SYMMETRY_REACH, SYMMETRY_GRID)
     U, V = np.meshgrid(u, u)
     # One of each mirrored pair: the half disk v > 0, and u > 0 on its diameter.
@@ -906,7 +992,7 @@ def point_symmetry_shift(image, ellipses, max_shadow: float = 1.0) -> tuple[np.n
         img = pyramid[level]
         Lf = L[rows] / 2.0**level
         c = e[rows, :2] / 2.0**level
-        P = np.einsum("nij,mj->nmi", Lf, Z)  # (n, M, 2) offsets of the half disk's points (px at this level)
+        P = _mapped(Lf[:, None], Z[None])  # (n, M, 2) offsets of the half disk's points (px at this level)
         disk = _sample(img, c[:, None, 0] + np.concatenate([P[..., 0], -P[..., 0]], 1),
                        c[:, None, 1] + np.concatenate([P[..., 1], -P[..., 1]], 1))
         dark = SYMMETRY_SHADOW * np.median(disk, axis=1)
@@ -920,7 +1006,7 @@ def point_symmetry_shift(image, ellipses, max_shadow: float = 1.0) -> tuple[np.n
         P32 = P.astype(np.float32)
         for step in SYMMETRY_STEPS:
             trial = found[:, None, :] + step * grid[None]  # (n, 25, 2) in the rim's frame
-            centre = (c[:, None, :] + np.einsum("nij,nkj->nki", Lf, trial)).astype(np.float32)
+            centre = (c[:, None, :] + _mapped(Lf[:, None], trial)).astype(np.float32)
             plus = _sample(img, centre[:, :, None, 0] + P32[:, None, :, 0], centre[:, :, None, 1] + P32[:, None, :, 1])
             minus = _sample(img, centre[:, :, None, 0] - P32[:, None, :, 0], centre[:, :, None, 1] - P32[:, None, :, 1])
             lit = ((plus > dark[:, None, None]) & (minus > dark[:, None, None])).astype(np.float32)
@@ -1073,17 +1159,21 @@ def _evidence_profile(gx, gy, e, phi, su, sun, gnoise) -> np.ndarray:
     q = _rim_profiles(gx, gy, e[:, 0], e[:, 1], phi, radii, sun)
     x = e[:, 0, None, None] + radii * np.cos(phi)[None, :, None]
     y = e[:, 1, None, None] + radii * np.sin(phi)[None, :, None]
-    outside = ~_in_image(x, y, gx.shape)
-    q[outside] = np.nan
-    sides = [np.median(q[:, side], axis=1) for side in (su > 0, su < 0)]
-    cut = np.flatnonzero(outside.any(axis=(1, 2)))
-    for med, side in zip(sides, (su > 0, su < 0)):
-        # A radius with no point inside the image has no evidence (0 below). Those slices are left out of
-        # the NaN median rather than its warning silenced: the warning filters are global to all threads.
-        part = q[cut][:, side]
-        seen = np.isfinite(part).any(axis=1)
-        med[cut] = np.where(seen, np.nanmedian(np.where(seen[:, None, :], part, 0.0), axis=1), np.nan)
+    q[~_in_image(x, y, gx.shape)] = np.nan
+    # A radius with no point inside the image has no evidence (0).
+    sides = [_nan_median(q[:, side].transpose(0, 2, 1)) for side in (su > 0, su < 0)]
     return np.arcsinh(np.nan_to_num(np.concatenate(sides, axis=1) / gnoise))
+
+
+def _nan_median(x: np.ndarray) -> np.ndarray:
+    """The median along the last axis of the values that are not NaN, NaN where there are none; as ``np.nanmedian``
+    but by one sort of the whole array, several times faster on many short rows, and without its warning (the
+    warning filters are global to all threads)."""
+    s = np.sort(x, axis=-1)  # NaN last
+    n = np.count_nonzero(~np.isnan(s), axis=-1)
+    lo = np.take_along_axis(s, np.maximum((n - 1) // 2, 0)[..., None], -1)[..., 0]
+    hi = np.take_along_axis(s, (n // 2)[..., None], -1)[..., 0]
+    return np.where(n > 0, (lo + hi) / x.dtype.type(2), np.nan).astype(x.dtype)
 
 
 def _sun_unit(sun_az: float) -> np.ndarray:
