@@ -606,7 +606,12 @@ def _rim_profiles(gx, gy, cx, cy, phi, radii, sun):
     Y = radii * uy[None, :, None]
     Y += np.asarray(cy, dtype=np.float32)[:, None, None]
     su = ux * np.float32(sun[0]) + uy * np.float32(sun[1])
-    return _sample(gx, X, Y) * (ux * su)[None, :, None] + _sample(gy, X, Y) * (uy * su)[None, :, None]
+    q = _sample(gx, X, Y)
+    q *= (ux * su)[None, :, None]
+    q_y = _sample(gy, X, Y)
+    q_y *= (uy * su)[None, :, None]
+    q += q_y
+    return q
 
 
 def _candidates(img, gx, gy, sun, params):
@@ -904,8 +909,10 @@ def point_symmetry_shift(image, ellipses, max_shadow: float = 1.0) -> tuple[np.n
         pyramid.append(cv2.GaussianBlur(cv2.pyrDown(pyramid[-1]), (0, 0), 1.0))
     levels = np.minimum(levels, len(pyramid) - 1)
     # Each rim's search is its own: a level's rims are searched in parts at once, as the rim fits are.
-    parts = [(level, part) for level in np.unique(levels) for rows in [np.flatnonzero(levels == level)]
-             for part in np.array_split(rows, max(1, min(FIT_THREADS, len(rows) // 32)))]
+    parts = []
+    for level in np.unique(levels):
+        rows = np.flatnonzero(levels == level)
+        parts += [(level, part) for part in np.array_split(rows, max(1, min(FIT_THREADS, len(rows) // 32)))]
 
     def search(job):
         level, rows = job
@@ -913,7 +920,7 @@ def point_symmetry_shift(image, ellipses, max_shadow: float = 1.0) -> tuple[np.n
                                                                        e[rows, :2] / 2.0**level, max_shadow)
         shift[rows] *= 2.0**level
 
-    list(_fit_pool().map(search, parts) if len(parts) > 1 else map(search, parts))
+    list(_fit_pool().map(search, parts))
     return shift, shadow, even
 
 
@@ -973,71 +980,6 @@ def _point_symmetry_search(img, Lf, c, max_shadow):
     lit_enough = np.isfinite(cost[n, best])
     even[rows] = np.where(lit_enough, cost[n, best] / np.maximum(odd_var, 1e-12), np.inf)
     shift[rows] = np.where(lit_enough[:, None], _mapped(Lf, found), 0.0)
-    return shift, shadow, even
-    u = np.linspace(-SYMMETRY_REACH, SYMMETRY_REACH, SYMMETRY_GRID)
-    U, V = np.meshgrid(u, u)
-    # One of each mirrored pair: the half disk v > 0, and u > 0 on its diameter.
-    half = (U**2 + V**2 <= SYMMETRY_REACH**2) & ((V > 0) | ((V == 0) & (U > 0)))
-    Z = np.stack([U[half], V[half]], -1)
-    L = unit_circle_maps(e)
-    levels = np.clip(np.floor(np.log2(np.maximum(e[:, 2], 1.0) / SYMMETRY_LEVEL_PX)), 0, None).astype(int)
-    pyramid = [cv2.GaussianBlur(np.asarray(image, dtype=np.float32), (0, 0), 1.0)]
-    while len(pyramid) <= levels.max() and min(pyramid[-1].shape) >= 16:
-        pyramid.append(cv2.GaussianBlur(cv2.pyrDown(pyramid[-1]), (0, 0), 1.0))
-    levels = np.minimum(levels, len(pyramid) - 1)
-    k = np.arange(-2, 3)
-    grid = np.stack(np.meshgrid(k, k), -1).reshape(-1, 2).astype(float)  # (25, 2): u fastest
-    for level in np.unique(levels):
-        rows = np.flatnonzero(levels == level)
-        img = pyramid[level]
-        Lf = L[rows] / 2.0**level
-        c = e[rows, :2] / 2.0**level
-        P = _mapped(Lf[:, None], Z[None])  # (n, M, 2) offsets of the half disk's points (px at this level)
-        disk = _sample(img, c[:, None, 0] + np.concatenate([P[..., 0], -P[..., 0]], 1),
-                       c[:, None, 1] + np.concatenate([P[..., 1], -P[..., 1]], 1))
-        dark = SYMMETRY_SHADOW * np.median(disk, axis=1)
-        shadow[rows] = np.mean(disk < dark[:, None], axis=1)
-        even[rows] = np.inf
-        searched = shadow[rows] <= max_shadow
-        rows, Lf, c, P, dark = rows[searched], Lf[searched], c[searched], P[searched], dark[searched]
-        if len(rows) == 0:
-            continue
-        found = np.zeros((len(rows), 2))
-        P32 = P.astype(np.float32)
-        for step in SYMMETRY_STEPS:
-            trial = found[:, None, :] + step * grid[None]  # (n, 25, 2) in the rim's frame
-            centre = (c[:, None, :] + _mapped(Lf[:, None], trial)).astype(np.float32)
-            plus = _sample(img, centre[:, :, None, 0] + P32[:, None, :, 0], centre[:, :, None, 1] + P32[:, None, :, 1])
-            minus = _sample(img, centre[:, :, None, 0] - P32[:, None, :, 0], centre[:, :, None, 1] - P32[:, None, :, 1])
-            lit = ((plus > dark[:, None, None]) & (minus > dark[:, None, None])).astype(np.float32)
-            n_lit = np.maximum(lit.sum(axis=2), 1.0)
-            pair = plus + minus
-            pair *= lit
-            mean = pair.sum(axis=2) / n_lit
-            cost = np.einsum("nkm,nkm->nk", pair, pair) / n_lit - mean * mean
-            cost = np.where(n_lit > 0.25 * len(Z), cost, np.inf)
-            best = np.argmin(cost, axis=1)
-            found = trial[np.arange(len(rows)), best]
-        # Parabolic refinement on the last stage's grid, along each axis through the least cost.
-        C = cost.reshape(len(rows), 5, 5)  # [v, u]
-        iv, iu = np.divmod(best, 5)
-        n = np.arange(len(rows))
-        for axis, i in enumerate((iu, iv)):
-            i1 = np.clip(i, 1, 3)
-            left, mid, right = (C[n, iv, i1 + d] if axis == 0 else C[n, i1 + d, iu] for d in (-1, 0, 1))
-            finite = np.isfinite(left) & np.isfinite(mid) & np.isfinite(right)
-            left, mid, right = (np.where(finite, v, 0.0) for v in (left, mid, right))
-            curvature = left - 2 * mid + right
-            ok = (i == i1) & finite & (curvature > 0)
-            vertex = 0.5 * (left - right) / np.where(ok, curvature, 1.0)
-            found[:, axis] += SYMMETRY_STEPS[-1] * np.where(ok, vertex, 0.0)
-        # How far the shading departs from the model: the even part's variance (the least cost) over the odd part's.
-        odd = (plus - minus)[n, best] * lit[n, best]
-        odd_mean = odd.sum(axis=1) / n_lit[n, best]
-        odd_var = (odd * odd).sum(axis=1) / n_lit[n, best] - odd_mean * odd_mean
-        lit_enough = np.isfinite(cost[n, best])
-        even[rows] = np.where(lit_enough, cost[n, best] / np.maximum(odd_var, 1e-12), np.inf)
-        shift[rows] = np.where(lit_enough[:, None], np.einsum("nij,nj->ni", L[rows], found), 0.0)
     return shift, shadow, even
 
 

@@ -131,8 +131,16 @@ class Verifier:
 
 def quadratic_terms(z: np.ndarray) -> np.ndarray:
     """Design matrix [1, z_i, z_i z_j (i <= j)] of standardised features z (N, F)."""
-    i, j = np.triu_indices(z.shape[1])
-    return np.column_stack([np.ones(len(z)), z, z[:, i] * z[:, j]])
+    n, f = z.shape
+    out = np.empty((n, 1 + f + f * (f + 1) // 2))
+    out[:, 0] = 1.0
+    out[:, 1:f + 1] = z
+    # Row by row of the upper triangle, i.e. in np.triu_indices order, into place: no index arrays' copies.
+    k = f + 1
+    for i in range(f):
+        np.multiply(z[:, i:i + 1], z[:, i:], out=out[:, k:k + f - i])
+        k += f - i
+    return out
 
 
 def _sigmoid(t: np.ndarray) -> np.ndarray:
