@@ -536,6 +536,64 @@ def test_point_symmetry_shift_finds_a_bowls_centre_along_and_across_the_sun(sun_
     assert [a.shape for a in point_symmetry_shift(img, np.zeros((0, 5)))] == [(0, 2), (0,), (0,)]
 
 
+def test_point_symmetry_shift_of_many_rims_searched_in_parts_is_each_rims_own():
+    """Enough rims of one size are searched in parts on the fit threads: each rim's shift, shadow and even part are
+    those it gets alone, wherever it fell in the parts."""
+    rng = np.random.default_rng(3)
+    truth = np.array([100.0, 96.0, 30.0, 30.0, 0.0])
+    img = _lambert_bowl(200, truth[:2], 30.0, 3.0, 30.0, 45.0, shadow_side=False)
+    rims = np.repeat(truth[None], 70, axis=0)
+    rims[:, :2] += rng.uniform(-6, 6, (70, 2))
+    rims[:, 2:4] *= rng.uniform(0.9, 1.1, (70, 1))  # one pyramid level: a = 27-33 px
+    together = point_symmetry_shift(img, rims)
+    alone = [point_symmetry_shift(img, r[None]) for r in rims]
+    for k, got in enumerate(together):
+        np.testing.assert_array_equal(got, np.concatenate([a[k] for a in alone]))
+
+
+def test_duplicate_suppression_is_the_greedy_rule():
+    """_greedy_nms keeps, in order, each item that no kept earlier item conflicts with (centres closer than
+    centre_frac of the larger size, sizes within size_ratio): the rule walked pair by pair, on random clusters."""
+    from craternav.nav.detect import _greedy_nms
+
+    rng = np.random.default_rng(5)
+    for n in (1, 2, 40, 300):
+        centres = rng.uniform(0, 200, (n, 2))
+        centres[n // 2:] = centres[: n - n // 2] + rng.normal(0, 4, (n - n // 2, 2))  # near-duplicates
+        sizes = rng.uniform(5, 30, n)
+        kept = []
+        for i in range(n):
+            d = np.hypot(*(centres[kept] - centres[i]).T)
+            big, small = np.maximum(sizes[kept], sizes[i]), np.minimum(sizes[kept], sizes[i])
+            if not np.any((d < 0.5 * big) & (big / small < 2.0)):
+                kept.append(i)
+        np.testing.assert_array_equal(_greedy_nms(centres, sizes, 0.5, 2.0), kept)
+    assert len(_greedy_nms(np.zeros((0, 2)), np.zeros(0), 0.5, 2.0)) == 0
+
+
+def test_nan_median_is_numpys_without_its_warning():
+    """Per row of the last axis, the median of the values that are not NaN (NaN where none are), in the input's
+    dtype, as np.nanmedian, without warning about the rows of NaN alone."""
+    import warnings
+
+    from craternav.nav.detect import _nan_median
+
+    rng = np.random.default_rng(2)
+    x = rng.standard_normal((50, 4, 9)).astype(np.float32)
+    x[rng.random(x.shape) < 0.3] = np.nan
+    x[0, 0] = np.nan
+    x[1, 1] = [0.5] + [np.nan] * 8  # one value left
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        expected = np.nanmedian(x, axis=-1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        got = _nan_median(x)
+    assert got.dtype == np.float32
+    np.testing.assert_array_equal(got, expected)
+    assert np.isnan(got[0, 0]) and got[1, 1] == x[1, 1, 0]
+
+
 def test_point_symmetry_blend_weighs_by_the_fits_sigma_and_leaves_a_shadowed_bowl():
     """Inverse variance: a loose fit (sigma 1 px) moves nearly onto the bowl's centre, a tight one (0.02 px) barely;
     the rest of each rim stays. A bowl half in shadow keeps its fitted centre."""
@@ -651,6 +709,15 @@ def test_learned_centres_move_centres_only_and_only_within_the_models_sizes(fram
         np.testing.assert_array_equal(det.ellipses[~small, :2], plain.ellipses[~small, :2])
     with pytest.raises(ValueError, match="learned_centres"):
         DetectorParams(learned_centres="no")
+
+
+def test_quadratic_terms_are_one_the_features_and_their_products_in_triangle_order():
+    from craternav.nav.verifier import quadratic_terms
+
+    z = np.random.default_rng(4).standard_normal((7, 5))
+    i, j = np.triu_indices(5)
+    np.testing.assert_array_equal(quadratic_terms(z), np.column_stack([np.ones(7), z, z[:, i] * z[:, j]]))
+    assert quadratic_terms(z[:0]).shape == (0, 21)
 
 
 def test_verifier_fit_weights_rows_as_repeats():
