@@ -127,7 +127,7 @@ SIGMA_MODEL_FACTOR = 1.5
 RIM_FILTER_HALF_WIDTH = 1.4
 # Fraction of the edge's intrinsic outer half-width by which the crest lies beyond the edge.
 CREST_SHIFT_FRACTION = 0.5
-# Threads fitting the rim candidates (_fit_candidates). On 2 cores the default scene's 1024^2 frames take a median
+# Threads fitting the rim candidates (_fit_candidates; _fit_pool). On 2 cores the default scene's 1024^2 frames take a median
 # 154 ms with 2 against 193 ms with 1; 4 took longer than 1 (the interpreter is shared between them).
 FIT_THREADS = 2
 # Blob candidates tried, and rays per candidate, under each sun sign when the azimuth is estimated.
@@ -1161,6 +1161,8 @@ def _fit_candidates(img, sun_az, params, gradients=None):
 
 @lru_cache(maxsize=1)
 def _fit_pool() -> ThreadPoolExecutor:
+    """The threads of the rim fits, the blob scales and the point-symmetry search. Work run on them never submits
+    more to them: with every thread waiting on a part queued behind it, none would finish."""
     return ThreadPoolExecutor(FIT_THREADS, thread_name_prefix="craternav-detect")
 
 
