@@ -441,15 +441,19 @@ def _sun_axis(gx, gy, params, shape) -> float | None:
     scales = _scales(params, shape)
     pyr_x = _pyramid(-gx, int(math.log2(scales[-1] / LOCAL_SIGMA_MIN)) + 1)
     pyr_y = _pyramid(-gy, len(pyr_x) - 1)
-    total = 0j
-    for sigma in scales:
+
+    def moment(sigma: float) -> complex:
+        """The doubled-angle moment of one scale's strongest gradient blobs."""
         (octave, rx), (_, ry) = _dog_level(pyr_x, sigma), _dog_level(pyr_y, sigma)
         mag2 = rx * rx + ry * ry
         if not np.any(mag2 > 0):
-            continue
+            return 0j
         ii, jj = _local_maxima(mag2, float(np.percentile(mag2, 99.0)), 2)
         z = (rx[ii, jj] + 1j * ry[ii, jj]) ** 2
-        total += np.sum(z * (4.0**octave))
+        return np.sum(z * (4.0**octave))
+
+    # The scales at once, as in _candidates, summed in order.
+    total = sum(_fit_pool().map(moment, scales), 0j)
     if abs(total) == 0:
         return None
     return 0.5 * math.degrees(math.atan2(total.imag, total.real))
