@@ -1165,8 +1165,8 @@ def _fit_candidates(img, sun_az, params, gradients=None):
 
 @lru_cache(maxsize=1)
 def _fit_pool() -> ThreadPoolExecutor:
-    """The threads of the rim fits, the blob scales and the point-symmetry search. Work run on them never submits
-    more to them: with every thread waiting on a part queued behind it, none would finish."""
+    """The threads of the rim fits, the blob and sun-axis scales and the point-symmetry search. Work run on them never
+    submits more to them: with every thread waiting on a part queued behind it, none would finish."""
     return ThreadPoolExecutor(FIT_THREADS, thread_name_prefix="craternav-detect")
 
 
