@@ -127,8 +127,8 @@ SIGMA_MODEL_FACTOR = 1.5
 RIM_FILTER_HALF_WIDTH = 1.4
 # Fraction of the edge's intrinsic outer half-width by which the crest lies beyond the edge.
 CREST_SHIFT_FRACTION = 0.5
-# Threads fitting the rim candidates (_fit_candidates; _fit_pool). On 2 cores the default scene's 1024^2 frames take a median
-# 154 ms with 2 against 193 ms with 1; 4 took longer than 1 (the interpreter is shared between them).
+# Threads fitting the rim candidates (_fit_candidates; _fit_pool). On 2 cores the default scene's 1024^2 frames take
+# a median 154 ms with 2 against 193 ms with 1; 4 took longer than 1 (the interpreter is shared between them).
 FIT_THREADS = 2
 # Blob candidates tried, and rays per candidate, under each sun sign when the azimuth is estimated.
 SUN_CANDIDATES = 80
@@ -630,12 +630,12 @@ def _candidates(img, gx, gy, sun, params):
         octave, dog = _dog_level(pyr, sigma)
         f = 2.0**octave
         ii, jj = _local_maxima(dog, params.response_threshold, 1, max(1, int(round(0.6 * sigma / f))))
-        rank = dog[ii, jj]
+        response = rank = dog[ii, jj]
         if params.rank_window is not None and len(ii):
             k = max(3, int(round(params.rank_window * sigma / f)) | 1)
             mean_square = cv2.boxFilter(dog * dog, -1, (k, k))[ii, jj]
-            rank = rank / np.maximum(mean_square, 1e-24) ** 0.25
-        return np.column_stack([jj * f, ii * f, np.full(len(ii), sigma / SIGMA_PER_SEMI_AXIS), dog[ii, jj], rank])
+            rank = response / np.maximum(mean_square, 1e-24) ** 0.25
+        return np.column_stack([jj * f, ii * f, np.full(len(ii), sigma / SIGMA_PER_SEMI_AXIS), response, rank])
 
     # The scales are searched at once, as the rim fits are, and joined in order.
     cand = np.concatenate(list(_fit_pool().map(blobs, scales)))
@@ -928,17 +928,25 @@ def point_symmetry_shift(image, ellipses, max_shadow: float = 1.0) -> tuple[np.n
     return shift, shadow, even
 
 
+def _symmetry_half_disk() -> np.ndarray:
+    """(M, 2) points of :func:`point_symmetry_shift`'s disk in the rim's frame, one of each mirrored pair: the half
+    disk v > 0, and u > 0 on its diameter."""
+    u = np.linspace(-SYMMETRY_REACH, SYMMETRY_REACH, SYMMETRY_GRID)
+    U, V = np.meshgrid(u, u)
+    half = (U**2 + V**2 <= SYMMETRY_REACH**2) & ((V > 0) | ((V == 0) & (U > 0)))
+    return np.stack([U[half], V[half]], -1)
+
+
+_SYMMETRY_HALF_DISK = _symmetry_half_disk()
+# Each stage's 5 x 5 trial shifts, in steps (25, 2): u fastest.
+_SYMMETRY_TRIALS = np.stack(np.meshgrid(np.arange(-2, 3), np.arange(-2, 3)), -1).reshape(-1, 2).astype(float)
+
+
 def _point_symmetry_search(img, Lf, c, max_shadow):
     """:func:`point_symmetry_shift` for rims of unit-circle maps ``Lf`` (n, 2, 2) and centres ``c`` (n, 2) on the
     pyramid level ``img``, in its pixels: the shifts (n, 2), the shadowed fractions (n,) and the even parts (n,)."""
     shift, even = np.zeros((len(c), 2)), np.full(len(c), np.inf)
-    u = np.linspace(-SYMMETRY_REACH, SYMMETRY_REACH, SYMMETRY_GRID)
-    U, V = np.meshgrid(u, u)
-    # One of each mirrored pair: the half disk v > 0, and u > 0 on its diameter.
-    half = (U**2 + V**2 <= SYMMETRY_REACH**2) & ((V > 0) | ((V == 0) & (U > 0)))
-    Z = np.stack([U[half], V[half]], -1)
-    k = np.arange(-2, 3)
-    grid = np.stack(np.meshgrid(k, k), -1).reshape(-1, 2).astype(float)  # (25, 2): u fastest
+    Z, grid = _SYMMETRY_HALF_DISK, _SYMMETRY_TRIALS
     P = _mapped(Lf[:, None], Z[None])  # (n, M, 2) offsets of the half disk's points (px at this level)
     disk = _sample(img, c[:, None, 0] + np.concatenate([P[..., 0], -P[..., 0]], 1),
                    c[:, None, 1] + np.concatenate([P[..., 1], -P[..., 1]], 1))
