@@ -143,8 +143,8 @@ def rendered(run_dir: Path):
         places = e[big_f][rng.integers(0, big_f.sum(), 200)] if big_f.any() else np.zeros((0, 5))
         places[:, :2] = rng.uniform(0, img.shape[::-1], (len(places), 2))
         kinds = (e[big_f & mf], e[big_f & on_drawn & ~mf], e[big_f & ~on_drawn], places)
-        for kind, rims in zip(DEM_CHECK_KINDS, kinds):
-            grounds[kind].append(ground_circles(run_dir, name, rims))
+        for kind, circles in zip(DEM_CHECK_KINDS, ground_circles(run_dir, name, kinds)):
+            grounds[kind].append(circles)
         for row, d in enumerate((truth[:, 2], truth[mt, 2], e[:, 2], e[on_drawn, 2])):
             bands[row] += np.histogram(2 * d, BANDS_PX)[0]
         sel = big_t[it]
@@ -248,19 +248,23 @@ def write_pr_figure(path: Path, title: str, curves: dict, *, target=None, f1_lev
 DEM_CHECK_KINDS = ("on frame-truth rims", "on obscured rims", "false rims", "random places")
 
 
-def ground_circles(run_dir: Path, name: str, ellipses: np.ndarray) -> np.ndarray:
-    """World ``(x, y, radius)`` (m) of each rim: its centre pixel through the frame's depth map, its semi-major
-    axis scaled by depth over focal length; rows whose centre sees no surface are left out."""
+def ground_circles(run_dir: Path, name: str, rim_sets) -> list[np.ndarray]:
+    """Per array of rims in ``rim_sets``, the world ``(x, y, radius)`` (m) of each: its centre pixel through the
+    frame's depth map (read once for all of them), its semi-major axis scaled by depth over focal length; rows
+    whose centre sees no surface are left out."""
     meta = json.loads((run_dir / "frames" / f"{name}.json").read_text())
     depth = np.load(run_dir / "frames" / meta["depth"])
     K = np.array(meta["K"], dtype=float)
     world = backproject_depth(depth, K, meta["R_cw"], meta["t_cw"])
     h, w = depth.shape
-    u = np.clip(np.round(ellipses[:, 0]).astype(int), 0, w - 1)
-    v = np.clip(np.round(ellipses[:, 1]).astype(int), 0, h - 1)
-    z = depth[v, u]
-    ok = np.isfinite(z)
-    return np.column_stack([world[v, u, :2], ellipses[:, 2] * z / K[0, 0]])[ok]
+    out = []
+    for ellipses in rim_sets:
+        u = np.clip(np.round(ellipses[:, 0]).astype(int), 0, w - 1)
+        v = np.clip(np.round(ellipses[:, 1]).astype(int), 0, h - 1)
+        z = depth[v, u]
+        ok = np.isfinite(z)
+        out.append(np.column_stack([world[v, u, :2], ellipses[:, 2] * z / K[0, 0]])[ok])
+    return out
 
 
 def dem_bowls(tile, circles: dict[str, np.ndarray]) -> dict[str, tuple[float, float]]:

@@ -72,7 +72,9 @@ def test_rims_are_carried_to_the_ground_and_their_bowls_measured_on_the_dem(tmp_
     (tmp_path / "frames" / "000000.json").write_text(json.dumps(
         {"depth": "000000.depth.npy", "K": K, "R_cw": R.tolist(), "t_cw": t.tolist()}))
     rims = np.array([[c + 0.3, c - 0.2, 1.0, 1.0, 0.0], [c + 10, c - 5, 2.0, 1.5, 0.3]])  # the centre pixel counts
-    np.testing.assert_allclose(ground_circles(tmp_path, "000000", rims), [[3.0, -7.0, 2.0], [23.0, 3.0, 4.0]])
+    one, two = ground_circles(tmp_path, "000000", [rims, rims[1:]])
+    np.testing.assert_allclose(one, [[3.0, -7.0, 2.0], [23.0, 3.0, 4.0]])
+    np.testing.assert_allclose(two, [[23.0, 3.0, 4.0]])
 
     params = TerrainParams(size_px=256)
     dem = np.zeros((256, 256), np.float32)
