@@ -554,7 +554,8 @@ def image_sun_azimuth_deg(sun_direction_w, K, R_cw, t_cw, point_w=(0.0, 0.0, 0.0
 
 
 def _sample(field: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Bilinear samples of ``field`` at float coordinates of any shape, 0 off the field."""
+    """Bilinear samples of ``field`` at float coordinates of any shape whose axes after the first hold fewer than
+    32767 points together (remap's limit on a map's width), 0 off the field."""
     shape = x.shape
     xs = x.reshape(shape[0], -1).astype(np.float32, copy=False)
     ys = y.reshape(shape[0], -1).astype(np.float32, copy=False)
@@ -1669,13 +1670,20 @@ def adapt_verifier(image, centres_xy, diameters, sun_azimuth_image_deg: float | 
     return recalibrated(model, feats, labels, l2=l2, rim_scale=scale)
 
 
-def rescale_rims(detections: Detections, scale: float) -> Detections:
-    """The detections with both semi-axes, and their uncertainties, multiplied by ``scale`` (centres kept)."""
-    if not (isinstance(scale, (int, float, np.floating)) and math.isfinite(scale) and scale > 0):
-        raise ValueError(f"scale: expected a finite number > 0, got {scale!r}")
+def rescale_rims(detections: Detections, scale) -> Detections:
+    """The detections with both semi-axes, and their uncertainties, multiplied by ``scale`` (centres kept): one
+    factor for every rim, or an array of one per rim."""
+    if isinstance(scale, (int, float, np.floating)):
+        k = np.full(len(detections), float(scale))
+    elif isinstance(scale, np.ndarray) and scale.shape == (len(detections),):
+        k = scale.astype(float)
+    else:
+        raise ValueError(f"scale: expected a finite number > 0 or one per rim, got {scale!r}")
+    if not np.all(np.isfinite(k) & (k > 0)):
+        raise ValueError(f"scale: expected finite factors > 0, got {scale!r}")
     e, sig = detections.ellipses.copy(), detections.sigma.copy()
-    e[:, 2:4] *= scale
-    sig[:, 2:4] *= scale
+    e[:, 2:4] *= k[:, None]
+    sig[:, 2:4] *= k[:, None]
     return Detections(e, sig, detections.score, detections.sun_azimuth_image_deg)
 
 
@@ -1735,7 +1743,4 @@ def wall_rims(image, detections: Detections) -> Detections:
     wall, _ = peak_offsets(slope, rho)
     inside = _in_image(x, y, img.shape).all(axis=(2, 3))
     k = np.where(inside.any(axis=1), np.sum(wall * inside, axis=1) / np.maximum(inside.sum(axis=1), 1), 1.0)
-    e, sig = e.copy(), detections.sigma.copy()
-    e[:, 2:4] *= k[:, None]
-    sig[:, 2:4] *= k[:, None]
-    return Detections(e, sig, detections.score, detections.sun_azimuth_image_deg)
+    return rescale_rims(detections, k)

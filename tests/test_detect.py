@@ -805,6 +805,12 @@ def test_rim_size_calibration_recovers_a_labelling_scale(frames):
     assert np.isnan(rim_scale_from_labels(Detections.empty(), centres, diameters))
     with pytest.raises(ValueError, match="scale"):
         rescale_rims(det, 0.0)
+    # A factor per rim, as wall_rims measures them.
+    per_rim = np.linspace(0.7, 1.3, len(det))
+    np.testing.assert_array_equal(rescale_rims(det, per_rim).ellipses[:, 2:4], det.ellipses[:, 2:4] * per_rim[:, None])
+    for bad in (per_rim[1:], -per_rim, "0.8"):
+        with pytest.raises(ValueError, match="scale"):
+            rescale_rims(det, bad)
     with pytest.raises(ValueError, match="diameters"):
         rim_scale_from_labels(det, centres, -diameters)
 
