@@ -13,7 +13,8 @@ the corrected rims and the centre variance to their remaining errors; the model 
 Usage (training frames are never the ones reported on)::
 
     craternav dataset SCENE.toml --out /tmp/train --frames 24
-    python benchmarks/train_detect.py /tmp/train [/tmp/train2 ...] [--synthetic 48] [--out nav/detect_verifier.npz]
+    python benchmarks/train_detect.py /tmp/train [/tmp/train2 ...] [--synthetic 48] [--obscured-weight 1]
+        [--out nav/detect_verifier.npz]
 
 The shipped model was trained with the defaults on eighteen runs of 24 frames (528 frames with the 48 synthetic ones
 and their opposite-sun copies), each a copy of scenes/dataset.toml:
@@ -48,6 +49,13 @@ from craternav.scenes.pipeline import match_gate
 
 # Candidates below this diameter (px) are left out: the targets score rims of 20 px and more.
 TRAIN_MIN_DIAMETER_PX = 16.0
+
+# The weight, in the verifier's fit, of a crater candidate on no rim but ones the catalogue flags obscured (the DEM's
+# rim or depth disagrees with it): such rims count to precision but not to recall or identification. Weighed 0.1,
+# precision gains 0.004 at the same recall on the scored runs but the threshold that keeps recall (0.36) costs the
+# synthetic frames precision, so the shipped model weighs them fully (docs/detection_status.md, "Obscured rims
+# weighed less").
+OBSCURED_WEIGHT = 1.0
 
 
 class RenderedFrame(NamedTuple):
@@ -128,31 +136,34 @@ def synthetic_training_frames(n: int, seed: int = 900, opposite_sun: bool = Fals
 
 
 def collect(runs, n_synthetic: int, params: DetectorParams | None = None):
-    """Per training frame: the fitted candidate ellipses, their features, the frame's drawn rims, its image sun
-    azimuth (deg) and its weight in the fits.
+    """Per training frame: the fitted candidate ellipses, their features, the frame's drawn rims and those of them
+    not flagged obscured, its image sun azimuth (deg) and its weight in the fits.
 
     The synthetic frames (with their opposite-sun copies) weigh as much together as the rendered ones: with many
     rendered runs they would otherwise be outnumbered, and the verifier would pass flatter false rims on the sharp
     bowls of synthetic and real images.
     """
-    es, xs, rims, azs = [], [], [], []
-    sources = [(f.name, f.image, f.sun_azimuth_image_deg, f.drawn) for run in runs for f in rendered_frames(run)]
+    es, xs, rims, clear, azs = [], [], [], [], []
+    sources = [(f.name, f.image, f.sun_azimuth_image_deg, f.drawn, f.drawn[~f.drawn_obscured])
+               for run in runs for f in rendered_frames(run)]
     n_rendered = len(sources)
-    sources += list(synthetic_training_frames(n_synthetic, opposite_sun=True))
+    sources += [(name, img, az, drawn, drawn)
+                for name, img, az, drawn in synthetic_training_frames(n_synthetic, opposite_sun=True)]
     n_synthetic_frames = len(sources) - n_rendered
     share = n_rendered / n_synthetic_frames if n_rendered and n_synthetic_frames else 1.0
     weights = [1.0] * n_rendered + [share] * n_synthetic_frames
 
-    for name, img, az, drawn in sources:
+    for name, img, az, drawn, unobscured in sources:
         e, _, f = candidate_ellipses(img, az, params)
         # The many small candidates (mostly true) would dominate the fit where it is never scored.
         keep = 2 * e[:, 2] >= TRAIN_MIN_DIAMETER_PX
         es.append(e[keep])
         xs.append(f[keep])
         rims.append(drawn)
+        clear.append(unobscured)
         azs.append(az)
         print(f"  {name}: {int(keep.sum())} candidates", flush=True)
-    return es, xs, rims, azs, weights
+    return es, xs, rims, clear, azs, weights
 
 
 def labels(model: Verifier, es, xs, rims, azs) -> np.ndarray:
@@ -185,10 +196,18 @@ def nearest_matches(model: Verifier, es, xs, rims, azs):
     return np.concatenate(out)
 
 
-def fit(es, xs, rims, azs, l2: float, frame_weights=None) -> Verifier:
+def verifier_weights(weights, on_drawn, on_clear, obscured_weight: float) -> np.ndarray:
+    """The candidates' weights in the verifier's fit: ``weights`` times ``obscured_weight`` where a candidate is on a
+    drawn rim (``on_drawn``) but on none that is not flagged obscured (``on_clear``)."""
+    only_obscured = (np.asarray(on_drawn) == 1) & (np.asarray(on_clear) == 0)
+    return np.asarray(weights, dtype=float) * np.where(only_obscured, obscured_weight, 1.0)
+
+
+def fit(es, xs, rims, azs, l2: float, frame_weights=None, clear=None, obscured_weight: float = 1.0) -> Verifier:
     """The size model from concentric candidates, the centre shift along the sun and the verifier on the
     corrected rims' matches, and the centre variance after the shift; each frame's candidates weighted by its
-    ``frame_weights`` entry (default 1)."""
+    ``frame_weights`` entry (default 1). A crater candidate that matches none of its frame's ``clear`` rims (the
+    drawn ones not flagged obscured) weighs ``obscured_weight`` times as much in the verifier."""
     x = np.concatenate(xs)
     sw = np.concatenate([np.full(len(e), 1.0 if frame_weights is None else frame_weights[k])
                          for k, e in enumerate(es)])
@@ -204,7 +223,11 @@ def fit(es, xs, rims, azs, l2: float, frame_weights=None) -> Verifier:
     has = np.isfinite(along)
     shift_w, _ = fit_ridge(x[has], along[has], mean, scale, l2=l2, sample_weight=sw[has])
     probe = Verifier(mean, scale, zeros, FEATURE_NAMES, size_w, size_sd, zeros, shift_w)
-    w = fit_logistic(x, labels(probe, es, xs, rims, azs), mean, scale, l2=l2, sample_weight=sw)
+    y = labels(probe, es, xs, rims, azs)
+    lw = sw
+    if obscured_weight != 1.0:
+        lw = verifier_weights(sw, y, labels(probe, es, xs, clear, azs), obscured_weight)
+    w = fit_logistic(x, y, mean, scale, l2=l2, sample_weight=lw)
     err = nearest_matches(probe, es, xs, rims, azs)
     has = np.isfinite(err[:, 0])
     centre_w = fit_log_variance(x[has], np.sum(err[has] ** 2, axis=1), mean, scale, l2=l2, sample_weight=sw[has])
@@ -216,18 +239,22 @@ def main(argv=None):
     ap.add_argument("runs", nargs="+", help="rendered run folders (frames/*.json, terrain/craters_all.csv)")
     ap.add_argument("--synthetic", type=int, default=48, help="synthetic frames added to the training set")
     ap.add_argument("--l2", type=float, default=3.0, help="ridge penalty of the four regressions")
+    ap.add_argument("--obscured-weight", type=float, default=OBSCURED_WEIGHT,
+                    help="weight of the crater candidates only on rims flagged obscured, in the verifier's fit")
     ap.add_argument("--out", default=str(MODEL_PATH))
     args = ap.parse_args(argv)
-    es, xs, rims, azs, weights = collect(args.runs, args.synthetic)
+    if not args.obscured_weight > 0:
+        ap.error(f"--obscured-weight: expected a positive number, got {args.obscured_weight}")
+    es, xs, rims, clear, azs, weights = collect(args.runs, args.synthetic)
     # Frames with an odd index validate the model fitted on the even ones, then all are used.
-    probe = fit(es[::2], xs[::2], rims[::2], azs[::2], args.l2, weights[::2])
+    probe = fit(es[::2], xs[::2], rims[::2], azs[::2], args.l2, weights[::2], clear[::2], args.obscured_weight)
     p = probe.probability(np.concatenate(xs[1::2]))
     yv = labels(probe, es[1::2], xs[1::2], rims[1::2], azs[1::2])
     for thr in (0.3, 0.5, 0.7):
         tp, fp = np.sum((p >= thr) & (yv == 1)), np.sum((p >= thr) & (yv == 0))
         print(f"validation at p >= {thr}: {tp / max(np.sum(yv == 1), 1):.3f} of true candidates kept, "
               f"precision {tp / max(tp + fp, 1):.3f}")
-    model = fit(es, xs, rims, azs, args.l2, weights)
+    model = fit(es, xs, rims, azs, args.l2, weights, clear, args.obscured_weight)
     y = labels(model, es, xs, rims, azs)
     save_verifier(args.out, model)
     print(f"{len(y)} candidates ({int(y.sum())} craters) from {len(es)} frames, rim size residual "

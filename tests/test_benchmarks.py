@@ -138,6 +138,17 @@ def test_centre_training_is_mirror_symmetric_and_scores_the_scored_rims():
     assert smallest.max_axis_px == axes.min() and rms_px(s, smallest) == rms_px(s, None)
 
 
+def test_verifier_training_weighs_only_the_candidates_on_obscured_rims_alone_less():
+    """train_detect --obscured-weight: a crater candidate whose only rims are flagged obscured weighs that much less;
+    one also on a clear rim, and every false one, keep their frame's weight."""
+    from train_detect import verifier_weights
+
+    frame = np.array([1.0, 1.0, 2.0, 2.0])
+    on_drawn, on_clear = np.array([1.0, 1.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0, 0.0])
+    np.testing.assert_array_equal(verifier_weights(frame, on_drawn, on_clear, 0.1), [1.0, 0.1, 2.0, 0.2])
+    np.testing.assert_array_equal(verifier_weights(frame, on_drawn, on_clear, 1.0), frame)
+
+
 def test_verifier_training_sees_each_synthetic_frame_under_the_opposite_sun_without_rims():
     """The verifier's negatives of a wrong sun: every synthetic training frame again, after all of them, its sun
     turned half round and no rim drawn; the centre model's training (opposite_sun off) sees only the frames."""
