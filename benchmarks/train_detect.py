@@ -52,7 +52,7 @@ TRAIN_MIN_DIAMETER_PX = 16.0
 
 # The weight, in the verifier's fit, of a crater candidate on no rim but ones the catalogue flags obscured (the DEM's
 # rim or depth disagrees with it): such rims count to precision but not to recall or identification. Weighed 0.1,
-# precision gains 0.004 at the same recall on the scored runs but the threshold that keeps recall (0.36) costs the
+# the default frames gain 0.004 of precision at the same recall, but the threshold that keeps recall (0.36) costs the
 # synthetic frames precision, so the shipped model weighs them fully (docs/detection_status.md, "Obscured rims
 # weighed less").
 OBSCURED_WEIGHT = 1.0
@@ -203,7 +203,7 @@ def verifier_weights(weights, on_drawn, on_clear, obscured_weight: float) -> np.
     return np.asarray(weights, dtype=float) * np.where(only_obscured, obscured_weight, 1.0)
 
 
-def fit(es, xs, rims, azs, l2: float, frame_weights=None, clear=None, obscured_weight: float = 1.0) -> Verifier:
+def fit(es, xs, rims, clear, azs, l2: float, frame_weights=None, obscured_weight: float = 1.0) -> Verifier:
     """The size model from concentric candidates, the centre shift along the sun and the verifier on the
     corrected rims' matches, and the centre variance after the shift; each frame's candidates weighted by its
     ``frame_weights`` entry (default 1). A crater candidate that matches none of its frame's ``clear`` rims (the
@@ -224,9 +224,7 @@ def fit(es, xs, rims, azs, l2: float, frame_weights=None, clear=None, obscured_w
     shift_w, _ = fit_ridge(x[has], along[has], mean, scale, l2=l2, sample_weight=sw[has])
     probe = Verifier(mean, scale, zeros, FEATURE_NAMES, size_w, size_sd, zeros, shift_w)
     y = labels(probe, es, xs, rims, azs)
-    lw = sw
-    if obscured_weight != 1.0:
-        lw = verifier_weights(sw, y, labels(probe, es, xs, clear, azs), obscured_weight)
+    lw = verifier_weights(sw, y, labels(probe, es, xs, clear, azs), obscured_weight)
     w = fit_logistic(x, y, mean, scale, l2=l2, sample_weight=lw)
     err = nearest_matches(probe, es, xs, rims, azs)
     has = np.isfinite(err[:, 0])
@@ -247,14 +245,14 @@ def main(argv=None):
         ap.error(f"--obscured-weight: expected a positive number, got {args.obscured_weight}")
     es, xs, rims, clear, azs, weights = collect(args.runs, args.synthetic)
     # Frames with an odd index validate the model fitted on the even ones, then all are used.
-    probe = fit(es[::2], xs[::2], rims[::2], azs[::2], args.l2, weights[::2], clear[::2], args.obscured_weight)
+    probe = fit(es[::2], xs[::2], rims[::2], clear[::2], azs[::2], args.l2, weights[::2], args.obscured_weight)
     p = probe.probability(np.concatenate(xs[1::2]))
     yv = labels(probe, es[1::2], xs[1::2], rims[1::2], azs[1::2])
     for thr in (0.3, 0.5, 0.7):
         tp, fp = np.sum((p >= thr) & (yv == 1)), np.sum((p >= thr) & (yv == 0))
         print(f"validation at p >= {thr}: {tp / max(np.sum(yv == 1), 1):.3f} of true candidates kept, "
               f"precision {tp / max(tp + fp, 1):.3f}")
-    model = fit(es, xs, rims, azs, args.l2, weights, clear, args.obscured_weight)
+    model = fit(es, xs, rims, clear, azs, args.l2, weights, args.obscured_weight)
     y = labels(model, es, xs, rims, azs)
     save_verifier(args.out, model)
     print(f"{len(y)} candidates ({int(y.sum())} craters) from {len(es)} frames, rim size residual "
