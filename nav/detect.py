@@ -771,8 +771,9 @@ def _verified(img, sun_az, params, e, sig, feats, model=None) -> Detections:
     if len(e) == 0:
         return Detections.empty(sun_az)
     model = _checked_verifier(model)
-    score = model.probability(feats)
-    e, sig = corrected_rims(e, sig, feats, sun_az, model)
+    pred = model.predict(feats)
+    score = pred.probability
+    e, sig = _corrected(e, sig, pred, sun_az, model)
     accept = (score >= params.min_score) & _gated(img.shape, params, e, sig, feats)
     e, sig, score = e[accept], sig[accept], score[accept]
     order = np.argsort(-score)
@@ -1351,8 +1352,13 @@ def corrected_rims(e: np.ndarray, sig: np.ndarray, features: np.ndarray, sun_azi
     factor. An adapted model's ``rim_scale`` (:func:`adapt_verifier`) multiplies the axes last.
     """
     model = _checked_verifier(model)
-    k = np.exp(np.clip(model.log_size_correction(features), math.log(0.8), math.log(2.5))) * model.rim_scale
-    shift = np.clip(model.sun_shift(features), -MAX_SUN_SHIFT, MAX_SUN_SHIFT) * e[:, 2]
+    return _corrected(e, sig, model.predict(features), sun_azimuth_image_deg, model)
+
+
+def _corrected(e, sig, pred, sun_azimuth_image_deg, model):
+    """:func:`corrected_rims` from the model's predictions ``pred`` (``Verifier.predict``) for the candidates."""
+    k = np.exp(np.clip(pred.log_size_correction, math.log(0.8), math.log(2.5))) * model.rim_scale
+    shift = np.clip(pred.sun_shift, -MAX_SUN_SHIFT, MAX_SUN_SHIFT) * e[:, 2]
     az = math.radians(sun_azimuth_image_deg)
     e, sig = e.copy(), sig.copy()
     e[:, 0] += shift * math.cos(az)
@@ -1361,7 +1367,7 @@ def corrected_rims(e: np.ndarray, sig: np.ndarray, features: np.ndarray, sun_azi
     # The learned centre variance is the total (fit and rim-model error); the fit's own covariance is
     # a lower bound. The axes and tilt grow in proportion.
     fit_var = np.maximum(0.5 * (sig[:, 0] ** 2 + sig[:, 1] ** 2), 1e-12)
-    grow = np.sqrt(np.maximum(1.0, model.centre_variance(features) / fit_var))
+    grow = np.sqrt(np.maximum(1.0, pred.centre_variance / fit_var))
     sig *= grow[:, None]
     sig[:, 2:4] = np.hypot(sig[:, 2:4] * k[:, None], e[:, 2:4] * model.size_sd)
     sig[:, 4] = np.minimum(sig[:, 4], np.pi)

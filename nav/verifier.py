@@ -41,6 +41,7 @@ import zipfile
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -126,7 +127,25 @@ class Verifier:
         """Predicted variance (px^2) of each centre coordinate's error, learned from rendered frames:
         the rim's departure from the shading model (rounded, overprinted rims), which the fit's own
         covariance does not see."""
-        return np.exp(np.clip(self._design(features) @ self.centre_weights, -20, 10))
+        return _variance(self._design(features) @ self.centre_weights)
+
+    def predict(self, features: np.ndarray) -> "Predictions":
+        """Every output above for the rows of ``features`` (N, F), from one design matrix: the detector asks all
+        four of each candidate, and the design (``1 + F + F (F + 1) / 2`` terms a row) costs more than the four
+        products with it."""
+        X = self._design(features)
+        return Predictions(_sigmoid(X @ self.weights), X @ self.size_weights, X @ self.shift_weights,
+                           _variance(X @ self.centre_weights))
+
+
+class Predictions(NamedTuple):
+    """The outputs of :meth:`Verifier.predict`, each (N,): as :meth:`Verifier.probability`,
+    :meth:`~Verifier.log_size_correction`, :meth:`~Verifier.sun_shift` and :meth:`~Verifier.centre_variance`."""
+
+    probability: np.ndarray
+    log_size_correction: np.ndarray
+    sun_shift: np.ndarray
+    centre_variance: np.ndarray
 
 
 def quadratic_terms(z: np.ndarray) -> np.ndarray:
@@ -145,6 +164,10 @@ def quadratic_terms(z: np.ndarray) -> np.ndarray:
 
 def _sigmoid(t: np.ndarray) -> np.ndarray:
     return 0.5 * (1.0 + np.tanh(0.5 * np.clip(t, -50, 50)))
+
+
+def _variance(log_variance: np.ndarray) -> np.ndarray:
+    return np.exp(np.clip(log_variance, -20, 10))
 
 
 def standardisation(features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -414,6 +414,22 @@ def test_shipped_verifier_matches_the_detector_features():
     assert 0 < model.size_sd < 0.5
 
 
+def test_verifier_predict_gives_each_output_from_one_design(frames):
+    from craternav.nav.detect import candidate_ellipses
+    from craternav.nav.verifier import default_verifier
+
+    model = default_verifier()
+    fr = frames[3]
+    f = candidate_ellipses(fr.image, fr.sun_azimuth_image_deg)[2]
+    pred = model.predict(f)
+    # The detector reads these in place of the four methods: the same numbers to the bit, or its detections change.
+    for name in ("probability", "log_size_correction", "sun_shift", "centre_variance"):
+        out = getattr(pred, name)
+        assert out.shape == (len(f),)
+        np.testing.assert_array_equal(out, getattr(model, name)(f))
+    assert np.ptp(pred.probability) > 0.5 and np.all(pred.centre_variance > 0)
+
+
 def test_candidates_features_and_verifier_agree_with_detect(frames):
     from craternav.nav.detect import FEATURE_NAMES, MAX_SUN_SHIFT, candidate_ellipses, corrected_rims, crater_probability
 
