@@ -203,7 +203,8 @@ def verifier_weights(weights, on_drawn, on_clear, obscured_weight: float) -> np.
     return np.asarray(weights, dtype=float) * np.where(only_obscured, obscured_weight, 1.0)
 
 
-def fit(es, xs, rims, clear, azs, l2: float, frame_weights=None, obscured_weight: float = 1.0) -> Verifier:
+def fit(es, xs, rims, clear, azs, l2: float, frame_weights=None,
+        obscured_weight: float = OBSCURED_WEIGHT) -> Verifier:
     """The size model from concentric candidates, the centre shift along the sun and the verifier on the
     corrected rims' matches, and the centre variance after the shift; each frame's candidates weighted by its
     ``frame_weights`` entry (default 1). A crater candidate that matches none of its frame's ``clear`` rims (the

@@ -1652,9 +1652,10 @@ def adapt_verifier(image, centres_xy, diameters, sun_azimuth_image_deg: float | 
     parts, feats = [], []
     for f, im, p in _passes(img, params):
         e, sig, x = _fit_candidates(im, sun_az, p)
-        e, sig = corrected_rims(e, sig, x, sun_az, model)
+        pred = model.predict(x)
+        e, sig = _corrected(e, sig, pred, sun_az, model)
         gate = _gated(im.shape, p, e, sig, x)
-        det = _enlarged(Detections(e[gate], sig[gate], model.probability(x[gate])), f)
+        det = _enlarged(Detections(e[gate], sig[gate], pred.probability[gate]), f)
         clear = _clear_of_nodata(det.ellipses, nodata)
         parts.append(det.subset(clear))
         feats.append(x[gate][clear])
