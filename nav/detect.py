@@ -345,7 +345,10 @@ def _prepared(image) -> tuple[np.ndarray | None, np.ndarray | None]:
         lo, hi = float(img.min()), float(img.max())
         if not hi - lo > 1e-6 * max(1.0, abs(hi)):
             return None, None
-    return ((img - np.float32(lo)) / np.float32(hi - lo)).astype(np.float32), nodata
+    # In place: img is this function's own copy (as_gray_float's, or the fill's).
+    img -= np.float32(lo)
+    img /= np.float32(hi - lo)
+    return img, nodata
 
 
 def _clear_of_nodata(e: np.ndarray, nodata: np.ndarray | None) -> np.ndarray:
