@@ -335,6 +335,18 @@ def test_dataset_redoes_a_frame_whose_json_is_missing(tiny, tmp_path, capsys):
         assert entry["altitude_m"] == pytest.approx(meta["position_w"][2])
 
 
+def test_dataset_refuses_a_damaged_index_and_no_frames_before_any_work(tiny, tmp_path, capsys):
+    (tmp_path / "index.json").write_text('{"scene": "tiny"')
+    assert main(["dataset", str(tiny), "--out", str(tmp_path), "--frames", "1", "--quiet"]) == 2
+    assert f"{tmp_path / 'index.json'}: expected a dataset's index" in capsys.readouterr().err
+    assert main(["dataset", str(tiny), "--out", str(tmp_path / "new"), "--frames", "0", "--quiet"]) == 2
+    assert "argument --frames: expected a positive integer, got '0'" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="--frames: expected a positive number of frames, got 0"):
+        build_dataset(tiny, tmp_path / "new", 0, progress=False)
+    # Nothing was written: no terrain, no frames, and the damaged index as it was.
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["index.json"]
+
+
 def test_failed_frame_is_recorded_and_the_run_goes_on(tmp_path, capsys):
     scene = tmp_path / "sky.toml"
     scene.write_text(TINY.replace('{ position_m = [10.0, 5.0, 280.0], attitude_deg = [2.0, 1.0, 5.0] }',
