@@ -335,6 +335,20 @@ def test_dataset_redoes_a_frame_whose_json_is_missing(tiny, tmp_path, capsys):
         assert entry["altitude_m"] == pytest.approx(meta["position_w"][2])
 
 
+def test_render_writes_the_runs_frames_without_navigating(ran, tiny, tmp_path, capsys):
+    out = tmp_path / "render"
+    assert main(["render", str(tiny), "--out", str(out), "--frames", "2", "--quiet"]) == 0
+    assert capsys.readouterr().out.strip() == f"wrote 2 frames to {out / 'frames'}"
+    assert sorted(p.name for p in (out / "frames").iterdir()) == [
+        f"00000{i}.{ext}" for i in (0, 1) for ext in ("depth.npy", "drawn.csv", "json", "png")]
+    assert not (out / "results.csv").exists() and not (out / "report.html").exists()
+    # The same frames as the whole loop renders, to the bit, and no estimate in their JSON.
+    for name in ("000000", "000001"):
+        mine = cv2.imread(str(out / "frames" / f"{name}.png"), cv2.IMREAD_UNCHANGED)
+        np.testing.assert_array_equal(mine, cv2.imread(str(ran[0] / "frames" / f"{name}.png"), cv2.IMREAD_UNCHANGED))
+        assert "estimate" not in json.loads((out / "frames" / f"{name}.json").read_text())
+
+
 def test_dataset_refuses_a_damaged_index_and_no_frames_before_any_work(tiny, tmp_path, capsys):
     (tmp_path / "index.json").write_text('{"scene": "tiny"')
     assert main(["dataset", str(tiny), "--out", str(tmp_path), "--frames", "1", "--quiet"]) == 2
