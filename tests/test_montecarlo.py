@@ -219,6 +219,19 @@ def test_run_refuses_frames_for_a_study(tmp_path, capsys):
     assert "--frames: " in capsys.readouterr().err and not (tmp_path / "o").exists()
 
 
+def test_run_of_a_study_scene_runs_the_study_as_study_montecarlo_does(tmp_path, capsys):
+    from craternav.scenes.cli import main
+
+    scene = _bad_scene(tmp_path, "trials = 1000", "trials = 2")
+    for argv, out in ((["run"], tmp_path / "run"), (["study", "montecarlo"], tmp_path / "study")):
+        assert main([*argv, str(scene), "--out", str(out), "--quiet"]) == 0
+        conditions = len(json.loads((out / "summary.json").read_text())["conditions"])
+        assert conditions == len(load_study(scene).conditions())
+        assert capsys.readouterr().out.strip() == f"wrote {out}/summary.json ({conditions} conditions)"
+    assert _rows(tmp_path / "run" / "trials.csv") == _rows(tmp_path / "study" / "trials.csv")
+    assert len(_rows(tmp_path / "run" / "trials.csv")) == conditions * 2 * len(SOLVERS)
+
+
 # --- mutation round C: the bounds of a study, its summary's figures and which figure plots what -----------------
 
 
