@@ -18,7 +18,8 @@ __all__ = ["read_image", "check_image_file", "as_gray_float"]
 
 
 def as_gray_float(image, name: str = "image") -> np.ndarray:
-    """Validate a 2-D grayscale array and return it as float32 (values not rescaled).
+    """Validate a 2-D grayscale array and return it as a new float32 array (values not rescaled; the detector
+    normalises that copy in place).
 
     Parameters
     ----------

@@ -210,6 +210,15 @@ def test_no_data_pixels_are_left_out_and_the_craters_beside_them_kept(tmp_path):
     assert np.isnan(read_image(tmp_path / "tile.npy")).sum() == (band & ~gap).sum()
 
 
+def test_the_callers_image_is_left_as_it_was():
+    # The detector normalises in place, on its own float32 copy: never on the caller's float32 array.
+    fr = synthetic_frame(256, n_craters=8, diameter_px=(16, 60), sun_elevation_deg=30, sun_azimuth_deg=70, seed=3)
+    for img in (fr.image.astype(np.float32), np.where(np.arange(256) < 40, np.nan, fr.image).astype(np.float32)):
+        kept = img.copy()
+        assert len(detect_craters(img, fr.sun_azimuth_image_deg)) > 0 and len(detect_craters(img)) > 0
+        np.testing.assert_array_equal(img, kept)
+
+
 @pytest.mark.parametrize("k", [5, 8, 10, 11])
 def test_the_sun_is_estimated_beside_a_large_no_data_region(k):
     # Half the frame no-data: the nearest-pixel fill's streaks made rims under either sun, and these four
