@@ -359,6 +359,7 @@ def test_dataset_refuses_a_damaged_index_and_no_frames_before_any_work(tiny, tmp
         build_dataset(tiny, tmp_path / "new", 0, progress=False)
     # Nothing was written: no terrain, no frames, and the damaged index as it was.
     assert sorted(p.name for p in tmp_path.rglob("*")) == ["index.json"]
+    assert (tmp_path / "index.json").read_text() == '{"scene": "tiny"'
 
 
 def test_failed_frame_is_recorded_and_the_run_goes_on(tmp_path, capsys):
