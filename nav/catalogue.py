@@ -133,13 +133,19 @@ def read_latlon_csv(path, columns=("id", "lat", "lon", "diameter_km")) -> tuple[
     Raises
     ------
     ValueError
-        Naming the file and a missing column, or the row and column of a value that is not a number.
+        Naming the file and a missing column, or the row and column of a value that is not a number, a
+        diameter that is not > 0 or a latitude outside [-90, 90].
     """
     path = os.fspath(path)
     if len(columns) != 4:
         raise ValueError(f"columns: expected 4 names (id, latitude, longitude, diameter in km), got {len(columns)}")
     rows = read_rows(path, columns)
     values = numbers(path, rows, columns[1:], finite=True, positive=(columns[3],))
+    off_sphere = np.flatnonzero(np.abs(values[:, 0]) > 90.0)
+    if len(off_sphere):
+        i = off_sphere[0]
+        raise ValueError(f"{path}: row {i + 2}, column {columns[1]}: expected a latitude in [-90, 90] deg, "
+                         f"got {rows[i][columns[1]]!r}")
     return id_column(rows, columns[0]), values[:, 0], values[:, 1], 1000.0 * values[:, 2]
 
 

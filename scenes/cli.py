@@ -336,7 +336,11 @@ def _cmd_adapt(args) -> int:
     centres, diameters = read_labels_csv(args.labels)
     if len(diameters) == 0:
         raise ValueError(f"{args.labels}: expected at least one labelled crater (a row of x,y,diameter), got none")
-    model = adapt_verifier(image, centres, diameters, _image_sun(args), params=DetectorParams(**_detector_overrides(args)))
+    try:
+        model = adapt_verifier(image, centres, diameters, _image_sun(args),
+                               params=DetectorParams(**_detector_overrides(args)))
+    except ValueError as exc:  # the image shows no craters, or the labels match none (or all) of its candidates
+        raise ValueError(f"{args.image} with {args.labels}: {exc}") from None
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     save_verifier(args.out, model)
     same = f" --min-diameter {args.min_diameter:g}" if args.min_diameter is not None else ""

@@ -121,6 +121,10 @@ def test_read_latlon_csv_names_the_file_and_column(tmp_path):
         read_latlon_csv(path, columns)
     with pytest.raises(ValueError, match=r"robbins\.csv: expected columns id,lat,lon,diameter_km, missing id"):
         read_latlon_csv(path)
+    path.write_text("CRATER_ID,LAT_CIRC_IMG,LON_CIRC_IMG,DIAM_CIRC_IMG\n00-1-1,1.5,20.0,2.5\n00-1-2,-90.5,0,1\n")
+    with pytest.raises(ValueError, match=r"robbins\.csv: row 3, column LAT_CIRC_IMG: expected a latitude in "
+                                         r"\[-90, 90\] deg, got '-90.5'"):
+        read_latlon_csv(path, columns)
     path.write_text("CRATER_ID,LAT_CIRC_IMG,LON_CIRC_IMG,DIAM_CIRC_IMG\n00-1-1,1.5,20.0,2.5\n")
     ids, lat, lon, diameter_m = read_latlon_csv(path, columns)
     assert ids.tolist() == ["00-1-1"] and lat.tolist() == [1.5] and lon.tolist() == [20.0]

@@ -735,6 +735,13 @@ def test_cli_adapt_then_detect_with_the_adapted_verifier(tmp_path, capsys):
     (tmp_path / "none.csv").write_text("x,y,diameter\n")
     assert main(["adapt", str(tmp_path / "f.png"), str(tmp_path / "none.csv"), "--out", str(tmp_path / "n.npz")]) == 2
     assert "none.csv: expected at least one labelled crater" in capsys.readouterr().err
+    (tmp_path / "elsewhere.csv").write_text("x,y,diameter\n5000,5000,30\n")
+    assert main(["adapt", str(tmp_path / "f.png"), str(tmp_path / "elsewhere.csv"), *sun,
+                 "--out", str(tmp_path / "n.npz")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.endswith("f.png with " + str(tmp_path / "elsewhere.csv") + ": centres_xy: no labelled crater has a "
+                        "detection centred on it (do the labels use this image's pixel coordinates?)")
+    assert len(err.splitlines()) == 1 and not (tmp_path / "n.npz").exists()
 
 
 def test_local_processes_give_the_same_frames(tiny, ran, tmp_path):
