@@ -648,6 +648,21 @@ def _duplicates(R, p, cost, J) -> np.ndarray:
     return ((m2 < 1.0) & (cost[None, :] < cost[:, None])).any(axis=1)
 
 
+def _grid_needed(J_full, p, centers):
+    """``(J_free, sd_free)``, the tilt-free Jacobian and standard deviations, where :func:`estimate_pose` needs
+    its grid of camera tilts at a pose (position ``p``) of full-likelihood Jacobian ``J_full`` (5N, 6); else None.
+
+    Needed where the measured tilts sharpen the camera's tilt more than :data:`_GRID_NEEDED`-fold (near-circles
+    with a precise tilt): the full cost is then rugged on the scale of the tilt-free uncertainty.
+    """
+    J_free = J_full.reshape(-1, 5, 6).copy()
+    J_free[:, 4] = 0.0
+    J_free = J_free.reshape(-1, 6)
+    rng = float(np.linalg.norm(p - centers.mean(axis=0)))
+    sd_free, sd_full = _scaled_fisher_sd(np.stack([J_free.T @ J_free, J_full.T @ J_full]), rng)[:, 3:5]
+    return (J_free, sd_free) if np.max(sd_free / sd_full) > _GRID_NEEDED else None
+
+
 def _scaled_fisher_sd(F, scale) -> np.ndarray:
     """Standard deviations of the six parameters from Fisher informations (..., 6, 6), position scaled by ``scale``."""
     s = np.array([scale] * 3 + [1.0] * 3)
@@ -758,7 +773,8 @@ def estimate_pose(
         An extra start (a prior pose).
     refine_only : bool
         Start from ``initial`` alone (no linear, PnP or nadir starts): the fast path for a pose known
-        roughly already (identification's hypotheses). The tilt grid of step 2 still runs where needed.
+        roughly already (identification's hypotheses). Steps 1 and 2 run only where the tilt grid is needed
+        at ``initial``; elsewhere step 3 starts from it.
     max_iter : int
         Most iterations of the full-likelihood round.
 
@@ -837,30 +853,30 @@ def estimate_pose(
 
     Rs = np.array([s[0] for s in starts])
     ps = np.array([s[1] for s in starts])
-    # Round 1, tilts ignored: a smooth cost whose minimum is near the right basin of the full one.
-    coarse = model.tilt_free()
-    R1, p1, cost1, _, _ = _levenberg_marquardt(coarse, Rs, ps, max_iter=2, tol=1e-2)
-    b1 = int(np.argmin(cost1))
-    if not np.isfinite(cost1[b1]):
-        raise DegenerateGeometryError("craters: no start converged with every rim in front of the camera")
-    # Round 2: the profile of the tilt-free cost over the camera's two tilts (the tilt/translation
-    # ambiguity), screened by the full cost. Needed only where the measured tilts sharpen the tilt far
-    # beyond the rest (near-circles with a precise tilt): their cost is then rugged on the scale of the
-    # tilt-free uncertainty.
-    _, _, J1 = model.linearise(R1[b1][None], p1[b1][None])
-    J_full = J1[0]
-    J_free = J_full.reshape(len(e), 5, 6).copy()
-    J_free[:, 4] = 0.0
-    J_free = J_free.reshape(-1, 6)
-    rng = float(np.linalg.norm(p1[b1] - c.mean(axis=0)))
-    sd_free, sd_full = _scaled_fisher_sd(np.stack([J_free.T @ J_free, J_full.T @ J_full]), rng)[:, 3:5]
-    R2, p2, names = R1, p1, list(labels)
-    if np.max(sd_free / sd_full) > _GRID_NEEDED:
-        Rg, pg = _profile_grid(coarse, model, R1[b1], p1[b1], J_free, sd_free, _GRID_KEEP)
-        R2, p2 = np.concatenate([Rg, R1]), np.concatenate([pg, p1])
-        names = ["grid"] * len(Rg) + names
+    state = model.linearise(Rs, ps) if refine_only else None
+    if state is not None and np.isfinite(state[0][0]) and _grid_needed(state[2][0], ps[0], c) is None:
+        # A pose known roughly already lies in the right basin where the tilts leave the cost smooth: round 3
+        # starts from it. Identification's verifications refine poses so; rounds 1-2 took a tenth of its time.
+        R2, p2, names = Rs, ps, list(labels)
+    else:
+        state = None
+        # Round 1, tilts ignored: a smooth cost whose minimum is near the right basin of the full one.
+        coarse = model.tilt_free()
+        R1, p1, cost1, _, _ = _levenberg_marquardt(coarse, Rs, ps, max_iter=2, tol=1e-2)
+        b1 = int(np.argmin(cost1))
+        if not np.isfinite(cost1[b1]):
+            raise DegenerateGeometryError("craters: no start converged with every rim in front of the camera")
+        R2, p2, names = R1, p1, list(labels)
+        # Round 2: the profile of the tilt-free cost over the camera's two tilts (the tilt/translation
+        # ambiguity), screened by the full cost, where the tilts make the full cost rugged.
+        _, _, J1 = model.linearise(R1[b1][None], p1[b1][None])
+        grid = _grid_needed(J1[0], p1[b1], c)
+        if grid is not None:
+            Rg, pg = _profile_grid(coarse, model, R1[b1], p1[b1], *grid, _GRID_KEEP)
+            R2, p2 = np.concatenate([Rg, R1]), np.concatenate([pg, p1])
+            names = ["grid"] * len(Rg) + names
     # To a tolerance that separates basins; the polish below converges the winner.
-    R2, p2, cost2, r2, J2 = _levenberg_marquardt(model, R2, p2, max_iter=max_iter, tol=1e-2)
+    R2, p2, cost2, r2, J2 = _levenberg_marquardt(model, R2, p2, max_iter=max_iter, tol=1e-2, state=state)
     best = int(np.argmin(cost2))
     if not np.isfinite(cost2[best]):
         raise DegenerateGeometryError("craters: no start converged with every rim in front of the camera")

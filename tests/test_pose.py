@@ -264,6 +264,28 @@ def test_refine_only_starts_from_the_initial_pose_alone():
         estimate_pose(e, cat, K, refine_only=True)
 
 
+def test_refine_only_runs_the_tilt_free_round_only_where_the_tilts_need_the_grid(monkeypatch):
+    import craternav.nav.pose as pose_module
+
+    real = pose_module._levenberg_marquardt
+    rounds = []  # max_iter of each Levenberg-Marquardt round: 2 is the tilt-free round 1
+    monkeypatch.setattr(pose_module, "_levenberg_marquardt", lambda *a, **k: rounds.append(k["max_iter"]) or real(*a, **k))
+    cat, e = scene(6, seed=3)
+    R0 = Rotation.from_rotvec(np.radians([0.3, -0.2, 0.1])).as_matrix() @ R_TABLE1
+    rough = (R0, -R0 @ (P_TABLE1 + [20.0, -10.0, 15.0]))
+    # Tilts ignored: a smooth cost, refined from the rough pose directly. Tilts of 0.002 rad sharpen the camera's
+    # tilt far beyond the rest: the grid is needed, centred by round 1. Both reach the full search's minimum.
+    for tilt_sigma, tilt_free_rounds in ((np.inf, 0), (0.002, 1)):
+        sigma = [0.3, 0.3, 0.3, 0.3, tilt_sigma]
+        m = noisy(e, np.array(sigma), np.random.default_rng(3))
+        rounds.clear()
+        refined = estimate_pose(m, cat, K, sigma=sigma, initial=rough, refine_only=True)
+        assert rounds.count(2) == tilt_free_rounds
+        full = estimate_pose(m, cat, K, sigma=sigma)
+        assert np.linalg.norm(refined.position - full.position) < 1e-3
+        assert refined.cost == pytest.approx(full.cost, abs=1e-6)
+
+
 # ---------------------------------------------------------------------------------------------- bad input
 
 
