@@ -620,9 +620,11 @@ def _refine_verified(det, sig, cat, K, d_idx, c_idx, pose, c2, params, gate_each
 DELETED_RESIDUAL_CHECKS = 3
 
 
-def _pulled_matches(det, sig, cat, K, d_idx, c_idx, pose, c2, params, gate_each) -> np.ndarray:
+def _pulled_matches(det, sig, cat, K, d_idx, c_idx, pose, c2, params, gate_each, unfitted) -> np.ndarray:
     """Which of the :data:`DELETED_RESIDUAL_CHECKS` matches of highest chi-square fail their gate against the pose
     solved without them (from up to ``params.max_pose_craters`` well-spread others): their deleted residuals.
+    ``unfitted`` marks the matches that passed their gate against the pose solved from those others already
+    (the verification's fit, which they took no part in): they are not solved for again.
 
     A wrong match can pass its gate against a pose that it pulled towards itself, where few matches constrain a
     direction of the pose (a nadir view's tilt against its translation): on a lighting-sweep frame at 85 deg sun,
@@ -632,6 +634,8 @@ def _pulled_matches(det, sig, cat, K, d_idx, c_idx, pose, c2, params, gate_each)
     """
     pulled = np.zeros(len(d_idx), bool)
     for j in np.argsort(-c2, kind="stable")[:DELETED_RESIDUAL_CHECKS]:
+        if unfitted[j]:
+            continue
         others = np.delete(np.arange(len(d_idx)), j)
         sub = others[_spread_subset(det.ellipses[d_idx[others]], params.max_pose_craters)]
         try:
@@ -679,7 +683,7 @@ def _verify(det: Detections, sig: np.ndarray, index: CatalogueIndex, K, d_idx, c
         in_fit[sub] = True
         if np.any(bad) and not np.any(bad & in_fit) and np.sum(~bad) >= min_matches:
             # The failing matches took no part in the fit, so the pose stands without them: test the rest.
-            d_idx, c_idx, c2 = d_idx[~bad], c_idx[~bad], c2[~bad]
+            d_idx, c_idx, c2, in_fit = d_idx[~bad], c_idx[~bad], c2[~bad], in_fit[~bad]
         total = float(np.sum(c2))
         gate_total = chi2.ppf(1.0 - params.alpha, 5 * len(d_idx) - 6)
         # Solving again from more of the matches is the remedy of a pose that is consistent but too uncertain,
@@ -703,9 +707,13 @@ def _verify(det: Detections, sig: np.ndarray, index: CatalogueIndex, K, d_idx, c
                     f"pose too uncertain from {len(d_idx)} consistent matches: position sigma {sig_p:.0f} m "
                     f"({100 * sig_p / rng:.2f} % of range, limit {100 * params.max_position_sigma_frac:.2f} %), "
                     f"attitude sigma {sig_a:.2f} deg (limit {params.max_attitude_sigma_deg:.2f})")
+            # A match outside the fit has its deleted residual already, against this pose, where the fit took the
+            # well-spread subset that the deleted-residual test takes of the others (farthest-point sampling
+            # chooses the same without it).
+            unfitted = ~in_fit if m_fit == params.max_pose_craters else np.zeros(len(d_idx), bool)
             if len(d_idx) > len(sub):
                 pose, c2 = _refine_verified(det, sig, cat, K, d_idx, c_idx, pose, c2, params, gate_each, gate_total)
-            pulled = _pulled_matches(det, sig, cat, K, d_idx, c_idx, pose, c2, params, gate_each)
+            pulled = _pulled_matches(det, sig, cat, K, d_idx, c_idx, pose, c2, params, gate_each, unfitted)
             if np.any(pulled):
                 d_idx, c_idx = d_idx[~pulled], c_idx[~pulled]
                 initial = (pose.R, pose.t)

@@ -1071,5 +1071,48 @@ def test_a_match_that_fits_only_the_pose_it_pulled_is_found_by_its_deleted_resid
         pose = estimate_pose(e[d_idx], cat.subset(c_idx), K, sig[d_idx], initial=(R, -R @ pos), refine_only=True)
         c2 = identify_module._match_chi2(d, sig, cat, K, d_idx, c_idx, pose.R, pose.t, pose.covariance)
         assert np.all(c2 <= gate)
-        pulled = identify_module._pulled_matches(d, sig, cat, K, d_idx, c_idx, pose, c2, params, gate)
+        pulled = identify_module._pulled_matches(d, sig, cat, K, d_idx, c_idx, pose, c2, params, gate, np.zeros(6, bool))
         assert pulled.tolist() == [k == moved for k in range(6)]
+
+
+def test_matches_outside_the_fit_keep_the_deleted_residual_they_have(monkeypatch):
+    """A match that took no part in the verification's fit (12 well-spread matches of 40) has its deleted residual
+    already: solved again without it, from the same 12, the test fails it exactly where its chi-square fails the gate
+    (a detection moved by 1.5 px passes, one moved by 30 px fails). So the verification, which has dropped the failing
+    ones, leaves the passing ones unsolved: the same answers, with the worst chi-square outside the fit."""
+    from scipy.stats import chi2
+
+    import craternav.nav.identify as identify_module
+    from craternav.nav.pose import estimate_pose
+
+    index, det, truth, R, pos = _small_frame()
+    params = IdentifyParams()
+    gate = chi2.ppf(1.0 - params.alpha_each, 5)
+    d_idx = np.flatnonzero(truth >= 0)[:40]
+    c_idx = truth[d_idx]
+    cat = index.catalogue
+    sub = identify_module._spread_subset(det.ellipses[d_idx], params.max_pose_craters)
+    unfitted = ~np.isin(np.arange(40), sub)
+    moved = np.flatnonzero(unfitted)[3]
+    real = identify_module.estimate_pose
+    for shift in (1.5, 30.0):
+        e = det.ellipses.copy()
+        e[d_idx[moved], 0] += shift
+        d = Detections(e, det.sigma, det.score)
+        sig = identify_module._effective_sigma(d, params.sigma_floor_px)
+        pose = estimate_pose(e[d_idx[sub]], cat.subset(c_idx[sub]), K, sig[d_idx[sub]], initial=(R, -R @ pos),
+                             refine_only=True)
+        c2 = identify_module._match_chi2(d, sig, cat, K, d_idx, c_idx, pose.R, pose.t, pose.covariance)
+        assert int(np.argmax(c2)) == moved and (c2[moved] > gate) == (shift > 10)
+
+        def pulled(checks, skip, solves):
+            monkeypatch.setattr(identify_module, "DELETED_RESIDUAL_CHECKS", checks)
+            monkeypatch.setattr(identify_module, "estimate_pose", lambda *a, **k: solves.append(1) or real(*a, **k))
+            return identify_module._pulled_matches(d, sig, cat, K, d_idx, c_idx, pose, c2, params, gate, skip)
+
+        every = pulled(40, np.zeros(40, bool), [])
+        assert every[unfitted].tolist() == (c2[unfitted] > gate).tolist()
+        if shift < 10:
+            solves = []
+            assert pulled(3, unfitted, solves).tolist() == pulled(3, np.zeros(40, bool), []).tolist()
+            assert len(solves) == np.sum(~unfitted[np.argsort(-c2)[:3]]) < 3
