@@ -1047,21 +1047,25 @@ def test_bounded_descriptor_search_gives_the_matches_of_an_unbounded_one(index, 
         assert len(found) > 100 and found == passing(*tree.query(x, k=4, workers=1))
 
 
+def _right_matches(n):
+    """The first ``n`` right matches of :func:`_small_frame`, with its catalogue, detections, true pose, the
+    default parameters and their per-match chi-square gate: (cat, det, R, pos, params, gate, d_idx, c_idx)."""
+    from scipy.stats import chi2
+
+    index, det, truth, R, pos = _small_frame()
+    params = IdentifyParams()
+    d_idx = np.flatnonzero(truth >= 0)[:n]
+    return index.catalogue, det, R, pos, params, chi2.ppf(1.0 - params.alpha_each, 5), d_idx, truth[d_idx]
+
+
 def test_a_match_that_fits_only_the_pose_it_pulled_is_found_by_its_deleted_residual():
     """Of six right matches, one detection moved by 5.4 px (11 sigmas): the pose fitted to all six bends towards it,
     so that it passes its gate, but its deleted residual (its chi-square against the pose solved without it) fails
     the gate; no right match's does."""
-    from scipy.stats import chi2
-
     import craternav.nav.identify as identify_module
     from craternav.nav.pose import estimate_pose
 
-    index, det, truth, R, pos = _small_frame()
-    params = IdentifyParams()
-    gate = chi2.ppf(1.0 - params.alpha_each, 5)
-    d_idx = np.flatnonzero(truth >= 0)[:6]
-    c_idx = truth[d_idx]
-    cat = index.catalogue
+    cat, det, R, pos, params, gate, d_idx, c_idx = _right_matches(6)
     for moved in (None, 2):
         e = det.ellipses.copy()
         if moved is not None:
@@ -1080,17 +1084,10 @@ def test_matches_outside_the_fit_keep_the_deleted_residual_they_have(monkeypatch
     already: solved again without it, from the same 12, the test fails it exactly where its chi-square fails the gate
     (a detection moved by 1.5 px passes, one moved by 30 px fails). So the verification, which has dropped the failing
     ones, leaves the passing ones unsolved: the same answers, with the worst chi-square outside the fit."""
-    from scipy.stats import chi2
-
     import craternav.nav.identify as identify_module
     from craternav.nav.pose import estimate_pose
 
-    index, det, truth, R, pos = _small_frame()
-    params = IdentifyParams()
-    gate = chi2.ppf(1.0 - params.alpha_each, 5)
-    d_idx = np.flatnonzero(truth >= 0)[:40]
-    c_idx = truth[d_idx]
-    cat = index.catalogue
+    cat, det, R, pos, params, gate, d_idx, c_idx = _right_matches(40)
     sub = identify_module._spread_subset(det.ellipses[d_idx], params.max_pose_craters)
     unfitted = ~np.isin(np.arange(40), sub)
     moved = np.flatnonzero(unfitted)[3]
