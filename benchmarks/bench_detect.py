@@ -9,7 +9,8 @@ sun elevations 15-60 deg, azimuths all round, nadir and tilted views. Scored for
 and their precision also against every drawn rim that is not destroyed or erased (the frame truth leaves
 out rims flagged "obscured"); the false rims are counted by what lies under them (:func:`false_rim_causes`) and
 looked for on the DEM beside the right detections (:func:`dem_bowls`: does the terrain hold a bowl of their size
-there?); the centre RMS and the time per frame are also given without the two refinements of the centres, from
+there?) and at the crests that the DEM holds about the obscured craters' centres (:func:`obscured_crests`: the
+precision that counting those would give, which is not the target's); the centre RMS and the time per frame are also given without the two refinements of the centres, from
 the bowl's point symmetry and from the learned centre model (``DetectorParams.point_symmetry``,
 ``learned_centres``), and recall and precision by ``min_score`` are drawn into ``out/bench/detect_pr_rendered.png``.
 With ``CRATERNAV_TRAIN_FRAMES`` (rendered runs, never the scored ones) the shipped verifier
@@ -28,6 +29,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
+from craternav.nav.conics import project_crater_ellipses  # noqa: E402
 from craternav.nav.detect import detect_craters  # noqa: E402
 from craternav.nav.synthetic import synthetic_frame  # noqa: E402
 from craternav.nav.verifier import MODEL_PATH, default_verifier  # noqa: E402
@@ -119,6 +121,11 @@ def rendered(run_dir: Path):
     bands = np.zeros((4, len(BANDS_PX) - 1), int)
     causes = dict.fromkeys(FALSE_RIM_CAUSES, 0)
     curve = np.zeros((len(frames), len(PR_MIN_SCORES), 2))  # per frame and min_score: recall, precision
+    tile = read_terrain(run_dir / "terrain") if (run_dir / "terrain" / "dem.tif").is_file() else None
+    crests = obscured_crests(tile) if tile is not None else None
+    # Per frame, precision with the false rims on an obscured crater's DEM crest counted right; random places on
+    # a drawn rim, and on a drawn rim or such a crest.
+    precs_crest, false_on_crest, places_on = [], 0, np.zeros(3, int)
     for k, frame in enumerate(frames):
         name, img, az, truth, drawn = frame[:5]
         det, dt = _timed(lambda: detect_craters(img, az), repeats=1)
@@ -143,6 +150,13 @@ def rendered(run_dir: Path):
         places = e[big_f][rng.integers(0, big_f.sum(), 200)] if big_f.any() else np.zeros((0, 5))
         places[:, :2] = rng.uniform(0, img.shape[::-1], (len(places), 2))
         kinds = (e[big_f & mf], e[big_f & on_drawn & ~mf], e[big_f & ~on_drawn], places)
+        if crests is not None and big_f.any():
+            E = projected_rims(run_dir, name, *crests)
+            on_crest = match_gate(e[big_f & ~on_drawn], E).any(axis=1)
+            precs_crest.append((on_drawn[big_f].sum() + on_crest.sum()) / big_f.sum())
+            false_on_crest += int(on_crest.sum())
+            place_on_drawn = match_gate(places, drawn).any(axis=1)
+            places_on += len(places), place_on_drawn.sum(), (place_on_drawn | match_gate(places, E).any(axis=1)).sum()
         for kind, circles in zip(DEM_CHECK_KINDS, ground_circles(run_dir, name, kinds)):
             grounds[kind].append(circles)
         for row, d in enumerate((truth[:, 2], truth[mt, 2], e[:, 2], e[on_drawn, 2])):
@@ -167,12 +181,18 @@ def rendered(run_dir: Path):
         for lo, hi, t_all, t_found, d_all, d_ok, r in zip(BANDS_PX[:-1], BANDS_PX[1:], *bands, rms)).replace("-inf", "+"))
     print(f"  false rims (D >= 20 px, on no drawn rim): {sum(causes.values())}, by what lies under them: "
           + "; ".join(f"{k} {v}" for k, v in causes.items()))
-    if (run_dir / "terrain" / "dem.tif").is_file():
+    if tile is not None:
         circles = {k: np.concatenate(v) for k, v in grounds.items()}
-        bowls = dem_bowls(read_terrain(run_dir / "terrain"), circles)
+        bowls = dem_bowls(tile, circles)
         print("  on the DEM under them (each rim's centre and size carried to the ground by the depth map), a bowl "
               "deeper than twice the relief at its size (terrain's rule for a surviving crater): "
               + "; ".join(f"{k} {f:.2f} (median depth / D {r:.3f})" for k, (f, r) in bowls.items()))
+        n_places = max(places_on[0], 1)
+        print(f"  not the target's scoring: with an obscured crater's rim also taken where the DEM's crest lies about "
+              f"its centre now (measure_rims), {false_on_crest} of the false rims match one: precision "
+              f"{np.mean(precs_crest):.3f}; random places of the "
+              f"detections' sizes match a drawn rim {places_on[1] / n_places:.3f} of the time, a drawn rim or such a "
+              f"crest {places_on[2] / n_places:.3f}")
     recall, precision = curve.mean(axis=0).T
     path = write_pr_figure(BENCH_OUT / "detect_pr_rendered.png", "rendered default frames, rims of D >= 20 px",
                            {"illumination detector": (recall, precision)}, target=(0.9, 0.95))
@@ -281,6 +301,28 @@ def dem_bowls(tile, circles: dict[str, np.ndarray]) -> dict[str, tuple[float, fl
             out[kind] = (float(np.mean(prominent(depth[on], 2 * r[on], tile.params))),
                          float(np.median(depth[on] / (2 * r[on]))))
     return out
+
+
+def obscured_crests(tile):
+    """The rims of the craters flagged obscured, as the DEM holds them now: centres (M, 3), normals (M, 3) and the
+    crest radius (M,) that ``measure_rims`` finds about each catalogue centre (rows where it finds none left out)."""
+    cat = tile.catalogue
+    sel = np.flatnonzero(cat.obscured & ~cat.destroyed & ~cat.erased)
+    centres = np.column_stack([cat.x, cat.y, cat.z])[sel]
+    normals = np.column_stack([cat.nx, cat.ny, cat.nz])[sel]
+    crest = measure_rims(tile.dem, tile.spacing_m, tile.origin_m, cat.x[sel], cat.y[sel], cat.diameter[sel] / 2,
+                         cat.z[sel], normals)[0]
+    ok = np.isfinite(crest) & (crest > 0)
+    return centres[ok], normals[ok], crest[ok]
+
+
+def projected_rims(run_dir: Path, name: str, centres, normals, radii) -> np.ndarray:
+    """The rims (world circles) that lie in front of frame ``name``'s camera, as image ellipses (rows of x, y, a, b,
+    theta)."""
+    meta = json.loads((run_dir / "frames" / f"{name}.json").read_text())
+    K, R, t = (np.array(meta[k], dtype=float) for k in ("K", "R_cw", "t_cw"))
+    E, ok = project_crater_ellipses(centres, normals, radii, K, R, t)
+    return E[ok]
 
 
 #: Where a false rim lies, in the order tested. Obscured rims are drawn, but the DEM's rim or depth disagrees with
