@@ -215,15 +215,17 @@ def write_figure(image: np.ndarray, truth: np.ndarray, det) -> Path:
     and the detections ``det``, coloured by PyCDA's matching (:func:`match`); returns its path."""
     import cv2
 
-    from craternav.scenes.report import OVERLAY_COLOURS  # the colours of a run's report, which README shows too
+    # The colours and drawing of a run's report, which README shows too.
+    from craternav.scenes.report import OVERLAY_COLOURS, draw_ellipses
 
     matched_det, _ = match(as_xyd(det), truth)
     rgb = cv2.cvtColor(np.clip(image, 0, 255).astype(np.uint8), cv2.COLOR_GRAY2BGR)
-    for x, y, d in truth[truth[:, 2] >= SIZE_CUTS_PX[0]]:
-        cv2.circle(rgb, (round(x), round(y)), round(d / 2), OVERLAY_COLOURS["frame truth"], 2, cv2.LINE_AA)
-    for (x, y, a, b, theta), ok in zip(det.ellipses, matched_det):
-        cv2.ellipse(rgb, ((float(x), float(y)), (float(2 * a), float(2 * b)), float(np.degrees(theta))),
-                    OVERLAY_COLOURS["detection on a drawn rim" if ok else "detection on none"], 2, cv2.LINE_AA)
+    labels = truth[truth[:, 2] >= SIZE_CUTS_PX[0]]
+    circles = np.column_stack([labels[:, :2], labels[:, 2:3] / 2, labels[:, 2:3] / 2, np.zeros(len(labels))])
+    draw_ellipses(rgb, circles, OVERLAY_COLOURS["frame truth"])
+    for ok in (True, False):
+        draw_ellipses(rgb, det.ellipses[matched_det == ok],
+                      OVERLAY_COLOURS["detection on a drawn rim" if ok else "detection on none"])
     h, w = image.shape
     path = DATA.parent / "bench" / "real_mars_tile.jpg"
     path.parent.mkdir(parents=True, exist_ok=True)

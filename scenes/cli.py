@@ -81,12 +81,13 @@ def _output_file_or_folder(text: str) -> str:
     return text
 
 
-def _not_inputs(outs, *inputs) -> None:
-    """Refuse outputs that are one of the command's input files: writing one would destroy it."""
+def _not_inputs(outs, *inputs, option: str = "--out") -> None:
+    """Refuse outputs (those of ``option``) that are one of the command's input files: writing one would destroy
+    it."""
     given = {Path(p).resolve() for p in inputs if p is not None}
     for out in outs:
         if Path(out).resolve() in given:
-            raise ValueError(f"--out: {out} is one of this command's inputs, which writing it would destroy; "
+            raise ValueError(f"{option}: {out} is one of this command's inputs, which writing it would destroy; "
                              f"give another name")
 
 
@@ -279,8 +280,15 @@ def _cmd_detect(args) -> int:
     from craternav.nav.detections import write_detections_csv
     from craternav.nav.imageio import check_image_file
 
+    from .report import write_detection_overlay
+
     outs = _outputs(args.image, args.out, ".csv")
+    overlays = [out.with_suffix(".png") for out in outs] if args.overlay else []
+    if any(overlay == out for overlay, out in zip(overlays, outs)):
+        raise ValueError(f"--overlay: expected --out to name a CSV file, not a PNG ({args.out!r}): the overlay goes "
+                         f"beside it, as .png")
     _not_inputs(outs, *args.image, args.verifier)
+    _not_inputs(overlays, *args.image, args.verifier, option="--overlay")
     for image in args.image:  # every image's format, before the first is worked on
         check_image_file(image)
     # One image at a time, in order: the detector's model and threads stay loaded across them, and every CSV
@@ -298,9 +306,12 @@ def _cmd_detect(args) -> int:
         # As the other commands' --out folders: created where missing.
         out.parent.mkdir(parents=True, exist_ok=True)
         write_detections_csv(out, detections)
+        if args.overlay:
+            write_detection_overlay(out.with_suffix(".png"), image, detections.ellipses)
         done += 1
         if len(outs) == 1:
-            print(f"{len(detections.ellipses)} craters -> {out}")
+            drawn = f" (drawn: {out.with_suffix('.png')})" if args.overlay else ""
+            print(f"{len(detections.ellipses)} craters -> {out}{drawn}")
     if len(outs) > 1:
         unread = f" ({len(outs) - done} could not be read)" if done < len(outs) else ""
         print(f"{done} of {len(outs)} images{unread} -> {Path(args.out)}/")
@@ -585,6 +596,8 @@ def _parser() -> argparse.ArgumentParser:
                                      "--out is a folder that gets one STEM.csv per image.")
     det.add_argument("image", type=_input_file, nargs="+", metavar="IMAGE")
     det.add_argument("--out", type=_output_file_or_folder, required=True, metavar="FILE.csv|DIR")
+    det.add_argument("--overlay", action="store_true",
+                     help="also write each image with its detections drawn, as a PNG beside its CSV")
     _detector_options(det)
     det.add_argument("--method", choices=["illumination", "edge_drawing"], default="illumination",
                      help="the illumination detector (default) or the seed paper's Edge Drawing baseline")

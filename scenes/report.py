@@ -199,6 +199,30 @@ OVERLAY_LEGEND = ("green: the frame truth (the catalogue's surviving rims in vie
                   "detections on a drawn rim; red: detections on none")
 
 
+def display_rgb(image) -> np.ndarray:
+    """A grayscale image as 8-bit BGR for drawing on: its 0.5-99.5 percentiles stretched to 0-255 (no-data black)."""
+    import cv2
+
+    img = np.asarray(image, dtype=np.float32)
+    finite = np.isfinite(img)
+    lo, hi = np.percentile(img[finite], [0.5, 99.5]) if finite.any() else (0.0, 1.0)
+    grey = np.clip((np.where(finite, img, lo) - lo) / max(hi - lo, 1e-9) * 255, 0, 255).astype(np.uint8)
+    return cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR)
+
+
+def draw_ellipses(rgb: np.ndarray, ellipses, colour, width: int = 2, min_diameter_px: float = 0.0) -> None:
+    """Draw ``ellipses`` (rows of x, y, a, b, theta; pixels, radians) on the BGR image ``rgb`` in place; those
+    smaller than ``min_diameter_px`` across are left out."""
+    import cv2
+
+    for x, y, a, b, th in np.asarray(ellipses, dtype=float).reshape(-1, 5):
+        # OpenCV takes 32-bit integer pixels: a rim that far out is nowhere near the image anyway.
+        if not np.all(np.isfinite([x, y, a, b, th])) or max(abs(x), abs(y), a) > 1e6 or 2 * a < min_diameter_px:
+            continue
+        cv2.ellipse(rgb, (int(round(x)), int(round(y))), (max(int(round(a)), 1), max(int(round(b)), 1)),
+                    float(np.degrees(th)), 0, 360, colour, width, cv2.LINE_AA)
+
+
 def _frame_overlay(frame_json: Path, min_diameter_px: float = OVERLAY_MIN_DIAMETER_PX) -> str:
     """A frame with its rims and detections drawn over it, as inline PNG (colours: :data:`OVERLAY_LEGEND`).
 
@@ -213,36 +237,37 @@ def _frame_overlay(frame_json: Path, min_diameter_px: float = OVERLAY_MIN_DIAMET
     img = cv2.imread(str(frame_json.parent / meta["image"]), cv2.IMREAD_UNCHANGED)
     if img is None:  # not an image OpenCV reads: the page goes without this frame
         return ""
-    img = img.astype(np.float32)
-    lo, hi = np.percentile(img, [0.5, 99.5])
-    rgb = cv2.cvtColor(np.clip((img - lo) / max(hi - lo, 1e-9) * 255, 0, 255).astype(np.uint8), cv2.COLOR_GRAY2BGR)
-
-    def draw(ellipse, color, width=2):
-        x, y, a, b, th = ellipse
-        # OpenCV takes 32-bit integer pixels: a rim that far out is nowhere near the frame anyway.
-        if max(abs(x), abs(y), a) > 1e6 or 2 * a < min_diameter_px:
-            return
-        cv2.ellipse(rgb, (int(round(x)), int(round(y))), (max(int(round(a)), 1), max(int(round(b)), 1)),
-                    float(np.degrees(th)), 0, 360, color, width, cv2.LINE_AA)
-
+    rgb = display_rgb(img)
     name = meta.get("craters_drawn")
     drawn_csv = frame_json.parent / name if isinstance(name, str) and name else None
     drawn = read_drawn_rims(drawn_csv) if drawn_csv is not None and drawn_csv.is_file() else None
-    for _, ellipse, surviving in drawn or ():
-        if not surviving:
-            draw(ellipse, OVERLAY_COLOURS["other drawn rim"], 1)
-    for c in meta["craters"]:
-        draw(c["ellipse"], OVERLAY_COLOURS["frame truth"])
+    others = [ellipse for _, ellipse, surviving in drawn or () if not surviving]
+    draw_ellipses(rgb, others, OVERLAY_COLOURS["other drawn rim"], 1, min_diameter_px)
+    draw_ellipses(rgb, [c["ellipse"] for c in meta["craters"]], OVERLAY_COLOURS["frame truth"], 2, min_diameter_px)
     found = np.array(meta["detections"], float).reshape(-1, 5)
     rims = [e for _, e, _ in drawn] if drawn is not None else [c["ellipse"] for c in meta["craters"]]
     on_rim = np.zeros(len(found), bool)
     on_rim[match_ellipses(np.array(rims, float).reshape(-1, 5), found)[1]] = True
-    for e, ok in zip(found, on_rim):
-        draw(e, OVERLAY_COLOURS["detection on a drawn rim" if ok else "detection on none"])
+    for ok in (True, False):
+        colour = OVERLAY_COLOURS["detection on a drawn rim" if ok else "detection on none"]
+        draw_ellipses(rgb, found[on_rim == ok], colour, 2, min_diameter_px)
     scale = 512 / max(rgb.shape[:2])
     small = cv2.resize(rgb, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA) if scale < 1 else rgb
     ok, buf = cv2.imencode(".png", small)
     return base64.b64encode(buf.tobytes()).decode() if ok else ""
+
+
+def write_detection_overlay(path, image, ellipses) -> Path:
+    """Write ``image`` with the detected ``ellipses`` drawn over it (:data:`OVERLAY_COLOURS`' detection colour) as
+    an 8-bit PNG at ``path``, atomically: what ``craternav detect --overlay`` shows of an image without truth."""
+    import cv2
+
+    rgb = display_rgb(image)
+    draw_ellipses(rgb, ellipses, OVERLAY_COLOURS["detection on a drawn rim"])
+    ok, buf = cv2.imencode(".png", rgb)
+    if not ok:
+        raise OSError(f"{path}: could not encode the overlay as PNG")
+    return atomic_write_bytes(path, buf.tobytes())
 
 
 def _table(summary: dict) -> str:

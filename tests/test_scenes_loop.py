@@ -697,6 +697,47 @@ def test_cli_detect_several_images_into_a_folder(tmp_path, capsys):
     assert main(["detect", str(tmp_path / "cut.png"), *sun, "--out", str(tmp_path / "o5.csv")]) == 2
 
 
+def test_cli_detect_overlay_draws_each_detection_on_its_image_beside_its_csv(tmp_path, capsys):
+    """--overlay writes IMAGE's pixels as 8-bit grey with every detection's rim drawn in the report's detection
+    colour, as a PNG beside each CSV; it refuses a PNG --out (the overlay would take its name) and an overlay that
+    would overwrite an input image, before any work."""
+    from craternav.nav.detections import read_detections_csv
+    from craternav.nav.synthetic import synthetic_frame
+    from craternav.scenes.report import OVERLAY_COLOURS
+
+    fr = synthetic_frame(256, n_craters=8, diameter_px=(20, 60), sun_elevation_deg=30, sun_azimuth_deg=40, seed=1)
+    cv2.imwrite(str(tmp_path / "f.png"), (fr.image * 65535).astype(np.uint16))
+    cv2.imwrite(str(tmp_path / "g.png"), (fr.image[::-1] * 65535).astype(np.uint16))
+    sun = ["--sun-azimuth", "40"]
+    assert main(["detect", str(tmp_path / "f.png"), *sun, "--out", str(tmp_path / "d.csv"), "--overlay"]) == 0
+    assert capsys.readouterr().out.strip().endswith(f"(drawn: {tmp_path / 'd.png'})")
+    det = read_detections_csv(tmp_path / "d.csv")
+    drawn = cv2.imread(str(tmp_path / "d.png"), cv2.IMREAD_COLOR).astype(int)
+    assert drawn.shape == (256, 256, 3) and len(det) >= 4
+    colour = np.array(OVERLAY_COLOURS["detection on a drawn rim"])
+    for x, y, a, b, theta in det.ellipses:  # the rim's end of the major axis, within a pixel, has its colour
+        u, v = x + a * np.cos(theta), y + a * np.sin(theta)
+        patch = drawn[int(round(v)) - 1:int(round(v)) + 2, int(round(u)) - 1:int(round(u)) + 2].reshape(-1, 3)
+        assert np.abs(patch - colour).sum(axis=1).min() < 60
+    # Away from the rims the pixels stay grey.
+    grey = np.ones((256, 256), bool)
+    for x, y, a, b, theta in det.ellipses:
+        yy, xx = np.mgrid[:256, :256]
+        grey &= np.hypot(xx - x, yy - y) > a + 4
+    assert np.all(np.ptp(drawn[grey], axis=1) <= 1)
+    # Several images: each overlay beside its CSV.
+    images = [str(tmp_path / "f.png"), str(tmp_path / "g.png")]
+    assert main(["detect", *images, *sun, "--out", str(tmp_path / "out"), "--overlay"]) == 0
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["f.csv", "f.png", "g.csv", "g.png"]
+    capsys.readouterr()
+    for out, word in ((tmp_path / "e.png", "--overlay: expected --out to name a CSV file"),
+                      (tmp_path / "f.csv", "--overlay: " + str(tmp_path / "f.png") + " is one of this command's inputs")):
+        assert main(["detect", str(tmp_path / "f.png"), *sun, "--out", str(out), "--overlay"]) == 2
+        assert word in capsys.readouterr().err
+    assert not (tmp_path / "e.png").exists() and not (tmp_path / "f.csv").exists()
+    assert cv2.imread(str(tmp_path / "f.png"), cv2.IMREAD_UNCHANGED).dtype == np.uint16  # the input stands
+
+
 def test_cli_adapt_then_detect_with_the_adapted_verifier(tmp_path, capsys):
     from craternav.nav.detect import DetectorParams, adapt_verifier, detect_craters
     from craternav.nav.detections import read_detections_csv
