@@ -14,7 +14,7 @@ import numpy as np
 from .frames import frame_jsons, read_drawn_rims, read_frame_json
 from .io import atomic_write_bytes, read_json_object
 
-__all__ = ["write_report", "read_results", "pose_rate_by"]
+__all__ = ["write_report", "read_results", "pose_rate_by", "display_rgb", "draw_ellipses", "write_detection_overlay"]
 
 _NUMERIC = {"frame", "altitude_m", "sun_azimuth_deg", "sun_elevation_deg", "n_truth", "n_detected", "recall",
             "precision", "centre_rms_px", "n_identified", "median_crater_px", "n_correct_ids", "position_error_m",
