@@ -280,15 +280,11 @@ def _cmd_detect(args) -> int:
     from craternav.nav.detections import write_detections_csv
     from craternav.nav.imageio import check_image_file
 
-    from .report import write_detection_overlay
+    from .report import write_overlay
 
     outs = _outputs(args.image, args.out, ".csv")
-    overlays = [out.with_suffix(".png") for out in outs] if args.overlay else []
-    if any(overlay == out for overlay, out in zip(overlays, outs)):
-        raise ValueError(f"--overlay: expected --out to name a CSV file, not a PNG ({args.out!r}): the overlay goes "
-                         f"beside it, as .png")
     _not_inputs(outs, *args.image, args.verifier)
-    _not_inputs(overlays, *args.image, args.verifier, option="--overlay")
+    _overlays_checked(args, outs, *args.image, args.verifier)
     for image in args.image:  # every image's format, before the first is worked on
         check_image_file(image)
     # One image at a time, in order: the detector's model and threads stay loaded across them, and every CSV
@@ -307,7 +303,7 @@ def _cmd_detect(args) -> int:
         out.parent.mkdir(parents=True, exist_ok=True)
         write_detections_csv(out, detections)
         if args.overlay:
-            write_detection_overlay(out.with_suffix(".png"), image, detections.ellipses)
+            write_overlay(out.with_suffix(".png"), image, [(detections.ellipses, "detection on a drawn rim")])
         done += 1
         if len(outs) == 1:
             drawn = f" (drawn: {out.with_suffix('.png')})" if args.overlay else ""
@@ -316,6 +312,18 @@ def _cmd_detect(args) -> int:
         unread = f" ({len(outs) - done} could not be read)" if done < len(outs) else ""
         print(f"{done} of {len(outs)} images{unread} -> {Path(args.out)}/")
     return 0 if done == len(outs) else 1
+
+
+def _overlays_checked(args, outs: list[Path], *inputs) -> None:
+    """With ``--overlay``, refuse overlays (each ``out``'s name with ``.png``) that would take the place of an output
+    or an input."""
+    if not args.overlay:
+        return
+    overlays = [out.with_suffix(".png") for out in outs]
+    if any(overlay == out for overlay, out in zip(overlays, outs)):
+        raise ValueError(f"--overlay: expected --out to name no PNG ({args.out!r}): the overlay goes beside it, "
+                         f"as .png")
+    _not_inputs(overlays, *inputs, option="--overlay")
 
 
 def _outputs(images: list[Path], out: str, suffix: str) -> list[Path]:
@@ -441,19 +449,23 @@ def _cmd_navigate(args) -> int:
     import numpy as np
 
     from craternav.nav.catalogue import read_catalogue_csv
+    from craternav.nav.detect import DetectorParams
     from craternav.nav.identify import CatalogueIndex, PosePrior, identify, tracking_prior
     from craternav.nav.imageio import check_image_file
     from craternav.nav.types import Camera
 
     from .config import NavSpec
     from .io import read_json_object, write_json
+    from .report import write_overlay
 
     # Unset options take the loop's defaults, so that the command and a scene identify alike.
     loop = NavSpec()
     sig_p = args.prior_position_sigma or loop.prior_position_sigma_m
     sig_a = math.radians(args.prior_attitude_sigma or loop.prior_attitude_sigma_deg)
     outs = _outputs(args.image, args.out, ".json")
-    _not_inputs(outs, *args.image, args.catalogue, args.camera, args.prior, args.verifier)
+    inputs = (*args.image, args.catalogue, args.camera, args.prior, args.verifier)
+    _not_inputs(outs, *inputs)
+    _overlays_checked(args, outs, *inputs)
     for image in args.image:  # every image's format, before the catalogue index is built
         check_image_file(image)
     # Read one at a time, the first before the index is built (where it is the only one and damaged past its header,
@@ -507,6 +519,13 @@ def _cmd_navigate(args) -> int:
             "craters": [{"id": cid, "detection": d, "ellipse": detections.ellipses[d]}
                         for d, cid in ident.matches.items()],
         })
+        if args.overlay:
+            matched = np.isin(np.arange(len(detections.ellipses)), list(ident.matches))
+            smallest = DetectorParams(**_detector_overrides(args)).min_diameter_px  # the detector's search
+            rims = np.zeros((0, 5)) if pose is None else _rims_in_view(catalogue, K_i, pose, image.shape, smallest)
+            write_overlay(out.with_suffix(".png"), image, [
+                (rims, "frame truth"), (detections.ellipses[matched], "detection on a drawn rim"),
+                (detections.ellipses[~matched], "detection on none")])
         name = "" if len(outs) == 1 else f"{path.name}: "
         if pose is None:
             print(f"{name}no pose: {ident.reason} -> {out}")
@@ -519,6 +538,15 @@ def _cmd_navigate(args) -> int:
         print(f"{len(track)} of {len(outs)} images posed{f' ({unread} could not be read)' if unread else ''} "
               f"-> {Path(args.out)}/")
     return 0 if len(track) == len(outs) else 1
+
+
+def _rims_in_view(catalogue, K, pose, shape, min_diameter_px: float):
+    """The catalogue's rims as the pose projects them: those at least ``min_diameter_px`` across whose centre falls
+    in an image of ``shape``."""
+    E, ok = catalogue.project(K, pose.R, pose.t)
+    h, w = shape[:2]
+    ok &= (E[:, 0] >= 0) & (E[:, 0] <= w - 1) & (E[:, 1] >= 0) & (E[:, 1] <= h - 1) & (2 * E[:, 2] >= min_diameter_px)
+    return E[ok]
 
 
 def _cmd_study(args) -> int:
@@ -597,7 +625,7 @@ def _parser() -> argparse.ArgumentParser:
     det.add_argument("image", type=_input_file, nargs="+", metavar="IMAGE")
     det.add_argument("--out", type=_output_file_or_folder, required=True, metavar="FILE.csv|DIR")
     det.add_argument("--overlay", action="store_true",
-                     help="also write each image with its detections drawn, as a PNG beside its CSV")
+                     help="also write each image with its detections drawn (blue), as a PNG beside its CSV")
     _detector_options(det)
     det.add_argument("--method", choices=["illumination", "edge_drawing"], default="illumination",
                      help="the illumination detector (default) or the seed paper's Edge Drawing baseline")
@@ -635,6 +663,9 @@ def _parser() -> argparse.ArgumentParser:
                      metavar="DEG",
                      help="horizontal field of view: square pixels, principal point at the image centre")
     nv.add_argument("--out", type=_output_file_or_folder, required=True, metavar="POSE.json|DIR")
+    nv.add_argument("--overlay", action="store_true",
+                    help="also write each image as a PNG beside its JSON, with the catalogue's rims where the pose "
+                         "puts them (green), the identified detections (blue) and the others (red)")
     nv.add_argument("--prior", type=_input_file, metavar="FILE.json",
                     help="a pose prior: R_cw, t_cw and optionally its 6x6 covariance (a POSE.json this command "
                          "wrote, or a frame JSON); lost in space when left out. With several images, every image's "

@@ -14,7 +14,7 @@ import numpy as np
 from .frames import frame_jsons, read_drawn_rims, read_frame_json
 from .io import atomic_write_bytes, read_json_object
 
-__all__ = ["write_report", "read_results", "pose_rate_by", "display_rgb", "draw_ellipses", "write_detection_overlay"]
+__all__ = ["write_report", "read_results", "pose_rate_by", "display_rgb", "draw_ellipses", "write_overlay"]
 
 _NUMERIC = {"frame", "altitude_m", "sun_azimuth_deg", "sun_elevation_deg", "n_truth", "n_detected", "recall",
             "precision", "centre_rms_px", "n_identified", "median_crater_px", "n_correct_ids", "position_error_m",
@@ -257,13 +257,15 @@ def _frame_overlay(frame_json: Path, min_diameter_px: float = OVERLAY_MIN_DIAMET
     return base64.b64encode(buf.tobytes()).decode() if ok else ""
 
 
-def write_detection_overlay(path, image, ellipses) -> Path:
-    """Write ``image`` with the detected ``ellipses`` drawn over it (:data:`OVERLAY_COLOURS`' detection colour) as
-    an 8-bit PNG at ``path``, atomically: what ``craternav detect --overlay`` shows of an image without truth."""
+def write_overlay(path, image, layers) -> Path:
+    """Write ``image`` with ellipses drawn over it as an 8-bit PNG at ``path``, atomically: ``layers`` are
+    ``(ellipses, name)`` pairs, drawn in order in the :data:`OVERLAY_COLOURS` of ``name``. What ``craternav detect
+    --overlay`` and ``navigate --overlay`` show of an image without truth."""
     import cv2
 
     rgb = display_rgb(image)
-    draw_ellipses(rgb, ellipses, OVERLAY_COLOURS["detection on a drawn rim"])
+    for ellipses, name in layers:
+        draw_ellipses(rgb, ellipses, OVERLAY_COLOURS[name])
     ok, buf = cv2.imencode(".png", rgb)
     if not ok:
         raise OSError(f"{path}: could not encode the overlay as PNG")

@@ -564,6 +564,47 @@ def test_cli_navigate_poses_an_image_against_a_catalogue(tmp_path, capsys):
         err = capsys.readouterr().err.strip()
         assert "\n" not in err and all(w in err for w in words)
     assert not (tmp_path / "bad.json").exists()
+    # --overlay: beside the JSON, the catalogue's rims where the pose puts them (green) under the identified
+    # detections (blue); a frame without a pose shows its detections alone, none identified (red).
+    from craternav.scenes.report import OVERLAY_COLOURS
+
+    def colour_at_rims(png, ellipses):
+        drawn = cv2.imread(str(png), cv2.IMREAD_COLOR).astype(int)
+        names = list(OVERLAY_COLOURS)
+        palette = np.array([OVERLAY_COLOURS[n] for n in names])
+        got = set()
+        for x, y, a, _, theta in ellipses:
+            u, v = int(round(x + a * np.cos(theta))), int(round(y + a * np.sin(theta)))
+            patch = drawn[max(v - 1, 0):v + 2, max(u - 1, 0):u + 2].reshape(-1, 3)
+            dist = np.abs(patch[:, None, :] - palette[None]).sum(axis=2)
+            if dist.min() < 60:
+                got.add(names[int(np.argmin(dist.min(axis=0)))])
+        return got
+
+    assert main([*base, "--camera", str(tmp_path / "camera.json"), "--out", str(tmp_path / "o.json"), "--overlay"]) == 0
+    matched = np.array([c["ellipse"] for c in json.loads((tmp_path / "o.json").read_text())["craters"]])
+    assert colour_at_rims(tmp_path / "o.png", matched) == {"detection on a drawn rim"}
+    assert main(["navigate", str(tmp_path / "f.png"), "--catalogue", str(tmp_path / "elsewhere.csv"), "--fov-deg", "45",
+                 "--out", str(tmp_path / "n.json"), "--overlay"]) == 1
+    assert colour_at_rims(tmp_path / "n.png", matched) == {"detection on none"}
+    # The catalogue's rims are drawn at the pose: one that the image does not show (added to the catalogue, 60 m
+    # across, in the image where the frame's craters leave most room) shows green.
+    from craternav.nav.conics import project_crater_ellipses
+
+    grid = np.stack(np.meshgrid(np.linspace(-300, 300, 13), np.linspace(-300, 300, 13)), -1).reshape(-1, 2)
+    spots = np.c_[fr.centers[:, :2].mean(axis=0) + grid, np.zeros(len(grid))]
+    rims, ok = project_crater_ellipses(spots, np.tile([0.0, 0.0, 1.0], (len(spots), 1)), np.full(len(spots), 30.0),
+                                       fr.K, fr.R_cw, fr.t_cw)
+    room = np.min(np.hypot(*(rims[:, None, :2] - fr.ellipses[None, :, :2]).T).T - fr.ellipses[None, :, 2], axis=1)
+    room[~ok | np.any((rims[:, :2] < 2 * rims[:, 2:3]) | (rims[:, :2] > 511 - 2 * rims[:, 2:3]), axis=1)] = -np.inf
+    spot, unseen = spots[np.argmax(room)], rims[np.argmax(room)][None]
+    assert room.max() > 2 * unseen[0, 2]
+    with open(tmp_path / "craters.csv", "a") as fh:
+        fh.write(f"999,{spot[0]},{spot[1]},0,60,0,0,1\n")
+    assert main([*base, "--camera", str(tmp_path / "camera.json"), "--out", str(tmp_path / "u.json"), "--overlay"]) == 0
+    assert colour_at_rims(tmp_path / "u.png", unseen) == {"frame truth"}
+    assert main([*base, "--fov-deg", "45", "--out", str(tmp_path / "f.json"), "--overlay"]) == 2
+    assert "--overlay: " in capsys.readouterr().err and not (tmp_path / "f.json").exists()
 
 
 def test_cli_navigate_tracks_a_sequence_of_images(tmp_path, capsys):
@@ -730,7 +771,7 @@ def test_cli_detect_overlay_draws_each_detection_on_its_image_beside_its_csv(tmp
     assert main(["detect", *images, *sun, "--out", str(tmp_path / "out"), "--overlay"]) == 0
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["f.csv", "f.png", "g.csv", "g.png"]
     capsys.readouterr()
-    for out, word in ((tmp_path / "e.png", "--overlay: expected --out to name a CSV file"),
+    for out, word in ((tmp_path / "e.png", "--overlay: expected --out to name no PNG"),
                       (tmp_path / "f.csv", "--overlay: " + str(tmp_path / "f.png") + " is one of this command's inputs")):
         assert main(["detect", str(tmp_path / "f.png"), *sun, "--out", str(out), "--overlay"]) == 2
         assert word in capsys.readouterr().err
