@@ -762,8 +762,8 @@ def test_cli_detect_overlay_draws_each_detection_on_its_image_beside_its_csv(tmp
         assert np.abs(patch - colour).sum(axis=1).min() < 60
     # Away from the rims the pixels stay grey.
     grey = np.ones((256, 256), bool)
+    yy, xx = np.mgrid[:256, :256]
     for x, y, a, b, theta in det.ellipses:
-        yy, xx = np.mgrid[:256, :256]
         grey &= np.hypot(xx - x, yy - y) > a + 4
     assert np.all(np.ptp(drawn[grey], axis=1) <= 1)
     # Several images: each overlay beside its CSV.
