@@ -10,8 +10,8 @@ and their precision also against every drawn rim that is not destroyed or erased
 out rims flagged "obscured"); the false rims are counted by what lies under them (:func:`false_rim_causes`) and
 looked for on the DEM beside the right detections (:func:`dem_bowls`: does the terrain hold a bowl of their size
 there?) and at the crests that the DEM holds about the obscured craters' centres (:func:`obscured_crests`: the
-precision that counting those would give, which is not the target's); the centre RMS and the time per frame are also given without the two refinements of the centres, from
-the bowl's point symmetry and from the learned centre model (``DetectorParams.point_symmetry``,
+precision that counting those would give, which is not the target's); the centre RMS and the time per frame are
+also given without the two refinements of the centres, from the bowl's point symmetry and from the learned centre model (``DetectorParams.point_symmetry``,
 ``learned_centres``), and recall and precision by ``min_score`` are drawn into ``out/bench/detect_pr_rendered.png``.
 With ``CRATERNAV_TRAIN_FRAMES`` (rendered runs, never the scored ones) the shipped verifier
 nav/detect_verifier.npz is retrained first (benchmarks/train_detect.py).
@@ -150,14 +150,15 @@ def rendered(run_dir: Path):
         places = e[big_f][rng.integers(0, big_f.sum(), 200)] if big_f.any() else np.zeros((0, 5))
         places[:, :2] = rng.uniform(0, img.shape[::-1], (len(places), 2))
         kinds = (e[big_f & mf], e[big_f & on_drawn & ~mf], e[big_f & ~on_drawn], places)
+        meta = json.loads((run_dir / "frames" / f"{name}.json").read_text())
         if crests is not None and big_f.any():
-            E = projected_rims(run_dir, name, *crests)
+            E = projected_rims(meta, *crests)
             on_crest = match_gate(e[big_f & ~on_drawn], E).any(axis=1)
             precs_crest.append((on_drawn[big_f].sum() + on_crest.sum()) / big_f.sum())
             false_on_crest += int(on_crest.sum())
             place_on_drawn = match_gate(places, drawn).any(axis=1)
             places_on += len(places), place_on_drawn.sum(), (place_on_drawn | match_gate(places, E).any(axis=1)).sum()
-        for kind, circles in zip(DEM_CHECK_KINDS, ground_circles(run_dir, name, kinds)):
+        for kind, circles in zip(DEM_CHECK_KINDS, ground_circles(run_dir, meta, kinds)):
             grounds[kind].append(circles)
         for row, d in enumerate((truth[:, 2], truth[mt, 2], e[:, 2], e[on_drawn, 2])):
             bands[row] += np.histogram(2 * d, BANDS_PX)[0]
@@ -268,11 +269,10 @@ def write_pr_figure(path: Path, title: str, curves: dict, *, target=None, f1_lev
 DEM_CHECK_KINDS = ("on frame-truth rims", "on obscured rims", "false rims", "random places")
 
 
-def ground_circles(run_dir: Path, name: str, rim_sets) -> list[np.ndarray]:
+def ground_circles(run_dir: Path, meta: dict, rim_sets) -> list[np.ndarray]:
     """Per array of rims in ``rim_sets``, the world ``(x, y, radius)`` (m) of each: its centre pixel through the
-    frame's depth map (read once for all of them), its semi-major axis scaled by depth over focal length; rows
-    whose centre sees no surface are left out."""
-    meta = json.loads((run_dir / "frames" / f"{name}.json").read_text())
+    depth map of the frame whose JSON is ``meta`` (read once for all of them), its semi-major axis scaled by depth
+    over focal length; rows whose centre sees no surface are left out."""
     depth = np.load(run_dir / "frames" / meta["depth"])
     K = np.array(meta["K"], dtype=float)
     world = backproject_depth(depth, K, meta["R_cw"], meta["t_cw"])
@@ -316,10 +316,9 @@ def obscured_crests(tile):
     return centres[ok], normals[ok], crest[ok]
 
 
-def projected_rims(run_dir: Path, name: str, centres, normals, radii) -> np.ndarray:
-    """The rims (world circles) that lie in front of frame ``name``'s camera, as image ellipses (rows of x, y, a, b,
-    theta)."""
-    meta = json.loads((run_dir / "frames" / f"{name}.json").read_text())
+def projected_rims(meta: dict, centres, normals, radii) -> np.ndarray:
+    """The rims (world circles) that lie in front of the camera of the frame whose JSON is ``meta``, as image
+    ellipses (rows of x, y, a, b, theta)."""
     K, R, t = (np.array(meta[k], dtype=float) for k in ("K", "R_cw", "t_cw"))
     E, ok = project_crater_ellipses(centres, normals, radii, K, R, t)
     return E[ok]

@@ -56,8 +56,6 @@ def test_false_rims_are_told_apart_by_what_lies_under_them():
 def test_rims_are_carried_to_the_ground_and_their_bowls_measured_on_the_dem(tmp_path):
     """ground_circles puts a rim's centre pixel where the depth map says and scales its axis by depth over focal
     length; dem_bowls finds the stamped crater's bowl under a circle on it and none on the flat ground beside it."""
-    import json
-
     from bench_detect import dem_bowls, ground_circles
 
     from craternav.terrain import Population, TerrainParams, grid_origin, stamp_craters
@@ -69,10 +67,9 @@ def test_rims_are_carried_to_the_ground_and_their_bowls_measured_on_the_dem(tmp_
     t = -R @ np.array([3.0, -7.0, height])
     (tmp_path / "frames").mkdir()
     np.save(tmp_path / "frames" / "000000.depth.npy", np.full((128, 128), height, np.float32))
-    (tmp_path / "frames" / "000000.json").write_text(json.dumps(
-        {"depth": "000000.depth.npy", "K": K, "R_cw": R.tolist(), "t_cw": t.tolist()}))
+    meta = {"depth": "000000.depth.npy", "K": K, "R_cw": R.tolist(), "t_cw": t.tolist()}
     rims = np.array([[c + 0.3, c - 0.2, 1.0, 1.0, 0.0], [c + 10, c - 5, 2.0, 1.5, 0.3]])  # the centre pixel counts
-    one, two = ground_circles(tmp_path, "000000", [rims, rims[1:]])
+    one, two = ground_circles(tmp_path, meta, [rims, rims[1:]])
     np.testing.assert_allclose(one, [[3.0, -7.0, 2.0], [23.0, 3.0, 4.0]])
     np.testing.assert_allclose(two, [[23.0, 3.0, 4.0]])
 
