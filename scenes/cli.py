@@ -495,6 +495,7 @@ def _cmd_navigate(args) -> int:
         raise ValueError(f"{args.catalogue}: {exc}") from None
     min_score = loop.identify_min_score if args.identify_min_score is None else args.identify_min_score
     step = np.diag([sig_p**2] * 3 + [sig_a**2] * 3)
+    smallest = DetectorParams(**_detector_overrides(args)).min_diameter_px  # the overlays' rims: the detector's search
     track, unread = [], 0
     for i, ((path, image), out) in enumerate(zip(itertools.chain([first], images), outs)):
         if image is None:
@@ -521,7 +522,6 @@ def _cmd_navigate(args) -> int:
         })
         if args.overlay:
             matched = np.isin(np.arange(len(detections.ellipses)), list(ident.matches))
-            smallest = DetectorParams(**_detector_overrides(args)).min_diameter_px  # the detector's search
             rims = np.zeros((0, 5)) if pose is None else _rims_in_view(catalogue, K_i, pose, image.shape, smallest)
             write_overlay(out.with_suffix(".png"), image, [
                 (rims, "frame truth"), (detections.ellipses[matched], "detection on a drawn rim"),
