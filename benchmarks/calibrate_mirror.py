@@ -1,5 +1,5 @@
-"""Calibrate the detector's centre blend (nav.detect.MIRROR_SIGMA_FACTOR, FIT_CROSS_SUN_SIGMA_FACTOR) on rendered
-runs, never the frames that bench_detect.py reports.
+"""Calibrate the detector's centre blend (nav.centres.MIRROR_SIGMA_FACTOR, nav.detect.FIT_CROSS_SUN_SIGMA_FACTOR) on
+rendered runs, never the frames that bench_detect.py reports.
 
 For every fitted rim candidate (``candidate_ellipses`` without the blend, sun azimuth known) that matches a
 frame-truth rim of D >= 20 px, the centre error across the sun is measured for the fitted centre and for the
@@ -22,8 +22,10 @@ import sys
 
 import numpy as np
 
-from craternav.nav import detect
-from craternav.nav.detect import DetectorParams, candidate_ellipses, mirror_symmetry_shift
+from craternav.nav import centres, detect
+from craternav.nav.centres import mirror_symmetry_shift
+from craternav.nav.detect import DetectorParams, candidate_ellipses
+from craternav.nav.raster import normalised
 from craternav.scenes.pipeline import match_gate
 from train_detect import rendered_frames
 
@@ -35,14 +37,14 @@ def cross_sun_errors(runs):
         for _, img, az, truth, *_ in rendered_frames(run):
             e, sigma, _ = candidate_ellipses(img, az, DetectorParams(mirror_symmetry=False))
             # The detector's own denoising (nav.detect), as its blend sees the image.
-            blurred = detect._gradients(detect._normalise(img), DetectorParams().smoothing_px)[2]
+            blurred = detect._gradients(normalised(img), DetectorParams().smoothing_px)[2]
             shift, sd = mirror_symmetry_shift(blurred, e, az)
             p = np.array([-math.sin(math.radians(az)), math.cos(math.radians(az))])
             gate = match_gate(e, truth) & (2 * truth[None, :, 2] >= 20)
             for j, i in zip(*np.nonzero(gate)):
                 fit = (e[j, :2] - truth[i, :2]) @ p
                 rows.append((fit, fit + shift[j] @ p, math.hypot(*(sigma[j, :2] * p)),
-                             sd[j] / detect.MIRROR_SIGMA_FACTOR))
+                             sd[j] / centres.MIRROR_SIGMA_FACTOR))
     return np.array(rows).reshape(-1, 4)
 
 
@@ -59,7 +61,7 @@ def main(argv=None):
     rms = lambda x: float(np.sqrt(np.mean(x**2)))  # noqa: E731
     print(f"{len(fit)} candidates matched to rims: centre error across the sun, RMS: fit {rms(fit):.3f} px, mirror "
           f"{rms(mirror[ok]):.3f} px, blend {rms(blend):.3f} px")
-    print(f"MIRROR_SIGMA_FACTOR = {factor:.3f} (now {detect.MIRROR_SIGMA_FACTOR}), "
+    print(f"MIRROR_SIGMA_FACTOR = {factor:.3f} (now {centres.MIRROR_SIGMA_FACTOR}), "
           f"FIT_CROSS_SUN_SIGMA_FACTOR = {fit_factor:.3f} (now {detect.FIT_CROSS_SUN_SIGMA_FACTOR})")
 
 

@@ -3,7 +3,7 @@
 Every frame of the runs, and of 48 synthetic frames (``train_detect.synthetic_training_frames``, as the verifier's,
 without their opposite-sun copies; one more run below), is searched by the shipped detector without the model
 (``learned_centres=False``). Each detection that matches a crater of the frame truth
-(``scenes.pipeline.match_ellipses``) gives one sample: its inputs (``nav.detect.centre_inputs``) and the offset of
+(``scenes.pipeline.match_ellipses``) gives one sample: its inputs (``nav.centres.centre_inputs``) and the offset of
 the crater's centre from its own in the rim's frame, samples of more than :data:`MAX_OFFSET` left out as
 mismatches. Each sample is used twice, as it is and mirrored about the sun axis (a bowl lit from one side is as
 likely either way across the sun), weighted by its semi-major axis (the scored centre errors are in pixels). The
@@ -30,8 +30,8 @@ from typing import NamedTuple
 import numpy as np
 from tqdm import tqdm
 
-from craternav.nav.detect import (CENTRE_REACH, CENTRE_SCALARS_MIRRORED, CentreInputs, centre_inputs, centre_shifts,
-                                  detect_craters)
+from craternav.nav.centres import CENTRE_REACH, CENTRE_SCALARS_MIRRORED, CentreInputs, centre_inputs, centre_shifts
+from craternav.nav.detect import detect_craters
 from craternav.nav.verifier import CENTRE_MODEL_PATH, CentreModel, fit_centre_model, save_centre_model
 from craternav.scenes.pipeline import match_ellipses
 from train_detect import rendered_frames, synthetic_training_frames
@@ -95,7 +95,7 @@ def up_to(model: CentreModel, runs: list[Samples], axis_percentile: float) -> Ce
 
 def rms_px(s: Samples, model: CentreModel | None) -> float:
     """Centre RMS (px) of the samples' detections of :data:`SCORED_DIAMETER_PX` and more, moved by ``model`` where
-    it applies, as the detector moves them (``nav.detect.centre_shifts``)."""
+    it applies, as the detector moves them (``nav.centres.centre_shifts``)."""
     s = Samples(*(array[2 * s.axes >= SCORED_DIAMETER_PX] for array in s))
     err = np.einsum("nij,nj->ni", s.frames, s.targets)
     if model is not None:

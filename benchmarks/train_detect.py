@@ -41,7 +41,8 @@ import numpy as np
 
 from craternav.nav.conics import project_crater_ellipses
 from craternav.nav.detect import (FEATURE_NAMES, DetectorParams, candidate_ellipses, corrected_rims,
-                                  image_sun_azimuth_deg, read_image)
+                                  image_sun_azimuth_deg)
+from craternav.nav.imageio import read_image
 from craternav.nav.synthetic import synthetic_frame
 from craternav.nav.verifier import (MODEL_PATH, Verifier, fit_log_variance, fit_logistic, fit_ridge, quadratic_terms,
                                     save_verifier, standardisation)

@@ -19,7 +19,7 @@ opposite sign at the rims. The default detector
    correlation of neighbouring rim points); across the sun direction, where the shading shows no edge and the
    arcs say least, the centre is blended with the axis about which the interior shading is mirror-symmetric (a
    bowl lit from one side is symmetric about the line through its centre along the sun;
-   :func:`mirror_symmetry_shift`),
+   :func:`.centres.mirror_symmetry_shift`),
 5. verifies every fitted candidate with a learned model (:mod:`craternav.nav.verifier`, trained on
    rendered frames by ``benchmarks/train_detect.py``) on its :data:`FEATURE_NAMES` (rim cover on the lit
    and the shadowed side, edge contrast, fit residual and uncertainty, interior shading, the profile of
@@ -30,13 +30,15 @@ opposite sign at the rims. The default detector
    fit's sigmas where the rim departs from the shading model; rejects candidates below ``min_score``
    or whose interior does not darken towards the Sun, and suppresses duplicates,
 6. blends each detection's centre with the point about which its interior's shading is point-antisymmetric
-   (:func:`point_symmetry_shift`: to first order a bowl's shading is odd about its centre), a measure of the
-   centre from the bowl rather than its rim, by inverse variance, where little of the interior lies in cast
-   shadow,
+   (:func:`.centres.point_symmetry_shift`: to first order a bowl's shading is odd about its centre), a measure
+   of the centre from the bowl rather than its rim, by inverse variance, where little of the interior lies in
+   cast shadow,
 7. moves each centre by the offset that a learned model predicts from the rim's image patch, read in the rim's own
-   frame along the sun (:func:`centre_inputs`; ``nav.verifier.CentreModel``, trained on rendered frames by
-   ``benchmarks/train_centres.py``): overprinted, degraded rims leave each crater an offset of its own that the
-   shading's symmetries do not see.
+   frame along the sun (:func:`.centres.centre_inputs`; ``nav.verifier.CentreModel``, trained on rendered frames
+   by ``benchmarks/train_centres.py``): overprinted, degraded rims leave each crater an offset of its own that
+   the shading's symmetries do not see.
+
+Steps 4, 6 and 7 measure centres from the interior's shading (:mod:`craternav.nav.centres`).
 
 The candidate budget (``max_candidates``) bounds the time. Blobs are ranked by their response over the square
 root of its local RMS (``rank_window``), so that faint craters on smooth ground are not crowded out by the
@@ -69,24 +71,21 @@ from __future__ import annotations
 import math
 import os
 import warnings
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
-from functools import lru_cache
 from itertools import chain
-from typing import NamedTuple
 
 import cv2
 import numpy as np
 from scipy.ndimage import distance_transform_edt
 from scipy.spatial import cKDTree
 
-from .conics import unit_circle_maps
+from .centres import learned_centres, mirror_symmetry_shift, point_symmetry_blend
 from .detections import Detections
 from .ellipse_fit import (canonical, conics_to_ellipses, ellipse_radius, fit_conics_direct, geometric_fit,
                           peak_offsets, radial_residuals)
-from .imageio import as_gray_float, read_image
+from .raster import WORKER_THREADS, in_image, normalised, prepared, pyramid, sample, worker_pool
 from .types import wrap_angle
-from .verifier import CentreModel, Verifier, default_centre_model, default_verifier, load_verifier, recalibrated
+from .verifier import Verifier, default_centre_model, default_verifier, load_verifier, recalibrated
 
 __all__ = [
     "Detections",
@@ -102,13 +101,7 @@ __all__ = [
     "rescale_rims",
     "wall_rims",
     "frame_density_budget",
-    "mirror_symmetry_shift",
-    "point_symmetry_shift",
-    "centre_inputs",
-    "centre_shifts",
-    "CentreInputs",
     "FEATURE_NAMES",
-    "read_image",
     "METHODS",
 ]
 
@@ -127,54 +120,14 @@ SIGMA_MODEL_FACTOR = 1.5
 RIM_FILTER_HALF_WIDTH = 1.4
 # Fraction of the edge's intrinsic outer half-width by which the crest lies beyond the edge.
 CREST_SHIFT_FRACTION = 0.5
-# Threads fitting the rim candidates (_fit_candidates; _fit_pool). On 2 cores the default scene's 1024^2 frames take
-# a median 154 ms with 2 against 193 ms with 1; 4 took longer than 1 (the interpreter is shared between them).
-FIT_THREADS = 2
 # Blob candidates tried, and rays per candidate, under each sun sign when the azimuth is estimated.
 SUN_CANDIDATES = 80
 SUN_RAYS = 32
 # The sun azimuth is estimated on the image halved until its smaller side is at most this (px).
 SUN_ESTIMATE_MAX_PX = 400
-#: Mirror-symmetry search (fractions of the rim's radius): the disk compared, the largest shift and the step.
-#: The blend's error across the sun on rendered runs used for neither calibration nor scoring is flat for
-#: reaches of 0.9-1.1 (1.37-1.33 px) and worse outside (0.7: 1.59 px, 1.3: 1.53 px).
-MIRROR_REACH = 0.9
-MIRROR_MAX_SHIFT = 0.45
-MIRROR_STEP = 0.04
-#: RMS ratios, on rendered candidates across the sun, of the mirror centre's error to the width of its cost
-#: minimum and of the fitted centre's error to its sigma, that calibrate the blend of the two
-#: (benchmarks/calibrate_mirror.py; the verifier's centre variance later calibrates the final sigmas).
-MIRROR_SIGMA_FACTOR = 0.36
+#: RMS ratio, on rendered candidates across the sun, of the fitted centre's error to its sigma, that calibrates the
+#: fit's blend with the mirror centre (with ``nav.centres.MIRROR_SIGMA_FACTOR``; benchmarks/calibrate_mirror.py).
 FIT_CROSS_SUN_SIGMA_FACTOR = 2.67
-#: Point-symmetry centres (:func:`point_symmetry_shift`): the disk compared (fraction of the rim's radius), the
-#: samples across it, the search stages' steps (fractions of the radius, two shifts a side each), the brightness,
-#: as a fraction of the disk's median, below which a pixel is taken as cast shadow, and the semi-major axis (px) from
-#: which a rim is sampled on a coarser pyramid level (so that it spans 1-2 x this there).
-SYMMETRY_REACH = 0.9
-SYMMETRY_GRID = 13
-SYMMETRY_STEPS = (0.08, 0.03, 0.01)
-SYMMETRY_SHADOW = 0.4
-SYMMETRY_LEVEL_PX = 10.0
-#: The point-symmetry centre's error variance, ``POINT_SYMMETRY_VARIANCE x a^2 x even`` (a the semi-major axis, even
-#: the shading's even-to-odd ratio of :func:`point_symmetry_shift`), against which each detection's centre variance
-#: weighs it; none where the shadow fraction reaches the second of POINT_SYMMETRY_SHADOW, all of that from the first.
-#: Fitted on the training runs 5151 and 6262 (the same matched rims of 20 px and more before and after:
-#: centre RMS 1.03 -> 0.92 and 1.28 -> 1.09 px; factors 0.01 / 0.03 / 0.05 / 0.07: 0.03 best); on the held-out runs
-#: 7373 and 8484 1.32 -> 1.21 and 1.55 -> 1.29 px, on the synthetic frames' fresh, steep bowls (even parts of 0.1-0.2)
-#: 0.66 -> 0.63 px. A fixed weight does worse on the same five (0.5, gated by the even part: 0.94, 1.15, 1.23, 1.35,
-#: 0.66 px), and so does a variance from the cost's curvature. With more shadow the estimate adds to the error.
-POINT_SYMMETRY_VARIANCE = 0.03
-POINT_SYMMETRY_SHADOW = (0.15, 0.25)
-#: The learned centres' patch (:func:`centre_inputs`): samples across it, its reach in rim radii, and the least
-#: spacing (px) of its samples on the pyramid level it is read from.
-CENTRE_GRID = 16
-CENTRE_REACH = 1.2
-CENTRE_SPACING_PX = 1.5
-#: The scalar inputs of :func:`centre_inputs`, and their signs in the rim's mirror image about the sun axis.
-CENTRE_SCALARS = ("log_a", "ellipticity", "ellipticity_cos", "ellipticity_sin", "score_logit", "log_sigma")
-CENTRE_SCALARS_MIRRORED = np.array([1.0, 1.0, 1.0, -1.0, 1.0, 1.0])
-#: Bound on a learned centre offset, in the rim frame's units: the largest of the training targets.
-CENTRE_MAX_OFFSET = 0.3
 # Hard gate before the verifier: the interior's shading must point to the Sun to within ~78 deg (cos > 0.2).
 # (A gate on the rim cover of each side, 0.15, cost 0.024 of the recall on rendered frames for 0.002 of
 # precision: the verifier weighs the two covers itself.)
@@ -245,13 +198,13 @@ class DetectorParams:
         of 16-70 px: a 330 px bowl on the full image scores 0.03-0.18, on the reduced one 0.8-0.97). None:
         every size on the full image.
     mirror_symmetry : bool
-        Blend each centre across the sun with its mirror-symmetry estimate (:func:`mirror_symmetry_shift`).
+        Blend each centre across the sun with its mirror-symmetry estimate (``nav.centres.mirror_symmetry_shift``).
     point_symmetry : bool
         Blend each detection's centre with the centre about which its interior's shading is point-antisymmetric
-        (:func:`point_symmetry_shift`), where little of it lies in shadow.
+        (``nav.centres.point_symmetry_shift``), where little of it lies in shadow.
     learned_centres : bool
         Move each centre, last, by the offset that the shipped centre model (``nav.verifier.CentreModel``)
-        predicts from the rim's image (:func:`centre_inputs`).
+        predicts from the rim's image (``nav.centres.centre_inputs``).
     """
 
     min_diameter_px: float = 16.0
@@ -309,46 +262,7 @@ def frame_density_budget(shape) -> int:
     return math.ceil(shape[0] * shape[1] / BUDGET_FRAME_PX * DetectorParams.max_candidates)
 
 
-# --------------------------------------------------------------------------- image preparation
-
-
-def _normalise(image) -> np.ndarray | None:
-    """Float32 image scaled so its 0.5-99.5 % range is [0, 1], its no-data pixels filled; None when empty,
-    without valid pixels or constant (:func:`_prepared`)."""
-    return _prepared(image)[0]
-
-
-def _prepared(image) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """:func:`_normalise` and the mask of the no-data (non-finite) pixels, None where every pixel is valid.
-
-    No-data pixels (a map-projected tile's outside, a mosaic's gaps) take the value of the nearest valid
-    pixel: the fill meets the data without an edge, and it keeps the texture's local contrast, by which the
-    blobs are ranked. A smooth fill (the valid pixels' local mean) lifts the blobs beside it: on rendered
-    frames with bands of no-data, precision 0.907 against 0.918 with this fill.
-    """
-    img = as_gray_float(image)
-    if img.size == 0 or min(img.shape) < 8:
-        return None, None
-    nodata = ~np.isfinite(img)
-    if not nodata.any():
-        nodata = None
-    elif nodata.all():
-        return None, None
-    else:
-        img = img[tuple(distance_transform_edt(nodata, return_distances=False, return_indices=True))]
-    step = (slice(None, None, max(1, img.shape[0] // 256)), slice(None, None, max(1, img.shape[1] // 256)))
-    sample = img[step] if nodata is None else img[step][~nodata[step]]
-    if sample.size == 0:  # the valid pixels all lie between the samples
-        sample = img[~nodata]
-    lo, hi = np.percentile(sample, [0.5, 99.5])
-    if not hi - lo > 1e-6 * max(1.0, abs(float(hi))):
-        lo, hi = float(img.min()), float(img.max())
-        if not hi - lo > 1e-6 * max(1.0, abs(hi)):
-            return None, None
-    # In place: img is this function's own copy (as_gray_float's, or the fill's).
-    img -= np.float32(lo)
-    img /= np.float32(hi - lo)
-    return img, nodata
+# --------------------------------------------------------------------------- no-data, gradients and scale space
 
 
 def _clear_of_nodata(e: np.ndarray, nodata: np.ndarray | None) -> np.ndarray:
@@ -369,15 +283,6 @@ def _gradients(img: np.ndarray, smoothing_px: float) -> tuple[np.ndarray, np.nda
     gx = cv2.Scharr(g, cv2.CV_32F, 1, 0, scale=1.0 / 32.0)
     gy = cv2.Scharr(g, cv2.CV_32F, 0, 1, scale=1.0 / 32.0)
     return gx, gy, g
-
-
-def _pyramid(img: np.ndarray, levels: int) -> list[np.ndarray]:
-    out = [img]
-    for _ in range(levels):
-        if min(out[-1].shape) < 16:
-            break
-        out.append(cv2.pyrDown(out[-1]))
-    return out
 
 
 def _scales(params: DetectorParams, shape) -> np.ndarray:
@@ -432,7 +337,7 @@ def estimate_sun_azimuth_image_deg(image, *, min_diameter_px: float = 12.0, max_
         Azimuth in ``[-180, 180)`` deg; None for an empty or constant image or one without shading
         structure.
     """
-    img, nodata = _prepared(image)
+    img, nodata = prepared(image)
     if img is None:
         return None
     params = DetectorParams(min_diameter_px=min_diameter_px, max_diameter_px=max_diameter_px,
@@ -442,8 +347,8 @@ def estimate_sun_azimuth_image_deg(image, *, min_diameter_px: float = 12.0, max_
 
 def _sun_axis(gx, gy, params, shape) -> float | None:
     scales = _scales(params, shape)
-    pyr_x = _pyramid(-gx, int(math.log2(scales[-1] / LOCAL_SIGMA_MIN)) + 1)
-    pyr_y = _pyramid(-gy, len(pyr_x) - 1)
+    pyr_x = pyramid(-gx, int(math.log2(scales[-1] / LOCAL_SIGMA_MIN)) + 1)
+    pyr_y = pyramid(-gy, len(pyr_x) - 1)
 
     def moment(sigma: float) -> complex:
         """The doubled-angle moment of one scale's strongest gradient blobs."""
@@ -456,7 +361,7 @@ def _sun_axis(gx, gy, params, shape) -> float | None:
         return np.sum(z * (4.0**octave))
 
     # The scales at once, as in _candidates, summed in order.
-    total = sum(_fit_pool().map(moment, scales), 0j)
+    total = sum(worker_pool().map(moment, scales), 0j)
     if abs(total) == 0:
         return None
     return 0.5 * math.degrees(math.atan2(total.imag, total.real))
@@ -480,7 +385,7 @@ def _dark_side_harmonic(img, e: np.ndarray) -> np.ndarray:
     rho = ellipse_radius(e, phi[None, :])
     X = e[:, 0, None, None] + rho[:, :, None] * rel * np.cos(phi)[None, :, None]
     Y = e[:, 1, None, None] + rho[:, :, None] * rel * np.sin(phi)[None, :, None]
-    ring = _sample(img, X, Y).mean(axis=2)
+    ring = sample(img, X, Y).mean(axis=2)
     return -np.mean((ring - ring.mean(axis=1, keepdims=True)) * np.exp(1j * phi), axis=1) * 2.0
 
 
@@ -553,29 +458,6 @@ def image_sun_azimuth_deg(sun_direction_w, K, R_cw, t_cw, point_w=(0.0, 0.0, 0.0
     return float(math.degrees(math.atan2(d[1], d[0])))
 
 
-# --------------------------------------------------------------------------- ellipse fitting
-
-
-def _sample(field: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Bilinear samples of ``field`` at float coordinates of any shape whose axes after the first hold fewer than
-    32767 points together (remap's limit on a map's width), 0 off the field."""
-    shape = x.shape
-    xs = x.reshape(shape[0], -1).astype(np.float32, copy=False)
-    ys = y.reshape(shape[0], -1).astype(np.float32, copy=False)
-    out = np.empty(xs.shape, dtype=field.dtype)
-    # The first axis becomes the maps' rows, in blocks below remap's limit of 32767, each written in place.
-    for i in range(0, len(xs), 16384):
-        cv2.remap(field, xs[i:i + 16384], ys[i:i + 16384], cv2.INTER_LINEAR, dst=out[i:i + 16384],
-                  borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
-    return out.reshape(shape)
-
-
-def _in_image(x, y, shape) -> np.ndarray:
-    """Whether the points (x, y) (px, any shape) lie on an image of ``shape`` (rows, columns)."""
-    h, w = shape
-    return (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
-
-
 # --------------------------------------------------------------------------- illumination detector
 
 
@@ -614,9 +496,9 @@ def _rim_profiles(gx, gy, cx, cy, phi, radii, sun):
     Y = radii * uy[None, :, None]
     Y += np.asarray(cy, dtype=np.float32)[:, None, None]
     su = ux * np.float32(sun[0]) + uy * np.float32(sun[1])
-    q = _sample(gx, X, Y)
+    q = sample(gx, X, Y)
     q *= (ux * su)[None, :, None]
-    q_y = _sample(gy, X, Y)
+    q_y = sample(gy, X, Y)
     q_y *= (uy * su)[None, :, None]
     q += q_y
     return q
@@ -627,7 +509,7 @@ def _candidates(img, gx, gy, sun, params):
     ranked first (``params.rank_window``)."""
     D = -(gx * np.float32(sun[0]) + gy * np.float32(sun[1]))
     scales = _scales(params, img.shape)
-    pyr = _pyramid(D, int(math.log2(scales[-1] / LOCAL_SIGMA_MIN)) + 1)
+    pyr = pyramid(D, int(math.log2(scales[-1] / LOCAL_SIGMA_MIN)) + 1)
 
     def blobs(sigma: float) -> np.ndarray:
         """(x, y, a0, response, rank) of the blobs at one scale."""
@@ -642,7 +524,7 @@ def _candidates(img, gx, gy, sun, params):
         return np.column_stack([jj * f, ii * f, np.full(len(ii), sigma / SIGMA_PER_SEMI_AXIS), response, rank])
 
     # The scales are searched at once, as the rim fits are, and joined in order.
-    cand = np.concatenate(list(_fit_pool().map(blobs, scales)))
+    cand = np.concatenate(list(worker_pool().map(blobs, scales)))
     h, w = img.shape
     # A rim must fit mostly inside the image to be fitted.
     inside = (cand[:, 0] > -0.3 * cand[:, 2]) & (cand[:, 0] < w - 1 + 0.3 * cand[:, 2]) \
@@ -695,29 +577,9 @@ def _detect_illumination(img, sun_az, params, model=None, nodata=None) -> Detect
         det = det.subset(order[_greedy_nms(det.ellipses[order, :2], det.ellipses[order, 2],
                                            centre_frac=NMS_CENTRE_FRACTION, size_ratio=NMS_SIZE_RATIO)])
     if params.point_symmetry:
-        det = _point_symmetric(img, det)
-    return _learned_centres(img, det, default_centre_model()) if params.learned_centres else det
+        det = point_symmetry_blend(img, det)
+    return learned_centres(img, det, default_centre_model()) if params.learned_centres else det
 
-
-def _ramp_down(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    """1 up to ``lo``, 0 from ``hi``, linear between."""
-    return np.clip((hi - x) / (hi - lo), 0.0, 1.0)
-
-
-def _point_symmetric(img, det: Detections) -> Detections:
-    """The detections with each centre blended with its point-symmetry centre (:func:`point_symmetry_shift`) by
-    inverse variance (:data:`POINT_SYMMETRY_VARIANCE`), less where the disk holds cast shadow
-    (:data:`POINT_SYMMETRY_SHADOW`). The sigmas stay as they were: the verifier's centre variance, learned before the
-    blend, covers the smaller errors after it (the variance model weighs, it is not calibrated)."""
-    if len(det) == 0:
-        return det
-    shift, shadow, even = point_symmetry_shift(img, det.ellipses, max_shadow=POINT_SYMMETRY_SHADOW[1])
-    var_fit = 0.5 * (det.sigma[:, 0] ** 2 + det.sigma[:, 1] ** 2)
-    var_symmetry = POINT_SYMMETRY_VARIANCE * det.ellipses[:, 2] ** 2 * even
-    weight = _ramp_down(shadow, *POINT_SYMMETRY_SHADOW) * var_fit / np.maximum(var_fit + var_symmetry, 1e-12)
-    e = det.ellipses.copy()
-    e[:, :2] += weight[:, None] * shift
-    return Detections(e, det.sigma, det.score, det.sun_azimuth_image_deg)
 
 
 def _joined(parts, sun_az: float | None = None) -> Detections:
@@ -764,7 +626,7 @@ def _gated(shape, params, e, sig, feats) -> np.ndarray:
     under the same light is the opposite, and the verifier is not asked to learn that)."""
     d_min, d_max = params.min_diameter_px, params.max_diameter_px or 0.9 * min(shape)
     return (feats[:, 3] > GATE_ALIGNMENT) & (e[:, 3] >= params.min_axis_ratio * e[:, 2]) \
-        & (2 * e[:, 2] >= 0.8 * d_min) & (2 * e[:, 2] <= 1.2 * d_max) & _in_image(e[:, 0], e[:, 1], shape) \
+        & (2 * e[:, 2] >= 0.8 * d_min) & (2 * e[:, 2] <= 1.2 * d_max) & in_image(e[:, 0], e[:, 1], shape) \
         & np.all(np.isfinite(sig), axis=1)
 
 
@@ -784,314 +646,6 @@ def _verified(img, sun_az, params, e, sig, feats, model=None) -> Detections:
     # Near-concentric rims of similar size are one crater fitted twice (two scales); keep the better.
     keep = _greedy_nms(e[:, :2], e[:, 2], centre_frac=NMS_CENTRE_FRACTION, size_ratio=NMS_SIZE_RATIO)
     return Detections(e[keep], sig[keep], score[keep], float(sun_az))
-
-
-def mirror_symmetry_shift(image, ellipses, sun_azimuth_image_deg: float) -> tuple[np.ndarray, np.ndarray]:
-    """Image shift (px) of each rim's centre, across the sun, onto its interior's axis of mirror symmetry.
-
-    A circular bowl under a distant Sun is shaded symmetrically about the plane through its axis and
-    the Sun; in the rim's own frame (the affine map taking its ellipse to the unit circle) that plane
-    is the line through the centre along the mapped sun direction ``s'``. For trial shifts ``c p'``
-    (``p'`` perpendicular to ``s'``, ``|c| <= MIRROR_MAX_SHIFT`` in steps of ``MIRROR_STEP``) the
-    brightness at ``c p' + x s' + y p'`` is compared with its mirror image ``c p' + x s' - y p'`` over
-    the disk of radius ``MIRROR_REACH``; the mean absolute difference is least on the axis (parabolic
-    refinement between steps). Along the sun the rim arcs fix the centre; across it they are weakest.
-
-    Parameters
-    ----------
-    image : ndarray, shape (H, W), float32
-        The (denoised) image.
-    ellipses : ndarray, shape (N, 5)
-        Rims ``(x, y, a, b, theta)`` (px, rad).
-    sun_azimuth_image_deg : float
-        Image-plane direction towards the Sun, deg from +u towards +v.
-
-    Returns
-    -------
-    shift : ndarray, shape (N, 2)
-        ``(du, dv)`` that moves each centre onto its axis.
-    sigma : ndarray, shape (N,)
-        Standard error of the shift (px): ``MIRROR_SIGMA_FACTOR`` x the distance over which the cost
-        at its minimum doubles; infinite where the minimum lies at the edge of the search.
-
-    References
-    ----------
-    .. [1] Y. Liu, H. Hel-Or, C. Kaplan, L. Van Gool, "Computational symmetry in computer vision and
-           computer graphics", Found. Trends Comput. Graph. Vis. 5(1-2), 2010, sec. 3 (reflection
-           symmetry as the minimum of a mirrored intensity difference).
-    """
-    e = np.asarray(ellipses, dtype=float).reshape(-1, 5)
-    if len(e) == 0:
-        return np.zeros((0, 2)), np.zeros(0)
-    az = math.radians(sun_azimuth_image_deg)
-    L = unit_circle_maps(e)
-    s_z = np.linalg.solve(L, np.broadcast_to([math.cos(az), math.sin(az)], (len(e), 2))[..., None])[..., 0]
-    s_z /= np.linalg.norm(s_z, axis=1, keepdims=True)
-    L_s = np.einsum("nij,nj->ni", L, s_z)
-    L_p = np.einsum("nij,nj->ni", L, np.column_stack([-s_z[:, 1], s_z[:, 0]]))
-    n_shift, n_half = int(round(MIRROR_MAX_SHIFT / MIRROR_STEP)), int(round(MIRROR_REACH / MIRROR_STEP))
-    # Mirror pairs every third step, on rows three steps apart, suffice: the shading is smooth on that scale.
-    along = np.linspace(-MIRROR_REACH, MIRROR_REACH, 2 * n_half + 1)[::3].astype(np.float32)
-    across = (np.arange(-(n_shift + n_half), n_shift + n_half + 1) * MIRROR_STEP).astype(np.float32)
-    origin, L_s, L_p32 = e[:, :2].astype(np.float32), L_s.astype(np.float32), L_p.astype(np.float32)
-    grid = [origin[:, None, None, c] + along[None, :, None] * L_s[:, None, None, c]
-            + across[None, None, :] * L_p32[:, None, None, c] for c in (0, 1)]
-    img = _sample(np.asarray(image, dtype=np.float32), *grid)
-    j = np.arange(1, n_half + 1, 3)
-    disk = (np.hypot(along[:, None], j[None, :] * MIRROR_STEP) <= MIRROR_REACH).astype(np.float32)
-    m = np.arange(-n_shift, n_shift + 1)[:, None] + (n_shift + n_half)
-    diff = img[:, :, m + j]
-    diff -= img[:, :, m - j]
-    cost = np.einsum("nasj,aj->ns", np.abs(diff, out=diff), disk)
-    k = np.argmin(cost, axis=1)
-    kc = np.clip(k, 1, cost.shape[1] - 2)
-    rows = np.arange(len(e))
-    left, centre, right = cost[rows, kc - 1], cost[rows, kc], cost[rows, kc + 1]
-    curvature = left - 2 * centre + right
-    interior = (k == kc) & (curvature > 0)
-    frac = np.where(interior, 0.5 * (left - right) / np.where(interior, curvature, 1.0), 0.0)
-    # Standard error from the cost's width at its minimum, scaled to the errors measured on rendered frames.
-    steps = np.sqrt(np.where(interior, 2.0 * cost[rows, k] / np.where(interior, curvature, 1.0), np.inf))
-    sd = MIRROR_SIGMA_FACTOR * MIRROR_STEP * steps * np.linalg.norm(L_p, axis=1)
-    return ((k - n_shift + frac) * MIRROR_STEP)[:, None] * L_p, sd
-
-
-def _mapped(L: np.ndarray, z: np.ndarray) -> np.ndarray:
-    """``L @ z`` for 2 x 2 maps ``L`` (..., 2, 2) and points ``z`` (..., 2), broadcast: written out, since einsum's
-    loops over axes of length 2 cost more than the products."""
-    return np.stack([L[..., 0, 0] * z[..., 0] + L[..., 0, 1] * z[..., 1],
-                     L[..., 1, 0] * z[..., 0] + L[..., 1, 1] * z[..., 1]], -1)
-
-
-def point_symmetry_shift(image, ellipses, max_shadow: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Image shift (px) of each rim's centre onto the centre about which its interior's shading is point-antisymmetric,
-    with the fraction of the interior in cast shadow and how far the shading departs from that model.
-
-    To first order in the slopes, a surface lit from a distant Sun shades as ``I = I0 + k (grad h . s)`` [1]_. Inside
-    a rotationally symmetric bowl ``grad h`` is odd about the centre ``c``, so every pair of points mirrored through
-    it sums to the same ``I(c + p) + I(c - p) = 2 I0``, whatever the Sun's azimuth. The variance of those sums over the
-    disk (``SYMMETRY_REACH`` of the rim, in the rim's own frame, ``SYMMETRY_GRID`` samples across) is therefore least
-    at the centre; it is searched over shifts in stages (``SYMMETRY_STEPS``, a 5 x 5 grid each) and refined
-    parabolically.
-    The sums move with the centre only where the slope is not linear in the radius (a paraboloid's pairs sum to a
-    constant about any point); a crater's slope rises from its floor and falls to 0 at its rim. This measures the
-    centre along the sun as well as across it, and from the bowl's shading rather than from its rim.
-
-    Cast shadows are not linear shading: the pairs with a pixel darker than ``SYMMETRY_SHADOW`` x the disk's median
-    are left out, and the fraction of such pixels is returned to weigh the estimate by. So is the variance of the
-    pairs' sums at the centre over that of their differences, the shading's even part over its odd part: a median
-    0.03 for the degraded bowls of rendered frames, 0.1-0.2 for the fresh, steep bowls of synthetic ones, whose
-    shading is far from linear. Each rim is sampled on the pyramid level where its semi-major axis is 1-2 x
-    ``SYMMETRY_LEVEL_PX``, smoothed by 1 px there.
-
-    Parameters
-    ----------
-    image : ndarray, shape (H, W), float32
-        The image.
-    ellipses : ndarray, shape (N, 5)
-        Rims ``(x, y, a, b, theta)`` (px, rad).
-    max_shadow : float
-        Rims with more of their disk in shadow are not searched (shift 0, even part inf): the detector does not use
-        them, and the search is most of the cost.
-
-    Returns
-    -------
-    shift : ndarray, shape (N, 2)
-        ``(du, dv)`` that moves each centre onto its point-symmetry centre (0 where too little of the disk is lit).
-    shadow : ndarray, shape (N,)
-        Fraction of each disk's pixels in shadow.
-    even : ndarray, shape (N,)
-        The even part's variance over the odd part's at the centre found (inf where too little of the disk is lit).
-
-    References
-    ----------
-    .. [1] A. P. Pentland, "Linear shape from shading", IJCV 4(2):153-162, 1990 (shading linear in the slopes).
-    """
-    e = np.asarray(ellipses, dtype=float).reshape(-1, 5)
-    shift, shadow, even = np.zeros((len(e), 2)), np.zeros(len(e)), np.zeros(len(e))
-    if len(e) == 0:
-        return shift, shadow, even
-    L = unit_circle_maps(e)
-    levels = np.clip(np.floor(np.log2(np.maximum(e[:, 2], 1.0) / SYMMETRY_LEVEL_PX)), 0, None).astype(int)
-    pyramid = [cv2.GaussianBlur(np.asarray(image, dtype=np.float32), (0, 0), 1.0)]
-    while len(pyramid) <= levels.max() and min(pyramid[-1].shape) >= 16:
-        pyramid.append(cv2.GaussianBlur(cv2.pyrDown(pyramid[-1]), (0, 0), 1.0))
-    levels = np.minimum(levels, len(pyramid) - 1)
-    # Each rim's search is its own: a level's rims are searched in parts at once, as the rim fits are.
-    parts = []
-    for level in np.unique(levels):
-        rows = np.flatnonzero(levels == level)
-        parts += [(level, part) for part in np.array_split(rows, max(1, min(FIT_THREADS, len(rows) // 32)))]
-
-    def search(job):
-        level, rows = job
-        shift[rows], shadow[rows], even[rows] = _point_symmetry_search(pyramid[level], L[rows] / 2.0**level,
-                                                                       e[rows, :2] / 2.0**level, max_shadow)
-        shift[rows] *= 2.0**level
-
-    list(_fit_pool().map(search, parts))
-    return shift, shadow, even
-
-
-def _symmetry_half_disk() -> np.ndarray:
-    """(M, 2) points of :func:`point_symmetry_shift`'s disk in the rim's frame, one of each mirrored pair: the half
-    disk v > 0, and u > 0 on its diameter."""
-    u = np.linspace(-SYMMETRY_REACH, SYMMETRY_REACH, SYMMETRY_GRID)
-    U, V = np.meshgrid(u, u)
-    half = (U**2 + V**2 <= SYMMETRY_REACH**2) & ((V > 0) | ((V == 0) & (U > 0)))
-    return np.stack([U[half], V[half]], -1)
-
-
-_SYMMETRY_HALF_DISK = _symmetry_half_disk()
-# Each stage's 5 x 5 trial shifts, in steps (25, 2): u fastest.
-_SYMMETRY_TRIALS = np.stack(np.meshgrid(np.arange(-2, 3), np.arange(-2, 3)), -1).reshape(-1, 2).astype(float)
-
-
-def _point_symmetry_search(img, Lf, c, max_shadow):
-    """:func:`point_symmetry_shift` for rims of unit-circle maps ``Lf`` (n, 2, 2) and centres ``c`` (n, 2) on the
-    pyramid level ``img``, in its pixels: the shifts (n, 2), the shadowed fractions (n,) and the even parts (n,)."""
-    shift, even = np.zeros((len(c), 2)), np.full(len(c), np.inf)
-    Z, grid = _SYMMETRY_HALF_DISK, _SYMMETRY_TRIALS
-    P = _mapped(Lf[:, None], Z[None])  # (n, M, 2) offsets of the half disk's points (px at this level)
-    disk = _sample(img, c[:, None, 0] + np.concatenate([P[..., 0], -P[..., 0]], 1),
-                   c[:, None, 1] + np.concatenate([P[..., 1], -P[..., 1]], 1))
-    dark = SYMMETRY_SHADOW * np.median(disk, axis=1)
-    shadow = np.mean(disk < dark[:, None], axis=1)
-    rows = np.flatnonzero(shadow <= max_shadow)
-    if len(rows) == 0:
-        return shift, shadow, even
-    Lf, c, P, dark = Lf[rows], c[rows], P[rows], dark[rows]
-    found = np.zeros((len(rows), 2))
-    P32 = P.astype(np.float32)
-    for step in SYMMETRY_STEPS:
-        trial = found[:, None, :] + step * grid[None]  # (n, 25, 2) in the rim's frame
-        centre = (c[:, None, :] + _mapped(Lf[:, None], trial)).astype(np.float32)
-        plus = _sample(img, centre[:, :, None, 0] + P32[:, None, :, 0], centre[:, :, None, 1] + P32[:, None, :, 1])
-        minus = _sample(img, centre[:, :, None, 0] - P32[:, None, :, 0], centre[:, :, None, 1] - P32[:, None, :, 1])
-        lit = ((plus > dark[:, None, None]) & (minus > dark[:, None, None])).astype(np.float32)
-        n_lit = np.maximum(lit.sum(axis=2), 1.0)
-        pair = plus + minus
-        pair *= lit
-        mean = pair.sum(axis=2) / n_lit
-        cost = np.einsum("nkm,nkm->nk", pair, pair) / n_lit - mean * mean
-        cost = np.where(n_lit > 0.25 * len(Z), cost, np.inf)
-        best = np.argmin(cost, axis=1)
-        found = trial[np.arange(len(rows)), best]
-    # Parabolic refinement on the last stage's grid, along each axis through the least cost.
-    C = cost.reshape(len(rows), 5, 5)  # [v, u]
-    iv, iu = np.divmod(best, 5)
-    n = np.arange(len(rows))
-    for axis, i in enumerate((iu, iv)):
-        i1 = np.clip(i, 1, 3)
-        left, mid, right = (C[n, iv, i1 + d] if axis == 0 else C[n, i1 + d, iu] for d in (-1, 0, 1))
-        finite = np.isfinite(left) & np.isfinite(mid) & np.isfinite(right)
-        left, mid, right = (np.where(finite, v, 0.0) for v in (left, mid, right))
-        curvature = left - 2 * mid + right
-        ok = (i == i1) & finite & (curvature > 0)
-        vertex = 0.5 * (left - right) / np.where(ok, curvature, 1.0)
-        found[:, axis] += SYMMETRY_STEPS[-1] * np.where(ok, vertex, 0.0)
-    # How far the shading departs from the model: the even part's variance (the least cost) over the odd part's.
-    odd = (plus - minus)[n, best] * lit[n, best]
-    odd_mean = odd.sum(axis=1) / n_lit[n, best]
-    odd_var = (odd * odd).sum(axis=1) / n_lit[n, best] - odd_mean * odd_mean
-    lit_enough = np.isfinite(cost[n, best])
-    even[rows] = np.where(lit_enough, cost[n, best] / np.maximum(odd_var, 1e-12), np.inf)
-    shift[rows] = np.where(lit_enough[:, None], _mapped(Lf, found), 0.0)
-    return shift, shadow, even
-
-
-class CentreInputs(NamedTuple):
-    """What the learned centre model (``nav.verifier.CentreModel``) reads of each rim (:func:`centre_inputs`)."""
-
-    patches: np.ndarray  # (N, g, g): rows along the sun axis of the rim's frame, columns across; each mean 0, SD 1
-    scalars: np.ndarray  # (N, len(CENTRE_SCALARS))
-    frames: np.ndarray  # (N, 2, 2): the rim frame's axes (columns, image px); an offset t moves a centre by frames @ t
-
-
-def centre_inputs(image, detections: Detections, grid: int = CENTRE_GRID, reach: float = CENTRE_REACH) -> CentreInputs:
-    """The inputs of the learned centre model for each detection: its rim's image patch in the rim's own frame, and
-    a few scalars.
-
-    The frame maps the unit circle onto the rim (as :func:`point_symmetry_shift`'s), turned so that its first axis
-    points along the image's sun direction: a bowl's shading, and the rim fit's errors, are ordered by the sun. The
-    patch samples ``grid`` x ``grid`` points over ``[-reach, reach]^2`` of that frame, bilinearly, on the pyramid
-    level where they lie at least :data:`CENTRE_SPACING_PX` apart, and is standardised. The scalars
-    (:data:`CENTRE_SCALARS`) are the log semi-major axis, the ellipticity ``1 - b/a`` and its orientation to the sun
-    (times the cosine and sine of ``2 (theta - sun)``), the score's logit and the log of the centre sigma over ``a``.
-
-    Parameters
-    ----------
-    image : array_like, shape (H, W)
-        The image the detections were found in.
-    detections : Detections
-        With their ``sun_azimuth_image_deg``.
-    grid, reach : int, float
-        The patch's samples across and extent (rim radii).
-
-    Returns
-    -------
-    CentreInputs
-    """
-    img = _normalise(image)
-    if img is None:
-        raise ValueError("image: expected the image the detections were found in, got an empty or constant one")
-    if len(detections) and detections.sun_azimuth_image_deg is None:
-        raise ValueError("detections: expected their sun_azimuth_image_deg, got None")
-    return _centre_inputs(img, detections, grid, reach)
-
-
-def _centre_inputs(img, det: Detections, grid: int, reach: float) -> CentreInputs:
-    e = det.ellipses
-    n = len(e)
-    if n == 0:
-        return CentreInputs(np.zeros((0, grid, grid)), np.zeros((0, len(CENTRE_SCALARS))), np.zeros((0, 2, 2)))
-    az = math.radians(det.sun_azimuth_image_deg)
-    L = unit_circle_maps(e)
-    # The sun axis in the rim's unit-circle frame, and the axis across it.
-    along = np.linalg.solve(L, np.broadcast_to([math.cos(az), math.sin(az)], (n, 2))[..., None])[..., 0]
-    along /= np.linalg.norm(along, axis=1, keepdims=True)
-    frames = L @ np.stack([along, np.stack([-along[:, 1], along[:, 0]], 1)], -1)
-    g = np.linspace(-reach, reach, grid)
-    U, V = np.meshgrid(g, g, indexing="ij")
-    offsets = frames @ np.stack([U.ravel(), V.ravel()])  # (N, 2, g^2) px
-    spacing = 2 * reach / (grid - 1) * e[:, 2]
-    levels = np.floor(np.log2(np.maximum(spacing / CENTRE_SPACING_PX, 1.0))).astype(int)
-    pyramid = _pyramid(img, int(levels.max()))
-    levels = np.minimum(levels, len(pyramid) - 1)
-    patches = np.empty((n, grid * grid), np.float32)
-    for level in np.unique(levels):
-        rows = levels == level
-        f = 2.0**-level
-        patches[rows] = _sample(pyramid[level], (e[rows, 0, None] + offsets[rows, 0]) * f,
-                                (e[rows, 1, None] + offsets[rows, 1]) * f)
-    patches -= patches.mean(axis=1, keepdims=True)
-    patches /= patches.std(axis=1, keepdims=True) + 1e-6
-    ellipticity = 1.0 - e[:, 3] / e[:, 2]
-    turn = 2.0 * (e[:, 4] - az)
-    score = np.clip(det.score, 1e-6, 1 - 1e-6)
-    scalars = np.column_stack([np.log(e[:, 2]), ellipticity, ellipticity * np.cos(turn), ellipticity * np.sin(turn),
-                               np.log(score / (1 - score)),
-                               np.log(np.maximum(np.hypot(det.sigma[:, 0], det.sigma[:, 1]), 1e-6) / e[:, 2])])
-    return CentreInputs(patches.reshape(n, grid, grid), scalars, frames)
-
-
-def centre_shifts(model: CentreModel, inputs: CentreInputs) -> np.ndarray:
-    """Image shifts (N, 2) px of the centres of rims read as ``inputs``: ``model``'s offsets in each rim's frame,
-    bounded to :data:`CENTRE_MAX_OFFSET` (what the detector applies, and its training scores)."""
-    t = model.offsets(inputs.patches, inputs.scalars)
-    t *= np.minimum(1.0, CENTRE_MAX_OFFSET / np.maximum(np.hypot(t[:, 0], t[:, 1]), 1e-12))[:, None]
-    return np.einsum("nij,nj->ni", inputs.frames, t)
-
-
-def _learned_centres(img, det: Detections, model: CentreModel) -> Detections:
-    """The detections with each centre moved by :func:`centre_shifts`, where the rim is no larger than the model's
-    training rims."""
-    use = np.flatnonzero(det.ellipses[:, 2] <= model.max_axis_px)
-    if len(use) == 0:
-        return det
-    e = det.ellipses.copy()
-    e[use, :2] += centre_shifts(model, _centre_inputs(img, det.subset(use), model.grid, model.reach))
-    return Detections(e, det.sigma, det.score, det.sun_azimuth_image_deg)
 
 
 #: Radii, as fractions of the fitted rim's, of the rim-evidence profile among the verification features.
@@ -1118,7 +672,7 @@ def _evidence_profile(gx, gy, e, phi, su, sun, gnoise) -> np.ndarray:
     q = _rim_profiles(gx, gy, e[:, 0], e[:, 1], phi, radii, sun)
     x = e[:, 0, None, None] + radii * np.cos(phi)[None, :, None]
     y = e[:, 1, None, None] + radii * np.sin(phi)[None, :, None]
-    q[~_in_image(x, y, gx.shape)] = np.nan
+    q[~in_image(x, y, gx.shape)] = np.nan
     # A radius with no point inside the image has no evidence (0).
     sides = [_nan_median(q[:, side].transpose(0, 2, 1)) for side in (su > 0, su < 0)]
     return np.arcsinh(np.nan_to_num(np.concatenate(sides, axis=1) / gnoise))
@@ -1158,7 +712,7 @@ def _fit_candidates(img, sun_az, params, gradients=None):
     """Rim ellipses, their sigmas and verification features (:data:`FEATURE_NAMES`) of every blob
     candidate whose rim could be fitted: arrays (N, 5), (N, 5), (N, len(FEATURE_NAMES)).
 
-    Each candidate's fit depends on it alone, so the candidates are fitted in :data:`FIT_THREADS` parts at
+    Each candidate's fit depends on it alone, so the candidates are fitted in :data:`WORKER_THREADS` parts at
     once (numpy and OpenCV release the interpreter for their array work) and the parts joined in order:
     the same result, sooner.
     """
@@ -1169,22 +723,11 @@ def _fit_candidates(img, sun_az, params, gradients=None):
     rays = _rays(params.n_rays, sun)
     gnoise = _gradient_noise(gx, gy)
     # A part of fewer than 64 candidates is not worth handing to a thread (the sun estimate's 80 stay whole).
-    parts = np.array_split(np.arange(len(cand)), max(1, min(FIT_THREADS, len(cand) // 64)))
+    parts = np.array_split(np.arange(len(cand)), max(1, min(WORKER_THREADS, len(cand) // 64)))
     if len(parts) == 1:
         return _fit_blobs(img, gradients, sun_az, params, cand, rays, gnoise)
-    fits = _fit_pool().map(lambda rows: _fit_blobs(img, gradients, sun_az, params, cand[rows], rays, gnoise), parts)
+    fits = worker_pool().map(lambda rows: _fit_blobs(img, gradients, sun_az, params, cand[rows], rays, gnoise), parts)
     return tuple(np.concatenate(arrays) for arrays in zip(*fits))
-
-
-@lru_cache(maxsize=1)
-def _fit_pool() -> ThreadPoolExecutor:
-    """The threads of the rim fits, the blob and sun-axis scales and the point-symmetry search. Work run on them never
-    submits more to them: with every thread waiting on a part queued behind it, none would finish."""
-    return ThreadPoolExecutor(FIT_THREADS, thread_name_prefix="craternav-detect")
-
-
-# A forked child inherits the pool but not its threads: it would wait on them forever. It makes its own.
-os.register_at_fork(after_in_child=_fit_pool.cache_clear)
 
 
 def _fit_blobs(img, gradients, sun_az, params, cand, rays, gnoise):
@@ -1282,7 +825,7 @@ def _refine_rims(img, gradients, sun_az, params, e, blobs, rays, gnoise):
     tol = np.maximum(1.0, 0.1 * e[:, 2:3])
     hit = (np.abs(res) < tol) & (contrast > 2.0)
     # A rim cut by the image border is not missing beyond it: cover counts the rays whose rim lies inside.
-    inside = _in_image(px, py, img.shape)
+    inside = in_image(px, py, img.shape)
     cov_sun, cov_anti, cov_all = (np.sum(hit & inside & side, axis=1) / np.maximum(np.sum(inside & side, axis=1), 1)
                                   for side in (su > 0, su < 0, np.ones_like(su, bool)))
     n_hit = np.maximum(np.sum(hit, axis=1), 1)
@@ -1390,7 +933,7 @@ def candidate_ellipses(image, sun_azimuth_image_deg: float, params: DetectorPara
     ellipses, sigma : ndarray, shape (N, 5)
     features : ndarray, shape (N, len(FEATURE_NAMES))
     """
-    img = _normalise(image)
+    img = normalised(image)
     params = params or DetectorParams()
     if img is None:
         return np.zeros((0, 5)), np.zeros((0, 5)), np.zeros((0, len(FEATURE_NAMES)))
@@ -1435,7 +978,7 @@ def _detect_edge_drawing(img, sun_az, params) -> Detections:
             continue
         edges = cv2.dilate(ed.getEdgeImage(), np.ones((3, 3), np.uint8)).astype(np.float32)
         rho = ellipse_radius(e, phi[None, :])
-        support = _sample(edges, e[:, 0:1] + rho * np.cos(phi), e[:, 1:2] + rho * np.sin(phi)) > 127
+        support = sample(edges, e[:, 0:1] + rho * np.cos(phi), e[:, 1:2] + rho * np.sin(phi)) > 127
         e = e / np.array([scale, scale, scale, scale, 1.0])
         found.append(np.column_stack([e, support.mean(axis=1)]))
     if not found:
@@ -1500,7 +1043,7 @@ def detect_craters(image, sun_azimuth_image_deg: float | None = None, *, method:
         params = DetectorParams(**overrides)
     elif overrides:
         params = DetectorParams(**{**params.__dict__, **overrides})
-    img, nodata = _prepared(image)
+    img, nodata = prepared(image)
     if img is None:
         return Detections.empty(sun_azimuth_image_deg)
     too_large = _too_large(params, img.shape)
@@ -1642,7 +1185,7 @@ def adapt_verifier(image, centres_xy, diameters, sun_azimuth_image_deg: float | 
         raise ValueError(f"match_fraction: expected a number > 0, got {match_fraction!r}")
     params = params or DetectorParams()
     model = _checked_verifier(verifier)
-    img, nodata = _prepared(image)
+    img, nodata = prepared(image)
     if img is None:
         raise ValueError("image: expected an image with contrast, got an empty, constant or all no-data one")
     too_large = _too_large(params, img.shape)
@@ -1729,7 +1272,7 @@ def wall_rims(image, detections: Detections) -> Detections:
     """
     if len(detections) == 0:
         return detections
-    img, nodata = _prepared(image)
+    img, nodata = prepared(image)
     if img is None:
         raise ValueError("image: expected the image the detections came from, got an empty or constant one")
     sun_az = detections.sun_azimuth_image_deg
@@ -1748,9 +1291,9 @@ def wall_rims(image, detections: Detections) -> Detections:
     reach = rho[None, None, :, None] * r[:, :, None, :]
     x = e[:, 0, None, None, None] + reach * np.cos(phi)[None, :, None, :]
     y = e[:, 1, None, None, None] + reach * np.sin(phi)[None, :, None, :]
-    profile = _sample(cv2.GaussianBlur(img, (0, 0), WALL_SMOOTHING_PX), x, y).mean(axis=3)
+    profile = sample(cv2.GaussianBlur(img, (0, 0), WALL_SMOOTHING_PX), x, y).mean(axis=3)
     slope = np.gradient(profile, axis=2) * side[None, :, None]  # outward rise on the sun side, fall beyond
     wall, _ = peak_offsets(slope, rho)
-    inside = _in_image(x, y, img.shape).all(axis=(2, 3))
+    inside = in_image(x, y, img.shape).all(axis=(2, 3))
     k = np.where(inside.any(axis=1), np.sum(wall * inside, axis=1) / np.maximum(inside.sum(axis=1), 1), 1.0)
     return rescale_rims(detections, k)

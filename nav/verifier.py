@@ -19,7 +19,7 @@ sigmas hold on rendered rims as well as on sharp synthetic ones.
 What a rim's edges cannot tell, a rim's whole image can: a separate model (:class:`CentreModel`, shipped
 as ``nav/detect_centres.npz`` and trained by ``benchmarks/train_centres.py``) regresses the offset that remains
 between each detection's centre and its crater's on the image patch of the rim, sampled in the rim's own frame
-along the sun (``nav.detect.centre_inputs``).
+along the sun (``nav.centres.centre_inputs``).
 
 Real imagery is not rendered imagery: :func:`recalibrated` adapts a model to another kind of image from
 labelled craters (Platt scaling of its logit with a linear correction in the features, and the labels'
@@ -351,7 +351,7 @@ CENTRE_QUADRATIC_WEIGHT = 0.1
 class CentreModel:
     """A ridge regression from a detection's centre inputs to the offset of its crater's centre.
 
-    The inputs (``nav.detect.centre_inputs``) are the rim's image patch, sampled on a ``grid`` x ``grid`` lattice
+    The inputs (``nav.centres.centre_inputs``) are the rim's image patch, sampled on a ``grid`` x ``grid`` lattice
     over ``reach`` of the rim in the rim's own frame with its first axis along the sun, and a few scalars; the
     output is the offset in that frame, in units of the frame's axes (:meth:`offsets`). The terms
     (:func:`centre_design`) are the patch's values, and the second-order terms of the patch's leading principal

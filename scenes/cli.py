@@ -261,7 +261,7 @@ def _read_images(paths: list[Path]):
     their results (the command then exits 1); one image's error stops the command."""
     from tqdm import tqdm
 
-    from craternav.nav.detect import read_image
+    from craternav.nav.imageio import read_image
 
     for path in paths:
         try:
@@ -346,7 +346,8 @@ def _outputs(images: list[Path], out: str, suffix: str) -> list[Path]:
 
 
 def _cmd_adapt(args) -> int:
-    from craternav.nav.detect import DetectorParams, adapt_verifier, read_image
+    from craternav.nav.detect import DetectorParams, adapt_verifier
+    from craternav.nav.imageio import read_image
     from craternav.nav.detections import read_labels_csv
     from craternav.nav.verifier import save_verifier
 

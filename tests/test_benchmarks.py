@@ -113,7 +113,7 @@ def test_centre_training_is_mirror_symmetric_and_scores_the_scored_rims():
     of its offset for a mirrored rim; its score counts the rims of 20 px and more, moved where the model applies."""
     from train_centres import Samples, fitted, rms_px, up_to
 
-    from craternav.nav.detect import CENTRE_SCALARS_MIRRORED
+    from craternav.nav.centres import CENTRE_SCALARS_MIRRORED
 
     rng = np.random.default_rng(2)
     n = 1200  # the model's 958 terms need more samples than that (each also mirrored)

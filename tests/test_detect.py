@@ -8,14 +8,13 @@ import numpy as np
 import pytest
 from scipy.optimize import linear_sum_assignment
 
+from craternav.nav.centres import mirror_symmetry_shift, point_symmetry_shift
 from craternav.nav.detect import (
     adapt_verifier,
     DetectorParams,
     detect_craters,
     estimate_sun_azimuth_image_deg,
     image_sun_azimuth_deg,
-    mirror_symmetry_shift,
-    point_symmetry_shift,
     rescale_rims,
     rim_scale_from_labels,
     wall_rims,
@@ -404,13 +403,6 @@ def test_detections_csv_with_an_impossible_rim_names_the_file(tmp_path):
         read_detections_csv(p)
 
 
-def test_read_image_is_exported_where_the_cli_imports_it():
-    import craternav.nav.detect as detect
-    import craternav.nav.imageio as imageio
-
-    assert detect.read_image is imageio.read_image
-
-
 # ------------------------------------------------------------------------------- learned verifier
 
 
@@ -622,7 +614,7 @@ def test_nan_median_is_numpys_without_its_warning():
 def test_point_symmetry_blend_weighs_by_the_fits_sigma_and_leaves_a_shadowed_bowl():
     """Inverse variance: a loose fit (sigma 1 px) moves nearly onto the bowl's centre, a tight one (0.02 px) barely;
     the rest of each rim stays. A bowl half in shadow keeps its fitted centre."""
-    from craternav.nav.detect import _point_symmetric
+    from craternav.nav.centres import point_symmetry_blend
 
     truth = np.array([100.0, 96.0, 30.0, 30.0, 0.0])
     moved = truth + [4.0, -3.0, 0.0, 0.0, 0.0]
@@ -630,7 +622,7 @@ def test_point_symmetry_blend_weighs_by_the_fits_sigma_and_leaves_a_shadowed_bow
     off = np.hypot(*(moved[:2] - truth[:2]))
     for sigma, most in ((1.0, 0.15), (0.02, None)):
         det = Detections(moved[None], np.full((1, 5), sigma), np.ones(1), 30.0)
-        out = _point_symmetric(img, det)
+        out = point_symmetry_blend(img, det)
         left = np.hypot(*(out.ellipses[0, :2] - truth[:2]))
         if most is not None:
             assert left < most * off
@@ -644,7 +636,7 @@ def test_point_symmetry_blend_weighs_by_the_fits_sigma_and_leaves_a_shadowed_bow
     shift, shadow, even = point_symmetry_shift(shadowed, np.stack([moved, moved]), max_shadow=0.2)
     assert np.all(shift == 0) and np.all(np.isinf(even)) and np.all(shadow > 0.25)
     det = Detections(moved[None], np.ones((1, 5)), np.ones(1), 30.0)
-    np.testing.assert_array_equal(_point_symmetric(shadowed, det).ellipses, det.ellipses)
+    np.testing.assert_array_equal(point_symmetry_blend(shadowed, det).ellipses, det.ellipses)
     with pytest.raises(ValueError, match="point_symmetry"):
         DetectorParams(point_symmetry=1)
 
@@ -654,7 +646,7 @@ def test_centre_inputs_turn_with_the_image_and_its_sun():
     the same patches and scalars, and each frame's first axis points along the sun."""
     from scipy.ndimage import gaussian_filter
 
-    from craternav.nav.detect import centre_inputs
+    from craternav.nav.centres import centre_inputs
 
     # Odd sides: the turned image's pyramid keeps the same pixels (pyrDown keeps the even ones).
     img = gaussian_filter(np.random.default_rng(5).random((121, 161)), 2.0)
@@ -711,7 +703,7 @@ def test_learned_centres_move_centres_only_and_only_within_the_models_sizes(fram
     """The detector moves each centre, last, by the model's offset in the rim's frame (bounded to
     CENTRE_MAX_OFFSET), where the rim is no larger than the model's training rims; nothing else changes."""
     import craternav.nav.detect as detect
-    from craternav.nav.detect import CENTRE_MAX_OFFSET, centre_inputs
+    from craternav.nav.centres import CENTRE_MAX_OFFSET, centre_inputs
     from craternav.nav.verifier import CentreModel, _centre_terms
 
     fr = frames[0]
@@ -1042,7 +1034,7 @@ def test_labels_csv_reads_and_names_bad_values(tmp_path):
 
 
 def test_candidates_fitted_in_parts_are_fitted_as_in_one(frames, monkeypatch):
-    """The rim fits run in parts on threads (``FIT_THREADS``); each candidate's fit is its own, so any split
+    """The rim fits run in parts on threads (``WORKER_THREADS``); each candidate's fit is its own, so any split
     gives the same candidates, in the same order."""
     import craternav.nav.detect as detect
 
@@ -1051,7 +1043,7 @@ def test_candidates_fitted_in_parts_are_fitted_as_in_one(frames, monkeypatch):
     monkeypatch.setattr(detect, "_fit_blobs", lambda *args: calls.append(len(args[4])) or fit_blobs(*args))
     fits = {}
     for threads in (1, 2):
-        monkeypatch.setattr(detect, "FIT_THREADS", threads)
+        monkeypatch.setattr(detect, "WORKER_THREADS", threads)
         calls.clear()
         fits[threads] = detect.candidate_ellipses(fr.image, fr.sun_azimuth_image_deg)
         assert len(calls) == threads and min(calls) > 0
@@ -1150,10 +1142,11 @@ def test_read_image_converts_colour_with_the_bt601_weights_of_bgr_files(tmp_path
 def test_pixel_helpers_read_shapes_as_rows_then_columns():
     """Images are (rows, columns) = (height, width): on a wide image, a point at u = 300 lies inside it, and the
     no-data clearance is read at its own column."""
-    from craternav.nav.detect import _clear_of_nodata, _in_image
+    from craternav.nav.detect import _clear_of_nodata
+    from craternav.nav.raster import in_image
 
     shape = (100, 400)
-    inside = _in_image(np.array([300.0, 10.0, 300.0]), np.array([50.0, 99.0, 100.0]), shape)
+    inside = in_image(np.array([300.0, 10.0, 300.0]), np.array([50.0, 99.0, 100.0]), shape)
     assert inside.tolist() == [True, True, False]
     nodata = np.zeros(shape, bool)
     nodata[:, 290:295] = True
