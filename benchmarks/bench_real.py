@@ -20,14 +20,14 @@ detector with budgets from 300 to a frame's density for this tile's area (``Dete
 
 The detector's rims here come out larger than the hand labels: it reports rim crests, the labels follow the
 steepest shading of the inner walls (docs/detection_status.md). A line scores the detections moved to their walls
-(``nav.detect.wall_rims``, which uses no label), also searched from 12 px (the walls of a 16 px crest lie at about
+(``nav.adapt.wall_rims``, which uses no label), also searched from 12 px (the walls of a 16 px crest lie at about
 13 px, and the score counts labels from 10 px), and another calibrates the size on labels, two-fold: the factor
-(``nav.detect.rim_scale_from_labels``) is measured on one half of the tile (x below or above its middle) and
+(``nav.adapt.rim_scale_from_labels``) is measured on one half of the tile (x below or above its middle) and
 applied (``rescale_rims``) to the detections of the other half, which are scored against that half's labels;
 the two halves' counts are pooled. No label is used to score the detections it calibrated.
 
 The verifier learned from rendered frames, and separates real craters from clutter less well. The last line
-adapts it to the imagery, two-fold in the same way (``nav.detect.adapt_verifier`` on one half, which also
+adapts it to the imagery, two-fold in the same way (``nav.adapt.adapt_verifier`` on one half, which also
 measures the rim scale; the other half scored), and searches down to 12 px (:data:`ADAPTED`): what a user with
 one labelled image of a new kind of imagery gets. CNN detectors learn from such labels too.
 
@@ -50,8 +50,8 @@ from pathlib import Path
 
 import numpy as np
 
-from craternav.nav.detect import (DetectorParams, adapt_verifier, detect_craters, frame_density_budget,
-                                  rescale_rims, rim_scale_from_labels, wall_rims)
+from craternav.nav.adapt import adapt_verifier, rescale_rims, rim_scale_from_labels, wall_rims
+from craternav.nav.detect import DetectorParams, detect_craters, frame_density_budget
 from craternav.nav.imageio import read_image
 from bench_detect import BENCH_OUT, PR_MIN_SCORES, write_pr_figure
 

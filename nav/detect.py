@@ -85,7 +85,7 @@ from .ellipse_fit import (canonical, conics_to_ellipses, ellipse_radius, fit_con
                           peak_offsets, radial_residuals)
 from .raster import WORKER_THREADS, in_image, normalised, prepared, pyramid, sample, worker_pool
 from .types import wrap_angle
-from .verifier import Verifier, default_centre_model, default_verifier, load_verifier, recalibrated
+from .verifier import Verifier, default_centre_model, default_verifier, load_verifier
 
 __all__ = [
     "Detections",
@@ -96,10 +96,8 @@ __all__ = [
     "candidate_ellipses",
     "crater_probability",
     "corrected_rims",
-    "rim_scale_from_labels",
-    "adapt_verifier",
-    "rescale_rims",
-    "wall_rims",
+    "gated_candidates",
+    "checked_verifier",
     "frame_density_budget",
     "FEATURE_NAMES",
     "METHODS",
@@ -149,12 +147,6 @@ MAX_SUN_SHIFT = 0.2
 #: rim fits and features read the fill as flat ground. A reach of 1.5 or 1.9 keeps the precision of the rest
 #: (0.919, 0.917 against 0.918; the full frames' detections in the same region: 0.920) and drops more craters.
 NODATA_REACH = 1.0
-#: wall_rims: the walls are searched for between these fractions of the rim's radius along the sun (on the
-#: default frames' true rims they lie at a median 0.83 of the crest, 0.72-0.94 for the middle 80 %), in
-#: profiles averaged over rays WALL_BAND either side of the sun's line and smoothed by WALL_SMOOTHING_PX.
-WALL_SEARCH = (0.5, 1.2)
-WALL_BAND = 0.25  # rad
-WALL_SMOOTHING_PX = 1.0
 
 
 @dataclass(frozen=True)
@@ -581,7 +573,6 @@ def _detect_illumination(img, sun_az, params, model=None, nodata=None) -> Detect
     return learned_centres(img, det, default_centre_model()) if params.learned_centres else det
 
 
-
 def _joined(parts, sun_az: float | None = None) -> Detections:
     """The detections of several passes as one."""
     if not parts:
@@ -630,22 +621,26 @@ def _gated(shape, params, e, sig, feats) -> np.ndarray:
         & np.all(np.isfinite(sig), axis=1)
 
 
+def _scored(shape, sun_az, params, e, sig, feats, model: Verifier) -> tuple[Detections, np.ndarray]:
+    """The fitted candidates that pass the hard gates (:func:`_gated`), corrected (:func:`_corrected`) and scored
+    by ``model``, and their features."""
+    pred = model.predict(feats)
+    e, sig = _corrected(e, sig, pred, sun_az, model)
+    gate = _gated(shape, params, e, sig, feats)
+    return Detections(e[gate], sig[gate], pred.probability[gate], float(sun_az)), feats[gate]
+
+
 def _verified(img, sun_az, params, e, sig, feats, model=None) -> Detections:
     """The detections among fitted candidates: verified (by ``model``, else the shipped verifier),
     corrected, gated and without duplicates."""
     if len(e) == 0:
         return Detections.empty(sun_az)
-    model = _checked_verifier(model)
-    pred = model.predict(feats)
-    score = pred.probability
-    e, sig = _corrected(e, sig, pred, sun_az, model)
-    accept = (score >= params.min_score) & _gated(img.shape, params, e, sig, feats)
-    e, sig, score = e[accept], sig[accept], score[accept]
-    order = np.argsort(-score)
-    e, sig, score = e[order], sig[order], score[order]
+    det, _ = _scored(img.shape, sun_az, params, e, sig, feats, checked_verifier(model))
+    det = det.subset(det.score >= params.min_score)
+    det = det.subset(np.argsort(-det.score))
     # Near-concentric rims of similar size are one crater fitted twice (two scales); keep the better.
-    keep = _greedy_nms(e[:, :2], e[:, 2], centre_frac=NMS_CENTRE_FRACTION, size_ratio=NMS_SIZE_RATIO)
-    return Detections(e[keep], sig[keep], score[keep], float(sun_az))
+    return det.subset(_greedy_nms(det.ellipses[:, :2], det.ellipses[:, 2], centre_frac=NMS_CENTRE_FRACTION,
+                                  size_ratio=NMS_SIZE_RATIO))
 
 
 #: Radii, as fractions of the fitted rim's, of the rim-evidence profile among the verification features.
@@ -862,7 +857,7 @@ def _refine_rims(img, gradients, sun_az, params, e, blobs, rays, gnoise):
     return e[seeded], sig[seeded], feats[seeded]
 
 
-def _checked_verifier(model=None) -> Verifier:
+def checked_verifier(model=None) -> Verifier:
     """``model`` (a Verifier, or the path of one saved by ``nav.verifier.save_verifier``), else the
     shipped one, checked to be a model of :data:`FEATURE_NAMES`."""
     if model is None:
@@ -882,7 +877,7 @@ def _checked_verifier(model=None) -> Verifier:
 def crater_probability(features: np.ndarray, model=None) -> np.ndarray:
     """Verifier probability that each fitted candidate (rows of :data:`FEATURE_NAMES` features) is a
     crater rim, from ``model`` or the shipped one (``nav.verifier``, trained by ``benchmarks/train_detect.py``)."""
-    return _checked_verifier(model).probability(features)
+    return checked_verifier(model).probability(features)
 
 
 def corrected_rims(e: np.ndarray, sig: np.ndarray, features: np.ndarray, sun_azimuth_image_deg: float,
@@ -895,9 +890,9 @@ def corrected_rims(e: np.ndarray, sig: np.ndarray, features: np.ndarray, sun_azi
     ``MAX_SUN_SHIFT`` x the fitted semi-major axis): the lit and the shadowed arc lie inside the crest
     by different amounts. The size regression's residual spread is added in quadrature to the axes'
     sigmas. Where the learned centre error variance exceeds the fit's, every sigma grows by the same
-    factor. An adapted model's ``rim_scale`` (:func:`adapt_verifier`) multiplies the axes last.
+    factor. An adapted model's ``rim_scale`` (``nav.adapt.adapt_verifier``) multiplies the axes last.
     """
-    model = _checked_verifier(model)
+    model = checked_verifier(model)
     return _corrected(e, sig, model.predict(features), sun_azimuth_image_deg, model)
 
 
@@ -938,6 +933,58 @@ def candidate_ellipses(image, sun_azimuth_image_deg: float, params: DetectorPara
     if img is None:
         return np.zeros((0, 5)), np.zeros((0, 5)), np.zeros((0, len(FEATURE_NAMES)))
     return _fit_candidates(img, float(sun_azimuth_image_deg), params)
+
+
+def gated_candidates(image, sun_azimuth_image_deg: float | None = None, *, params: DetectorParams | None = None,
+                     verifier=None) -> tuple[Detections, np.ndarray]:
+    """Every rim candidate that passes the detector's hard gates, corrected and scored by the verifier, with its
+    verification features: what :func:`detect_craters` keeps before ``min_score`` and the suppression of
+    duplicates, from every pass, clear of no-data as its detections are.
+
+    For adapting the verifier to other imagery (``nav.adapt.adapt_verifier`` labels these candidates and refits
+    the verifier to them).
+
+    Parameters
+    ----------
+    image : array_like, shape (H, W)
+    sun_azimuth_image_deg : float or None
+        As in :func:`detect_craters` (None: estimated).
+    params : DetectorParams, optional
+    verifier : Verifier or path, optional
+        As in :func:`detect_craters`.
+
+    Returns
+    -------
+    candidates : Detections
+    features : ndarray, shape (N, len(FEATURE_NAMES))
+
+    Raises
+    ------
+    ValueError
+        An image without contrast, parameters under which no rim fits it, or no crater shading to estimate the sun
+        azimuth from.
+    """
+    params = params or DetectorParams()
+    model = checked_verifier(verifier)
+    img, nodata = prepared(image)
+    if img is None:
+        raise ValueError("image: expected an image with contrast, got an empty, constant or all no-data one")
+    too_large = _too_large(params, img.shape)
+    if too_large:
+        raise ValueError(f"params: {too_large}")
+    sun_az = _checked_azimuth(sun_azimuth_image_deg)
+    sun_az = _estimate_sun(img, params, model, nodata) if sun_az is None else sun_az
+    if sun_az is None:
+        raise ValueError("image: no crater shading to estimate the sun azimuth from; give sun_azimuth_image_deg")
+    parts, feats = [], []
+    for f, im, p in _passes(img, params):
+        det, x = _scored(im.shape, sun_az, p, *_fit_candidates(im, sun_az, p), model)
+        det = _enlarged(det, f)
+        clear = _clear_of_nodata(det.ellipses, nodata)
+        parts.append(det.subset(clear))
+        feats.append(x[clear])
+    features = np.concatenate(feats) if feats else np.zeros((0, len(FEATURE_NAMES)))
+    return _joined(parts, float(sun_az)), features
 
 
 # --------------------------------------------------------------------------- Edge Drawing baseline
@@ -1015,7 +1062,7 @@ def detect_craters(image, sun_azimuth_image_deg: float | None = None, *, method:
     params : DetectorParams, optional
     verifier : Verifier or path, optional
         The illumination detector's learned stage: the shipped model (trained on rendered frames) when
-        None; one adapted to other imagery by :func:`adapt_verifier`, or the ``.npz`` it was saved to.
+        None; one adapted to other imagery by ``nav.adapt.adapt_verifier``, or the ``.npz`` it was saved to.
     **overrides
         Fields of :class:`DetectorParams` (e.g. ``min_diameter_px=20``), applied over ``params``.
 
@@ -1060,7 +1107,7 @@ def detect_craters(image, sun_azimuth_image_deg: float | None = None, *, method:
                       f"is the whole image's, and {DetectorParams.max_candidates} suit a 1024 x 1024 frame; about "
                       f"{density} keep a frame's density (more time, and the verifier's doubtful candidates with "
                       f"it), or detect in tiles", RuntimeWarning, stacklevel=2)
-    det = _detect_illumination(img, sun_azimuth_image_deg, params, _checked_verifier(verifier), nodata)
+    det = _detect_illumination(img, sun_azimuth_image_deg, params, checked_verifier(verifier), nodata)
     return det.subset(_clear_of_nodata(det.ellipses, nodata))
 
 
@@ -1086,214 +1133,3 @@ def _checked_azimuth(sun_azimuth_image_deg) -> float | None:
         raise ValueError(f"sun_azimuth_image_deg: expected a finite angle in degrees or None, "
                          f"got {sun_azimuth_image_deg!r}")
     return value
-
-
-# --------------------------------------------------------------------------- adaptation to other imagery
-
-
-def rim_scale_from_labels(detections: Detections, centres_xy, diameters, max_offset: float = 0.3) -> float:
-    """Median ratio of labelled to detected rim diameter, over labels with a detection centred on them.
-
-    The rim-size model is learned from the project's rendered frames; imagery of another kind, or labels
-    drawn to another convention, can see rims systematically larger or smaller. This measures the factor
-    from labelled craters, for :func:`rescale_rims` (on PyCDA's hand-labelled Mars tile: 0.82, measured on
-    one half of the tile and applied to the other by benchmarks/bench_real.py).
-
-    Parameters
-    ----------
-    detections : Detections
-    centres_xy : array_like, shape (M, 2)
-        Labelled crater centres (px).
-    diameters : array_like, shape (M,)
-        Labelled diameters (px).
-    max_offset : float
-        A label counts when the nearest detection's centre is within ``max_offset`` x its diameter.
-
-    Returns
-    -------
-    float
-        The factor; NaN when no label has a detection centred on it.
-    """
-    c = np.asarray(centres_xy, dtype=float).reshape(-1, 2)
-    d = np.asarray(diameters, dtype=float).reshape(-1)
-    if len(c) != len(d) or not (np.all(np.isfinite(c)) and np.all(np.isfinite(d)) and np.all(d > 0)):
-        raise ValueError(f"centres_xy, diameters: expected (M, 2) and (M,) finite values with diameters > 0, "
-                         f"got shapes {c.shape} and {d.shape}")
-    if len(detections) == 0 or len(d) == 0:
-        return float("nan")
-    e = detections.ellipses
-    dist, j = cKDTree(e[:, :2]).query(c)
-    near = dist <= max_offset * d
-    if not near.any():
-        return float("nan")
-    return float(np.median(d[near] / (e[j[near], 2] + e[j[near], 3])))
-
-
-def adapt_verifier(image, centres_xy, diameters, sun_azimuth_image_deg: float | None = None, *,
-                   params: DetectorParams | None = None, verifier=None, l2: float = 10.0,
-                   match_fraction: float = 0.4) -> Verifier:
-    """The detector's verifier adapted to a kind of imagery from one image whose craters are labelled.
-
-    The shipped verifier learned from rendered frames; real imagery shades, blurs and degrades craters
-    otherwise, and labels may draw rims to another convention. Every rim candidate of the image that
-    passes the hard gates is labelled a crater when its ``(x, y, D)``, after the labels' rim scale
-    (:func:`rim_scale_from_labels`, over the candidates the model accepts), lies within
-    ``match_fraction`` x ``D'`` of a label's ``(x', y', D')`` (PyCDA's matching rule), and
-    ``nav.verifier.recalibrated`` refits the model's probability to those labels.
-
-    Label every crater of the size range in the image: an unlabelled crater teaches the model that
-    craters like it are not ones. Score the adapted model on other images, or another part of the
-    image (benchmarks/bench_real.py adapts on one half of a tile and scores the other).
-
-    Parameters
-    ----------
-    image : array_like, shape (H, W)
-    centres_xy : array_like, shape (M, 2)
-        Labelled crater centres (px).
-    diameters : array_like, shape (M,)
-        Labelled diameters (px).
-    sun_azimuth_image_deg : float or None
-        As in :func:`detect_craters` (None: estimated).
-    params : DetectorParams, optional
-        The parameters the model will detect with (the candidates come from them).
-    verifier : Verifier or path, optional
-        The model to adapt; the shipped one when None.
-    l2 : float
-        Ridge penalty of the features' linear correction (``nav.verifier.recalibrated``).
-    match_fraction : float
-        The matching rule's distance, as a fraction of the label's diameter.
-
-    Returns
-    -------
-    Verifier
-        For :func:`detect_craters`' ``verifier`` (save it with ``nav.verifier.save_verifier``). Its
-        probability is calibrated on these labels: ``min_score`` 0.5 is the even-odds threshold.
-
-    Raises
-    ------
-    ValueError
-        Bad labels; an image without shading to estimate the sun from; no label with a candidate the model
-        accepts centred on it, or no candidate that is (or is not) a labelled crater.
-    """
-    c = np.asarray(centres_xy, dtype=float).reshape(-1, 2)
-    d = np.asarray(diameters, dtype=float).reshape(-1)
-    if len(d) == 0 or len(c) != len(d) or not (np.all(np.isfinite(c)) and np.all(np.isfinite(d))
-                                               and np.all(d > 0)):
-        raise ValueError(f"centres_xy, diameters: expected (M, 2) and (M,) finite values with M >= 1 and "
-                         f"diameters > 0, got shapes {c.shape} and {d.shape}")
-    if not (math.isfinite(match_fraction) and match_fraction > 0):
-        raise ValueError(f"match_fraction: expected a number > 0, got {match_fraction!r}")
-    params = params or DetectorParams()
-    model = _checked_verifier(verifier)
-    img, nodata = prepared(image)
-    if img is None:
-        raise ValueError("image: expected an image with contrast, got an empty, constant or all no-data one")
-    too_large = _too_large(params, img.shape)
-    if too_large:
-        raise ValueError(f"params: {too_large}")
-    sun_az = _checked_azimuth(sun_azimuth_image_deg)
-    sun_az = _estimate_sun(img, params, model, nodata) if sun_az is None else sun_az
-    if sun_az is None:
-        raise ValueError("image: no crater shading to estimate the sun azimuth from; give sun_azimuth_image_deg")
-    parts, feats = [], []
-    for f, im, p in _passes(img, params):
-        e, sig, x = _fit_candidates(im, sun_az, p)
-        pred = model.predict(x)
-        e, sig = _corrected(e, sig, pred, sun_az, model)
-        gate = _gated(im.shape, p, e, sig, x)
-        det = _enlarged(Detections(e[gate], sig[gate], pred.probability[gate]), f)
-        clear = _clear_of_nodata(det.ellipses, nodata)
-        parts.append(det.subset(clear))
-        feats.append(x[gate][clear])
-    det = _joined(parts)
-    feats = np.concatenate(feats) if feats else np.zeros((0, len(FEATURE_NAMES)))
-    e = det.ellipses
-    scale = rim_scale_from_labels(det.subset(det.score >= params.min_score), c, d)
-    if not math.isfinite(scale):
-        raise ValueError("centres_xy: no labelled crater has a detection centred on it (do the labels "
-                         "use this image's pixel coordinates?)")
-    found = np.column_stack([e[:, :2], scale * (e[:, 2] + e[:, 3])])
-    labels = np.zeros(len(e))
-    for lo in range(0, len(d), 256):  # a bounded (candidates x labels) block at a time
-        dist = np.linalg.norm(found[None, :, :] - np.column_stack([c, d])[lo:lo + 256, None, :], axis=2)
-        labels = np.maximum(labels, np.any(dist <= match_fraction * d[lo:lo + 256, None], axis=0))
-    if labels.all() or not labels.any():
-        raise ValueError(f"centres_xy, diameters: expected labels that match some candidates but not all, "
-                         f"got {int(labels.sum())} of {len(labels)} matched")
-    return recalibrated(model, feats, labels, l2=l2, rim_scale=scale)
-
-
-def rescale_rims(detections: Detections, scale) -> Detections:
-    """The detections with both semi-axes, and their uncertainties, multiplied by ``scale`` (centres kept): one
-    factor for every rim, or an array of one per rim."""
-    if isinstance(scale, (int, float, np.floating)):
-        k = np.full(len(detections), float(scale))
-    elif isinstance(scale, np.ndarray) and scale.shape == (len(detections),):
-        k = scale.astype(float)
-    else:
-        raise ValueError(f"scale: expected a finite number > 0 or one per rim, got {scale!r}")
-    if not np.all(np.isfinite(k) & (k > 0)):
-        raise ValueError(f"scale: expected finite factors > 0, got {scale!r}")
-    e, sig = detections.ellipses.copy(), detections.sigma.copy()
-    e[:, 2:4] *= k[:, None]
-    sig[:, 2:4] *= k[:, None]
-    return Detections(e, sig, detections.score, detections.sun_azimuth_image_deg)
-
-
-def wall_rims(image, detections: Detections) -> Detections:
-    """The detections with each rim scaled to its crater's steepest shading edges along the sun.
-
-    The detector reports rim crests, the convention of craternav's catalogues. Craters labelled by eye are often
-    drawn at the inner walls instead, where the shading changes fastest: on PyCDA's Mars tile the steepest edges
-    lie at 1.05 and 0.975 of the labels' radii, while the default frames' true rims keep theirs at a median 0.83
-    of the crest, the more degraded the further in (docs/detection_status.md). Through each centre along the
-    image's sun direction, the brightness (averaged over rays :data:`WALL_BAND` either side of it, smoothed by
-    :data:`WALL_SMOOTHING_PX`) rises most steeply on the sun side, from the dark near wall out, and falls most
-    steeply on the far side, off the lit wall. Both semi-axes and their uncertainties are scaled by the mean
-    of the two distances over the rim's radius along that line, each searched within :data:`WALL_SEARCH` of
-    it. A side whose profile leaves the image is not used; a rim with neither side inside is kept as it was.
-
-    Parameters
-    ----------
-    image : array_like, shape (H, W)
-        The image the detections came from.
-    detections : Detections
-        Measured under their sun azimuth (:func:`detect_craters` sets it, estimated or given); without one (the
-        Edge Drawing baseline's), under the image's own (:func:`estimate_sun_azimuth_image_deg`).
-
-    Returns
-    -------
-    Detections
-
-    Raises
-    ------
-    ValueError
-        An empty or constant image; no sun azimuth with the detections nor shading in the image to estimate it.
-    """
-    if len(detections) == 0:
-        return detections
-    img, nodata = prepared(image)
-    if img is None:
-        raise ValueError("image: expected the image the detections came from, got an empty or constant one")
-    sun_az = detections.sun_azimuth_image_deg
-    if sun_az is None:
-        sun_az = _estimate_sun(img, DetectorParams(), nodata=nodata)
-        if sun_az is None:
-            raise ValueError("detections: expected the sun azimuth they were detected under, got None, and the "
-                             "image has no crater shading to estimate it from")
-    e = detections.ellipses
-    rho = np.linspace(*WALL_SEARCH, int(round((WALL_SEARCH[1] - WALL_SEARCH[0]) * 40)) + 1)
-    side = np.array([1.0, -1.0])
-    # Rays from the centre fanning WALL_BAND rad about the sun's line: a round edge lies at one rho on them all.
-    phi = (math.radians(sun_az) + np.array([0.0, math.pi])[:, None]
-           + np.linspace(-WALL_BAND, WALL_BAND, 7)[None, :])
-    r = ellipse_radius(e, phi.reshape(1, -1)).reshape(len(e), *phi.shape)  # the rim's radius along each ray
-    reach = rho[None, None, :, None] * r[:, :, None, :]
-    x = e[:, 0, None, None, None] + reach * np.cos(phi)[None, :, None, :]
-    y = e[:, 1, None, None, None] + reach * np.sin(phi)[None, :, None, :]
-    profile = sample(cv2.GaussianBlur(img, (0, 0), WALL_SMOOTHING_PX), x, y).mean(axis=3)
-    slope = np.gradient(profile, axis=2) * side[None, :, None]  # outward rise on the sun side, fall beyond
-    wall, _ = peak_offsets(slope, rho)
-    inside = in_image(x, y, img.shape).all(axis=(2, 3))
-    k = np.where(inside.any(axis=1), np.sum(wall * inside, axis=1) / np.maximum(inside.sum(axis=1), 1), 1.0)
-    return rescale_rims(detections, k)

@@ -103,7 +103,7 @@ def read_detections_csv(path) -> Detections:
 
 
 def read_labels_csv(path) -> tuple[np.ndarray, np.ndarray]:
-    """Read labelled craters (for ``nav.detect.adapt_verifier``): a CSV with columns ``x``, ``y`` (centre, px) and
+    """Read labelled craters (for ``nav.adapt.adapt_verifier``): a CSV with columns ``x``, ``y`` (centre, px) and
     ``diameter`` (px); other columns are ignored.
 
     Returns

@@ -23,7 +23,7 @@ along the sun (``nav.centres.centre_inputs``).
 
 Real imagery is not rendered imagery: :func:`recalibrated` adapts a model to another kind of image from
 labelled craters (Platt scaling of its logit with a linear correction in the features, and the labels'
-rim scale), which ``nav.detect.adapt_verifier`` prepares from a labelled image.
+rim scale), which ``nav.adapt.adapt_verifier`` prepares from a labelled image.
 
 References
 ----------

@@ -276,7 +276,7 @@ def _read_images(paths: list[Path]):
 def _cmd_detect(args) -> int:
     from tqdm import tqdm
 
-    from craternav.nav.detect import rescale_rims, wall_rims
+    from craternav.nav.adapt import rescale_rims, wall_rims
     from craternav.nav.detections import write_detections_csv
     from craternav.nav.imageio import check_image_file
 
@@ -346,7 +346,8 @@ def _outputs(images: list[Path], out: str, suffix: str) -> list[Path]:
 
 
 def _cmd_adapt(args) -> int:
-    from craternav.nav.detect import DetectorParams, adapt_verifier
+    from craternav.nav.adapt import adapt_verifier
+    from craternav.nav.detect import DetectorParams
     from craternav.nav.imageio import read_image
     from craternav.nav.detections import read_labels_csv
     from craternav.nav.verifier import save_verifier
@@ -632,13 +633,13 @@ def _parser() -> argparse.ArgumentParser:
                      help="the illumination detector (default) or the seed paper's Edge Drawing baseline")
     det.add_argument("--rims", choices=["crest", "wall"], default="crest",
                      help="report each rim at its crest (default; craternav's catalogues) or at its inner walls' "
-                          "steepest shading, where craters labelled by eye are often drawn (nav.detect.wall_rims)")
+                          "steepest shading, where craters labelled by eye are often drawn (nav.adapt.wall_rims)")
     det.add_argument("--rim-scale", type=_number(float, lambda v: 0.1 <= v <= 10, "a factor in [0.1, 10]"),
                      default=1.0, metavar="FACTOR",
                      help="multiply the rims' semi-axes by this, after --rims (a size calibration from labelled "
-                          "craters: nav.detect.rim_scale_from_labels)")
+                          "craters: nav.adapt.rim_scale_from_labels)")
     det.add_argument("--verifier", type=_input_file, metavar="MODEL.npz",
-                     help="a verifier adapted to this kind of imagery (nav.detect.adapt_verifier) instead of the "
+                     help="a verifier adapted to this kind of imagery (nav.adapt.adapt_verifier) instead of the "
                           "shipped one")
     det.set_defaults(fn=_cmd_detect)
 

@@ -8,16 +8,13 @@ import numpy as np
 import pytest
 from scipy.optimize import linear_sum_assignment
 
+from craternav.nav.adapt import adapt_verifier, rescale_rims, rim_scale_from_labels, wall_rims
 from craternav.nav.centres import mirror_symmetry_shift, point_symmetry_shift
 from craternav.nav.detect import (
-    adapt_verifier,
     DetectorParams,
     detect_craters,
     estimate_sun_azimuth_image_deg,
     image_sun_azimuth_deg,
-    rescale_rims,
-    rim_scale_from_labels,
-    wall_rims,
 )
 from craternav.nav.detections import Detections, read_detections_csv, read_labels_csv, write_detections_csv
 from craternav.nav.imageio import read_image
@@ -257,8 +254,6 @@ def test_wrong_arrays_raise_a_clear_error(image):
 def test_rims_larger_than_the_image_are_not_searched_for():
     """A smallest diameter beyond what the image can hold finds nothing, at once (its scale space would take
     minutes and gigabytes), and says so; adaptation, which needs candidates, refuses it."""
-    from craternav.nav.detect import adapt_verifier
-
     img = np.random.default_rng(0).random((64, 64))
     with pytest.warns(RuntimeWarning, match="min_diameter_px 1e\\+09 is larger than any rim searched in a 64 x 64"):
         det = detect_craters(img, 30.0, min_diameter_px=1e9)
@@ -949,6 +944,28 @@ def test_recalibration_fits_the_logit_and_folds_into_the_quadratic_model(tmp_pat
         recalibrated(base, x, np.ones(4000))
     with pytest.raises(ValueError, match="rim_scale"):
         recalibrated(base, x, y, rim_scale=0.0)
+
+
+def test_gated_candidates_hold_every_detection_with_its_score_and_the_doubtful_ones_besides(frames):
+    """What the verifier judges: every detection is a gated candidate, with the same rim, sigma and score; the
+    candidates also hold those below min_score and the duplicates, each with its features."""
+    from craternav.nav.detect import FEATURE_NAMES, gated_candidates
+
+    fr = frames[0]
+    det = detect_craters(fr.image, fr.sun_azimuth_image_deg)
+    cand, feats = gated_candidates(fr.image, fr.sun_azimuth_image_deg)
+    assert feats.shape == (len(cand), len(FEATURE_NAMES)) and cand.sun_azimuth_image_deg == det.sun_azimuth_image_deg
+    assert np.any(cand.score < 0.7) and len(cand) > len(det) + 10
+    # Each detection's rim is its candidate's as scored; the point-symmetry and learned centres moved only x, y.
+    plain = detect_craters(fr.image, fr.sun_azimuth_image_deg, point_symmetry=False, learned_centres=False)
+    rows = [np.flatnonzero(np.all(cand.ellipses == e, axis=1)) for e in plain.ellipses]
+    assert all(len(r) == 1 for r in rows)
+    rows = np.concatenate(rows)
+    np.testing.assert_array_equal(cand.score[rows], plain.score)
+    np.testing.assert_array_equal(cand.sigma[rows], plain.sigma)
+    np.testing.assert_array_equal(plain.ellipses[:, 2:], det.ellipses[:, 2:])
+    with pytest.raises(ValueError, match="constant"):
+        gated_candidates(np.ones((64, 64)), 0.0)
 
 
 def test_adapted_verifier_learns_the_labels_rim_scale_and_detects_with_it(frames, tmp_path):

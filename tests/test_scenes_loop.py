@@ -669,7 +669,7 @@ def test_cli_sun_azimuth_is_the_contracts_turned_into_the_image():
 
 
 def test_cli_detect_rim_scale(tmp_path):
-    from craternav.nav.detect import rescale_rims, wall_rims
+    from craternav.nav.adapt import rescale_rims, wall_rims
     from craternav.nav.detections import Detections, read_detections_csv
     from craternav.nav.imageio import read_image
     from craternav.nav.synthetic import synthetic_frame
@@ -685,7 +685,7 @@ def test_cli_detect_rim_scale(tmp_path):
     np.testing.assert_allclose(b.ellipses[:, 2:4], 0.8 * a.ellipses[:, 2:4])
     np.testing.assert_allclose(b.ellipses[:, :2], a.ellipses[:, :2])
     assert main([*args, "--out", str(tmp_path / "c.csv"), "--rim-scale", "-1"]) == 2
-    # At the walls: nav.detect.wall_rims of the crest detections, then the scale.
+    # At the walls: nav.adapt.wall_rims of the crest detections, then the scale.
     assert main([*args, "--out", str(tmp_path / "w.csv"), "--rims", "wall", "--rim-scale", "0.8"]) == 0
     w = read_detections_csv(tmp_path / "w.csv")
     crests = Detections(a.ellipses, a.sigma, a.score, -50.0)  # --sun-azimuth 40 on a north-up image
@@ -780,7 +780,8 @@ def test_cli_detect_overlay_draws_each_detection_on_its_image_beside_its_csv(tmp
 
 
 def test_cli_adapt_then_detect_with_the_adapted_verifier(tmp_path, capsys):
-    from craternav.nav.detect import DetectorParams, adapt_verifier, detect_craters
+    from craternav.nav.adapt import adapt_verifier
+    from craternav.nav.detect import DetectorParams, detect_craters
     from craternav.nav.detections import read_detections_csv
     from craternav.nav.synthetic import synthetic_frame
 
