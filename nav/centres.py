@@ -399,7 +399,7 @@ def centre_shifts(model: CentreModel, inputs: CentreInputs) -> np.ndarray:
 
 def learned_centres(img, det: Detections, model: CentreModel) -> Detections:
     """The detections with each centre moved by :func:`centre_shifts`, where the rim is no larger than the model's
-    training rims."""
+    training rims; ``img`` is the image as the detector prepared it (``nav.raster.normalised``)."""
     use = np.flatnonzero(det.ellipses[:, 2] <= model.max_axis_px)
     if len(use) == 0:
         return det
