@@ -348,8 +348,8 @@ def _outputs(images: list[Path], out: str, suffix: str) -> list[Path]:
 def _cmd_adapt(args) -> int:
     from craternav.nav.adapt import adapt_verifier
     from craternav.nav.detect import DetectorParams
-    from craternav.nav.imageio import read_image
     from craternav.nav.detections import read_labels_csv
+    from craternav.nav.imageio import read_image
     from craternav.nav.verifier import save_verifier
 
     _not_inputs([args.out], args.image, args.labels)
