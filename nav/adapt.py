@@ -41,8 +41,8 @@ def rim_scale_from_labels(detections: Detections, centres_xy, diameters, max_off
 
     The rim-size model is learned from the project's rendered frames; imagery of another kind, or labels
     drawn to another convention, can see rims systematically larger or smaller. This measures the factor
-    from labelled craters, for :func:`rescale_rims` (on PyCDA's hand-labelled Mars tile: 0.82, measured on
-    one half of the tile and applied to the other by benchmarks/bench_real.py).
+    from labelled craters, for :func:`rescale_rims` (on PyCDA's hand-labelled Mars tile: 0.79 and 0.80, each
+    measured on one half of the tile and applied to the other by benchmarks/bench_real.py).
 
     Parameters
     ----------
