@@ -545,9 +545,10 @@ def _cmd_navigate(args) -> int:
 def _rims_in_view(catalogue, K, pose, shape, min_diameter_px: float):
     """The catalogue's rims as the pose projects them: those at least ``min_diameter_px`` across whose centre falls
     in an image of ``shape``."""
+    from craternav.nav.raster import in_image
+
     E, ok = catalogue.project(K, pose.R, pose.t)
-    h, w = shape[:2]
-    ok &= (E[:, 0] >= 0) & (E[:, 0] <= w - 1) & (E[:, 1] >= 0) & (E[:, 1] <= h - 1) & (2 * E[:, 2] >= min_diameter_px)
+    ok &= in_image(E[:, 0], E[:, 1], shape[:2]) & (2 * E[:, 2] >= min_diameter_px)
     return E[ok]
 
 
