@@ -11,8 +11,9 @@ out rims flagged "obscured"); the false rims are counted by what lies under them
 looked for on the DEM beside the right detections (:func:`dem_bowls`: does the terrain hold a bowl of their size
 there?) and at the crests that the DEM holds about the obscured craters' centres (:func:`obscured_crests`: the
 precision that counting those would give, which is not the target's); the centre RMS and the time per frame are
-also given without the two refinements of the centres, from the bowl's point symmetry and from the learned centre model (``DetectorParams.point_symmetry``,
-``learned_centres``), and recall and precision by ``min_score`` are drawn into ``out/bench/detect_pr_rendered.png``.
+also given without the two refinements of the centres, from the bowl's point symmetry and from the learned centre
+model (``DetectorParams.point_symmetry``, ``learned_centres``), and recall and precision by ``min_score`` are
+drawn into ``out/bench/detect_pr_rendered.png``.
 With ``CRATERNAV_TRAIN_FRAMES`` (rendered runs, never the scored ones) the shipped verifier
 nav/detect_verifier.npz is retrained first (benchmarks/train_detect.py).
 """
