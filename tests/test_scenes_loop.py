@@ -503,6 +503,23 @@ def _write_catalogue(path, frame, scramble_m=0.0):
             fh.write(f"{100 + i},{c[0] + m[0]},{c[1] + m[1]},{c[2]},{2 * r},{n[0]},{n[1]},{n[2]}\n")
 
 
+def _overlay_colours_at_rims(png, ellipses) -> list:
+    """Per rim (x, y, a, b, theta), the overlay colour (a name of ``OVERLAY_COLOURS``) drawn within a pixel of its
+    major axis's end in the PNG, or None where none is."""
+    from craternav.scenes.report import OVERLAY_COLOURS
+
+    drawn = cv2.imread(str(png), cv2.IMREAD_COLOR).astype(int)
+    names = list(OVERLAY_COLOURS)
+    palette = np.array([OVERLAY_COLOURS[n] for n in names])
+    out = []
+    for x, y, a, _, theta in ellipses:
+        u, v = int(round(x + a * np.cos(theta))), int(round(y + a * np.sin(theta)))
+        patch = drawn[max(v - 1, 0):v + 2, max(u - 1, 0):u + 2].reshape(-1, 3)
+        dist = np.abs(patch[:, None, :] - palette[None]).sum(axis=2)
+        out.append(names[int(np.argmin(dist.min(axis=0)))] if dist.min() < 60 else None)
+    return out
+
+
 def test_cli_navigate_poses_an_image_against_a_catalogue(tmp_path, capsys):
     from craternav.nav.crlb import rotation_angle
     from craternav.nav.synthetic import synthetic_frame
@@ -566,20 +583,8 @@ def test_cli_navigate_poses_an_image_against_a_catalogue(tmp_path, capsys):
     assert not (tmp_path / "bad.json").exists()
     # --overlay: beside the JSON, the catalogue's rims where the pose puts them (green) under the identified
     # detections (blue); a frame without a pose shows its detections alone, none identified (red).
-    from craternav.scenes.report import OVERLAY_COLOURS
-
     def colour_at_rims(png, ellipses):
-        drawn = cv2.imread(str(png), cv2.IMREAD_COLOR).astype(int)
-        names = list(OVERLAY_COLOURS)
-        palette = np.array([OVERLAY_COLOURS[n] for n in names])
-        got = set()
-        for x, y, a, _, theta in ellipses:
-            u, v = int(round(x + a * np.cos(theta))), int(round(y + a * np.sin(theta)))
-            patch = drawn[max(v - 1, 0):v + 2, max(u - 1, 0):u + 2].reshape(-1, 3)
-            dist = np.abs(patch[:, None, :] - palette[None]).sum(axis=2)
-            if dist.min() < 60:
-                got.add(names[int(np.argmin(dist.min(axis=0)))])
-        return got
+        return set(_overlay_colours_at_rims(png, ellipses)) - {None}
 
     assert main([*base, "--camera", str(tmp_path / "camera.json"), "--out", str(tmp_path / "o.json"), "--overlay"]) == 0
     matched = np.array([c["ellipse"] for c in json.loads((tmp_path / "o.json").read_text())["craters"]])
@@ -744,7 +749,6 @@ def test_cli_detect_overlay_draws_each_detection_on_its_image_beside_its_csv(tmp
     would overwrite an input image, before any work."""
     from craternav.nav.detections import read_detections_csv
     from craternav.nav.synthetic import synthetic_frame
-    from craternav.scenes.report import OVERLAY_COLOURS
 
     fr = synthetic_frame(256, n_craters=8, diameter_px=(20, 60), sun_elevation_deg=30, sun_azimuth_deg=40, seed=1)
     cv2.imwrite(str(tmp_path / "f.png"), (fr.image * 65535).astype(np.uint16))
@@ -755,11 +759,7 @@ def test_cli_detect_overlay_draws_each_detection_on_its_image_beside_its_csv(tmp
     det = read_detections_csv(tmp_path / "d.csv")
     drawn = cv2.imread(str(tmp_path / "d.png"), cv2.IMREAD_COLOR).astype(int)
     assert drawn.shape == (256, 256, 3) and len(det) >= 4
-    colour = np.array(OVERLAY_COLOURS["detection on a drawn rim"])
-    for x, y, a, b, theta in det.ellipses:  # the rim's end of the major axis, within a pixel, has its colour
-        u, v = x + a * np.cos(theta), y + a * np.sin(theta)
-        patch = drawn[int(round(v)) - 1:int(round(v)) + 2, int(round(u)) - 1:int(round(u)) + 2].reshape(-1, 3)
-        assert np.abs(patch - colour).sum(axis=1).min() < 60
+    assert _overlay_colours_at_rims(tmp_path / "d.png", det.ellipses) == ["detection on a drawn rim"] * len(det)
     # Away from the rims the pixels stay grey.
     grey = np.ones((256, 256), bool)
     yy, xx = np.mgrid[:256, :256]
