@@ -9,12 +9,38 @@ detector leaves them out.
 
 from __future__ import annotations
 
+import contextlib
 import os
+import sys
+import threading
 
 import cv2
 import numpy as np
 
 __all__ = ["read_image", "check_image_file", "as_gray_float"]
+
+_DECODER_LOCK = threading.Lock()
+
+
+@contextlib.contextmanager
+def _codec_messages_silenced():
+    """OpenCV's codecs complain of a damaged file themselves before they return nothing (libpng on the C
+    stderr, libtiff and the header checks through OpenCV's log): the ValueError that follows says it in one
+    line instead. The redirection is process-wide, hence the lock, so that one thread's restore cannot leave
+    another's stderr silenced."""
+    with _DECODER_LOCK:
+        level = cv2.utils.logging.getLogLevel()
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+        sys.stderr.flush()
+        saved, devnull = os.dup(2), os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, 2)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            os.close(devnull)
+            cv2.utils.logging.setLogLevel(level)
 
 
 def as_gray_float(image, name: str = "image") -> np.ndarray:
@@ -64,8 +90,11 @@ def check_image_file(path) -> None:
             # numpy's words for a file that is no .npy read as advice to unpickle it: say what it is not.
             why = "not a .npy array file" if "pickle" in str(exc) else str(exc)
             raise ValueError(f"image: expected a readable .npy array in {path!r} ({why})") from None
-    elif not cv2.haveImageReader(path):
-        raise ValueError(f"image: expected a decodable image file, could not decode {path!r}")
+    else:
+        with _codec_messages_silenced():
+            readable = cv2.haveImageReader(path)
+        if not readable:
+            raise ValueError(f"image: expected a decodable image file, could not decode {path!r}")
 
 
 def read_image(path) -> np.ndarray:
@@ -88,7 +117,8 @@ def read_image(path) -> np.ndarray:
             raise ValueError(f"image: expected a readable .npy array in {path!r} ({exc})") from None
     else:
         data = np.fromfile(path, dtype=np.uint8)
-        arr = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+        with _codec_messages_silenced():
+            arr = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
         if arr is None:
             raise ValueError(f"image: expected a decodable image file, could not decode {path!r}")
         if arr.ndim == 3 and arr.shape[2] in (3, 4):

@@ -320,6 +320,26 @@ def test_unreadable_files_raise_a_clear_error(tmp_path):
     check_image_file(bad_npy)  # a sound header: its shape is read_image's to refuse
 
 
+def test_read_image_damaged_files_say_so_in_one_line_and_leave_stderr_quiet(tmp_path, capfd):
+    """libpng and libtiff print their own complaints on the C stderr before OpenCV returns nothing: a damaged
+    file must end in the ValueError alone, so that a command's error stays one line."""
+    import cv2
+
+    noise = (np.random.default_rng(0).random((64, 64)) * 255).astype(np.uint8)
+    for ext in ("png", "tiff"):
+        whole = tmp_path / f"whole.{ext}"
+        cv2.imwrite(str(whole), noise)
+        for size in (30, whole.stat().st_size // 2):  # inside the header, and past it
+            cut = tmp_path / f"cut.{ext}"
+            cut.write_bytes(whole.read_bytes()[:size])
+            with pytest.raises(ValueError, match="could not decode"):
+                read_image(cut)
+            assert capfd.readouterr().err == ""
+        assert np.array_equal(read_image(whole), noise)
+    os.write(2, b"still heard\n")  # the process's stderr is back
+    assert capfd.readouterr().err == "still heard\n"
+
+
 def test_read_image_converts_colour_files(tmp_path):
     import cv2
 
