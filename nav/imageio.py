@@ -20,27 +20,45 @@ import numpy as np
 __all__ = ["read_image", "check_image_file", "as_gray_float"]
 
 _DECODER_LOCK = threading.Lock()
+#: While a decode runs quiet: the real stderr's duplicate and OpenCV's log level, to restore.
+_quieted: list[tuple[int, int]] = []
 
 
 @contextlib.contextmanager
 def _codec_messages_silenced():
     """OpenCV's codecs complain of a damaged file themselves before they return nothing (libpng on the C
-    stderr, libtiff and the header checks through OpenCV's log): the ValueError that follows says it in one
-    line instead. The redirection is process-wide, hence the lock, so that one thread's restore cannot leave
-    another's stderr silenced."""
+    stderr, libtiff through OpenCV's log): the ValueError that follows says it in one line instead. The
+    redirection is process-wide, hence the lock, so that one thread's restore cannot leave another's stderr
+    silenced."""
     with _DECODER_LOCK:
         level = cv2.utils.logging.getLogLevel()
         cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
         sys.stderr.flush()
         saved, devnull = os.dup(2), os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, 2)
+        _quieted.append((saved, level))
         try:
             yield
         finally:
+            _quieted.clear()
             os.dup2(saved, 2)
             os.close(saved)
             os.close(devnull)
             cv2.utils.logging.setLogLevel(level)
+
+
+def _after_fork_in_child() -> None:
+    """A child forked while another thread decodes inherits the held lock and the silenced stderr, but not the
+    thread that would release them."""
+    global _DECODER_LOCK
+    if _quieted:
+        saved, level = _quieted.pop()
+        os.dup2(saved, 2)
+        cv2.utils.logging.setLogLevel(level)
+    _DECODER_LOCK = threading.Lock()
+
+
+os.register_at_fork(after_in_child=_after_fork_in_child)
 
 
 def as_gray_float(image, name: str = "image") -> np.ndarray:

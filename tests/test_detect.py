@@ -340,6 +340,22 @@ def test_read_image_damaged_files_say_so_in_one_line_and_leave_stderr_quiet(tmp_
     assert capfd.readouterr().err == "still heard\n"
 
 
+def test_a_process_forked_while_an_image_decodes_gets_its_stderr_and_the_decoder_back(capfd):
+    """The decode silences the process's stderr under a lock: a child forked meanwhile inherits both, without the
+    thread that would give them back."""
+    from craternav.nav import imageio
+
+    with imageio._codec_messages_silenced():
+        pid = os.fork()
+        if pid == 0:  # the child: the decoder free, and its stderr heard
+            free = imageio._DECODER_LOCK.acquire(timeout=2)
+            os.write(2, b"child heard\n")
+            os._exit(0 if free else 1)
+        _, status = os.waitpid(pid, 0)
+    assert os.waitstatus_to_exitcode(status) == 0
+    assert capfd.readouterr().err == "child heard\n"
+
+
 def test_read_image_converts_colour_files(tmp_path):
     import cv2
 
