@@ -229,13 +229,19 @@ def _frame_overlay(frame_json: Path, min_diameter_px: float = OVERLAY_MIN_DIAMET
     Rims smaller than ``min_diameter_px`` are left out. A frame without its drawn rims (``craters_drawn``, from an
     earlier version's render) shows the frame truth alone, and its detections matched to that.
     """
+    import warnings
+
     import cv2
+
+    from craternav.nav.imageio import read_image
 
     from .pipeline import match_ellipses
 
     meta = read_frame_json(frame_json)
-    img = cv2.imread(str(frame_json.parent / meta["image"]), cv2.IMREAD_UNCHANGED)
-    if img is None:  # not an image OpenCV reads: the page goes without this frame
+    try:
+        img = read_image(frame_json.parent / meta["image"])
+    except ValueError as exc:  # the page goes without this frame
+        warnings.warn(f"{frame_json}: its image is left out of the report's sample frames ({exc})", stacklevel=2)
         return ""
     rgb = display_rgb(img)
     name = meta.get("craters_drawn")

@@ -560,6 +560,21 @@ def test_coco_and_report_take_a_whole_frame_with_text_ids_and_far_rims(tmp_path)
     assert [(a["crater_id"], a["ellipse"]) for a in drawn] == [(7, [40, 30, 12, 8, 0.3]), (8, [70, 10, 20, 6, -0.5])]
 
 
+def test_report_names_a_frame_whose_image_is_damaged_and_goes_on_without_it(tmp_path, capfd):
+    """A frame PNG cut short: one note naming the frame and why (nothing from the PNG codec itself), and a page
+    without that frame's picture."""
+    from craternav.scenes.report import write_report
+
+    out = _frame_run(tmp_path)
+    png = out / "frames" / "000000.png"
+    png.write_bytes(png.read_bytes()[: png.stat().st_size // 2])
+    with pytest.warns(UserWarning, match=r"000000\.json: its image is left out of the report's sample frames "
+                                         r"\(image: expected a decodable image file, could not decode"):
+        page = write_report(out).read_text()
+    assert "<figcaption>frame 000000</figcaption>" not in page
+    assert capfd.readouterr().err == ""
+
+
 def test_report_sample_frames_colour_each_rim_and_detection_by_what_it_is(tmp_path):
     """The frame truth green; the other drawn rims (obscured, cut by the border) orange; a detection blue on a drawn
     rim and red on none. Without its drawn rims a frame's detections are matched to the frame truth."""
