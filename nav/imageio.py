@@ -20,8 +20,8 @@ import numpy as np
 __all__ = ["read_image", "check_image_file", "as_gray_float"]
 
 _DECODER_LOCK = threading.Lock()
-#: While a decode runs quiet: the real stderr's duplicate and OpenCV's log level, to restore.
-_quieted: list[tuple[int, int]] = []
+#: While a decode runs quiet: the real stderr's duplicate (None without one) and OpenCV's log level, to restore.
+_quieted: list[tuple[int | None, int]] = []
 
 
 @contextlib.contextmanager
@@ -33,17 +33,24 @@ def _codec_messages_silenced():
     with _DECODER_LOCK:
         level = cv2.utils.logging.getLogLevel()
         cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
-        sys.stderr.flush()
-        saved, devnull = os.dup(2), os.open(os.devnull, os.O_WRONLY)
-        os.dup2(devnull, 2)
+        if sys.stderr is not None:
+            sys.stderr.flush()  # what Python holds for stderr goes out before, not into the void
+        try:
+            saved = os.dup(2)
+        except OSError:  # no stderr open (a daemon's): nothing to silence there
+            saved = None
+        if saved is not None:
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, 2)
+            os.close(devnull)
         _quieted.append((saved, level))
         try:
             yield
         finally:
             _quieted.clear()
-            os.dup2(saved, 2)
-            os.close(saved)
-            os.close(devnull)
+            if saved is not None:
+                os.dup2(saved, 2)
+                os.close(saved)
             cv2.utils.logging.setLogLevel(level)
 
 
@@ -53,7 +60,8 @@ def _after_fork_in_child() -> None:
     global _DECODER_LOCK
     if _quieted:
         saved, level = _quieted.pop()
-        os.dup2(saved, 2)
+        if saved is not None:
+            os.dup2(saved, 2)
         cv2.utils.logging.setLogLevel(level)
     _DECODER_LOCK = threading.Lock()
 
