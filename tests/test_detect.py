@@ -341,7 +341,8 @@ def test_read_image_damaged_files_say_so_in_one_line_and_leave_stderr_quiet(tmp_
 
 
 def test_read_image_reads_and_refuses_in_a_process_without_a_stderr(tmp_path):
-    """A daemon's fd 2 may be closed (and Python's sys.stderr None): there is nothing to silence, and reading goes on."""
+    """A daemon's fd 2 may be closed (and Python's sys.stderr None): there is nothing to silence, and reading goes
+    on."""
     import subprocess
     import sys
 
@@ -349,12 +350,14 @@ def test_read_image_reads_and_refuses_in_a_process_without_a_stderr(tmp_path):
 
     cv2.imwrite(str(tmp_path / "whole.png"), np.full((8, 8), 9, np.uint8))
     (tmp_path / "cut.png").write_bytes((tmp_path / "whole.png").read_bytes()[:40])
-    script = ("import sys\nfrom craternav.nav.imageio import read_image\nprint(sys.stderr, read_image('whole.png').sum())\n"
+    script = ("import sys\nfrom craternav.nav.imageio import read_image\n"
+              "print(sys.stderr, read_image('whole.png').sum())\n"
               "try:\n    read_image('cut.png')\nexcept ValueError as exc:\n    print(exc)\n")
     run = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, stdout=subprocess.PIPE,
                          text=True, preexec_fn=lambda: os.close(2), timeout=60)
     assert run.returncode == 0
-    assert run.stdout.splitlines() == ["None 576.0", "image: expected a decodable image file, could not decode 'cut.png'"]
+    assert run.stdout.splitlines() == ["None 576.0",
+                                       "image: expected a decodable image file, could not decode 'cut.png'"]
 
 
 def test_a_process_forked_while_an_image_decodes_gets_its_stderr_and_the_decoder_back(capfd):
