@@ -15,6 +15,7 @@ import time
 import warnings
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from craternav.nav.crlb import rotation_angle
 from craternav.nav.identify import CatalogueIndex, PosePrior, identify
@@ -38,18 +39,24 @@ def wrong(res, R, pos):
             or np.degrees(rotation_angle(res.pose.R, R)) > 1.0)
 
 
-def run(index, n, seed, false_fraction=0.0, prior=False):
+def run(index, n, seed, false_fraction=0.0, prior=False, loose=False):
+    """Identify ``n`` views: lost in space, or with a pose prior of 1 % of the altitude and 0.2 deg, 0.5 % off in
+    position; ``loose``: of 8 % and 1.5 deg, off by as much as it says, and without the lost-in-space fallback."""
     out = {"eligible": 0, "correct": 0, "accepted": 0, "wrong": 0, "ms": [], "cpu_ms": []}
     rng = np.random.default_rng(seed + 99)
     for k, R, t, pos in views(n, seed):
         det, truth = synthetic_detections(index.catalogue, K, R, t, sigma_px=0.5, false_fraction=false_fraction,
                                           seed=seed * 100_000 + k)
-        pr = None
-        if prior:
+        pr, R_p = None, R
+        if loose:
+            R_p = Rotation.from_rotvec(rng.normal(0, np.radians(1.5), 3)).as_matrix() @ R
+            p0 = pos + rng.normal(0, 0.08 * pos[2], 3)
+            pr = PosePrior(R_cw=R_p, t_cw=-R_p @ p0, position_sigma_m=0.08 * pos[2], attitude_sigma_rad=np.radians(1.5))
+        elif prior:
             p0 = pos + rng.normal(0, 0.005 * pos[2], 3)
             pr = PosePrior(R_cw=R, t_cw=-R @ p0, position_sigma_m=0.01 * pos[2], attitude_sigma_rad=np.radians(0.2))
         t0, c0 = time.perf_counter(), time.process_time()
-        res = identify(det, index, K, prior=pr, seed=k)
+        res = identify(det, index, K, prior=pr, seed=k, fallback_lost_in_space=not loose)
         out["ms"].append(1000 * (time.perf_counter() - t0))
         out["cpu_ms"].append(1000 * (time.process_time() - c0))
         n_true = int(np.sum(truth >= 0))
@@ -89,6 +96,10 @@ def main():
         r = run(index, 100, seed=3, false_fraction=false_fraction, prior=True)
         print(f"with a pose prior (1 % of altitude, 0.2 deg), {100 * false_fraction:.0f} % false detections: correct "
               f"{r['correct']}/{r['eligible']}, wrong {r['wrong']}, median {np.median(r['ms']):.0f} ms")
+    r = run(index, 100, seed=4, false_fraction=0.3, loose=True)
+    print(f"with a loose pose prior (8 % of altitude, 1.5 deg, drawn that far off; prior mode alone, its matches "
+          f"sought under one image similarity), 30 % false detections: correct {r['correct']}/{r['eligible']}, "
+          f"wrong {r['wrong']}, median {np.median(r['ms']):.0f} ms")
 
 
 if __name__ == "__main__":

@@ -7,8 +7,9 @@ Two entry points, one verification:
   that pass a chi-square gate on the predicted centre and axes are scored with the Gaussian-angle
   ellipse distance and assigned one-to-one (``scipy.optimize.linear_sum_assignment``). Where the
   detections hold many rims the map does not, most such pairs are wrong; then the pairs that agree on one
-  image offset (a prior's error moves every predicted rim nearly alike) are posed by RANSAC [3]_ on their
-  centres and grown as a lost-in-space hypothesis is.
+  image motion (a prior's error moves the predicted rims nearly alike: a shift, scaled and rolled where its
+  altitude or yaw is off; found by RANSAC [3]_ over two pairs at a time) are posed from their centres and
+  grown as a lost-in-space hypothesis is.
 - Lost in space: projective invariants of crater triads (:mod:`craternav.nav.invariants`) in a k-d tree
   built once per catalogue (:class:`CatalogueIndex`, every triad in its three cyclic orders); image triads
   query it with the nearest-neighbour distance ratio (their descriptors from the detections with each shape
@@ -934,22 +935,66 @@ def _prior_gated(det, sig, predictions, params, min_semi_major: float = 0.0):
     return di[keep], rows, E0, cj[keep], ""
 
 
-def _prior_assigned(det, gated, params, common_shift: bool = False):
-    """The pairs of :func:`_prior_gated` assigned one to one by Gaussian angle, with ``common_shift`` only those
-    near the image offset most of them agree on: ``(d_idx, c_idx)``, detection indices and catalogue rows."""
+#: The image motion that a prior's error gives the predicted rims (:func:`_common_motion`): at most this scale
+#: either way (an altitude a third off) and this roll (rad). At most this many pairs of pairs are tried, each
+#: first on this many of the pairs, the best this many then on all.
+PRIOR_MOTION_MAX_SCALE = 1.5
+PRIOR_MOTION_MAX_ROLL = 0.35
+PRIOR_MOTION_HYPOTHESES = 4000
+PRIOR_MOTION_PROBE = 300
+PRIOR_MOTION_FINALISTS = 20
+
+
+def _prior_assigned(det, gated, params, common_motion: bool = False):
+    """The pairs of :func:`_prior_gated` assigned one to one by Gaussian angle, with ``common_motion`` only those
+    that the image motion most of them agree on carries onto their detections (:func:`_common_motion`):
+    ``(d_idx, c_idx)``, detection indices and catalogue rows."""
     di, rows, E0, cj, _ = gated
     m = det.ellipses
-    if common_shift:
-        # A prior's error moves the predicted rims nearly together: the right pairs share one image offset,
-        # the wrong ones scatter. Keep the pairs near the offset that most pairs agree on, within twice the
-        # growth gate (a camera off along its axis or rolled moves rims at the image's edge a few px more).
-        off = m[di, :2] - E0[cj, :2]
-        radius = 2.0 * (params.gate_px + params.gate_rel * E0[cj, 2])
-        votes = cKDTree(off).query_ball_point(off, float(np.median(radius)), return_length=True)
-        near = np.hypot(*(off - off[int(np.argmax(votes))]).T) <= radius
+    if common_motion:
+        near = _common_motion(E0[cj, 0] + 1j * E0[cj, 1], m[di, 0] + 1j * m[di, 1], di, cj,
+                              2.0 * (params.gate_px + params.gate_rel * E0[cj, 2]))
         di, cj = di[near], cj[near]
     di, ci, _ = _one_to_one(di, cj, _gaussian_angle(m[di], E0[cj]), (len(m), len(rows)))
     return di, rows[ci]
+
+
+def _common_motion(src: np.ndarray, dst: np.ndarray, di: np.ndarray, cj: np.ndarray, radius) -> np.ndarray:
+    """Which pairs the image motion most of them agree on carries from their predicted rim centres ``src`` to
+    their detections' ``dst`` (both complex, x + iy) within ``radius`` (px): (n,) booleans.
+
+    A prior's error moves the predicted rims nearly together: a shift where its position or tilt is off, and a
+    scale and a roll about the image where its altitude or yaw is (at 500 m, a prior 50 m off in altitude scales
+    the image by a tenth: 40 px at the image's edge). The right pairs therefore share one similarity of the image,
+    the wrong ones scatter. Each two pairs of distinct detections ``di`` and rims ``cj``, far enough apart to tell
+    a scale and a roll, give one (RANSAC [3]_: every such two of them up to :data:`PRIOR_MOTION_HYPOTHESES`, a
+    seeded sample beyond), counted on :data:`PRIOR_MOTION_PROBE` of the pairs and the best
+    :data:`PRIOR_MOTION_FINALISTS` on all; the motion that carries the most wins.
+    """
+    n = len(src)
+    rng = np.random.default_rng(0)
+    if n * (n - 1) // 2 <= PRIOR_MOTION_HYPOTHESES:
+        p, q = np.triu_indices(n, 1)
+    else:  # drawn with room for those that fall out below
+        p, q = rng.integers(0, n, (2, 2 * PRIOR_MOTION_HYPOTHESES))
+    apart = (di[p] != di[q]) & (cj[p] != cj[q]) & (np.abs(src[q] - src[p]) > 2.0 * (radius[p] + radius[q]))
+    p, q = p[apart][:PRIOR_MOTION_HYPOTHESES], q[apart][:PRIOR_MOTION_HYPOTHESES]
+    z = (dst[q] - dst[p]) / (src[q] - src[p])  # scale and roll, as one complex factor
+    plausible = (np.abs(np.log(np.abs(z))) <= math.log(PRIOR_MOTION_MAX_SCALE)) \
+        & (np.abs(np.angle(z)) <= PRIOR_MOTION_MAX_ROLL)
+    p, z = p[plausible], z[plausible]
+    if len(p) == 0:
+        return np.zeros(n, bool)
+
+    def carried(h, k):
+        """(len(h), len(k)) booleans: which pairs k motion h carries onto their detections."""
+        moved = z[h, None] * (src[None, k] - src[p[h], None]) + dst[p[h], None]
+        return np.abs(moved - dst[None, k]) <= radius[k]
+
+    probe = np.arange(n) if n <= PRIOR_MOTION_PROBE else rng.choice(n, PRIOR_MOTION_PROBE, replace=False)
+    finalists = np.argsort(-carried(np.arange(len(p)), probe).sum(axis=1), kind="stable")[:PRIOR_MOTION_FINALISTS]
+    every = carried(finalists, np.arange(n))
+    return every[int(np.argmax(every.sum(axis=1)))]
 
 
 def _prior_pairs(det, sig, predictions, params, min_semi_major: float = 0.0):
@@ -963,19 +1008,19 @@ def _prior_pairs(det, sig, predictions, params, min_semi_major: float = 0.0):
 
 def _identify_prior(det, sig, index, K, prior, params, evidence=None):
     """Matches at the prior pose, verified: all the gated pairs assigned one to one, and the pairs that agree on
-    one image offset, in the order that suits the gate's ambiguity; then coarse to fine, where both fail.
+    one image motion, in the order that suits the gate's ambiguity; then coarse to fine, where both fail.
 
     A loose prior gates each small rim with several detections (small craters are dense), and a pose solved
     from such pairs can settle on a few consistent wrong ones, which the guards then refuse. Where the
     detections hold many rims the map does not (a rendered frame's small and degraded craters), most gated
-    pairs are wrong. But a prior's error moves all predicted rims by nearly the same image offset: the pairs
-    near the offset most pairs agree on are mostly right, and the pose from their centres by RANSAC is grown
-    as a lost-in-space hypothesis is (:func:`_grow_converged`) and verified the same way. Where the gated
-    detections have at most :data:`PRIOR_UNAMBIGUOUS_PAIRS` pairs each, the one-to-one assignment of all of them
-    is tried first: it is nearly unique, and its verification the quicker. Where both fail, the pairs of rims of
-    at least ``params.big_rim_px`` (and twice the smallest detection) are verified alone: the large rims are few
-    and distinct, and all rims are matched again at the pose they give, whose covariance is far tighter than
-    the prior's.
+    pairs are wrong. But a prior's error moves all predicted rims by nearly the same image motion
+    (:func:`_common_motion`): the pairs that the motion most pairs agree on carries are mostly right, and the pose
+    from their centres (:func:`_centre_pose`) is grown as a lost-in-space hypothesis is (:func:`_grow_converged`)
+    and verified the same way. Where the gated detections have at most :data:`PRIOR_UNAMBIGUOUS_PAIRS` pairs
+    each, the one-to-one assignment of all of them is tried first: it is nearly unique, and its verification the
+    quicker. Where both fail, the pairs of rims of at least ``params.big_rim_px`` (and twice the smallest
+    detection) are verified alone: the large rims are few and distinct, and all rims are matched again at the
+    pose they give, whose covariance is far tighter than the prior's.
     """
     R, t, P = _prior_parts(prior)
     if len(det) < params.min_matches_prior:
@@ -990,7 +1035,7 @@ def _identify_prior(det, sig, index, K, prior, params, evidence=None):
         grown = _grown_prior(det, sig, index, K, gated, params, evidence, (R, t, P))
         if grown is not None and grown.ok:
             return grown
-    # Checked after the offset-agreeing pairs, which are a subset of these: where these are too few, so were they.
+    # Checked after the motion-agreeing pairs, which are a subset of these: where these are too few, so were they.
     d_idx, c_idx = _prior_assigned(det, gated, params)
     if len(d_idx) < params.min_matches_prior:
         return _failure("too_few_detections", f"{len(d_idx)} detections pass the prior gate, fewer than "
@@ -1007,15 +1052,15 @@ def _identify_prior(det, sig, index, K, prior, params, evidence=None):
 
 
 def _grown_prior(det, sig, index, K, gated, params, evidence, prior):
-    """The pairs that pass the prior's gate (:func:`_prior_gated`) and agree on one image offset, posed by RANSAC
-    on their centres, grown and verified (:func:`_identify_prior`); None where there are too few or no pose."""
-    d_idx, c_idx = _prior_assigned(det, gated, params, common_shift=True)
+    """The pairs that pass the prior's gate (:func:`_prior_gated`) and agree on one image motion, posed from their
+    centres, grown and verified (:func:`_identify_prior`); None where there are too few or no pose."""
+    d_idx, c_idx = _prior_assigned(det, gated, params, common_motion=True)
     if len(d_idx) < params.min_matches_prior:
         return None
-    robust = _robust_centre_pose(det, index.catalogue, K, d_idx, c_idx, params.gate_px)
-    if robust is None:
+    rt = _centre_pose(det, index.catalogue, K, d_idx, c_idx, params.gate_px)
+    if rt is None:
         return None
-    d_g, c_g, rt = _grow_converged(det, index, K, *robust, _image_size(K, params), params,
+    d_g, c_g, rt = _grow_converged(det, index, K, *rt, _image_size(K, params), params,
                                    cKDTree(det.ellipses[:, :2]))
     if len(d_g) < params.min_matches_prior:
         return None
@@ -1160,6 +1205,28 @@ def _robust_centre_pose(det: Detections, cat: Catalogue, K, d_idx, c_idx, thresh
     return cv2.Rodrigues(rvec)[0], tvec.reshape(3)
 
 
+def _centre_pose(det: Detections, cat: Catalogue, K, d_idx, c_idx, gate_px: float):
+    """Pose (R, t) from matched centres: the least-squares one, or the robust one (:func:`_robust_centre_pose`)
+    where that leaves a match farther than ``gate_px`` from its rim and RANSAC finds one; None where least squares
+    finds none.
+
+    A wrong match the least-squares pose cannot explain may be dragging it. A clean set, the common case, skips
+    RANSAC: the least-squares pose is then the better one. Nor is RANSAC's pose always there: from the minimal
+    samples of a near-nadir view of a flat site it can find no consensus at all (in one synthetic frame from
+    3000 m, none within 4 px among 16 right matches, whose least-squares pose fits them all within 2 px).
+    """
+    try:
+        pnp = solve_pnp_centres(det.ellipses[d_idx], cat.subset(c_idx), K)
+    except ValueError:
+        return None
+    rt = (pnp.R, pnp.t)
+    if len(d_idx) >= 5 and np.max(_centre_residuals(det, cat, K, rt, d_idx, c_idx)) > gate_px:
+        robust = _robust_centre_pose(det, cat, K, d_idx, c_idx, gate_px)
+        if robust is not None:
+            rt = robust
+    return rt
+
+
 def _centre_residuals(det: Detections, cat: Catalogue, K, rt, d_idx, c_idx) -> np.ndarray:
     """Distances (px) between the detected centres and the matched rim centres projected with rt = (R, t)."""
     uv, z = _project_centres(cat.centers[c_idx], K, *rt)
@@ -1182,17 +1249,9 @@ def _grow_converged(det, index, K, R, t, size, params, det_tree, rounds: int = 4
     for _ in range(rounds):
         if len(d_idx) < 4:
             break
-        try:
-            pnp = solve_pnp_centres(det.ellipses[d_idx], cat.subset(c_idx), K)
-        except ValueError:
+        rt = _centre_pose(det, cat, K, d_idx, c_idx, params.gate_px)
+        if rt is None:
             break
-        rt = (pnp.R, pnp.t)
-        if len(d_idx) >= 5 and np.max(_centre_residuals(det, cat, K, rt, d_idx, c_idx)) > params.gate_px:
-            # A match the least-squares pose cannot explain: a wrong one may be dragging it. (A clean set,
-            # the common case, skips RANSAC: the least-squares pose is then the better one anyway.)
-            robust = _robust_centre_pose(det, cat, K, d_idx, c_idx, params.gate_px)
-            if robust is not None:
-                rt = robust
         d_idx, c_idx = _grow(det, index, K, rt[0], rt[1], size, params, det_tree)
         if len(d_idx) <= len(best[0]):
             break

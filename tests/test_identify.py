@@ -198,6 +198,53 @@ def test_prior_mode_grows_matches_that_agree_on_a_pose_off_along_the_trade(index
         assert np.linalg.norm(res.pose.position - pos) < 0.5 * np.linalg.norm(p_off - pos)
 
 
+def test_a_loose_prior_that_scales_and_rolls_the_image_still_finds_the_pose(index):
+    """A prior off by 8 % of the altitude and 1.5 deg scales the predicted rims by up to a tenth and rolls them
+    about the image: they no longer share one image offset. The matches that share one similarity are posed from
+    their centres by least squares where RANSAC finds no consensus, and grown. Lost-in-space fallback off, 30 %
+    false detections: 22 of these 24 frames get their pose, where one common offset and RANSAC's pose alone gave
+    11."""
+    right = wrong = 0
+    for k, R, t, pos in _views(24, seed=9, alt=(1500.0, 6000.0)):
+        det, _ = synthetic_detections(index.catalogue, K, R, t, sigma_px=0.5, false_fraction=0.3, seed=k)
+        rng = np.random.default_rng(k)
+        sp, sa = 0.08 * pos[2], np.radians(1.5)
+        R_p = Rotation.from_rotvec(rng.normal(0.0, sa, 3)).as_matrix() @ R
+        p_p = pos + rng.normal(0.0, sp, 3)
+        res = identify(det, index, K, prior=PosePrior(R_cw=R_p, t_cw=-R_p @ p_p, position_sigma_m=sp,
+                                                       attitude_sigma_rad=sa), fallback_lost_in_space=False)
+        right += res.ok and not _is_wrong(res, R, pos)
+        wrong += res.ok and _is_wrong(res, R, pos)
+    assert wrong == 0
+    assert right >= 20
+
+
+def test_common_motion_keeps_the_pairs_one_similarity_carries(index):
+    """Right pairs moved by one scale, roll and shift (with 0.5 px noise) are kept, and only they: wrong pairs of
+    the same detections and rims, and pairs scattered at random, are not; a pure shift is such a motion too."""
+    import craternav.nav.identify as identify_module
+
+    rng = np.random.default_rng(4)
+    n = 40
+    src = rng.uniform(0, 1024, n) + 1j * rng.uniform(0, 1024, n)
+    for z, shift in ((1.1 * np.exp(0.1j), 30 - 25j), (1.0, 60 + 15j)):
+        dst = z * (src - 512 - 512j) + 512 + 512j + shift + rng.normal(0, 0.5, n) + 1j * rng.normal(0, 0.5, n)
+        # Each rim also gated with another detection, and 60 pairs of detections off at random.
+        other = rng.permutation(n)
+        stray = rng.integers(0, n, (2, 60))
+        stray[1] = np.where(stray[0] == stray[1], (stray[1] + 1) % n, stray[1])
+        di = np.r_[np.arange(n), other, stray[0]]
+        cj = np.r_[np.arange(n), np.arange(n), stray[1]]
+        right = di == cj
+        pairs_src = src[cj]
+        pairs_dst = np.r_[dst, dst[other], dst[stray[0]] + rng.uniform(-80, 80, 60) + 1j * rng.uniform(-80, 80, 60)]
+        kept = identify_module._common_motion(pairs_src, pairs_dst, di, cj, np.full(len(di), 8.0))
+        assert np.array_equal(kept & right, right)
+        assert np.sum(kept & ~right) <= 2  # a stray pair may land near its right place by chance
+        farther = np.abs(pairs_dst - (z * (pairs_src - 512 - 512j) + 512 + 512j + shift)) > 8.0
+        assert not np.any(kept & farther)
+
+
 def test_a_failed_lost_in_space_search_is_repeated_with_wider_triads(index):
     """Which detections form triads decides whether a right triad is among them. With one neighbour each, a
     detection forms no triad at all: the frame gets its pose only from the second search, of 8 neighbours."""
