@@ -41,6 +41,7 @@ References
        (the nearest-neighbour distance ratio).
 .. [3] M. A. Fischler, R. C. Bolles, "Random sample consensus", CACM 24(6):381-395, 1981.
 .. [4] Gao, Shao, Leng, Xi, J. Deep Space Exploration 2(3):241-245, 2015 (descriptor, k-d tree, NNDR).
+.. [5] O. Chum, J. Matas, J. Kittler, "Locally optimized RANSAC", DAGM 2003, LNCS 2781:236-243.
 """
 
 from __future__ import annotations
@@ -936,10 +937,14 @@ def _prior_gated(det, sig, predictions, params, min_semi_major: float = 0.0):
 
 
 #: The image motion that a prior's error gives the predicted rims (:func:`_common_motion`): at most this scale
-#: either way (an altitude a third off) and this roll (rad). At most this many pairs of pairs are tried, each
-#: first on this many of the pairs, the best this many then on all.
+#: either way (an altitude a third off) and this roll (rad); each pair's rim sizes agree with its scale within this
+#: factor (the detector's rims are a few % large on average, single ones up to a fifth off). Of this many pairs of
+#: pairs drawn, the first this many plausible ones are tried, each first on this many of the pairs, the best this
+#: many then on all.
 PRIOR_MOTION_MAX_SCALE = 1.5
 PRIOR_MOTION_MAX_ROLL = 0.35
+PRIOR_MOTION_SIZE_FACTOR = 1.2
+PRIOR_MOTION_DRAWN = 50_000
 PRIOR_MOTION_HYPOTHESES = 4000
 PRIOR_MOTION_PROBE = 300
 PRIOR_MOTION_FINALISTS = 20
@@ -952,49 +957,69 @@ def _prior_assigned(det, gated, params, common_motion: bool = False):
     di, rows, E0, cj, _ = gated
     m = det.ellipses
     if common_motion:
-        near = _common_motion(E0[cj, 0] + 1j * E0[cj, 1], m[di, 0] + 1j * m[di, 1], di, cj,
-                              2.0 * (params.gate_px + params.gate_rel * E0[cj, 2]))
+        near = _common_motion(E0[cj, 0] + 1j * E0[cj, 1], m[di, 0] + 1j * m[di, 1], np.log(m[di, 2] / E0[cj, 2]),
+                              di, cj, 2.0 * (params.gate_px + params.gate_rel * E0[cj, 2]))
         di, cj = di[near], cj[near]
     di, ci, _ = _one_to_one(di, cj, _gaussian_angle(m[di], E0[cj]), (len(m), len(rows)))
     return di, rows[ci]
 
 
-def _common_motion(src: np.ndarray, dst: np.ndarray, di: np.ndarray, cj: np.ndarray, radius) -> np.ndarray:
+def _common_motion(src: np.ndarray, dst: np.ndarray, log_size_ratio: np.ndarray, di: np.ndarray, cj: np.ndarray,
+                   radius: np.ndarray) -> np.ndarray:
     """Which pairs the image motion most of them agree on carries from their predicted rim centres ``src`` to
     their detections' ``dst`` (both complex, x + iy) within ``radius`` (px): (n,) booleans.
 
     A prior's error moves the predicted rims nearly together: a shift where its position or tilt is off, and a
     scale and a roll about the image where its altitude or yaw is (at 500 m, a prior 50 m off in altitude scales
     the image by a tenth: 40 px at the image's edge). The right pairs therefore share one similarity of the image,
-    the wrong ones scatter. Each two pairs of distinct detections ``di`` and rims ``cj``, far enough apart to tell
-    a scale and a roll, give one (RANSAC [3]_: every such two of them up to :data:`PRIOR_MOTION_HYPOTHESES`, a
-    seeded sample beyond), counted on :data:`PRIOR_MOTION_PROBE` of the pairs and the best
-    :data:`PRIOR_MOTION_FINALISTS` on all; the motion that carries the most wins.
+    and their rims' sizes (``log_size_ratio``, detected over predicted semi-major axis) its scale; the wrong ones
+    scatter. Each two pairs of distinct detections ``di`` and rims ``cj``, far enough apart to tell a scale and a
+    roll, give one (RANSAC [3]_ over pairs of pairs, every one up to :data:`PRIOR_MOTION_DRAWN`, a seeded sample
+    beyond), kept where it is plausible and both pairs' sizes agree with it (:data:`PRIOR_MOTION_SIZE_FACTOR`).
+    Each is counted on :data:`PRIOR_MOTION_PROBE` of the pairs and the best :data:`PRIOR_MOTION_FINALISTS` on all;
+    the pairs that the motion carrying the most carries are refitted by an affine map, and counted again, while
+    that carries more (locally optimised RANSAC [5]_: a tilted camera's motion is not quite a similarity).
     """
     n = len(src)
+    tol = math.log(PRIOR_MOTION_SIZE_FACTOR)
     rng = np.random.default_rng(0)
-    if n * (n - 1) // 2 <= PRIOR_MOTION_HYPOTHESES:
+    if n * (n - 1) // 2 <= PRIOR_MOTION_DRAWN:
         p, q = np.triu_indices(n, 1)
-    else:  # drawn with room for those that fall out below
-        p, q = rng.integers(0, n, (2, 2 * PRIOR_MOTION_HYPOTHESES))
+    else:
+        p, q = rng.integers(0, n, (2, PRIOR_MOTION_DRAWN))
     apart = (di[p] != di[q]) & (cj[p] != cj[q]) & (np.abs(src[q] - src[p]) > 2.0 * (radius[p] + radius[q]))
-    p, q = p[apart][:PRIOR_MOTION_HYPOTHESES], q[apart][:PRIOR_MOTION_HYPOTHESES]
+    p, q = p[apart], q[apart]
     z = (dst[q] - dst[p]) / (src[q] - src[p])  # scale and roll, as one complex factor
-    plausible = (np.abs(np.log(np.abs(z))) <= math.log(PRIOR_MOTION_MAX_SCALE)) \
-        & (np.abs(np.angle(z)) <= PRIOR_MOTION_MAX_ROLL)
-    p, z = p[plausible], z[plausible]
+    with np.errstate(divide="ignore"):  # two detections at one place: no motion
+        log_scale = np.log(np.abs(z))
+    plausible = (np.abs(log_scale) <= math.log(PRIOR_MOTION_MAX_SCALE)) \
+        & (np.abs(np.angle(z)) <= PRIOR_MOTION_MAX_ROLL) \
+        & (np.abs(log_scale - log_size_ratio[p]) <= tol) & (np.abs(log_scale - log_size_ratio[q]) <= tol)
+    keep = np.flatnonzero(plausible)[:PRIOR_MOTION_HYPOTHESES]
+    p, z, log_scale = p[keep], z[keep], log_scale[keep]
     if len(p) == 0:
         return np.zeros(n, bool)
 
-    def carried(h, k):
-        """(len(h), len(k)) booleans: which pairs k motion h carries onto their detections."""
-        moved = z[h, None] * (src[None, k] - src[p[h], None]) + dst[p[h], None]
-        return np.abs(moved - dst[None, k]) <= radius[k]
+    def carried(moved, scale, k):
+        """Which pairs ``k`` the motion putting their rims at ``moved`` with ``scale`` (log) carries."""
+        return (np.abs(moved - dst[k]) <= radius[k]) & (np.abs(scale - log_size_ratio[k]) <= tol)
+
+    def similarity(h, k):
+        """(len(h), len(k)) booleans: which pairs k motion h carries."""
+        return carried(z[h, None] * (src[None, k] - src[p[h], None]) + dst[p[h], None], log_scale[h, None], k)
 
     probe = np.arange(n) if n <= PRIOR_MOTION_PROBE else rng.choice(n, PRIOR_MOTION_PROBE, replace=False)
-    finalists = np.argsort(-carried(np.arange(len(p)), probe).sum(axis=1), kind="stable")[:PRIOR_MOTION_FINALISTS]
-    every = carried(finalists, np.arange(n))
-    return every[int(np.argmax(every.sum(axis=1)))]
+    finalists = np.argsort(-similarity(np.arange(len(p)), probe).sum(axis=1), kind="stable")[:PRIOR_MOTION_FINALISTS]
+    every = similarity(finalists, np.arange(n))
+    best = every[int(np.argmax(every.sum(axis=1)))]
+    while best.sum() >= 3:
+        # dst = a src + b conj(src) + c: an affine map of the image, in complex form.
+        a, b, c = np.linalg.lstsq(np.c_[src[best], np.conj(src[best]), np.ones(best.sum())], dst[best], rcond=None)[0]
+        again = carried(a * src + b * np.conj(src) + c, math.log(abs(a)), np.arange(n))
+        if again.sum() <= best.sum():
+            break
+        best = again
+    return best
 
 
 def _prior_pairs(det, sig, predictions, params, min_semi_major: float = 0.0):

@@ -200,8 +200,9 @@ def test_prior_mode_grows_matches_that_agree_on_a_pose_off_along_the_trade(index
 
 def test_a_loose_prior_that_scales_and_rolls_the_image_still_finds_the_pose(index):
     """A prior off by 8 % of the altitude and 1.5 deg scales the predicted rims by up to a tenth and rolls them
-    about the image: they no longer share one image offset. The matches that share one similarity are posed from
-    their centres by least squares where RANSAC finds no consensus, and grown. Lost-in-space fallback off, 30 %
+    about the image: they no longer share one image offset. The matches that share one similarity (and its scale,
+    in their rims' sizes) are posed from their centres by least squares where RANSAC finds no consensus, and
+    grown. Lost-in-space fallback off, 30 %
     false detections: 22 of these 24 frames get their pose, where one common offset and RANSAC's pose alone gave
     11."""
     right = wrong = 0
@@ -219,30 +220,35 @@ def test_a_loose_prior_that_scales_and_rolls_the_image_still_finds_the_pose(inde
     assert right >= 20
 
 
-def test_common_motion_keeps_the_pairs_one_similarity_carries(index):
-    """Right pairs moved by one scale, roll and shift (with 0.5 px noise) are kept, and only they: wrong pairs of
-    the same detections and rims, and pairs scattered at random, are not; a pure shift is such a motion too."""
+def test_common_motion_keeps_the_pairs_one_image_motion_carries():
+    """Right pairs moved by one image motion (0.5 px noise), their rims scaled by its scale, are kept, and only
+    they: not the same rims gated with other detections, nor stray pairs, nor impostors where a right pair's
+    detection would be but of a size half again as large. The motion may be a shift, a similarity, or an affine
+    map that a similarity fits only near the image's centre (a tilted camera's; 30 px apart at the corners)."""
     import craternav.nav.identify as identify_module
 
     rng = np.random.default_rng(4)
     n = 40
     src = rng.uniform(0, 1024, n) + 1j * rng.uniform(0, 1024, n)
-    for z, shift in ((1.1 * np.exp(0.1j), 30 - 25j), (1.0, 60 + 15j)):
-        dst = z * (src - 512 - 512j) + 512 + 512j + shift + rng.normal(0, 0.5, n) + 1j * rng.normal(0, 0.5, n)
-        # Each rim also gated with another detection, and 60 pairs of detections off at random.
-        other = rng.permutation(n)
+    motions = (lambda w: w + 60 + 15j, lambda w: 1.1 * np.exp(0.1j) * (w - 512 - 512j) + 542 + 487j,
+               lambda w: 1.05 * (w - 512 - 512j) + 0.04 * np.conj(w - 512 - 512j) + 512 + 512j)
+    for move, scale in zip(motions, (1.0, 1.1, 1.05)):
+        dst = move(src) + rng.normal(0, 0.5, n) + 1j * rng.normal(0, 0.5, n)
+        other = (np.arange(n) + 1 + rng.integers(0, n - 1, n)) % n  # never the pair's own detection
         stray = rng.integers(0, n, (2, 60))
         stray[1] = np.where(stray[0] == stray[1], (stray[1] + 1) % n, stray[1])
-        di = np.r_[np.arange(n), other, stray[0]]
-        cj = np.r_[np.arange(n), np.arange(n), stray[1]]
-        right = di == cj
-        pairs_src = src[cj]
-        pairs_dst = np.r_[dst, dst[other], dst[stray[0]] + rng.uniform(-80, 80, 60) + 1j * rng.uniform(-80, 80, 60)]
-        kept = identify_module._common_motion(pairs_src, pairs_dst, di, cj, np.full(len(di), 8.0))
-        assert np.array_equal(kept & right, right)
-        assert np.sum(kept & ~right) <= 2  # a stray pair may land near its right place by chance
-        farther = np.abs(pairs_dst - (z * (pairs_src - 512 - 512j) + 512 + 512j + shift)) > 8.0
-        assert not np.any(kept & farther)
+        di = np.r_[np.arange(n), other, stray[0], np.arange(n) + n]
+        cj = np.r_[np.arange(n), np.arange(n), stray[1], np.arange(n)]
+        pair_dst = np.r_[dst, dst[other], dst[stray[0]] + rng.uniform(-80, 80, 60) + 1j * rng.uniform(-80, 80, 60),
+                         dst]
+        log_size = np.log(scale) + np.r_[rng.normal(0, 0.03, n), rng.uniform(-0.3, 0.3, n + 60),
+                                         np.full(n, np.log(1.5))]
+        kept = identify_module._common_motion(src[cj], pair_dst, log_size, di, cj, np.full(len(di), 8.0))
+        right = np.arange(len(di)) < n
+        assert np.array_equal(kept[:n], np.ones(n, bool))
+        assert not np.any(kept[-n:])  # the impostors
+        off = np.abs(pair_dst - move(src[cj])) > 8.0
+        assert not np.any(kept & off) and np.sum(kept & ~right) <= 2  # a stray may land near a right place
 
 
 def test_a_failed_lost_in_space_search_is_repeated_with_wider_triads(index):
