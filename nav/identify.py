@@ -1015,6 +1015,8 @@ def _common_motion(src: np.ndarray, dst: np.ndarray, log_size_ratio: np.ndarray,
     while best.sum() >= 3:
         # dst = a src + b conj(src) + c: an affine map of the image, in complex form.
         a, b, c = np.linalg.lstsq(np.c_[src[best], np.conj(src[best]), np.ones(best.sum())], dst[best], rcond=None)[0]
+        if not abs(a) > 0:  # pairs on one line: no map to refit
+            break
         again = carried(a * src + b * np.conj(src) + c, math.log(abs(a)), np.arange(n))
         if again.sum() <= best.sum():
             break
