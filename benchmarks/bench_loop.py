@@ -1,5 +1,7 @@
-"""End to end on scenes/default.toml: accuracy against the targets of the loop issue, and frames per second."""
+"""End to end on scenes/default.toml: accuracy against the targets of the loop issue, and frames per second; then
+scenes/descent.toml (8000 m to 500 m), lost in space in every frame and tracked."""
 
+import csv
 import tempfile
 import time
 from pathlib import Path
@@ -7,6 +9,7 @@ from pathlib import Path
 from craternav.scenes.runner import run_scene
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "default.toml"
+DESCENT = SCENE.with_name("descent.toml")
 
 
 def main():
@@ -32,6 +35,28 @@ def main():
     fps = 1.0 / t["t_total_s"] if t["t_total_s"] else None
     show("frames per second, whole loop (per frame)", fps, ">= 0.5")
     show("frames per second, incl. terrain and writing", s["frames"] / wall, "")
+    descent()
+
+
+def descent():
+    """The descent scene lost in space, then tracked (``[nav] prior = "previous"``, its default 50 m and 1 deg): the
+    frames posed, the wrong poses and the altitudes without a pose."""
+    text = DESCENT.read_text()
+    assert "[nav]" not in text, f"{DESCENT}: expected no [nav] table, to add the tracked run's"
+    with tempfile.TemporaryDirectory() as out:
+        tracked = Path(out) / "descent_tracked.toml"
+        tracked.write_text(text + '\n[nav]\nprior = "previous"\n')
+        for name, scene in (("lost in space", DESCENT), ("tracked", tracked)):
+            run_scene(scene, Path(out) / name, progress=False, report=False)
+            with open(Path(out) / name / "results.csv", newline="") as fh:
+                rows = list(csv.DictReader(fh))
+            posed = [r for r in rows if r["pose_ok"] == "True"]
+            errors = sorted(float(r["position_error_pct_alt"]) for r in posed) or [float("nan")]
+            missed = ", ".join(f"{float(r['altitude_m']):.0f} m" for r in rows if r["pose_ok"] != "True")
+            print(f"descent 8000 m to 500 m, {name}: {len(posed)} of {len(rows)} frames posed, "
+                  f"{sum(r['wrong_pose'] == 'True' for r in rows)} wrong, {sum(r['mode'] == 'prior' for r in posed)} "
+                  f"in prior mode; position error median {errors[len(errors) // 2]:.3f} % of altitude, max "
+                  f"{errors[-1]:.3f} %" + (f"; no pose at {missed}" if missed else ""))
 
 
 if __name__ == "__main__":
