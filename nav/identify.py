@@ -1212,24 +1212,32 @@ def _grow(det: Detections, index: CatalogueIndex, K, R, t, size, params, det_tre
 def _robust_centre_pose(det: Detections, cat: Catalogue, K, d_idx, c_idx, threshold_px: float):
     """Pose (R, t) from matched centres that a few wrong matches cannot drag, or None.
 
-    RANSAC over the centres [3]_ (OpenCV's, deterministic), refitted on its inliers. Centres in one part of
-    a near-nadir view of a flat site barely tell a tilt from a shift of the camera (on a rendered 2000 m
-    frame, a pose 10 deg and 370 m off fitted 15 matched centres to 2.3 px RMS), so a least-squares fit
-    with two wrong matches among twenty can sit that far off, and growing from it only collects more
-    matches near the first ones; the robust pose from the same matches was 1 deg off and grew to the
-    whole frame.
+    RANSAC over the centres [3]_ (OpenCV's, deterministic), refitted on its inliers by least squares
+    (:func:`craternav.nav.pose.solve_pnp_centres`). Centres in one part of a near-nadir view of a flat site
+    barely tell a tilt from a shift of the camera (on a rendered 2000 m frame, a pose 10 deg and 370 m off
+    fitted 15 matched centres to 2.3 px RMS), so a least-squares fit with two wrong matches among twenty can
+    sit that far off, and growing from it only collects more matches near the first ones; the robust pose
+    from the same matches was 1 deg off and grew to the whole frame. The minimal samples are posed by AP3P,
+    which checks each of its solutions against a fourth centre: with SQPnP's, OpenCV 5.1's RANSAC found no
+    consensus within 4 px among 16 right centres of a synthetic nadir view from 3000 m, all of which the
+    least-squares pose fits within 2 px.
     """
     obj = np.ascontiguousarray(cat.centers[c_idx], dtype=np.float64)
     img = np.ascontiguousarray(det.ellipses[d_idx, :2], dtype=np.float64)
     try:
-        ok, rvec, tvec, inliers = cv2.solvePnPRansac(obj, img, K, None, iterationsCount=100,
-                                                     reprojectionError=float(threshold_px), confidence=0.99,
-                                                     flags=cv2.SOLVEPNP_SQPNP)
+        ok, _, _, inliers = cv2.solvePnPRansac(obj, img, K, None, iterationsCount=100,
+                                               reprojectionError=float(threshold_px), confidence=0.99,
+                                               flags=cv2.SOLVEPNP_AP3P)
     except cv2.error:
         return None
-    if not ok or inliers is None or len(inliers) < 4 or not (np.all(np.isfinite(rvec)) and np.all(np.isfinite(tvec))):
+    if not ok or inliers is None or len(inliers) < 4:
         return None
-    return cv2.Rodrigues(rvec)[0], tvec.reshape(3)
+    keep = inliers.reshape(-1)
+    try:
+        pnp = solve_pnp_centres(det.ellipses[d_idx[keep]], cat.subset(c_idx[keep]), K)
+    except ValueError:
+        return None
+    return pnp.R, pnp.t
 
 
 def _centre_pose(det: Detections, cat: Catalogue, K, d_idx, c_idx, gate_px: float):
@@ -1238,9 +1246,7 @@ def _centre_pose(det: Detections, cat: Catalogue, K, d_idx, c_idx, gate_px: floa
     finds none.
 
     A wrong match the least-squares pose cannot explain may be dragging it. A clean set, the common case, skips
-    RANSAC: the least-squares pose is then the better one. Nor is RANSAC's pose always there: from the minimal
-    samples of a near-nadir view of a flat site it can find no consensus at all (in one synthetic frame from
-    3000 m, none within 4 px among 16 right matches, whose least-squares pose fits them all within 2 px).
+    RANSAC: the least-squares pose is then the better one.
     """
     try:
         pnp = solve_pnp_centres(det.ellipses[d_idx], cat.subset(c_idx), K)

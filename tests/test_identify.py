@@ -251,6 +251,30 @@ def test_common_motion_keeps_the_pairs_one_image_motion_carries():
         assert not np.any(kept & off) and np.sum(kept & ~right) <= 2  # a stray may land near a right place
 
 
+def test_robust_centre_pose_holds_against_wrong_matches_in_a_nadir_view():
+    """A near-nadir view of a flat site from 3000 m: its 16 right matches and 4 wrong ones (detections matched
+    again, to craters out of view). RANSAC keeps the right ones and poses the camera from them as least squares does from the
+    right ones alone; the least-squares pose of all 20 is dragged off. (With SQPnP's minimal samples, OpenCV 5.1's
+    RANSAC found no consensus here at all.)"""
+    import craternav.nav.identify as identify_module
+
+    cat = synthetic_catalogue(3000, half_extent_m=12_000.0, seed=1)
+    rng = np.random.default_rng(7)
+    R, _ = nadir_pose(3000.0, rng.uniform(0, 10), rng.uniform(-180, 180))
+    pos = np.r_[rng.uniform(-5000, 5000, 2), 3000.0]
+    det, truth = synthetic_detections(cat, K, R, -R @ pos, sigma_px=0.5, false_fraction=0.3, seed=7)
+    right = np.flatnonzero(truth >= 0)
+    assert len(right) == 16
+    d_idx = np.r_[right, right[:4]]
+    c_idx = np.r_[truth[right], np.setdiff1d(np.arange(len(cat)), truth)[[10, 500, 1000, 2000]]]
+    R_r, t_r = identify_module._robust_centre_pose(det, cat, K, d_idx, c_idx, 4.0)
+    clean = identify_module._centre_pose(det, cat, K, right, truth[right], 4.0)
+    assert np.allclose(-R_r.T @ t_r, -clean[0].T @ clean[1], atol=1e-6)
+    assert np.linalg.norm(-R_r.T @ t_r - pos) < 0.005 * pos[2]
+    dragged = identify_module.solve_pnp_centres(det.ellipses[d_idx], cat.subset(c_idx), K)
+    assert np.linalg.norm(dragged.position - pos) > 5 * np.linalg.norm(-R_r.T @ t_r - pos)
+
+
 def test_a_failed_lost_in_space_search_is_repeated_with_wider_triads(index):
     """Which detections form triads decides whether a right triad is among them. With one neighbour each, a
     detection forms no triad at all: the frame gets its pose only from the second search, of 8 neighbours."""
