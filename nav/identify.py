@@ -966,18 +966,19 @@ def _prior_assigned(det, gated, params, common_motion: bool = False):
 
 def _common_motion(src: np.ndarray, dst: np.ndarray, log_size_ratio: np.ndarray, di: np.ndarray, cj: np.ndarray,
                    radius: np.ndarray) -> np.ndarray:
-    """Which pairs the image motion most of them agree on carries from their predicted rim centres ``src`` to
-    their detections' ``dst`` (both complex, x + iy) within ``radius`` (px): (n,) booleans.
+    """Which candidate matches (n pairs of a detection ``di`` and a rim ``cj``) the image motion that most of them
+    agree on carries from the rims' predicted centres ``src`` onto the detections' ``dst`` (both complex, x + iy)
+    within ``radius`` (px): (n,) booleans.
 
     A prior's error moves the predicted rims nearly together: a shift where its position or tilt is off, and a
     scale and a roll about the image where its altitude or yaw is (at 500 m, a prior 50 m off in altitude scales
     the image by a tenth: 40 px at the image's edge). The right pairs therefore share one similarity of the image,
     and their rims' sizes (``log_size_ratio``, detected over predicted semi-major axis) its scale; the wrong ones
-    scatter. Each two pairs of distinct detections ``di`` and rims ``cj``, far enough apart to tell a scale and a
-    roll, give one (RANSAC [3]_ over pairs of pairs, every one up to :data:`PRIOR_MOTION_DRAWN`, a seeded sample
-    beyond), kept where it is plausible and both pairs' sizes agree with it (:data:`PRIOR_MOTION_SIZE_FACTOR`).
-    Each is counted on :data:`PRIOR_MOTION_PROBE` of the pairs and the best :data:`PRIOR_MOTION_FINALISTS` on all;
-    the pairs that the motion carrying the most carries are refitted by an affine map, and counted again, while
+    scatter. Two pairs of distinct detections and rims, far enough apart to tell a scale and a roll, give one
+    (RANSAC [3]_ over two pairs at a time: every two up to :data:`PRIOR_MOTION_DRAWN`, a seeded sample beyond),
+    kept where it is plausible and both pairs' sizes agree with it (:data:`PRIOR_MOTION_SIZE_FACTOR`). Each is
+    counted on :data:`PRIOR_MOTION_PROBE` of the pairs, the best :data:`PRIOR_MOTION_FINALISTS` on all, and the one
+    that carries the most wins. It is refitted as an affine map to the pairs it carries and counted again while
     that carries more (locally optimised RANSAC [5]_: a tilted camera's motion is not quite a similarity).
     """
     n = len(src)
