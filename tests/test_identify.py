@@ -201,10 +201,8 @@ def test_prior_mode_grows_matches_that_agree_on_a_pose_off_along_the_trade(index
 def test_a_loose_prior_that_scales_and_rolls_the_image_still_finds_the_pose(index):
     """A prior off by 8 % of the altitude and 1.5 deg scales the predicted rims by up to a tenth and rolls them
     about the image: they no longer share one image offset. The matches that share one similarity (and its scale,
-    in their rims' sizes) are posed from their centres by least squares where RANSAC finds no consensus, and
-    grown. Lost-in-space fallback off, 30 %
-    false detections: 22 of these 24 frames get their pose, where one common offset and RANSAC's pose alone gave
-    11."""
+    in their rims' sizes) are posed from their centres and grown. Lost-in-space fallback off, 30 % false
+    detections: 22 of these 24 frames get their pose, where one common offset and RANSAC's pose alone gave 11."""
     right = wrong = 0
     for k, R, t, pos in _views(24, seed=9, alt=(1500.0, 6000.0)):
         det, _ = synthetic_detections(index.catalogue, K, R, t, sigma_px=0.5, false_fraction=0.3, seed=k)
@@ -253,9 +251,9 @@ def test_common_motion_keeps_the_pairs_one_image_motion_carries():
 
 def test_robust_centre_pose_holds_against_wrong_matches_in_a_nadir_view():
     """A near-nadir view of a flat site from 3000 m: its 16 right matches and 4 wrong ones (detections matched
-    again, to craters out of view). RANSAC keeps the right ones and poses the camera from them as least squares does from the
-    right ones alone; the least-squares pose of all 20 is dragged off. (With SQPnP's minimal samples, OpenCV 5.1's
-    RANSAC found no consensus here at all.)"""
+    again, to craters out of view). RANSAC keeps the right ones and poses the camera from them as least squares
+    does from the right ones alone; the least-squares pose of all 20 is dragged off. (With SQPnP's minimal
+    samples, OpenCV 5.1's RANSAC found no consensus here at all.)"""
     import craternav.nav.identify as identify_module
 
     cat = synthetic_catalogue(3000, half_extent_m=12_000.0, seed=1)
