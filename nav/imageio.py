@@ -116,11 +116,8 @@ def check_image_file(path) -> None:
             # numpy's words for a file that is no .npy read as advice to unpickle it: say what it is not.
             why = "not a .npy array file" if "pickle" in str(exc) else str(exc)
             raise ValueError(f"image: expected a readable .npy array in {path!r} ({why})") from None
-    else:
-        with _codec_messages_silenced():
-            readable = cv2.haveImageReader(path)
-        if not readable:
-            raise ValueError(f"image: expected a decodable image file, could not decode {path!r}")
+    elif not cv2.haveImageReader(path):  # the signature alone: nothing to silence
+        raise ValueError(f"image: expected a decodable image file, could not decode {path!r}")
 
 
 def read_image(path) -> np.ndarray:
