@@ -47,7 +47,7 @@ def run(index, n, seed, false_fraction=0.0, prior=False, loose=False):
     for k, R, t, pos in views(n, seed):
         det, truth = synthetic_detections(index.catalogue, K, R, t, sigma_px=0.5, false_fraction=false_fraction,
                                           seed=seed * 100_000 + k)
-        pr, R_p = None, R
+        pr = None
         if loose:
             R_p = Rotation.from_rotvec(rng.normal(0, np.radians(1.5), 3)).as_matrix() @ R
             p0 = pos + rng.normal(0, 0.08 * pos[2], 3)
