@@ -429,19 +429,44 @@ def solve_linear(image_conics, plane_conics, K) -> PoseEstimate:
 # ------------------------------------------------------------------------------------------------ PnP
 
 
+def _wide_triangle(points) -> np.ndarray:
+    """Indices of three of the 2D ``points`` spanning a wide triangle (greedy: the point farthest from their
+    mean, the one farthest from it, then the one farthest from the line through both)."""
+    i = int(np.argmax(np.linalg.norm(points - points.mean(axis=0), axis=1)))
+    j = int(np.argmax(np.linalg.norm(points - points[i], axis=1)))
+    d = points[j] - points[i]
+    k = int(np.argmax(np.abs(d[0] * (points[:, 1] - points[i, 1]) - d[1] * (points[:, 0] - points[i, 0]))))
+    return np.array([i, j, k])
+
+
 def _pnp(object_points, image_points, K, generic: bool):
-    """OpenCV poses (list of (R, t)) of points; IPPE's two branches where ``generic`` and coplanar."""
+    """OpenCV poses (list of (R, t)) of points.
+
+    ``generic``: the poses of several solvers, as ``estimate_pose``'s starts: AP3P's (up to four) from the
+    widest triangle of the points, SQPnP's, and where N >= 4 EPnP's and, for coplanar points, IPPE's two. Each
+    solver has wrong basins of its own: with ``cv2.solvePnP``'s one pose and IPPE's on level rims for its PnP
+    starts, ``estimate_pose`` ended a few km off in 35 of 1477 exact random views (3-6 rims, half of them tilted;
+    34 of the 35 with 3 rims), with these in none. Otherwise the one pose of OpenCV's default solver, the
+    ``solve_pnp_centres`` baseline.
+    """
     obj = np.ascontiguousarray(object_points, dtype=np.float64)
     img = np.ascontiguousarray(image_points, dtype=np.float64)
-    if generic:
-        flags = cv2.SOLVEPNP_IPPE if len(obj) >= 4 else cv2.SOLVEPNP_SQPNP
-        try:
-            n, rvecs, tvecs, _ = cv2.solvePnPGeneric(obj, img, K, None, flags=flags)
-        except cv2.error:
-            n, rvecs, tvecs = 0, [], []
-        return [(cv2.Rodrigues(r)[0], t.reshape(3)) for r, t in zip(rvecs[:n], tvecs[:n])]
-    # OpenCV's default (iterative) solver needs 4 coplanar or 6 general points; SQPnP takes any N >= 3.
     planar = np.linalg.svd(obj - obj.mean(axis=0), compute_uv=False)[2] < 1e-9 * max(1.0, np.abs(obj).max())
+    if generic:
+        tri = _wide_triangle(img)
+        solvers = [lambda: cv2.solveP3P(obj[tri], img[tri], K, None, flags=cv2.SOLVEPNP_AP3P)]
+        flags = [cv2.SOLVEPNP_SQPNP] + ([cv2.SOLVEPNP_EPNP] if len(obj) >= 4 else [])
+        flags += [cv2.SOLVEPNP_IPPE] if planar and len(obj) >= 4 else []
+        solvers += [lambda f=f: cv2.solvePnPGeneric(obj, img, K, None, flags=f)[:3] for f in flags]
+        poses = []
+        for solve in solvers:
+            try:
+                n, rvecs, tvecs = solve()
+            except cv2.error:
+                continue
+            poses += [(cv2.Rodrigues(r)[0], t.reshape(3)) for r, t in zip(rvecs[:n], tvecs[:n])]
+        return poses
+    # OpenCV's default (iterative) solver needs 4 coplanar or 6 general points; SQPnP takes any N >= 3.
     flags = cv2.SOLVEPNP_ITERATIVE if len(obj) >= (4 if planar else 6) else cv2.SOLVEPNP_SQPNP
     try:
         ok, rvec, tvec = cv2.solvePnP(obj, img, K, None, flags=flags)
@@ -839,9 +864,7 @@ def estimate_pose(
                 add(lin.R, lin.position + [0.0, 0.0, z0], "linear")
             except ValueError:
                 pass
-            for R, t in _pnp(shifted, e[:, :2], K, generic=True):
-                add(R, -R.T @ t + [0.0, 0.0, z0], "ippe")
-        for R, t in _pnp(c, e[:, :2], K, generic=False):
+        for R, t in _pnp(c, e[:, :2], K, generic=True):
             add(R, -R.T @ t, "pnp")
         for R, pos in _nadir_starts(e, c, r, K):
             add(R, pos, "nadir")

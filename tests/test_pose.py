@@ -129,6 +129,39 @@ def test_estimate_pose_is_exact_without_noise(n, flat):
             assert est.cost < 1e-8 and est.dof == 5 * n - 6
 
 
+def look_at(position, target, up):
+    """R_cw, t_cw of a camera at ``position`` whose optical axis points at ``target``."""
+    z = (target - position) / np.linalg.norm(target - position)
+    x = np.cross(z, up)
+    x /= np.linalg.norm(x)
+    R = np.stack([x, np.cross(z, x), z])
+    return R, -R @ position
+
+
+def test_estimate_pose_is_exact_in_oblique_views_of_few_tilted_rims():
+    """Three or four tilted rims seen obliquely: PnP solvers have wrong basins a few km off, which
+    ``cv2.solvePnP``'s one pose, as the only PnP start, fell into in 8 of the 57 views kept here."""
+    rng = np.random.default_rng(21)
+    for _ in range(60):
+        n = int(rng.integers(3, 5))
+        alt, tilt, az = 10 ** rng.uniform(2, 4), np.radians(rng.uniform(40, 65)), rng.uniform(0, 2 * np.pi)
+        p = np.array([0.0, 0.0, alt])
+        R, t = look_at(p, alt * np.tan(tilt) * np.array([np.cos(az), np.sin(az), 0.0]), rng.normal(size=3))
+        phi = 2 * np.pi * (np.arange(n) + rng.uniform(-0.3, 0.3, n)) / n  # rims spread about the image
+        uv = 511.5 + rng.uniform(200, 400, (n, 1)) * np.c_[np.cos(phi), np.sin(phi)]
+        rays = R.T @ np.linalg.solve(K, np.c_[uv, np.ones(n)].T)
+        c = p + (-alt / rays[2])[:, None] * rays.T
+        c[:, 2] = rng.normal(0, 0.01 * alt, n) if n == 4 else 0.0
+        nrm = np.c_[rng.normal(0, 0.25, (n, 2)), np.ones(n)]
+        r = rng.uniform(0.01, 0.04, n) * np.linalg.norm(c - p, axis=1)
+        e, ok = project_crater_ellipses(c, nrm, r, K, R, t)
+        if not ok.all() or np.min(e[:, 3] / e[:, 2]) < 0.05:  # wholly in view, none nearly edge-on
+            continue
+        est = estimate_pose(e, Catalogue(np.arange(n), c, nrm, r), K)
+        dp, da = errors(est, R, p)
+        assert dp < 1e-6 * alt and da < 1e-5, (n, est.method, est.cost)
+
+
 def test_estimate_pose_covariance_and_chi2():
     cat, e = scene(6, seed=4, flat=False)
     est = estimate_pose(noisy(e, np.full(5, 0.5), np.random.default_rng(0)), cat, K, sigma=[0.5, 0.5, 0.5, 0.5, np.inf])
