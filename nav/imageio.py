@@ -70,8 +70,10 @@ os.register_at_fork(after_in_child=_after_fork_in_child)
 
 
 def as_gray_float(image, name: str = "image") -> np.ndarray:
-    """Validate a 2-D grayscale array and return it as a new float32 array (values not rescaled; the detector
-    normalises that copy in place).
+    """Validate a 2-D grayscale array and return it as a new float32 array (the detector normalises that copy in
+    place). Values keep their scale, except where float32 would lose them: wider values (float64, 32- and 64-bit
+    integers) whose spread lies beyond its range (about 1e-30 to 1e30), or is under a millionth of their size
+    (a large offset), are mapped to 0-1 first, in float64.
 
     Parameters
     ----------
@@ -97,6 +99,14 @@ def as_gray_float(image, name: str = "image") -> np.ndarray:
         raise ValueError(f"{name}: expected a numeric (bool, integer or float) array, got dtype {arr.dtype}")
     if arr.ndim != 2:
         raise ValueError(f"{name}: expected a 2-D grayscale array, got shape {arr.shape}")
+    if arr.dtype.itemsize > 4 or (arr.dtype.kind in "iu" and arr.dtype.itemsize == 4):
+        wide = arr.astype(np.float64)
+        finite = wide[np.isfinite(wide)]
+        if finite.size:
+            lo, hi = float(finite.min()), float(finite.max())
+            size, span = max(abs(lo), abs(hi)), hi - lo
+            if span > 0 and not (1e-30 < span and size < 1e30 and size < 1e6 * span):
+                return ((wide - lo) / span).astype(np.float32)
     return arr.astype(np.float32)
 
 
@@ -124,7 +134,9 @@ def read_image(path) -> np.ndarray:
     """Read an image file (PNG, TIFF, JPEG, ... or ``.npy``) as a 2-D float32 grayscale array.
 
     Colour images are converted to gray (ITU-R BT.601 weights, OpenCV's ``COLOR_BGR2GRAY``); an alpha
-    channel is dropped. Integer values keep their scale (0-255 or 0-65535).
+    channel is dropped. Integer values keep their scale (0-255 or 0-65535). TIFFs that OpenCV does not
+    decode (float16 samples, gray with alpha, colour of other depths than 8, 16 and 32-bit float) are read by
+    ``tifffile``.
 
     Raises
     ------
@@ -142,10 +154,32 @@ def read_image(path) -> np.ndarray:
         data = np.fromfile(path, dtype=np.uint8)
         with _codec_messages_silenced():
             arr = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+        bgr = True
+        if arr is None and path.lower().endswith((".tif", ".tiff")):
+            arr, bgr = _tiff_samples(path), False
         if arr is None:
             raise ValueError(f"image: expected a decodable image file, could not decode {path!r}")
         if arr.ndim == 3 and arr.shape[2] in (3, 4):
-            arr = cv2.cvtColor(arr[:, :, :3], cv2.COLOR_BGR2GRAY)
-        elif arr.ndim == 3 and arr.shape[2] == 1:
+            if arr.dtype in (np.uint8, np.uint16, np.float32):
+                arr = cv2.cvtColor(arr[:, :, :3], cv2.COLOR_BGR2GRAY if bgr else cv2.COLOR_RGB2GRAY)
+            else:  # depths cvtColor refuses: the same weights in float64
+                w = np.array([0.114, 0.587, 0.299] if bgr else [0.299, 0.587, 0.114])
+                arr = arr[:, :, :3].astype(np.float64) @ w
+        elif arr.ndim == 3 and arr.shape[2] in (1, 2):  # gray, or gray and alpha
             arr = arr[:, :, 0]
     return as_gray_float(arr, name=f"image {path!r}")
+
+
+def _tiff_samples(path: str):
+    """The first image of a TIFF as ``tifffile`` reads it, with its samples last; None where it cannot."""
+    import tifffile
+
+    try:
+        with tifffile.TiffFile(path) as tif:
+            page = tif.pages[0]
+            arr = page.asarray()
+            if arr.ndim == 3 and page.planarconfig == tifffile.PLANARCONFIG.SEPARATE:
+                arr = np.moveaxis(arr, 0, -1)
+    except Exception:  # tifffile's errors have no common base: any of them is a file it cannot read
+        return None
+    return arr

@@ -24,8 +24,9 @@ WORKER_THREADS = 2
 
 
 def normalised(image) -> np.ndarray | None:
-    """Float32 image scaled so its 0.5-99.5 % range is [0, 1], its no-data pixels filled; None when empty,
-    without valid pixels or constant (:func:`prepared`)."""
+    """Float32 image scaled so its 0.5-99.5 % range is [0, 1] (that of the pixels below a clipped top, where
+    there is one) and limited to 2, its no-data pixels filled; None when empty, without valid pixels or
+    constant (:func:`prepared`)."""
     return prepared(image)[0]
 
 
@@ -52,6 +53,12 @@ def prepared(image) -> tuple[np.ndarray | None, np.ndarray | None]:
     if probe.size == 0:  # the valid pixels all lie between the samples
         probe = img[~nodata]
     lo, hi = np.percentile(probe, [0.5, 99.5])
+    top = probe.max()
+    if hi == top and hi > lo:
+        # 0.5 % of the image or more at its very top is clipped (a saturated sensor, hot pixels): scaled by it,
+        # the scene would be squeezed into a sliver of [0, 1] (a patch of 0.6 % at 16x the scene's level left
+        # no crater on a rendered frame). The scale is the rest's.
+        lo, hi = np.percentile(probe[probe < top], [0.5, 99.5])
     if not hi - lo > 1e-6 * max(1.0, abs(float(hi))):
         lo, hi = float(img.min()), float(img.max())
         if not hi - lo > 1e-6 * max(1.0, abs(hi)):
@@ -59,6 +66,10 @@ def prepared(image) -> tuple[np.ndarray | None, np.ndarray | None]:
     # In place: img is this function's own copy (as_gray_float's, or the fill's).
     img -= np.float32(lo)
     img /= np.float32(hi - lo)
+    # Pixels a whole range above the top (glints, hot pixels, a clipped top) limited there: at 1e7 on 0.1 % of
+    # a rendered frame, their blobs had taken the candidate budget (9 craters found of 356). Rendered frames
+    # reach 1.3.
+    np.minimum(img, np.float32(2.0), out=img)
     return img, nodata
 
 

@@ -3,6 +3,7 @@
 import math
 import os
 import re
+import threading
 
 import numpy as np
 import pytest
@@ -121,6 +122,28 @@ def test_image_dtypes_and_scales_give_the_same_detections(frames):
     assert abs(len(u16) - len(f)) <= 1 and abs(len(u8) - len(f)) <= 2
     for other in (u16, u8):
         recall, precision, _ = score(other.ellipses, fr.ellipses, fr.image.shape[0])
+        assert recall >= 0.9 and precision >= 0.95
+
+
+def test_wide_values_lose_no_contrast_to_float32(frames):
+    """float64 and 64-bit integer images beyond float32's range, or with a large offset, keep their craters."""
+    fr = frames[2]
+    im = fr.image.astype(np.float64)
+    for wide in (im * 1e39, im * 1e-46, im + 1e12, (im * 4000).astype(np.int64) + 2**40):
+        recall, precision, _ = score(detect_craters(wide, fr.sun_azimuth_image_deg).ellipses, fr.ellipses, 384)
+        assert recall >= 0.9 and precision >= 0.95
+
+
+def test_a_clipped_top_or_hot_pixels_leave_the_craters_found(frames):
+    """A saturated patch over 0.5 % of the image, or scattered hot pixels, once squeezed the scene into a sliver
+    of the intensity scale, or took the candidate budget: no crater was found."""
+    fr = frames[2]
+    patch = fr.image.astype(np.float64)
+    patch[:40, :40] = 16 * patch.max()  # 1.1 % of the image, clipped
+    hot = fr.image.astype(np.float64)
+    hot[np.random.default_rng(1).random(hot.shape) < 0.002] = 1e7
+    for image in (patch, hot):
+        recall, precision, _ = score(detect_craters(image, fr.sun_azimuth_image_deg).ellipses, fr.ellipses, 384)
         assert recall >= 0.9 and precision >= 0.95
 
 
@@ -1201,6 +1224,42 @@ def test_detections_csv_defaults_and_swapped_axes_keep_their_sigmas(tmp_path):
     np.testing.assert_allclose(d.ellipses, [[1.0, 2.0, 5.0, 3.0, 0.5 + math.pi / 2 - math.pi]], rtol=1e-15)
     np.testing.assert_array_equal(d.sigma, [[0.1, 0.2, 0.6, 0.3, 0.05]])
     np.testing.assert_array_equal(d.score, [0.9])
+
+
+def test_read_image_reads_the_tiffs_opencv_does_not(tmp_path):
+    """float16 samples, gray with alpha and colour of other depths are read by tifffile (colour as R, G, B); more
+    than four samples are refused in one line."""
+    import tifffile
+
+    gray = np.arange(12 * 16, dtype=np.float32).reshape(12, 16)
+    tifffile.imwrite(tmp_path / "f16.tif", gray.astype(np.float16))
+    tifffile.imwrite(tmp_path / "ga.tif", np.dstack([gray, np.ones_like(gray)]), photometric="minisblack",
+                     extrasamples=["unassalpha"])
+    tifffile.imwrite(tmp_path / "rgb.tif", np.dstack([np.full((12, 16), v, np.int16) for v in (100, 0, 0)]),
+                     photometric="rgb")
+    tifffile.imwrite(tmp_path / "five.tif", np.dstack([gray] * 5), photometric="minisblack",
+                     planarconfig="contig")
+    np.testing.assert_array_equal(read_image(tmp_path / "f16.tif"), gray)  # these integers are exact in float16
+    np.testing.assert_array_equal(read_image(tmp_path / "ga.tif"), gray)
+    np.testing.assert_allclose(read_image(tmp_path / "rgb.tif"), 29.9, rtol=1e-6)  # 0.299 R
+    with pytest.raises(ValueError, match=r"five.tif.*expected a 2-D grayscale array, got shape \(12, 16, 5\)"):
+        read_image(tmp_path / "five.tif")
+
+
+def test_detections_are_written_through_a_link_and_into_a_pipe(tmp_path, frames):
+    det = detect_craters(frames[0].image, frames[0].sun_azimuth_image_deg)
+    (tmp_path / "real").mkdir()
+    os.symlink("real/target.csv", tmp_path / "link.csv")
+    write_detections_csv(tmp_path / "link.csv", det)
+    assert os.path.islink(tmp_path / "link.csv")
+    np.testing.assert_allclose(read_detections_csv(tmp_path / "real" / "target.csv").ellipses, det.ellipses)
+    os.mkfifo(tmp_path / "pipe.csv")
+    got = []
+    reader = threading.Thread(target=lambda: got.append((tmp_path / "pipe.csv").read_text()))
+    reader.start()
+    write_detections_csv(tmp_path / "pipe.csv", det)
+    reader.join(timeout=30)
+    assert (tmp_path / "pipe.csv").is_fifo() and got and got[0].count("\n") == len(det) + 1
 
 
 def test_read_image_converts_colour_with_the_bt601_weights_of_bgr_files(tmp_path):
