@@ -17,7 +17,9 @@ __all__ = ["Ellipse", "Crater", "Camera", "DegenerateGeometryError", "wrap_angle
 
 def wrap_angle(theta):
     """Wrap an ellipse tilt (period pi) into ``[-pi/2, pi/2)``; works on scalars and arrays."""
-    return np.mod(np.asarray(theta, dtype=float) + np.pi / 2, np.pi) - np.pi / 2
+    w = np.mod(np.asarray(theta, dtype=float) + np.pi / 2, np.pi) - np.pi / 2
+    # Just below -pi/2 the sum is a tiny negative, whose mod rounds up to pi: that is -pi/2.
+    return np.where(w >= np.pi / 2, -np.pi / 2, w)[()]
 
 
 def intrinsic_matrix(K) -> np.ndarray:

@@ -104,6 +104,14 @@ def test_normalize_conic_has_unit_determinant(t):
     assert np.allclose(conic_to_ellipse(N)[:4], e[:4], rtol=_rtol(e), atol=1e-9 * max(1.0, abs(e[0]), abs(e[1])))
 
 
+def test_wrap_angle_keeps_its_half_open_range_at_the_boundary():
+    below = np.nextafter(-np.pi / 2, -np.inf)  # its sum with pi/2 is a tiny negative, whose mod rounds to pi
+    assert wrap_angle(below) == -np.pi / 2
+    w = wrap_angle(np.array([below, np.pi / 2, -np.pi / 2, 0.3, 2.0]))
+    np.testing.assert_allclose(w, [-np.pi / 2, -np.pi / 2, -np.pi / 2, 0.3, 2.0 - np.pi])
+    assert Ellipse.from_params(0.0, 0.0, 2.0, 1.0, float(wrap_angle(below))).theta == -np.pi / 2
+
+
 def test_vectorised_conversions_match_scalar_ones():
     rng = np.random.default_rng(0)
     E = np.c_[rng.uniform(0, 1000, (20, 2)), rng.uniform(20, 40, 20), rng.uniform(5, 19, 20), rng.uniform(-1.5, 1.5, 20)]
