@@ -82,7 +82,8 @@ def write_rows(path, header, rows, what: str) -> None:
 def atomic_file(path, what: str, mode: str = "w", **open_kwargs):
     """A file opened for writing in place of ``path``: a temporary file in the same folder, renamed into place
     when the block ends without an error and removed when it raises, so that a failure leaves no half-written
-    file. ``what`` names the contents in errors.
+    file. A symbolic link's target is so replaced; a pipe or a device is written directly. ``what`` names the
+    contents in errors.
 
     Raises
     ------
@@ -92,17 +93,26 @@ def atomic_file(path, what: str, mode: str = "w", **open_kwargs):
         Naming ``path`` (not the temporary file) where it cannot be written.
     """
     path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
     if os.path.isdir(path):
         raise ValueError(f"path: expected a file name, got the folder {path!r}")
+    if os.path.exists(path) and not os.path.isfile(path):
+        # A pipe or a device (/dev/stdout) takes the data as it comes: nothing can be renamed onto it.
+        try:
+            with open(path, mode, **open_kwargs) as fh:
+                yield fh
+        except OSError as exc:
+            raise OSError(f"{path}: cannot write the {what} ({exc.strerror or exc})") from exc
+        return
+    target = os.path.realpath(path)  # a link's target is written, and the link kept
+    folder = os.path.dirname(target)
     if not os.path.isdir(folder):
         raise ValueError(f"path: expected a file in an existing folder, {folder!r} does not exist")
     # A fresh name opened exclusively: the file gets the umask's mode, not mkstemp's 0600.
-    tmp = os.path.join(folder, f".{os.path.basename(path)}-{os.getpid()}-{uuid.uuid4().hex}.tmp")
+    tmp = os.path.join(folder, f".{os.path.basename(target)}-{os.getpid()}-{uuid.uuid4().hex}.tmp")
     try:
         with open(tmp, mode.replace("w", "x"), **open_kwargs) as fh:
             yield fh
-        os.replace(tmp, path)
+        os.replace(tmp, target)
     except BaseException as exc:
         if os.path.exists(tmp):
             os.unlink(tmp)
