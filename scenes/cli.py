@@ -138,8 +138,9 @@ def _cmd_render(args) -> int:
 
     summary = run_scene(args.scene, args.out, frames=args.frames, navigate=False, workers=args.workers,
                         scheduler=args.scheduler, progress=not args.quiet)
-    print(f"wrote {summary['frames']} frames to {Path(args.out) / 'frames'}"
-          + (f" ({summary['failed_frames']} failed)" if summary["failed_frames"] else ""))
+    failed = summary["failed_frames"]
+    print(f"wrote {summary['frames'] - failed} frames to {Path(args.out) / 'frames'}"
+          + (f" ({failed} failed; their errors: {Path(args.out) / 'results.csv'})" if failed else ""))
     return 1 if summary["failed_frames"] else 0
 
 

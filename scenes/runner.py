@@ -174,13 +174,16 @@ def summarise(rows: list[dict], wall_s: float, scene: Scene) -> dict:
     }
 
 
-def _remove_old_frames(out_dir: Path) -> None:
-    """Remove the frame files (``frames/NNNNNN.*``, and temporary ones) of an earlier run into the same folder:
-    this run writes every frame anew, and the files of one it does not make (an earlier run had more, or one
-    that fails now) would stand beside its results and be read with them (by ``craternav coco``, for one)."""
+def _remove_old_outputs(out_dir: Path) -> None:
+    """Remove the frame files (``frames/NNNNNN.*``, and temporary ones), results, summary and report of an earlier
+    run into the same folder: this run writes every frame anew, and the files of one it does not make (an
+    earlier run had more, or one that fails now, or a run's results beside a render) would stand beside its own
+    and be read with them (by ``craternav coco`` and ``report``, for two)."""
     for path in (out_dir / "frames").glob("*"):
         if path.is_file() and (path.name.endswith(".tmp") or path.name[:6].isdigit() and path.name[6:7] == "."):
             path.unlink()
+    for name in ("results.csv", "summary.json", "report.html"):
+        (out_dir / name).unlink(missing_ok=True)
 
 
 def run_scene(scene_path: str | Path, out_dir: str | Path, *, frames: int | None = None, navigate: bool = True,
@@ -188,8 +191,9 @@ def run_scene(scene_path: str | Path, out_dir: str | Path, *, frames: int | None
               report: bool = True) -> dict:
     """Run a scene end to end (``navigate=True``, `craternav run`) or only render it (`craternav render`).
 
-    Writes ``out_dir/terrain/``, ``out_dir/frames/`` and, when navigating, ``results.csv``, ``summary.json`` and
-    ``report.html``. Returns the summary (or, for rendering only, a short account of the frames written).
+    Writes ``out_dir/terrain/``, ``out_dir/frames/``, ``results.csv`` (a row per frame: rendering only, its status
+    or error, and its truth's counts) and, when navigating, ``summary.json`` and ``report.html``. Returns the
+    summary.
     """
     from tqdm import tqdm
 
@@ -209,7 +213,7 @@ def run_scene(scene_path: str | Path, out_dir: str | Path, *, frames: int | None
     check_scheduler(scheduler)
     t0 = time.perf_counter()
     prepare_terrain(scene, terrain_dir)
-    _remove_old_frames(out_dir)
+    _remove_old_outputs(out_dir)
     rows, errors = [], []
     K = scene.model.camera.K()
     results = map_frames(Tracker() if tracking else frame_task, specs,
@@ -231,8 +235,8 @@ def run_scene(scene_path: str | Path, out_dir: str | Path, *, frames: int | None
     wall = time.perf_counter() - t0
     summary = summarise(rows, wall, scene)
     summary["errors"] = errors
+    write_results(out_dir, rows)
     if navigate:
-        write_results(out_dir, rows)
         write_json(out_dir / "summary.json", summary)
         if report:
             from .report import write_report

@@ -11,7 +11,7 @@ import pytest
 
 from craternav.scenes import cli
 from craternav.scenes.cli import main
-from craternav.scenes.runner import _remove_old_frames, run_scene
+from craternav.scenes.runner import _remove_old_outputs, run_scene
 
 
 @pytest.mark.parametrize("text", ["inf", "-inf", "nan", "-Infinity", "ten"])
@@ -136,7 +136,7 @@ def test_navigate_prior_that_holds_no_pose_is_named_as_such(tmp_path, monkeypatc
     assert "holds no pose (too few craters)" in capsys.readouterr().err
 
 
-def test_remove_old_frames_removes_only_frame_files_and_temporaries(tmp_path):
+def test_remove_old_outputs_removes_only_frame_files_temporaries_and_results(tmp_path):
     frames = tmp_path / "frames"
     frames.mkdir()
     names = ["000000.png", "000001.json", "000012.mask.png", "x.tmp", "000003_notes.txt", "1234567.png",
@@ -144,9 +144,12 @@ def test_remove_old_frames_removes_only_frame_files_and_temporaries(tmp_path):
     for n in names:
         (frames / n).write_text("x")
     (frames / "000004.d").mkdir()  # a folder is never removed
-    _remove_old_frames(tmp_path)
+    for n in ("results.csv", "summary.json", "report.html", "notes.csv"):
+        (tmp_path / n).write_text("x")
+    _remove_old_outputs(tmp_path)
     assert sorted(p.name for p in frames.iterdir()) == sorted(["000003_notes.txt", "1234567.png", "notes.txt",
                                                                "00001.png", "000004.d"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["frames", "notes.csv"]
 
 
 def test_tracking_scene_refuses_several_workers_before_any_work(tmp_path):

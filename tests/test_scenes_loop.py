@@ -341,7 +341,8 @@ def test_render_writes_the_runs_frames_without_navigating(ran, tiny, tmp_path, c
     assert capsys.readouterr().out.strip() == f"wrote 2 frames to {out / 'frames'}"
     assert sorted(p.name for p in (out / "frames").iterdir()) == [
         f"00000{i}.{ext}" for i in (0, 1) for ext in ("depth.npy", "drawn.csv", "json", "png")]
-    assert not (out / "results.csv").exists() and not (out / "report.html").exists()
+    assert not (out / "summary.json").exists() and not (out / "report.html").exists()
+    assert [r["status"] for r in csv.DictReader((out / "results.csv").open())] == ["rendered", "rendered"]
     # The same frames as the whole loop renders, to the bit, and no estimate in their JSON.
     for name in ("000000", "000001"):
         mine = cv2.imread(str(out / "frames" / f"{name}.png"), cv2.IMREAD_UNCHANGED)
@@ -373,6 +374,13 @@ def test_failed_frame_is_recorded_and_the_run_goes_on(tmp_path, capsys):
     assert "2 failed (their errors: " in capsys.readouterr().out  # not just "no pose"
     assert sorted(p.stem for p in (tmp_path / "out" / "frames").glob("??????.json")) == ["000000", "000001"]
     assert "error" in (tmp_path / "out" / "results.csv").read_text()
+    # Rendered into the same folder: the frames' errors are in its results, and the run's summary and report,
+    # of other frames, are gone.
+    assert main(["render", str(scene), "--out", str(tmp_path / "out"), "--quiet"]) == 1
+    assert f"wrote 2 frames to {tmp_path / 'out' / 'frames'} (2 failed; their errors: " in capsys.readouterr().out
+    assert [r["status"][:6] for r in csv.DictReader((tmp_path / "out" / "results.csv").open())] == [
+        "render", "render", "error:", "error:"]
+    assert not (tmp_path / "out" / "summary.json").exists() and not (tmp_path / "out" / "report.html").exists()
     # Run again into the same folder with one frame: the earlier run's other frames do not stay beside it.
     assert main(["run", str(scene), "--out", str(tmp_path / "out"), "--quiet", "--frames", "1"]) == 0
     assert sorted(p.name for p in (tmp_path / "out" / "frames").iterdir() if p.name.startswith("000001")) == []
