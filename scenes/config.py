@@ -34,8 +34,12 @@ class _Spec(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, strict=False)
 
 
-Finite = Annotated[float, Field(allow_inf_nan=False)]
-Positive = Annotated[float, Field(gt=0)]
+#: The largest magnitude of a scene's number: none of its lengths, angles or rates comes near it, and beyond it
+#: draws over a range (1e308 wide) and squares (a sigma of 1e200) overflow.
+LARGEST = 1e12
+Finite = Annotated[float, Field(ge=-LARGEST, le=LARGEST)]
+Positive = Annotated[float, Field(gt=0, le=LARGEST)]
+NonNegative = Annotated[float, Field(ge=0, le=LARGEST)]
 
 
 def _numbers(n: int, item: Any = Finite) -> Any:
@@ -136,13 +140,13 @@ class TrajectorySpec(_Spec):
 
     kind: Literal["poses", "descent", "random"] = "poses"
     poses: Annotated[list[PoseSpec], Field(min_length=1)] = [PoseSpec(position_m=(0.0, 0.0, 2000.0))]
-    start_altitude_m: Annotated[float, Field(gt=0)] = 8000.0
-    end_altitude_m: Annotated[float, Field(gt=0)] = 500.0
+    start_altitude_m: Positive = 8000.0
+    end_altitude_m: Positive = 500.0
     start_xy_m: Vec2 = (0.0, 0.0)
     end_xy_m: Vec2 = (0.0, 0.0)
     steps: Annotated[int, Field(ge=1, le=100_000)] = 16
     altitude_range_m: PositiveVec2 = (1500.0, 2500.0)
-    xy_range_m: Annotated[float, Field(ge=0)] = 200.0
+    xy_range_m: NonNegative = 200.0
     attitude_deg: Vec3 = (0.0, 0.0, 0.0)
     attitude_sigma_deg: Annotated[float, Field(ge=0, le=45)] = 0.0
 
@@ -163,7 +167,7 @@ class SunSpec(_Spec):
 
     azimuth_deg: Sweep = 90.0
     elevation_deg: Sweep = 30.0
-    irradiance_w_m2: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 1361.0
+    irradiance_w_m2: Positive = 1361.0
     model: Literal["disk", "directional"] = "disk"
     sampling: Literal["grid", "random"] = "grid"
 
@@ -196,11 +200,11 @@ class RenderSpec(_Spec):
 class MapSpec(_Spec):
     """The catalogue navigation matches against: the true one, or one degraded as an orbital catalogue is."""
 
-    position_sigma_m: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
+    position_sigma_m: NonNegative = 0.0
     diameter_sigma_frac: Annotated[float, Field(ge=0, le=1)] = 0.0
     missing_frac: Annotated[float, Field(ge=0, lt=1)] = 0.0
     spurious_frac: Annotated[float, Field(ge=0, le=10)] = 0.0
-    min_diameter_m: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
+    min_diameter_m: NonNegative = 0.0
 
 
 class NavSpec(_Spec):
@@ -221,9 +225,9 @@ class NavSpec(_Spec):
     identify_min_score: Annotated[float, Field(ge=0, le=1)] = 0.98
     sun_azimuth: Literal["known", "estimate"] = "known"
     prior: Literal["none", "truth", "previous"] = "none"
-    prior_position_sigma_m: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 50.0
+    prior_position_sigma_m: Positive = 50.0
     prior_attitude_sigma_deg: Annotated[float, Field(gt=0, le=30)] = 1.0
-    min_truth_diameter_px: Annotated[float, Field(ge=0)] = 20.0
+    min_truth_diameter_px: NonNegative = 20.0
     map: MapSpec = MapSpec()
 
 
@@ -246,7 +250,6 @@ class SceneModel(_Spec):
     sensor: dict[str, Any] = {}
     nav: NavSpec = NavSpec()
     run: RunSpec = RunSpec()
-    study: dict[str, Any] = {}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -372,7 +375,8 @@ def parse_scene(data: dict[str, Any], source: str = "<scene>", path: Path | None
     try:
         make_bsdf_params(model.render.bsdf, model.render.bsdf_params)
     except (TypeError, ValueError) as exc:
-        raise SceneError(f"{source}: [render] {exc}") from None
+        table = "render.bsdf_params" if str(exc).partition(":")[0] in model.render.bsdf_params else "render"
+        raise SceneError(f"{source}: [{table}] {exc}") from None
     return Scene(path=path or Path(source), model=model, terrain=terrain, sensor=sensor)
 
 

@@ -90,6 +90,16 @@ def test_camera_takes_fov_or_fx_not_both():
     ({"trajectory": {"start_xy_m": [0, 0, 0]}}, "[trajectory.start_xy_m] expected 2 numbers, got [0, 0, 0]"),
     ({"sun": {"elevation_deg": [10, "x"]}}, "[sun.elevation_deg.1] expected a number, got 'x'"),
     ({"camera": 3}, "[camera] expected a table, got 3"),
+    # Beyond 1e12, draws over a range and squares overflow (a traceback, where a file should be named).
+    ({"trajectory": {"kind": "random", "altitude_range_m": [200.0, math.inf]}},
+     "[trajectory.altitude_range_m.1] expected less than or equal to 1000000000000, got inf"),
+    ({"trajectory": {"kind": "random", "xy_range_m": 1e308}},
+     "[trajectory.xy_range_m] expected less than or equal to 1000000000000, got 1e+308"),
+    ({"sun": {"sampling": "random", "azimuth_deg": [-1e308, 1e308]}},
+     "[sun.azimuth_deg.0] expected greater than or equal to -1000000000000, got -1e+308"),
+    ({"nav": {"prior_position_sigma_m": 1e200}},
+     "[nav.prior_position_sigma_m] expected less than or equal to 1000000000000, got 1e+200"),
+    ({"study": {"trials": 5}}, "[study] unknown key; expected one of camera, description, kind, name, nav, "),
 ])
 def test_messages_say_what_is_expected_in_scene_terms(data, message):
     with pytest.raises(SceneError) as err:
@@ -139,7 +149,8 @@ def test_room_validation_is_prefixed_with_file_and_section():
 @pytest.mark.parametrize("render, match", [
     ({"bsdf": "phong"}, r"\[render\] bsdf: expected one of .*got 'phong'"),
     ({"bsdf": "hapke", "bsdf_params": {"foo": 1.0}}, r"\[render\] bsdf_params: expected keys among .*got 'foo'"),
-    ({"bsdf": "hapke", "bsdf_params": {"w": 3.0}}, r"\[render\] w: expected a number in \(0, 1\], got 3.0"),
+    ({"bsdf": "hapke", "bsdf_params": {"w": 3.0}}, r"\[render\.bsdf_params\] w: expected a number in \(0, 1\], "
+                                                   r"got 3.0"),
 ])
 def test_photometric_law_is_checked_on_load_not_at_the_first_frame(render, match):
     with pytest.raises(SceneError, match=r"^my\.toml: " + match):
