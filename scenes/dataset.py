@@ -2,7 +2,8 @@
 
 Resumable: a frame is done when its JSON exists (it is written last, and every file atomically), so a run that
 is killed at any moment and started again renders exactly the missing frames; as every frame has its own seed,
-the result equals that of an uninterrupted run.
+the result equals that of an uninterrupted run. A dataset's folder holds the scene's settings that make its
+frames (``scene.json``): it is resumed only by the same settings.
 """
 
 from __future__ import annotations
@@ -20,25 +21,46 @@ from .runner import check_scheduler, frame_task, map_frames
 
 __all__ = ["build_dataset"]
 
+#: The scene settings a dataset was made with, beside its index.
+SETTINGS = "scene.json"
+
+
+def _settings(scene) -> dict:
+    """What a dataset's frames are made of: every table of the scene but those that only navigation or the
+    running reads, as JSON values."""
+    return scene.model.model_dump(mode="json", exclude={"description", "nav", "run"})
 
 
 def _check_resumable(out_dir: Path, scene) -> None:
-    """Refuse a folder that holds another scene's dataset, or a run: their frames are not this dataset's, and
-    resuming would mix them into its index."""
+    """Refuse a folder that holds another scene's dataset (or one of other settings), a run, or frames of no
+    dataset: their frames are not this dataset's, and resuming would mix them into its index."""
     if (out_dir / "results.csv").is_file():
         raise ValueError(f"{out_dir}: expected a dataset's folder or a new one, got a run's (results.csv); "
                          f"give another folder")
     index = out_dir / "index.json"
     if index.is_file():
         try:
-            held = json.loads(index.read_text())
-            held = (held["scene"], held["seed"])
-        except (ValueError, KeyError, TypeError):
+            ok = {"scene", "seed", "frames"} <= json.loads(index.read_text()).keys()
+        except (ValueError, AttributeError):
+            ok = False
+        if not ok:
             raise ValueError(f"{index}: expected a dataset's index (keys scene, seed, frames), which it is not; "
-                             f"give another folder") from None
-        if held != (scene.name, scene.seed):
-            raise ValueError(f"{out_dir}: holds the dataset of scene {held[0]!r}, seed {held[1]}, not of "
-                             f"{scene.name!r}, seed {scene.seed}; give another folder")
+                             f"give another folder")
+    settings = out_dir / SETTINGS
+    if settings.is_file():
+        try:
+            held = json.loads(settings.read_text())
+            name, seed = held["name"], held["seed"]
+        except (ValueError, KeyError, TypeError):
+            raise ValueError(f"{settings}: expected a dataset's scene settings (keys name, seed, ...), which it "
+                             f"is not; give another folder") from None
+        if held != _settings(scene):
+            other = "" if (name, seed) != (scene.name, scene.seed) else " with other settings"
+            raise ValueError(f"{out_dir}: holds the dataset of scene {name!r}, seed {seed}{other}, not of "
+                             f"{scene.name!r}, seed {scene.seed} as {scene.path} sets it; give another folder")
+    elif index.is_file() or any((out_dir / "frames").glob("??????.json")):
+        raise ValueError(f"{out_dir}: holds frames without a dataset's {SETTINGS}, whose settings are not known; "
+                         f"give another folder")
 
 
 def build_dataset(scene_path: str | Path, out_dir: str | Path, frames: int, *, workers: int | None = None,
@@ -55,6 +77,7 @@ def build_dataset(scene_path: str | Path, out_dir: str | Path, frames: int, *, w
         stale.unlink(missing_ok=True)
     terrain_dir = out_dir / "terrain"
     check_scheduler(scheduler)
+    write_json(out_dir / SETTINGS, _settings(scene))
     if not all((terrain_dir / f).is_file() for f in TERRAIN_FILES):
         prepare_terrain(scene, terrain_dir)
     specs = frame_specs(scene.model, frames)
