@@ -91,6 +91,39 @@ def _not_inputs(outs, *inputs, option: str = "--out") -> None:
                              f"give another name")
 
 
+def _not_others(outs, kind: str, ours) -> None:
+    """Refuse outputs that exist as files of another kind than the ``kind`` this command writes (``ours(path)``
+    false): a frame's truth, a catalogue, a run's results. Its own earlier output it replaces."""
+    for out in map(Path, outs):
+        if out.is_file() and not ours(out):
+            raise ValueError(f"--out: {out} exists and is no {kind}, which writing it would destroy; give another "
+                             f"name")
+
+
+def _starts_with(header: str):
+    """``ours`` for :func:`_not_others`: a text file whose first line starts with ``header``."""
+    def ours(path: Path) -> bool:
+        try:
+            with path.open(encoding="utf-8") as fh:
+                return fh.readline().startswith(header)
+        except (OSError, UnicodeDecodeError):
+            return False
+    return ours
+
+
+def _json_with(*keys: str):
+    """``ours`` for :func:`_not_others`: a JSON object with all of ``keys``."""
+    import json
+
+    def ours(path: Path) -> bool:
+        try:
+            obj = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return False
+        return isinstance(obj, dict) and all(k in obj for k in keys)
+    return ours
+
+
 def _scheduler_address(text: str) -> str:
     """An argparse type: a Dask scheduler's address, ``tcp://HOST:PORT``."""
     from urllib.parse import urlsplit
@@ -112,9 +145,8 @@ _finite_float = _number(float, lambda v: abs(v) < float("inf"), "a finite number
 
 
 def _cmd_terrain(args) -> int:
-    from craternav import terrain as T
-
     from .config import SceneError, load_scene
+    from .pipeline import prepare_terrain
 
     scene = load_scene(args.scene)
     options = {"size_px": ("--size", args.size), "spacing_m": ("--spacing", args.spacing)}
@@ -126,9 +158,9 @@ def _cmd_terrain(args) -> int:
         name, _, what = str(exc).partition(": ")
         if name in overrides:
             raise ValueError(f"{options[name][0]}: {what}") from None
-        raise SceneError(f"{args.scene}: [terrain] {exc}") from None
-    tile = T.generate(params, seed=scene.seed if args.seed is None else args.seed)
-    T.write_terrain(tile, args.out)
+        given = " and ".join(f"{options[k][0]} {v:g}" for k, v in overrides.items())
+        raise SceneError(f"{args.scene}: [terrain] {exc}" + (f" (with {given})" if given else "")) from None
+    prepare_terrain(scene, Path(args.out), seed=args.seed, params=params)
     print(f"wrote {args.out}/dem.tif, craters.csv, craters_all.csv, terrain.ply, terrain.json, hillshade.png")
     return 0
 
@@ -152,6 +184,9 @@ def _cmd_run(args) -> int:
         if args.frames is not None:
             raise ValueError(f"--frames: {args.scene} is a Monte Carlo study, of trials rather than frames; "
                              f"give their number with craternav study montecarlo --trials N")
+        if args.scheduler:
+            raise ValueError(f"--scheduler: {args.scene} is a Monte Carlo study, whose trials run in this "
+                             f"machine's processes (--workers N); give no scheduler")
         args.trials, args.seed = None, None
         return _cmd_study(args)
 
@@ -283,8 +318,16 @@ def _cmd_detect(args) -> int:
 
     from .report import write_overlay
 
+    if args.method == "edge_drawing":
+        for option, value in (("--verifier", args.verifier), ("--min-score", args.min_score),
+                              ("--max-candidates", args.max_candidates)):
+            if value is not None:
+                raise ValueError(f"{option}: the edge_drawing baseline has no verifier, score or candidate budget "
+                                 f"(it takes --min-diameter and --sun-azimuth); leave it out, or give "
+                                 f"--method illumination")
     outs = _outputs(args.image, args.out, ".csv")
     _not_inputs(outs, *args.image, args.verifier)
+    _not_others(outs, "detections CSV", _starts_with("x,y,a,b,theta"))
     _overlays_checked(args, outs, *args.image, args.verifier)
     for image in args.image:  # every image's format, before the first is worked on
         check_image_file(image)
@@ -386,6 +429,9 @@ def _cmd_catalogue(args) -> int:
     if args.within_km > reach_km:
         raise ValueError(f"--within-km: expected at most {reach_km:.0f} km ({MAX_SITE_ANGLE_DEG:g} deg of arc, "
                          f"beyond which a rim is seen too obliquely), got {args.within_km:g}")
+    if len(set(args.columns)) < 4:
+        raise ValueError(f"--columns: expected four different columns (id, latitude, longitude, diameter), got "
+                         f"{' '.join(args.columns)}")
     _not_inputs([args.out], args.table)
     ids, lat, lon, diameter_m = read_latlon_csv(args.table, tuple(args.columns))
     try:
@@ -410,6 +456,7 @@ def _cmd_coco(args) -> int:
 
     if args.out is not None and args.out.resolve().parent == (args.dir / "frames").resolve():
         raise ValueError(f"--out: {args.out} lies among the frames it labels; give a name outside {args.dir}/frames")
+    _not_others([args.out or args.dir / "coco.json"], "COCO JSON", _json_with("images", "annotations"))
 
     path, images, annotations = write_coco(args.dir, rims=args.rims, min_diameter_px=args.min_diameter,
                                            out=args.out)
@@ -450,6 +497,7 @@ def _cmd_navigate(args) -> int:
     import math
 
     import numpy as np
+    from pydantic import ValidationError
 
     from craternav.nav.catalogue import read_catalogue_csv
     from craternav.nav.detect import DetectorParams
@@ -461,13 +509,21 @@ def _cmd_navigate(args) -> int:
     from .io import read_json_object, write_json
     from .report import write_overlay
 
-    # Unset options take the loop's defaults, so that the command and a scene identify alike.
-    loop = NavSpec()
-    sig_p = args.prior_position_sigma or loop.prior_position_sigma_m
-    sig_a = math.radians(args.prior_attitude_sigma or loop.prior_attitude_sigma_deg)
+    # Unset options take the loop's defaults, and set ones its keys' limits, so that the command and a scene
+    # identify alike.
+    options = {"prior_position_sigma_m": "--prior-position-sigma", "prior_attitude_sigma_deg": "--prior-attitude-sigma"}
+    given = {key: getattr(args, option[2:].replace("-", "_")) for key, option in options.items()}
+    try:
+        loop = NavSpec(**{key: value for key, value in given.items() if value is not None})
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        raise ValueError(f"{options[first['loc'][0]]}: {first['msg'].replace('Input should be', 'expected', 1)}, "
+                         f"got {first['input']:g}") from None
+    sig_p, sig_a = loop.prior_position_sigma_m, math.radians(loop.prior_attitude_sigma_deg)
     outs = _outputs(args.image, args.out, ".json")
     inputs = (*args.image, args.catalogue, args.camera, args.prior, args.verifier)
     _not_inputs(outs, *inputs)
+    _not_others(outs, "pose JSON of craternav navigate", _json_with("status", "catalogue"))
     _overlays_checked(args, outs, *inputs)
     for image in args.image:  # every image's format, before the catalogue index is built
         check_image_file(image)
@@ -556,7 +612,8 @@ def _rims_in_view(catalogue, K, pose, shape, min_diameter_px: float):
 def _cmd_study(args) -> int:
     from .montecarlo import run_study
 
-    summary = run_study(args.scene, args.out, trials=args.trials, seed=args.seed, progress=not args.quiet)
+    summary = run_study(args.scene, args.out, trials=args.trials, seed=args.seed, workers=args.workers,
+                        progress=not args.quiet)
     print(f"wrote {args.out}/summary.json ({len(summary.get('conditions', summary))} conditions)")
     return 0
 
@@ -719,6 +776,7 @@ def _parser() -> argparse.ArgumentParser:
     mc.add_argument("--out", type=_output_folder, required=True, metavar="DIR")
     mc.add_argument("--trials", type=_positive_int, metavar="N", help="trials per condition instead of the file's")
     mc.add_argument("--seed", type=_nonneg_int, help="the study's seed instead of the file's")
+    mc.add_argument("--workers", type=_positive_int, metavar="N", help="processes instead of the file's")
     mc.add_argument("--quiet", action="store_true", help="no progress bar")
     mc.set_defaults(fn=_cmd_study)
     return p

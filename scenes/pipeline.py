@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import Scene, load_scene
+from .config import Scene, SceneError, load_scene
 from .frames import FrameSpec, visible_craters
 from .io import write_csv, write_json, write_npy
 
@@ -46,12 +46,16 @@ class World:
         return cam.width, cam.height
 
 
-def prepare_terrain(scene: Scene, terrain_dir: Path, *, seed: int | None = None):
-    """Generate the scene's terrain and write CONTRACT.md's terrain files into ``terrain_dir``."""
+def prepare_terrain(scene: Scene, terrain_dir: Path, *, seed: int | None = None, params=None):
+    """Generate the scene's terrain (or that of ``params``, its ``[terrain]`` changed) and write CONTRACT.md's
+    terrain files into ``terrain_dir``. A parameter that generation refuses (``max_craters`` below the expected
+    count) raises a `SceneError` naming the file."""
     from craternav import terrain as T
 
-    params = scene.terrain
-    tile = T.generate(params, seed=scene.seed if seed is None else seed)
+    try:
+        tile = T.generate(params or scene.terrain, seed=scene.seed if seed is None else seed)
+    except ValueError as exc:
+        raise SceneError(f"{scene.path}: [terrain] {exc}") from None
     T.write_terrain(tile, terrain_dir)
     return tile
 

@@ -241,5 +241,5 @@ def run_scene(scene_path: str | Path, out_dir: str | Path, *, frames: int | None
         if report:
             from .report import write_report
 
-            summary["report"] = str(write_report(out_dir))
+            summary["report"] = str(write_report(out_dir, sample_frames=scene.model.run.sample_frames))
     return summary

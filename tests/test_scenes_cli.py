@@ -136,6 +136,73 @@ def test_navigate_prior_that_holds_no_pose_is_named_as_such(tmp_path, monkeypatc
     assert "holds no pose (too few craters)" in capsys.readouterr().err
 
 
+def test_navigate_prior_sigmas_take_the_scene_keys_limits(tmp_path, monkeypatch, capsys):
+    """A sigma of 1e200 once overflowed in its square: a traceback after the catalogue index was built."""
+    for option, value, limit in (("--prior-position-sigma", "1e200", "1000000000000"),
+                                 ("--prior-attitude-sigma", "1000", "30")):
+        code = _navigate_prior(tmp_path, monkeypatch, {"R_cw": _R, "t_cw": [0, 0, 2000]}, [option, value])
+        assert code == 2
+        assert capsys.readouterr().err.strip() == (f"craternav: error: {option}: expected less than or equal to "
+                                                   f"{limit}, got {float(value):g}")
+
+
+def _image(tmp_path) -> Path:
+    img = tmp_path / "img.png"
+    cv2.imwrite(str(img), np.full((64, 64), 100, np.uint8))
+    return img
+
+
+def test_an_output_of_another_kind_is_not_overwritten(tmp_path, capsys):
+    """A catalogue, a frame's truth, a run's results: a command replaces only its own kind of output."""
+    img, run = _image(tmp_path), tmp_path / "run"
+    (run / "frames").mkdir(parents=True)
+    catalogue = tmp_path / "craters.csv"
+    catalogue.write_text("id,x,y,z,diameter,nx,ny,nz\n1,0,0,0,100,0,0,1\n")
+    truth = run / "frames" / "000000.json"
+    truth.write_text(json.dumps({"image": "000000.png", "depth": "000000.depth.npy", "craters": []}))
+    (run / "results.csv").write_text("frame,status\n")
+    for argv, out, kind in (
+            (["detect", str(img)], catalogue, "detections CSV"),
+            (["navigate", str(img), "--catalogue", str(catalogue), "--fov-deg", "45"], truth,
+             "pose JSON of craternav navigate"),
+            (["coco", str(run)], run / "results.csv", "COCO JSON")):
+        before = out.read_bytes()
+        assert main([*argv, "--out", str(out)]) == 2
+        assert capsys.readouterr().err.strip() == (f"craternav: error: --out: {out} exists and is no {kind}, which "
+                                                   f"writing it would destroy; give another name")
+        assert out.read_bytes() == before
+    assert main(["detect", str(img), "--out", str(tmp_path / "d.csv")]) == 0
+    assert main(["detect", str(img), "--out", str(tmp_path / "d.csv")]) == 0  # its own output, replaced
+
+
+def test_options_that_a_command_would_ignore_are_refused(tmp_path, capsys):
+    img = _image(tmp_path)
+    for argv, words in (
+            (["detect", str(img), "--out", str(tmp_path / "d.csv"), "--method", "edge_drawing", "--min-score", "0.9"],
+             "--min-score: the edge_drawing baseline has no verifier, score or candidate budget"),
+            (["run", str(Path(__file__).parents[1] / "scenes" / "table1.toml"), "--out", str(tmp_path / "mc"),
+              "--scheduler", "tcp://127.0.0.1:1"], "--scheduler: "),
+            (["catalogue", str(_latlon_table(tmp_path)), "--site", "10", "120", "--body", "moon", "--within-km",
+              "50", "--out", str(tmp_path / "c.csv"), "--columns", "id", "lat", "lat", "diameter_km"],
+             "--columns: expected four different columns (id, latitude, longitude, diameter), got id lat lat")):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert words in err and len(err.strip().splitlines()) == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["img.png", "latlon.csv"]
+
+
+def test_terrain_names_the_file_and_the_options_beside_a_derived_error(tmp_path, capsys):
+    scene = tmp_path / "t.toml"
+    scene.write_text('name = "t"\n[terrain]\nsize_px = 128\n')
+    assert main(["terrain", str(scene), "--out", str(tmp_path / "a"), "--spacing", "1e308"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"craternav: error: {scene}: [terrain] ") and err.endswith("(with --spacing 1e+308)")
+    scene.write_text('name = "t"\n[terrain]\nsize_px = 128\nmax_craters = 1\n')
+    assert main(["terrain", str(scene), "--out", str(tmp_path / "b")]) == 2
+    assert capsys.readouterr().err.startswith(f"craternav: error: {scene}: [terrain] max_craters: expected at least")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["t.toml"]
+
+
 def test_remove_old_outputs_removes_only_frame_files_temporaries_and_results(tmp_path):
     frames = tmp_path / "frames"
     frames.mkdir()

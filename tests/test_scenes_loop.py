@@ -318,6 +318,18 @@ def test_dataset_redoes_a_frame_whose_json_is_missing(tiny, tmp_path, capsys):
     (tmp_path.parent / f"{tmp_path.name}_run" / "results.csv").write_text("frame\n")
     assert main(["dataset", str(tiny), "--out", str(tmp_path.parent / f"{tmp_path.name}_run"), "--frames", "1"]) == 2
     assert "got a run's (results.csv)" in capsys.readouterr().err
+    # Nor does the same scene with other settings, whose frames would differ (here in size), nor into frames
+    # whose settings are not known.
+    changed = tmp_path.parent / f"{tmp_path.name}_changed.toml"
+    changed.write_text(TINY.replace("height = 128", "height = 96"))
+    assert main(["dataset", str(changed), "--out", str(tmp_path), "--frames", "3", "--quiet"]) == 2
+    assert "holds the dataset of scene 'tiny', seed 3 with other settings" in capsys.readouterr().err
+    loose = tmp_path.parent / f"{tmp_path.name}_loose"
+    (loose / "frames").mkdir(parents=True)
+    (loose / "frames" / "000000.json").write_text("{}")
+    assert main(["dataset", str(tiny), "--out", str(loose), "--frames", "1", "--quiet"]) == 2
+    assert "holds frames without a dataset's scene.json" in capsys.readouterr().err
+    assert sorted(p.name for p in loose.rglob("*")) == ["000000.json", "frames"]
     (tmp_path / "frames" / "000001.json").unlink()
     (tmp_path / "frames" / "000001.png").write_bytes(b"half")
     done = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "frames").glob("000000.*")}
@@ -366,11 +378,13 @@ def test_dataset_refuses_a_damaged_index_and_no_frames_before_any_work(tiny, tmp
 def test_failed_frame_is_recorded_and_the_run_goes_on(tmp_path, capsys):
     scene = tmp_path / "sky.toml"
     scene.write_text(TINY.replace('{ position_m = [10.0, 5.0, 280.0], attitude_deg = [2.0, 1.0, 5.0] }',
-                                  '{ position_m = [10.0, 5.0, 280.0], attitude_deg = [180.0, 0.0, 0.0] }'))
+                                  '{ position_m = [10.0, 5.0, 280.0], attitude_deg = [180.0, 0.0, 0.0] }')
+                     + "[run]\nsample_frames = 1\n")
     # Every frame is run and written, and the exit status says that some failed.
     assert main(["run", str(scene), "--out", str(tmp_path / "out"), "--quiet"]) == 1
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert summary["frames"] == 4 and summary["failed_frames"] == 2
+    assert (tmp_path / "out" / "report.html").read_text().count("<figcaption>frame ") == 1  # of the 2 written
     assert "2 failed (their errors: " in capsys.readouterr().out  # not just "no pose"
     assert sorted(p.stem for p in (tmp_path / "out" / "frames").glob("??????.json")) == ["000000", "000001"]
     assert "error" in (tmp_path / "out" / "results.csv").read_text()
