@@ -334,17 +334,17 @@ def _check_craters(centers, normals, radii):
 
 
 def _project(c, n, r, K, R, t):
-    # The conic is the adjugate of the dual D = H diag(r^2, r^2, -1) H^T: proportional to
-    # H^-T diag(r^-2, r^-2, -1) H^-1, and still defined (degenerate) when H is singular, i.e. when
-    # the rim plane passes through the camera centre.
+    # The conic is the adjugate of the dual D = H diag(r^2, r^2, -1) H^T: cof(H) diag(-r^2, -r^2, r^4) cof(H)^T,
+    # proportional to H^-T diag(r^-2, r^-2, -1) H^-1 and still defined (degenerate) when H is singular, i.e. when
+    # the rim plane passes through the camera centre. Formed from H's cofactors rather than from D's: D is
+    # nearly of rank 1 for a small rim, and its cofactors cancel (a rim of 1 px came out 1.5e-5 too small).
     u, v = rim_plane_bases(n)
     H = rim_homography_columns(K, R, t, c, u, v)
-    D = np.empty(H.shape)
-    D6 = dual_entries(H, r)
-    D[..., _ROW, _COL] = D6
-    D[..., _COL, _ROW] = D6
-    A = np.stack([np.cross(D[..., 1], D[..., 2]), np.cross(D[..., 2], D[..., 0]), np.cross(D[..., 0], D[..., 1])], axis=-1)
-    return 0.5 * (A + np.swapaxes(A, -1, -2))
+    h0, h1, h2 = H[..., 0], H[..., 1], H[..., 2]
+    C = np.stack([np.cross(h1, h2), np.cross(h2, h0), np.cross(h0, h1)], axis=-1)
+    r2 = (r * r)[:, None]
+    w = np.concatenate([-r2, -r2, r2 * r2], axis=-1)  # (N, 3)
+    return (C * w[..., None, :]) @ np.swapaxes(C, -1, -2)
 
 
 def project_craters(centers, normals, radii, K, R_cw, t_cw) -> np.ndarray:
@@ -366,9 +366,9 @@ def project_craters(centers, normals, radii, K, R_cw, t_cw) -> np.ndarray:
     -------
     ndarray, shape (N, 3, 3)
         ``A_i ~ H_i^-T diag(r_i^-2, r_i^-2, -1) H_i^-1`` with ``H_i = K [R u_i, R v_i, R c_i + t]``
-        [1]_, [2]_, computed as the adjugate of the dual conic (defined up to scale and sign; degenerate
-        where the rim plane contains the camera centre). Whether each is a visible real ellipse is
-        reported by :func:`project_crater_ellipses`.
+        [1]_, [2]_, computed from the cofactors of H (defined up to scale and sign; degenerate where the
+        rim plane contains the camera centre). Whether each is a visible real ellipse is reported by
+        :func:`project_crater_ellipses`.
     """
     K, R, t = _check_pose_inputs(K, R_cw, t_cw)
     c, n, r = _check_craters(centers, normals, radii)

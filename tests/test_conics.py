@@ -179,6 +179,36 @@ def test_project_craters_is_vectorised_and_matches_the_dual_conic_route():
     assert np.allclose(conic_to_ellipse(plane_conics(c[:1], r[:1])[0])[:3], [c[0, 0], c[0, 1], r[0]])
 
 
+def test_small_rims_project_to_full_precision():
+    """A rim of a pixel or less, level and seen straight down, is a circle of f r / z; seen obliquely, the dual
+    conic route gives its ellipse. The dual's cofactors cancel for such rims (1.5e-5 of a 1 px rim's size, up to
+    0.7 at 60 deg): the conic is formed from H's."""
+    f = K[0, 0]
+    R = np.diag([1.0, -1.0, -1.0])
+    t = -R @ np.array([0.0, 0.0, 1000.0])
+    c = np.array([[300.0, -300.0, 0.0], [-200.0, 100.0, 0.0]])
+    n = np.tile([0.0, 0.0, 1.0], (2, 1))
+    E, ok = project_crater_ellipses(c, n, np.array([1.0, 0.3]), K, R, t)
+    assert ok.all()
+    np.testing.assert_allclose(E[:, 2:4], f * np.array([[1.0, 1.0], [0.3, 0.3]]) / 1000.0, rtol=1e-9)
+    rng = np.random.default_rng(0)
+    z = np.array([np.sin(np.radians(60)), 0.0, -np.cos(np.radians(60))])  # the optical axis, 60 deg off nadir
+    x = np.cross(z, [0.0, 1.0, 0.0])
+    x /= np.linalg.norm(x)
+    R = np.stack([x, np.cross(z, x), z])
+    t = -R @ np.array([0.0, 0.0, 1000.0])
+    c = np.c_[rng.uniform(-300, 300, (500, 2)) + [1732.0, 0.0], np.zeros(500)]
+    n = np.c_[rng.normal(0, 0.2, (500, 2)), np.ones(500)]
+    r = rng.uniform(0.2, 3.0, 500)
+    E, ok = project_crater_ellipses(c, n, r, K, R, t)
+    u, v = rim_plane_bases(n)
+    E2, ok2 = rim_ellipses(K, R, t, c, u, v, r)
+    assert ok.all() and ok2.all()
+    seen = E2[:, 3] / E2[:, 2] > 0.05  # not nearly edge-on, where neither route keeps the narrow axis
+    assert seen.sum() > 450
+    np.testing.assert_allclose(E[seen, :4], E2[seen, :4], rtol=1e-6)
+
+
 def test_validity_mask_flags_rims_behind_or_through_the_camera():
     R, t = np.eye(3), np.zeros(3)  # camera at the origin looking along +z
     c = np.array([[0.0, 0.0, 100.0], [0.0, 0.0, -100.0], [0.0, 0.0, 1.0]])
