@@ -369,6 +369,11 @@ def solve_linear(image_conics, plane_conics, K) -> PoseEstimate:
     ``r3 = r1 x r2``, as in the paper. The paper does not say how to make R orthonormal under noise:
     here ``[r1 r2 r3]`` is replaced by its nearest rotation (its polar factor), t is kept as scaled.
 
+    As in the paper, the plane's frame is the caller's, and it matters: under noise the least-squares solution
+    changes with the frame's origin, and far from it the plane conics lose the rims' sizes beside their
+    offset (on exact data from 1000 m, 1e-4 m of error 100 km from the origin, 6e-3 m at 300 km, and a
+    degenerate system at 1000 km, as UTM coordinates would put a site). Give rims near the origin.
+
     Parameters
     ----------
     image_conics : array_like, shape (N, 3, 3)
@@ -400,6 +405,9 @@ def solve_linear(image_conics, plane_conics, K) -> PoseEstimate:
     if not np.isfinite(X).all():
         name = "image_conics" if not np.isfinite(A).all() else "plane_conics"
         raise ValueError(f"{name}: expected finite values, got NaN or inf")
+    # Each to its largest entry: a conic is one up to scale, and one of 1e-110 or 1e110 would underflow or
+    # overflow in its determinant below.
+    X = X / np.maximum(np.abs(X).max(axis=1, keepdims=True), 1e-300)
     Z, cof, det = stack = _conic_stack(X, K)
     (p, s), (c20, c21, c22), d = Z[:5:4, : 2 * n].tolist(), cof[6:, : 2 * n].tolist(), det[: 2 * n].tolist()
     xs, ys, size = [], [], 0.0

@@ -40,6 +40,8 @@ def intrinsic_matrix(K) -> np.ndarray:
     # Scalar checks: the pose solvers call this per frame, where numpy's per-call overhead would dominate.
     if not all(map(math.isfinite, M.ravel().tolist())):
         raise ValueError("K: expected a finite, non-singular 3x3 matrix, got NaN or inf")
+    # Scaled to its largest entry first: K is one up to scale, and the cube of a K[2, 2] of 1e103 overflows.
+    M = M / (max(map(abs, M.ravel().tolist())) or 1.0)
     k22 = float(M[2, 2])
     if abs(k22) < 1e-12 or abs(det3(M) / k22**3) < 1e-9:
         raise ValueError("K: expected a finite, non-singular 3x3 matrix, got a singular one")

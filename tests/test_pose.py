@@ -352,6 +352,20 @@ def test_bad_inputs_raise_value_errors(solver):
         call(A, [["a"] * 3] * 4, K)
 
 
+def test_conics_and_K_of_any_scale_give_the_same_pose():
+    """Each is one up to scale: conics of 1e-110 or 1e110 once underflowed into "not a real ellipse", a K of
+    1e103 into an OverflowError."""
+    cat, e = scene(4, seed=1)
+    A, C = ellipse_to_conic(e), cat.plane_conics()
+    ref = solve_linear(A, C, K)
+    for scale in (1e-110, 1e110):
+        est = solve_linear(A * scale, C / scale, K)
+        np.testing.assert_allclose(est.R, ref.R, atol=1e-10)
+        np.testing.assert_allclose(est.t, ref.t, rtol=1e-10)
+    for est in (solve_linear(A, C, K * 1e103), estimate_pose(A, C, K * 1e103)):
+        assert errors(est)[0] < 1e-5
+
+
 def test_solve_linear_reports_the_first_bad_input():
     cat, e = scene(4, seed=1)
     A, C = ellipse_to_conic(e), cat.plane_conics()
