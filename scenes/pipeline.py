@@ -256,13 +256,15 @@ def match_ellipses(truth: np.ndarray, found: np.ndarray, *, centre_frac: float =
 
 
 def score_frame(spec: FrameSpec, truth_ids, truth_ellipses, nav: dict | None, min_diameter_px: float,
-                real_ellipses=None) -> dict:
+                real_ellipses=None, real_ids=None) -> dict:
     """One row of ``results.csv``: detection recall and precision, identification and pose errors.
 
     Recall counts the visible catalogue rims of at least ``min_diameter_px`` that a detection matches;
     precision counts the detections of at least that size that match a visible rim of ``real_ellipses`` (every
     crater on the DEM, also those the catalogue leaves out as obscured and those cut by the frame's border; the
-    catalogue's own when not given).
+    catalogue's own when not given). An identification is right where its detection lies on the rim of the
+    crater it names, as the true pose projects it (``real_ids`` name those rims; a catalogue crater cut by the
+    border is in them, not in the frame truth).
     """
     from craternav.nav.crlb import rotation_angle
 
@@ -289,12 +291,14 @@ def score_frame(spec: FrameSpec, truth_ids, truth_ellipses, nav: dict | None, mi
         "centre_rms_px": float(np.sqrt(np.mean(np.sum(err[big_pairs] ** 2, 1)))) if big_pairs.any() else None,
     })
     ident = nav["identification"]
-    truth_of = {int(j): truth_ids[i] for i, j in zip(it, jf)}
     pairs = list(ident.matches.items())
     row["n_identified"] = len(pairs)
     used = det[[d for d, _ in pairs], 2] if pairs else np.zeros(0)
     row["median_crater_px"] = float(np.median(2 * used)) if len(used) else None
-    row["n_correct_ids"] = sum(1 for d, cid in pairs if d in truth_of and truth_of[d] == cid)
+    rim_ids, rims = (truth_ids, truth_ellipses) if real_ids is None else (real_ids, real_ellipses)
+    rim_of = {cid: k for k, cid in enumerate(np.asarray(rim_ids).tolist())}
+    row["n_correct_ids"] = sum(1 for d, cid in pairs
+                               if cid in rim_of and match_gate(det[d], rims[rim_of[cid]])[0, 0])
     pose = ident.pose
     row["pose_ok"] = pose is not None
     row["status"] = "ok" if pose is not None else (ident.reason or "no pose")

@@ -228,7 +228,7 @@ def run_scene(scene_path: str | Path, out_dir: str | Path, *, frames: int | None
             continue
         write_frame(out_dir, K, spec, rendered, nav)
         row = score_frame(spec, rendered["truth_ids"], rendered["truth_ellipses"], nav,
-                          scene.model.nav.min_truth_diameter_px, rendered["real_ellipses"])
+                          scene.model.nav.min_truth_diameter_px, rendered["real_ellipses"], rendered["real_ids"])
         row.update({"t_render_s": rendered["t_render_s"], "t_total_s": seconds})
         row.setdefault("status", "rendered")
         rows.append(row)

@@ -217,6 +217,12 @@ def test_score_counts_real_but_uncatalogued_craters_as_true_detections():
     row = score_frame(spec, np.array([7]), truth, nav, 20.0, real)
     assert row["recall"] == 1.0 and row["precision"] == pytest.approx(2 / 3)
     assert row["n_correct_ids"] == 1 and row["pose_ok"] is False and row["status"] == "test"
+    # An identification is right on its crater's own rim, also one the frame truth leaves out (here the second,
+    # as one cut by the border would be), and wrong elsewhere.
+    nav["identification"].matches = {0: 7, 1: 8, 2: 8}
+    assert score_frame(spec, np.array([7]), truth, nav, 20.0, real, np.array([7, 8]))["n_correct_ids"] == 2
+    assert score_frame(spec, np.array([7]), truth, nav, 20.0, real)["n_correct_ids"] == 1
+    nav["identification"].matches = {0: 7}
     assert score_frame(spec, np.array([7]), truth, nav, 20.0)["precision"] == pytest.approx(1 / 3)
     # The matched rim's centre is 0.5 px off; identification used the 40 px detection.
     assert row["centre_rms_px"] == pytest.approx(0.5) and row["median_crater_px"] == pytest.approx(40.0)
