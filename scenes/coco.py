@@ -25,13 +25,15 @@ import numpy as np
 from .frames import frame_jsons, read_drawn_rims, read_frame_json
 from .io import write_json
 
-__all__ = ["write_coco", "ellipse_polygon", "RIMS"]
+__all__ = ["write_coco", "ellipse_polygon", "clip_polygon", "RIMS"]
 
 #: Which rims :func:`write_coco` labels.
 RIMS = ("truth", "drawn")
 
-#: Vertices of each rim's segmentation polygon.
+#: Vertices of each rim's segmentation polygon (before a border clips it), and of the one whose part in the image
+#: bounds a rim cut by the border (its box then within 2e-5 a of the exact part's).
 POLYGON_VERTICES = 32
+BOX_VERTICES = 512
 
 
 def _half_extents(ellipse) -> np.ndarray:
@@ -46,6 +48,30 @@ def ellipse_polygon(ellipse, n: int = POLYGON_VERTICES) -> np.ndarray:
     t = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)
     c, s = np.cos(theta), np.sin(theta)
     return np.column_stack([x + a * np.cos(t) * c - b * np.sin(t) * s, y + a * np.cos(t) * s + b * np.sin(t) * c])
+
+
+def clip_polygon(poly, width: float, height: float) -> np.ndarray:
+    """The part of a convex polygon (n, 2), vertices in order, inside ``[0, width] x [0, height]``: its vertices in
+    order (Sutherland-Hodgman, one half-plane at a time), none where it lies outside.
+
+    References
+    ----------
+    .. [1] I. E. Sutherland, G. W. Hodgman, "Reentrant polygon clipping", Comm. ACM 17(1):32-42, 1974.
+    """
+    poly = np.asarray(poly, float).reshape(-1, 2)
+    for axis, bound, sign in ((0, 0.0, 1.0), (0, width, -1.0), (1, 0.0, 1.0), (1, height, -1.0)):
+        if len(poly) == 0:
+            break
+        d = sign * (poly[:, axis] - bound)  # >= 0 inside
+        d_next, nxt = np.roll(d, -1), np.roll(poly, -1, axis=0)
+        inside, crosses = d >= 0, (d >= 0) != (d_next >= 0)
+        t = np.where(crosses, d / np.where(crosses, d - d_next, 1.0), 0.0)
+        hit = poly + t[:, None] * (nxt - poly)
+        hit[:, axis] = bound  # exactly on it, not a rounding outside
+        # Each vertex inside, then where its edge to the next crosses the bound, in the polygon's order.
+        points = np.stack([poly, hit], axis=1).reshape(-1, 2)
+        poly = points[np.stack([inside, crosses], axis=1).ravel()]
+    return poly
 
 
 def _png_size(path: Path) -> tuple[int, int]:
@@ -111,11 +137,17 @@ def write_coco(run_dir: str | Path, *, rims: str = "truth", min_diameter_px: flo
             if 2.0 * ellipse[2] < min_diameter_px:
                 continue
             # COCO's coordinates put (0, 0) at the top-left pixel's corner, CONTRACT.md's at its centre.
-            size = np.array([width, height], float)
-            poly = np.clip(ellipse_polygon(ellipse) + 0.5, 0.0, size)
-            lo, hi = (np.clip(np.array(ellipse[:2]) + 0.5 + sign * _half_extents(ellipse), 0.0, size)
-                      for sign in (-1.0, 1.0))
-            # The clipped polygon's area (shoelace): a rim cut by the border covers only its part in the image.
+            centre, half = np.array(ellipse[:2]) + 0.5, _half_extents(ellipse)
+            lo, hi = centre - half, centre + half
+            poly = ellipse_polygon(ellipse) + 0.5
+            if np.any(lo < 0) or np.any(hi > [width, height]):
+                # A rim cut by the border: its part in the image, and the box of that part.
+                poly = clip_polygon(poly, width, height)
+                if len(poly) < 3:
+                    continue
+                part = clip_polygon(ellipse_polygon(ellipse, BOX_VERTICES) + 0.5, width, height)
+                lo, hi = part.min(axis=0), part.max(axis=0)
+            # The polygon's area (shoelace): a rim cut by the border covers only its part in the image.
             area = 0.5 * abs(float(poly[:, 0] @ np.roll(poly[:, 1], 1) - poly[:, 1] @ np.roll(poly[:, 0], 1)))
             annotations.append({"id": len(annotations) + 1, "image_id": image_id, "category_id": 1,
                                 "bbox": [*lo, *(hi - lo)], "area": area, "iscrowd": 0,

@@ -178,8 +178,17 @@ def test_coco_labels_hold_every_rim_of_the_run(ran, tmp_path, capsys):
     assert n_drawn == len(drawn) > n_truth and not all(a["surviving"] for a in drawn)
     for ann in drawn:  # rims cut by the border stay inside the image, 128 px to its far edges
         x0, y0, w, h = ann["bbox"]
-        poly = np.reshape(ann["segmentation"][0], (32, 2))
+        poly = np.reshape(ann["segmentation"][0], (-1, 2))
         assert x0 >= 0 and y0 >= 0 and x0 + w <= 128 and y0 + h <= 128 and 0 <= poly.min() <= poly.max() <= 128
+        # The box is that of the rim's part in the image: of the ellipse's points in it, densely sampled (the
+        # whole ellipse's box, cut to the image, is larger where the border cuts the rim).
+        x, y, a, b, theta = ann["ellipse"]
+        t = np.linspace(0, 2 * np.pi, 20000, endpoint=False)
+        pts = np.c_[x + a * np.cos(t) * np.cos(theta) - b * np.sin(t) * np.sin(theta),
+                    y + a * np.cos(t) * np.sin(theta) + b * np.sin(t) * np.cos(theta)] + 0.5
+        pts = pts[np.all((pts >= 0) & (pts <= 128), axis=1)]
+        np.testing.assert_allclose([x0, y0, x0 + w, y0 + h], np.r_[pts.min(axis=0), pts.max(axis=0)],
+                                   atol=1e-3 * a + 1e-3)
     assert any(a["bbox"][0] + a["bbox"][2] == 128 or a["bbox"][0] == 0 for a in drawn)
     _, _, n_big = write_coco(out, rims="drawn", min_diameter_px=20, out=tmp_path / "big.json")
     assert n_big == sum(2 * a["ellipse"][2] >= 20 for a in drawn) < n_drawn
