@@ -79,6 +79,17 @@ def test_catalogue_checks_the_site_latitude_not_its_longitude_and_keeps_craters_
     assert "--site: expected a latitude" in capsys.readouterr().err
 
 
+def test_catalogue_refuses_an_id_given_twice_wherever_its_craters_lie(tmp_path, capsys):
+    """Once the second copy lay beyond --within-km, and the error named an internal array."""
+    table, out = tmp_path / "dup.csv", tmp_path / "craters.csv"
+    table.write_text("id,lat,lon,diameter_km\n1,10,20,1\n1,40,20,1\n2,10.1,20,1\n3,10,20.1,1\n")
+    assert main(["catalogue", str(table), "--site", "10", "20", "--body", "moon", "--within-km", "50",
+                 "--out", str(out)]) == 2
+    assert capsys.readouterr().err.strip() == (f"craternav: error: {table}: id: expected unique identifiers, got 1 "
+                                               f"2 times")
+    assert not out.exists()
+
+
 def test_catalogue_refuses_a_radius_beyond_sixty_degrees_of_arc(tmp_path, capsys):
     table, out = _latlon_table(tmp_path), tmp_path / "craters.csv"
     reach_km = 1737.4 * math.pi / 3  # 60 deg of arc on the Moon: 1819 km
