@@ -78,8 +78,11 @@ def rim_planes(dem: np.ndarray, spacing_m: float, origin_m, x, y, radius, n: int
         ata = np.einsum("nki,nkj->nij", a_cols, a_cols)
         atb = np.einsum("nki,nk->ni", a_cols, np.where(ok, z, 0.0))
         enough = ok.sum(axis=1) >= 3
-        ata[~enough] = np.eye(3)
+        # A rim of no size (a crater that diffusion flattened to its centre): the DEM's height there, level.
+        point = enough & (radius[sl] <= 0)
+        ata[~enough | point] = np.eye(3)
         coef = np.linalg.solve(ata, atb[..., None])[..., 0]
+        coef[point] = np.c_[np.nanmean(np.where(ok[point], z[point], np.nan), axis=1), np.zeros((point.sum(), 2))]
         nrm = np.stack([-coef[:, 1], -coef[:, 2], np.ones(coef.shape[0])], axis=1)
         nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
         zc[sl] = np.where(enough, coef[:, 0], np.nan)

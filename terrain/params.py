@@ -18,7 +18,10 @@ Rosenburg, M. A., et al. (2011). Global surface slopes and roughness of the Moon
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+import numbers
+from dataclasses import dataclass, fields
+
+import numpy as np
 
 __all__ = ["TerrainParams", "BodyConstants", "BODIES", "PRODUCTION_FUNCTIONS", "AGE_MODELS"]
 
@@ -98,7 +101,19 @@ def _check(ok: bool, name: str, expected: str, value) -> None:
 
 
 def _is_real(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    return isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, numbers.Integral) and not isinstance(v, bool)
+
+
+def _is_one_of(v, names) -> bool:
+    return isinstance(v, str) and v in names
+
+
+#: The largest cell (m): a tile of them spans a body's size, and beyond it heights overflow.
+MAX_SPACING_M = 1e6
 
 
 @dataclass(frozen=True)
@@ -175,13 +190,18 @@ class TerrainParams:
     transition_diameter_m: float | None = None
 
     def __post_init__(self):
-        _check(isinstance(self.size_px, int) and not isinstance(self.size_px, bool)
-               and 16 <= self.size_px <= MAX_SIZE_PX, "size_px", f"an integer in [16, {MAX_SIZE_PX}]", self.size_px)
-        _check(_is_real(self.spacing_m) and self.spacing_m > 0, "spacing_m", "a finite number > 0", self.spacing_m)
-        _check(self.body in BODIES, "body", f"one of {sorted(BODIES)}", self.body)
-        _check(self.production in PRODUCTION_FUNCTIONS, "production", f"one of {list(PRODUCTION_FUNCTIONS)}",
+        for f in fields(self):  # numpy scalars as the Python numbers they are, for the checks and terrain.json
+            v = getattr(self, f.name)
+            if isinstance(v, np.generic):
+                object.__setattr__(self, f.name, v.item())
+        _check(_is_int(self.size_px) and 16 <= self.size_px <= MAX_SIZE_PX, "size_px",
+               f"an integer in [16, {MAX_SIZE_PX}]", self.size_px)
+        _check(_is_real(self.spacing_m) and 0 < self.spacing_m <= MAX_SPACING_M, "spacing_m",
+               f"a number in (0, {MAX_SPACING_M:g}]", self.spacing_m)
+        _check(_is_one_of(self.body, BODIES), "body", f"one of {sorted(BODIES)}", self.body)
+        _check(_is_one_of(self.production, PRODUCTION_FUNCTIONS), "production", f"one of {list(PRODUCTION_FUNCTIONS)}",
                self.production)
-        _check(self.age_model in AGE_MODELS, "age_model", f"one of {list(AGE_MODELS)}", self.age_model)
+        _check(_is_one_of(self.age_model, AGE_MODELS), "age_model", f"one of {list(AGE_MODELS)}", self.age_model)
         _check(_is_real(self.power_law_slope) and self.power_law_slope > 0, "power_law_slope",
                "a finite number > 0", self.power_law_slope)
         _check(_is_real(self.power_law_n1_km2) and self.power_law_n1_km2 > 0, "power_law_n1_km2",
@@ -195,6 +215,8 @@ class TerrainParams:
             _check(v is None or (_is_real(v) and 2 * self.spacing_m <= v <= width), name,
                    f"None or a diameter in [2 cells = {2 * self.spacing_m:g}, tile width = {width:g}] m", v)
         d_lo, d_hi = self.diameter_range_m
+        if self.min_diameter_m is None and self.max_diameter_m is not None:  # name the one that was given
+            _check(d_lo < d_hi, "max_diameter_m", f"more than the minimum diameter {d_lo:g} m", d_hi)
         _check(d_lo < d_hi, "min_diameter_m", f"less than the maximum diameter {d_hi:g} m", d_lo)
         if self.production == "neukum":
             lo_km, hi_km = BODIES[self.body].neukum_range_km
@@ -202,14 +224,14 @@ class TerrainParams:
                    f">= {lo_km * 1e3:g} m, where the {self.body} Neukum production function starts", d_lo)
             _check(d_hi <= hi_km * 1e3, "max_diameter_m",
                    f"<= {hi_km * 1e3:g} m, where the {self.body} Neukum production function ends", d_hi)
-        _check(isinstance(self.max_craters, int) and not isinstance(self.max_craters, bool) and self.max_craters > 0,
-               "max_craters", "an integer > 0", self.max_craters)
+        _check(_is_int(self.max_craters) and self.max_craters > 0, "max_craters", "an integer > 0", self.max_craters)
         _check(_is_real(self.hurst) and 0 < self.hurst <= 1, "hurst", "a number in (0, 1]", self.hurst)
         _check(_is_real(self.relief_rms_m) and self.relief_rms_m >= 0, "relief_rms_m", "a finite number >= 0",
                self.relief_rms_m)
         # The relief is scaled by its RMS deviation at this baseline, which must fit on the tile.
         _check(_is_real(self.relief_baseline_m) and 0 < self.relief_baseline_m <= width / 2, "relief_baseline_m",
-               f"a number in (0, half the tile width = {width / 2:g}] m", self.relief_baseline_m)
+               f"a number in (0, half the tile width = {width / 2:g}] m (its default, 17 m, needs a tile of 34 m)",
+               self.relief_baseline_m)
         _check(_is_real(self.texture_wavelength_m) and self.texture_wavelength_m >= 0, "texture_wavelength_m",
                "a finite number >= 0", self.texture_wavelength_m)
         _check(_is_real(self.diffusivity_m2_myr) and self.diffusivity_m2_myr >= 0, "diffusivity_m2_myr",

@@ -134,8 +134,12 @@ def sample_population(params: TerrainParams, rng: np.random.Generator, lifetime_
     """
     lo, hi = params.diameter_range_m
     area_km2 = (params.width_m / 1e3) ** 2
-    n_lo, n_hi = cumulative_density(np.array([lo, hi]), params)
-    expected = float((n_lo - n_hi) * area_km2)
+    with np.errstate(over="ignore", invalid="ignore"):
+        n_lo, n_hi = cumulative_density(np.array([lo, hi]), params)
+        expected = float((n_lo - n_hi) * area_km2)
+    if not np.isfinite(expected):  # a power law too steep for float64 at these diameters
+        raise ValueError(f"power_law_slope: expected a slope whose crater density is finite over {lo:g}-{hi:g} m, "
+                         f"got {params.power_law_slope:g}")
     if expected > params.max_craters:
         raise ValueError(f"max_craters: expected at least the expected crater count {expected:.0f}, "
                          f"got {params.max_craters} (raise min_diameter_m or lower the density)")

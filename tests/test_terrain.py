@@ -124,6 +124,15 @@ def test_erased_craters_are_not_on_the_map():
     assert c.surviving.sum() > 0
 
 
+def test_craters_that_diffusion_flattens_to_a_point_are_erased_not_a_singular_rim_plane():
+    """At the default diffusivity, an old small crater's profile peaks at its centre: a crest of radius 0, whose
+    rim plane's 64 samples fall on one point (np.linalg.solve raised on it, for every seed)."""
+    params = TerrainParams(**SMALL, production="neukum", age_model="production")
+    c = generate(params, seed=0).catalogue
+    # 3.5 Gyr at 5.5 m^2/Myr flatten nearly every crater of this tile (16-102 m).
+    assert c.erased.sum() > 0.99 * len(c.erased) and not np.any(c.surviving & c.erased)
+
+
 # --- populations ---------------------------------------------------------------------------------------------
 
 def _cumulative_slope(d, lo, hi):
@@ -322,11 +331,21 @@ def test_same_seed_same_bytes_other_seed_differs(tile):
     (dict(min_visible_depth_fraction=0.0), "min_visible_depth_fraction"),
     (dict(min_visible_depth_fraction=1.0), "min_visible_depth_fraction"),
     (dict(transition_diameter_m=0.0), "transition_diameter_m"), (dict(max_craters=0), "max_craters"),
+    # The one the user gave is named, not a default; lists are no names (once a TypeError); heights overflow.
+    (dict(max_diameter_m=4.0), "max_diameter_m"), (dict(body=["moon"]), "body"),
+    (dict(production=["neukum"]), "production"), (dict(spacing_m=1e100), "spacing_m"),
+    (dict(size_px=np.bool_(True)), "size_px"),
 ])
 def test_bad_parameters_name_themselves(kwargs, name):
     with pytest.raises(ValueError, match=rf"^{name}: expected ") as err:
         TerrainParams(**kwargs)
     assert "\n" not in str(err.value)
+
+
+def test_numpy_scalars_are_the_numbers_they_hold():
+    params = TerrainParams(size_px=np.int64(256), spacing_m=np.float32(2.0), hurst=np.float64(0.8))
+    assert params == TerrainParams(size_px=256, spacing_m=2.0, hurst=0.8)
+    assert type(params.size_px) is int and type(params.spacing_m) is float
 
 
 def test_neukum_defaults_start_where_the_function_does():
@@ -344,6 +363,8 @@ def test_bad_generate_arguments():
         generate({"size_px": 256}, seed=1)
     with pytest.raises(ValueError, match="^max_craters: expected"):
         generate(TerrainParams(**SMALL, max_craters=10), seed=1)
+    with pytest.raises(ValueError, match="^power_law_slope: expected a slope whose crater density is finite"):
+        generate(TerrainParams(size_px=64, power_law_slope=1e3), seed=1)  # its density overflows to NaN
     with pytest.raises(ValueError, match="^age_myr: expected"):
         Population([10.0, 10.0], [0.0, 0.0], [0.0, 0.0], [1.0, 2.0])
 
