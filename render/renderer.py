@@ -294,6 +294,17 @@ def mitsuba_camera_to_world(R_cw, t_cw) -> np.ndarray:
     return m
 
 
+def _sees_underside(m: np.ndarray, normals: np.ndarray, step: int = 8) -> bool:
+    """Whether most of the surface in view, on a grid of every ``step``-th pixel, faces away from the camera: its
+    (upward) normals along the pixel rays ``m @ (u, v, 1)``. The camera is then below the surface, beside the tile
+    where the upward ray that finds it under the tile meets nothing."""
+    v, u = np.mgrid[0:normals.shape[0]:step, 0:normals.shape[1]:step]
+    rays = np.stack([u, v, np.ones_like(u)], axis=-1).astype(float) @ m.T
+    facing = np.einsum("ijk,ijk->ij", rays, normals[::step, ::step])
+    hit = np.isfinite(facing)
+    return bool(hit.any() and np.mean(facing[hit] > 0) > 0.5)
+
+
 class Renderer:
     """A terrain loaded into Mitsuba once, rendered from any camera under any Sun.
 
@@ -643,6 +654,9 @@ class Renderer:
         if not np.isfinite(depth).any():
             raise ValueError(f"R_cw, t_cw: no terrain in view from world {np.round(center, 3).tolist()} m "
                              f"looking along {np.round(R[2], 4).tolist()} (the camera sees only sky)")
+        if _sees_underside(m, normals):
+            raise ValueError(f"t_cw: the camera at world {np.round(center, 3).tolist()} m is under the terrain "
+                             "surface (beside the tile, it sees the surface from below)")
         self._fill_holes(m, center, depth, normals)
         if dark:
             warnings.warn(f"sun_direction_w: the Sun is below the horizon (elevation "

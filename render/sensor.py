@@ -112,8 +112,12 @@ class SensorParams:
             check_range(name, getattr(self, name), 0)
         if not (isinstance(self.bit_depth, int) and not isinstance(self.bit_depth, bool) and 1 <= self.bit_depth <= 16):
             raise ValueError(f"bit_depth: expected an integer in [1, 16], got {self.bit_depth!r}")
-        if not (isinstance(self.pattern_seed, int) and self.pattern_seed >= 0):
+        if not (isinstance(self.pattern_seed, int) and not isinstance(self.pattern_seed, bool)
+                and self.pattern_seed >= 0):
             raise ValueError(f"pattern_seed: expected an integer >= 0, got {self.pattern_seed!r}")
+        if not self.dark_offset_dn < self.max_dn:  # else no signal fits above it, and auto-exposure goes negative
+            raise ValueError(f"dark_offset_dn: expected less than 2^bit_depth - 1 = {self.max_dn} (bit_depth "
+                             f"{self.bit_depth}), got {self.dark_offset_dn!r}")
         check_range("auto_percentile", self.auto_percentile, 0, 100, lo_open=True)
         check_range("auto_fraction", self.auto_fraction, 0, 1, lo_open=True)
 

@@ -512,6 +512,10 @@ def test_bad_scene_values(bumpy):
     R, t = look_at([0.0, 0.0, -60.0], [0.0, 0.0, -100.0], up=(0.0, 1.0, 0.0))
     with pytest.raises(ValueError, match="t_cw: .*under the terrain"):
         renderer.render(K, R, t, sun)
+    # Beside the tile and below it, looking up at its underside: no upward ray finds the surface above.
+    R, t = look_at([-400.0, 0.0, -80.0], [0.0, 0.0, 0.0], up=(0.0, 0.0, 1.0))
+    with pytest.raises(ValueError, match="t_cw: .*under the terrain surface \\(beside the tile"):
+        renderer.render(K, R, t, sun)
     R, t = look_at([0.0, 0.0, 100.0], [50.0, 0.0, 300.0])
     with pytest.raises(ValueError, match="no terrain in view"):
         renderer.render(K, R, t, sun)

@@ -111,6 +111,12 @@ def test_bad_values():
             SensorParams(exposure_s=bad)
     with pytest.raises(ValueError, match="bit_depth"):
         SensorParams(bit_depth=17)
+    # No signal fits above an offset at the ADC's top: auto-exposure came out negative.
+    for kw in (dict(dark_offset_dn=5000.0), dict(bit_depth=4)):
+        with pytest.raises(ValueError, match=r"^dark_offset_dn: expected less than 2\^bit_depth - 1 = "):
+            SensorParams(**kw)
+    with pytest.raises(ValueError, match="pattern_seed"):
+        SensorParams(pattern_seed=True)
     with pytest.raises(ValueError, match="quantum_efficiency"):
         SensorParams(quantum_efficiency=1.2)
     with pytest.raises(ValueError, match="radiance"):
