@@ -124,9 +124,11 @@ def make_bsdf_params(name: str, params: dict | None = None):
     ValueError
         For an unknown law, an unknown key or a value out of range.
     """
-    if name not in BSDF_PARAMS:
+    if not (isinstance(name, str) and name in BSDF_PARAMS):
         raise ValueError(f"bsdf: expected one of {sorted(BSDF_PARAMS)}, got {name!r}")
     cls = BSDF_PARAMS[name]
+    if not isinstance(params, (dict, type(None))):
+        raise ValueError(f"bsdf_params: expected a table of the law's parameters, got {params!r}")
     params = dict(params or {})
     known = [f.name for f in dataclasses.fields(cls)]
     unknown = sorted(set(params) - set(known))

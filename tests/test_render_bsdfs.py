@@ -193,6 +193,10 @@ def test_params_validated():
         make_bsdf_params("phong")
     with pytest.raises(ValueError, match="bsdf_params: .*'albedo'"):
         make_bsdf_params("hapke", {"albedo": 0.3})
+    with pytest.raises(ValueError, match=r"bsdf: .*\['hapke'\]"):  # a list is no law's name (once a TypeError)
+        make_bsdf_params(["hapke"])
+    with pytest.raises(ValueError, match="bsdf_params: expected a table of the law's parameters, got 'w=0.5'"):
+        make_bsdf_params("hapke", "w=0.5")
     with pytest.raises(ValueError, match="w: "):
         HapkeParams(w=0.0)
     with pytest.raises(ValueError, match="theta_bar_deg"):
