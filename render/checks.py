@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import math
+import numbers
 
 
 def check_range(name: str, value, lo: float, hi: float = math.inf, lo_open: bool = False,
                 hi_open: bool = False) -> None:
     """Raise ``ValueError("<name>: expected ..., got <value>")`` unless ``value`` is a finite real number in the
     interval from ``lo`` to ``hi`` (bounds included unless ``lo_open`` / ``hi_open``); booleans are refused."""
-    bad = (not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value)
+    bad = (not isinstance(value, numbers.Real) or isinstance(value, bool) or not math.isfinite(value)
            or value < lo or value > hi or (lo_open and value == lo) or (hi_open and value == hi))
     if bad:
         if math.isinf(hi):

@@ -102,14 +102,17 @@ class SensorParams:
 
     def __post_init__(self):
         check_range("quantum_efficiency", self.quantum_efficiency, 0, 1, lo_open=True)
+        # An hour's exposure and a blur of 100 px are beyond any navigation camera: past them the photon counts
+        # overflow Poisson's draw and the blur takes minutes.
         if self.exposure_s is not None:
-            check_range("exposure_s", self.exposure_s, 0, lo_open=True)
-        for name in ("pixel_pitch_m", "f_number", "wavelength_m", "full_well_e", "gain_dn_per_e",
-                     "auto_max_exposure_s"):
+            check_range("exposure_s", self.exposure_s, 0, 3600.0, lo_open=True)
+        check_range("auto_max_exposure_s", self.auto_max_exposure_s, 0, 3600.0, lo_open=True)
+        for name in ("pixel_pitch_m", "f_number", "wavelength_m", "full_well_e", "gain_dn_per_e"):
             check_range(name, getattr(self, name), 0, lo_open=True)
         check_range("optics_transmittance", self.optics_transmittance, 0, 1, lo_open=True)
-        for name in ("read_noise_e", "dark_current_e_s", "dark_offset_dn", "psf_sigma_px", "prnu", "dsnu_e"):
+        for name in ("read_noise_e", "dark_current_e_s", "dark_offset_dn", "prnu", "dsnu_e"):
             check_range(name, getattr(self, name), 0)
+        check_range("psf_sigma_px", self.psf_sigma_px, 0, 100.0)
         if not (isinstance(self.bit_depth, int) and not isinstance(self.bit_depth, bool) and 1 <= self.bit_depth <= 16):
             raise ValueError(f"bit_depth: expected an integer in [1, 16], got {self.bit_depth!r}")
         if not (isinstance(self.pattern_seed, int) and not isinstance(self.pattern_seed, bool)

@@ -117,6 +117,12 @@ def test_bad_values():
             SensorParams(**kw)
     with pytest.raises(ValueError, match="pattern_seed"):
         SensorParams(pattern_seed=True)
+    # Beyond these, Poisson's draw overflowed and the blur took minutes.
+    with pytest.raises(ValueError, match=r"^exposure_s: expected a number in \(0, 3600\]"):
+        SensorParams(exposure_s=1e30)
+    with pytest.raises(ValueError, match=r"^psf_sigma_px: expected a number in \[0, 100\]"):
+        SensorParams(psf_sigma_px=1e6)
+    assert SensorParams(quantum_efficiency=np.float32(0.5)).quantum_efficiency == 0.5  # a numpy number is one
     with pytest.raises(ValueError, match="quantum_efficiency"):
         SensorParams(quantum_efficiency=1.2)
     with pytest.raises(ValueError, match="radiance"):
