@@ -205,9 +205,12 @@ def test_options_that_a_command_would_ignore_are_refused(tmp_path, capsys):
 def test_terrain_names_the_file_and_the_options_beside_a_derived_error(tmp_path, capsys):
     scene = tmp_path / "t.toml"
     scene.write_text('name = "t"\n[terrain]\nsize_px = 128\n')
-    assert main(["terrain", str(scene), "--out", str(tmp_path / "a"), "--spacing", "1e308"]) == 2
+    assert main(["terrain", str(scene), "--out", str(tmp_path / "a"), "--spacing", "1e-300"]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.startswith(f"craternav: error: {scene}: [terrain] ") and err.endswith("(with --spacing 1e+308)")
+    assert err.startswith(f"craternav: error: {scene}: [terrain] relief_baseline_m: ")
+    assert err.endswith("(with --spacing 1e-300)")
+    assert main(["terrain", str(scene), "--out", str(tmp_path / "a"), "--spacing", "1e308"]) == 2
+    assert capsys.readouterr().err.startswith("craternav: error: --spacing: expected a number in (0, 1e+06]")
     scene.write_text('name = "t"\n[terrain]\nsize_px = 128\nmax_craters = 1\n')
     assert main(["terrain", str(scene), "--out", str(tmp_path / "b")]) == 2
     assert capsys.readouterr().err.startswith(f"craternav: error: {scene}: [terrain] max_craters: expected at least")

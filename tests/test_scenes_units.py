@@ -554,8 +554,9 @@ def test_coco_and_report_take_a_whole_frame_with_text_ids_and_far_rims(tmp_path)
     assert "<figcaption>frame 000000</figcaption>" in page
     path, n_images, n_rims = write_coco(out)
     coco = json.loads(path.read_text())
-    assert (n_images, n_rims) == (1, 2) and coco["images"][0]["file_name"] == "frames/000000.png"
-    assert [a["crater_id"] for a in coco["annotations"]] == ["A-1", 3]
+    # The far rim has no part in the image to label (it once got an empty box and polygon on the border).
+    assert (n_images, n_rims) == (1, 1) and coco["images"][0]["file_name"] == "frames/000000.png"
+    assert [a["crater_id"] for a in coco["annotations"]] == ["A-1"]
     assert (coco["images"][0]["width"], coco["images"][0]["height"]) == (80, 64)
     drawn = json.loads(write_coco(out, rims="drawn")[0].read_text())["annotations"]
     assert [(a["crater_id"], a["surviving"]) for a in drawn] == [("A-1", True), ("B-2", False)]
