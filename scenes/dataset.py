@@ -77,9 +77,9 @@ def build_dataset(scene_path: str | Path, out_dir: str | Path, frames: int, *, w
         stale.unlink(missing_ok=True)
     terrain_dir = out_dir / "terrain"
     check_scheduler(scheduler)
-    write_json(out_dir / SETTINGS, _settings(scene))
     if not all((terrain_dir / f).is_file() for f in TERRAIN_FILES):
         prepare_terrain(scene, terrain_dir)
+    write_json(out_dir / SETTINGS, _settings(scene))  # before the first frame, which it vouches for
     specs = frame_specs(scene.model, frames)
     todo = [s for s in specs if not frame_paths(out_dir, s.index)["json"].is_file()]
     K = scene.model.camera.K()
