@@ -449,7 +449,9 @@ class CatalogueIndex:
         self.catalogue = catalogue
         xy = np.asarray(catalogue.centers[:, :2], dtype=float)
         r = np.asarray(catalogue.radii, dtype=float)
-        self.conics = rims_seen_from_above(catalogue.centers, catalogue.normals, r)
+        # In a frame moved to the craters' mean: the invariants do not change with it, and a catalogue in
+        # projected coordinates (UTM's millions of metres) would leave its conics singular in float64.
+        self.conics = rims_seen_from_above(xy - xy.mean(axis=0), catalogue.normals, r)
         self.xy_tree = cKDTree(xy)
         self.max_radius = float(r.max())
         nbr = _larger_neighbours(xy, r, int(neighbours), float(min_size_ratio))

@@ -370,6 +370,21 @@ def test_catalogue_or_index_give_the_same_answer():
     np.testing.assert_array_equal(a.catalogue_ids, b.catalogue_ids)
 
 
+def test_a_catalogue_in_projected_coordinates_gives_the_same_answer():
+    """A map in UTM's millions of metres left the index's conics singular ("expected a non-degenerate conic")."""
+    # The default scene's sizes: rims of 5-25 m seen from 600 m.
+    cat = synthetic_catalogue(400, half_extent_m=500.0, r_min_m=5.0, r_max_m=150.0, seed=3)
+    R, _ = nadir_pose(600.0, 10.0, 30.0)
+    pos = np.array([20.0, -30.0, 600.0])
+    det, _ = synthetic_detections(cat, K, R, -R @ pos, sigma_px=0.5, min_diameter_px=12, seed=1)
+    offset = np.array([500_000.0, 5_000_000.0, 0.0])
+    far = Catalogue(cat.ids, cat.centers + offset, cat.normals, cat.radii)
+    a, b = identify(det, cat, K), identify(det, far, K)
+    assert a.ok and b.ok
+    np.testing.assert_array_equal(a.catalogue_ids, b.catalogue_ids)
+    np.testing.assert_allclose(b.pose.position - offset, a.pose.position, atol=1e-3)
+
+
 def test_query_threads_do_not_change_the_answer(index):
     k, R, t, pos = next(_views(1, seed=5))
     det, _ = synthetic_detections(index.catalogue, K, R, t, sigma_px=0.5, false_fraction=0.3, seed=7)
