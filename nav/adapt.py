@@ -59,9 +59,9 @@ def rim_scale_from_labels(detections: Detections, centres_xy, diameters, max_off
     float
         The factor; NaN when no label has a detection centred on it.
     """
-    c = np.asarray(centres_xy, dtype=float).reshape(-1, 2)
+    c = np.asarray(centres_xy, dtype=float)
     d = np.asarray(diameters, dtype=float).reshape(-1)
-    if len(c) != len(d) or not (np.all(np.isfinite(c)) and np.all(np.isfinite(d)) and np.all(d > 0)):
+    if c.shape != (len(d), 2) or not (np.all(np.isfinite(c)) and np.all(np.isfinite(d)) and np.all(d > 0)):
         raise ValueError(f"centres_xy, diameters: expected (M, 2) and (M,) finite values with diameters > 0, "
                          f"got shapes {c.shape} and {d.shape}")
     if len(detections) == 0 or len(d) == 0:
@@ -120,9 +120,9 @@ def adapt_verifier(image, centres_xy, diameters, sun_azimuth_image_deg: float | 
         Bad labels; an image without shading to estimate the sun from; no label with a candidate the model
         accepts centred on it, or no candidate that is (or is not) a labelled crater.
     """
-    c = np.asarray(centres_xy, dtype=float).reshape(-1, 2)
+    c = np.asarray(centres_xy, dtype=float)
     d = np.asarray(diameters, dtype=float).reshape(-1)
-    if len(d) == 0 or len(c) != len(d) or not (np.all(np.isfinite(c)) and np.all(np.isfinite(d))
+    if len(d) == 0 or c.shape != (len(d), 2) or not (np.all(np.isfinite(c)) and np.all(np.isfinite(d))
                                                and np.all(d > 0)):
         raise ValueError(f"centres_xy, diameters: expected (M, 2) and (M,) finite values with M >= 1 and "
                          f"diameters > 0, got shapes {c.shape} and {d.shape}")
@@ -131,11 +131,19 @@ def adapt_verifier(image, centres_xy, diameters, sun_azimuth_image_deg: float | 
     params = params or DetectorParams()
     model = checked_verifier(verifier)
     det, feats = gated_candidates(image, sun_azimuth_image_deg, params=params, verifier=model)
+    h, w = np.shape(image)[:2]
+    outside = int(np.sum((c[:, 0] < -0.5) | (c[:, 0] > w - 0.5) | (c[:, 1] < -0.5) | (c[:, 1] > h - 0.5)))
+    if outside > len(c) / 2:  # a crater cut by the border may have its centre outside, not most of them
+        raise ValueError(f"centres_xy: expected labels in this image's pixels ({w} x {h}), got {outside} of {len(c)} "
+                         f"outside it")
     e = det.ellipses
     scale = rim_scale_from_labels(det.subset(det.score >= params.min_score), c, d)
     if not math.isfinite(scale):
         raise ValueError("centres_xy: no labelled crater has a detection centred on it (do the labels "
                          "use this image's pixel coordinates?)")
+    if not 0.1 <= scale <= 10:  # no labelling convention puts rims ten times in or out: the labels are not these
+        raise ValueError(f"diameters: expected labels whose rims are 0.1-10 x the detections', got {scale:.3g} x "
+                         f"(are they in this image's pixels?)")
     found = np.column_stack([e[:, :2], scale * (e[:, 2] + e[:, 3])])
     labels = np.zeros(len(e))
     for lo in range(0, len(d), 256):  # a bounded (candidates x labels) block at a time

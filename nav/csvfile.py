@@ -30,6 +30,9 @@ def read_rows(path, required) -> list[dict]:
             missing = [c for c in required if c not in header]
             if missing:
                 raise ValueError(f"{path}: expected columns {','.join(required)}, missing {','.join(missing)}")
+            twice = sorted({h for h in header if header.count(h) > 1})
+            if twice:  # the reader would keep the last one's values without a word
+                raise ValueError(f"{path}: expected each column once, got {','.join(twice)} more than once")
             reader.fieldnames = header
             return list(reader)
     except UnicodeDecodeError as exc:  # a ValueError whose message names no file

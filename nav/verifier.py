@@ -94,6 +94,11 @@ class Verifier:
                 or any(np.shape(w) != (n,) for w in (self.size_weights, self.centre_weights, self.shift_weights)):
             raise ValueError(f"mean, scale, weights, size_weights, centre_weights, shift_weights: expected shapes "
                              f"({f},), ({f},), and ({n},) for the weights")
+        for name in ("mean", "scale", "weights", "size_weights", "centre_weights", "shift_weights"):
+            a = np.asarray(getattr(self, name))
+            if a.dtype.kind not in "iuf" or not np.all(np.isfinite(a)):  # NaN weights score every rim NaN
+                raise ValueError(f"{name}: expected finite numbers, got dtype {a.dtype}"
+                                 + (" with NaN or inf" if a.dtype.kind in "iuf" else ""))
         if not np.all(np.asarray(self.scale) > 0):
             raise ValueError("scale: expected positive feature scales")
         if not (np.isfinite(self.size_sd) and self.size_sd >= 0):

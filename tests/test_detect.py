@@ -876,6 +876,14 @@ def test_verifier_fit_separates_and_round_trips(tmp_path):
     for name in ("empty", "damaged", "text", "shapes"):
         with pytest.raises(ValueError, match=f"{name}.npz: expected a verifier model"):
             load_verifier(tmp_path / f"{name}.npz")
+    # Right shapes, wrong values: NaN weights once scored every rim NaN (an error naming no file), an infinite
+    # scale or a NaN mean found no crater without a word, and text weights raised numpy's traceback.
+    saved = dict(np.load(path))
+    for key, bad in (("weights", saved["weights"] * np.nan), ("scale", saved["scale"] * np.inf),
+                     ("mean", saved["mean"] * np.nan), ("weights", saved["weights"].astype(str))):
+        np.savez(tmp_path / "bad.npz", **{**saved, key: bad})
+        with pytest.raises(ValueError, match=rf"bad.npz: expected a verifier model.*{key}: expected finite numbers"):
+            load_verifier(tmp_path / "bad.npz")
 
 
 def test_rim_size_calibration_recovers_a_labelling_scale(frames):
@@ -1083,8 +1091,11 @@ def test_adapt_verifier_rejects_bad_labels_and_images(frames):
         adapt_verifier(fr.image, centres, diameters[:-1], az)
     with pytest.raises(ValueError, match="centres_xy, diameters"):
         adapt_verifier(fr.image, np.zeros((0, 2)), np.zeros(0), az)
+    # A label where the image has no crater: the grid point farthest from every rim.
+    grid = np.stack(np.meshgrid(np.arange(20, 364, 4.0), np.arange(20, 364, 4.0)), axis=-1).reshape(-1, 2)
+    blank = grid[np.argmax(np.min(np.linalg.norm(grid[:, None] - centres[None], axis=2) - diameters / 2, axis=1))]
     with pytest.raises(ValueError, match="no labelled crater"):
-        adapt_verifier(fr.image, centres + 5000.0, diameters, az)
+        adapt_verifier(fr.image, blank[None], [10.0], az)
     with pytest.raises(ValueError, match="constant"):
         adapt_verifier(np.ones((64, 64)), centres, diameters, az)
     with pytest.raises(ValueError, match="verifier"):
@@ -1093,6 +1104,13 @@ def test_adapt_verifier_rejects_bad_labels_and_images(frames):
         adapt_verifier(fr.image, centres, diameters, az, match_fraction=0.0)
     with pytest.raises(ValueError, match="sun_azimuth_image_deg"):
         adapt_verifier(fr.image, centres, diameters, float("nan"))
+    # Labels of another image or unit: centres transposed, most of them off the image, rims 40 x the detections'.
+    with pytest.raises(ValueError, match="centres_xy, diameters: expected"):
+        adapt_verifier(fr.image, centres.T, diameters, az)
+    with pytest.raises(ValueError, match=r"centres_xy: expected labels in this image's pixels \(384 x 384\)"):
+        adapt_verifier(fr.image, np.r_[centres, centres + 2000.0, centres - 2000.0], np.tile(diameters, 3), az)
+    with pytest.raises(ValueError, match="diameters: expected labels whose rims are 0.1-10 x the detections'"):
+        adapt_verifier(fr.image, centres, 40.0 * diameters, az)
 
 
 def test_large_rims_are_found_on_the_reduced_image_in_full_image_pixels():
@@ -1260,6 +1278,13 @@ def test_detections_are_written_through_a_link_and_into_a_pipe(tmp_path, frames)
     write_detections_csv(tmp_path / "pipe.csv", det)
     reader.join(timeout=30)
     assert (tmp_path / "pipe.csv").is_fifo() and got and got[0].count("\n") == len(det) + 1
+
+
+def test_a_csv_column_given_twice_is_refused(tmp_path):
+    """The reader kept the last one's values without a word."""
+    (tmp_path / "labels.csv").write_text("x,y,diameter,x\n100,200,30,5\n")
+    with pytest.raises(ValueError, match=r"labels.csv: expected each column once, got x more than once"):
+        read_labels_csv(tmp_path / "labels.csv")
 
 
 def test_read_image_converts_colour_with_the_bt601_weights_of_bgr_files(tmp_path):
