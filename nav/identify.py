@@ -286,7 +286,15 @@ def tracking_prior(track, frame: int, step_covariance) -> PosePrior:
     """
     if not track:
         raise ValueError("track: expected at least one (frame, pose) pair, got none")
+    frames = [f for f, _ in track]
+    if any(b <= a for a, b in zip(frames, frames[1:])):
+        raise ValueError(f"track: expected increasing frame numbers, got {frames}")
+    step_covariance = np.asarray(step_covariance, float)
+    if step_covariance.shape != (6, 6) or not np.all(np.isfinite(step_covariance)):
+        raise ValueError(f"step_covariance: expected a finite 6x6 matrix, got shape {step_covariance.shape}")
     f_last, last = track[-1]
+    if last.covariance is None:
+        raise ValueError(f"track: expected poses with their covariance, got none for frame {f_last}")
     ahead = frame - f_last
     if ahead < 1:
         raise ValueError(f"frame: expected a frame after the last one tracked ({f_last}), got {frame}")
@@ -297,7 +305,7 @@ def tracking_prior(track, frame: int, step_covariance) -> PosePrior:
         position = position + k * (position - np.asarray(prev.position, float))
         w = Rotation.from_matrix(R @ np.asarray(prev.R, float).T).as_rotvec()
         R = Rotation.from_rotvec(k * w).as_matrix() @ R
-    cov = np.asarray(last.covariance, float) + ahead * np.asarray(step_covariance, float)
+    cov = np.asarray(last.covariance, float) + ahead * step_covariance
     return PosePrior(R_cw=R, t_cw=-R @ position, covariance=cov)
 
 
@@ -876,13 +884,16 @@ def _prior_parts(prior):
     t = np.asarray(t, dtype=float).reshape(-1)
     if R.shape != (3, 3) or t.shape != (3,) or not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
         raise ValueError("prior: expected a finite 3x3 R_cw and 3-vector t_cw")
-    if not np.allclose(R @ R.T, np.eye(3), atol=1e-6):
-        raise ValueError("prior: expected R_cw to be a rotation matrix")
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:  # a reflection is no attitude
+        raise ValueError("prior: expected R_cw to be a rotation matrix (orthonormal, determinant +1)")
     if cov is None:
         raise ValueError("prior: expected a 6x6 covariance (position m, rotation rad), got None")
     cov = np.asarray(cov, dtype=float)
     if cov.shape != (6, 6) or not np.all(np.isfinite(cov)) or np.any(np.linalg.eigvalsh(0.5 * (cov + cov.T)) < -1e-9):
         raise ValueError("prior: expected a finite, positive semi-definite 6x6 covariance")
+    # Symmetric but for rounding: a matrix that is not is no covariance, not one to symmetrise.
+    if np.abs(cov - cov.T).max() > 1e-9 * max(np.abs(cov).max(), 1e-300):
+        raise ValueError("prior: expected a symmetric 6x6 covariance, got an asymmetric one")
     return R, t, 0.5 * (cov + cov.T)
 
 

@@ -18,6 +18,7 @@ from craternav.nav.identify import (
     ellipse_chi2,
     gaussian_angle_distance,
     identify,
+    tracking_prior,
 )
 from craternav.nav.invariants import triad_descriptors
 from craternav.nav.pose import PoseEstimate
@@ -572,6 +573,28 @@ def test_pose_prior_from_sigmas(index):
     assert res.ok and res.mode == "prior" and not _is_wrong(res, R, pos)
     with pytest.raises(ValueError, match="position_sigma_m"):
         PosePrior(R_cw=R, t_cw=t)
+    # A reflection is no attitude (it failed in scipy after the work), an asymmetric matrix no covariance.
+    with pytest.raises(ValueError, match=r"R_cw to be a rotation matrix \(orthonormal, determinant \+1\)"):
+        PosePrior(R_cw=R @ np.diag([1.0, 1.0, -1.0]), t_cw=t, covariance=np.eye(6))
+    lopsided = np.eye(6) * 100.0
+    lopsided[0, 1], lopsided[1, 0] = 50.0, -50.0
+    with pytest.raises(ValueError, match="expected a symmetric 6x6 covariance"):
+        PosePrior(R_cw=R, t_cw=t, covariance=lopsided)
+
+
+def test_tracking_prior_refuses_frames_out_of_order_and_a_bad_step():
+    R = np.diag([1.0, -1.0, -1.0])
+    a, b = (PoseEstimate(R=R, t=-R @ p, covariance=np.eye(6)) for p in ([0.0, 0, 2000], [10.0, 0, 1900]))
+    prior = tracking_prior([(1, a), (2, b)], 3, np.eye(6))
+    np.testing.assert_allclose(-prior.R_cw.T @ prior.t_cw, [20.0, 0, 1800])  # constant velocity
+    np.testing.assert_allclose(prior.covariance, 2 * np.eye(6))
+    # The same frame twice once divided by zero; frames backwards extrapolated backwards.
+    for track in ([(1, a), (1, b)], [(2, a), (1, b)]):
+        with pytest.raises(ValueError, match="track: expected increasing frame numbers"):
+            tracking_prior(track, 3, np.eye(6))
+    for step in (np.eye(3), 5.0):  # a scalar was added to all 36 entries
+        with pytest.raises(ValueError, match="step_covariance: expected a finite 6x6 matrix"):
+            tracking_prior([(1, a)], 3, step)
 
 
 # ------------------------------------------------------------------ a rendered frame (regression)
