@@ -91,12 +91,12 @@ def _not_inputs(outs, *inputs, option: str = "--out") -> None:
                              f"give another name")
 
 
-def _not_others(outs, kind: str, ours) -> None:
-    """Refuse outputs that exist as files of another kind than the ``kind`` this command writes (``ours(path)``
-    false): a frame's truth, a catalogue, a run's results. Its own earlier output it replaces."""
+def _not_others(outs, kind: str, ours, option: str = "--out") -> None:
+    """Refuse outputs (those of ``option``) that exist as files of another kind than the ``kind`` this command writes
+    (``ours(path)`` false): a frame's truth, a catalogue, a run's results. Its own earlier output it replaces."""
     for out in map(Path, outs):
         if out.is_file() and not ours(out):
-            raise ValueError(f"--out: {out} exists and is no {kind}, which writing it would destroy; give another "
+            raise ValueError(f"{option}: {out} exists and is no {kind}, which writing it would destroy; give another "
                              f"name")
 
 
@@ -121,6 +121,21 @@ def _json_with(*keys: str):
         except (OSError, ValueError):
             return False
         return isinstance(obj, dict) and all(k in obj for k in keys)
+    return ours
+
+
+def _npz_with(*keys: str):
+    """``ours`` for :func:`_not_others`: a numpy ``.npz`` archive with all of ``keys``."""
+    import zipfile
+
+    import numpy as np
+
+    def ours(path: Path) -> bool:
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                return all(k in z.files for k in keys)
+        except (OSError, ValueError, EOFError, AttributeError, zipfile.BadZipFile):
+            return False
     return ours
 
 
@@ -368,6 +383,17 @@ def _overlays_checked(args, outs: list[Path], *inputs) -> None:
         raise ValueError(f"--overlay: expected --out to name no PNG ({args.out!r}): the overlay goes beside it, "
                          f"as .png")
     _not_inputs(overlays, *inputs, option="--overlay")
+    _not_others(overlays, "overlay (an 8-bit colour PNG)", _colour_png, option="--overlay")
+
+
+def _colour_png(path: Path) -> bool:
+    """``ours`` for :func:`_not_others`: an 8-bit RGB PNG, as overlays are (a frame is 16-bit gray)."""
+    try:
+        with path.open("rb") as fh:
+            head = fh.read(26)
+    except OSError:
+        return False
+    return head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR" and head[24:26] == b"\x08\x02"
 
 
 def _outputs(images: list[Path], out: str, suffix: str) -> list[Path]:
@@ -397,6 +423,7 @@ def _cmd_adapt(args) -> int:
     from craternav.nav.verifier import save_verifier
 
     _not_inputs([args.out], args.image, args.labels)
+    _not_others([args.out], "verifier model", _npz_with("weights", "feature_names"))
     image = read_image(args.image)
     centres, diameters = read_labels_csv(args.labels)
     if len(diameters) == 0:
@@ -488,13 +515,18 @@ def _json_matrix(path: Path, obj: dict, key: str, shape: tuple[int, ...]):
 def _pinhole_K(path: Path):
     """The intrinsic matrix ``K`` of a camera JSON: a pinhole camera's, ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]``
     with fx, fy > 0 (up to scale), or a ValueError naming the file and key."""
+    from craternav.nav.types import intrinsic_matrix
+
     from .io import read_json_object
 
     K = _json_matrix(path, read_json_object(path), "K", (3, 3))
     if not (K[2, 2] > 0 and K[0, 0] > 0 and K[1, 1] > 0 and K[1, 0] == K[2, 0] == K[2, 1] == 0):
         raise ValueError(f"{path}: key 'K': expected a pinhole camera's [[fx, s, cx], [0, fy, cy], [0, 0, 1]] "
                          f"with fx, fy > 0, got {K.tolist()}")
-    return K / K[2, 2]
+    try:  # the pose solvers' check, before any work
+        return intrinsic_matrix(K)
+    except ValueError as exc:
+        raise ValueError(f"{path}: key 'K': {exc.args[0].removeprefix('K: ')}") from None
 
 
 def _cmd_navigate(args) -> int:

@@ -176,14 +176,31 @@ def test_an_output_of_another_kind_is_not_overwritten(tmp_path, capsys):
             (["detect", str(img)], catalogue, "detections CSV"),
             (["navigate", str(img), "--catalogue", str(catalogue), "--fov-deg", "45"], truth,
              "pose JSON of craternav navigate"),
-            (["coco", str(run)], run / "results.csv", "COCO JSON")):
+            (["coco", str(run)], run / "results.csv", "COCO JSON"),
+            (["adapt", str(img), str(catalogue)], run / "results.csv", "verifier model")):
         before = out.read_bytes()
         assert main([*argv, "--out", str(out)]) == 2
         assert capsys.readouterr().err.strip() == (f"craternav: error: --out: {out} exists and is no {kind}, which "
                                                    f"writing it would destroy; give another name")
         assert out.read_bytes() == before
+    # Nor does an overlay take the place of a frame beside its CSV (a 16-bit gray PNG, not an 8-bit colour one).
+    cv2.imwrite(str(tmp_path / "frame.png"), np.full((8, 8), 1000, np.uint16))
+    before = (tmp_path / "frame.png").read_bytes()
+    assert main(["detect", str(img), "--overlay", "--out", str(tmp_path / "frame.csv")]) == 2
+    assert "--overlay: " in capsys.readouterr().err and (tmp_path / "frame.png").read_bytes() == before
     assert main(["detect", str(img), "--out", str(tmp_path / "d.csv")]) == 0
     assert main(["detect", str(img), "--out", str(tmp_path / "d.csv")]) == 0  # its own output, replaced
+
+
+def test_a_camera_that_no_solver_takes_is_refused_before_any_work(tmp_path, capsys):
+    img, camera = _image(tmp_path), tmp_path / "camera.json"
+    camera.write_text(json.dumps({"K": [[1e308, 0, 31.5], [0, 1e308, 31.5], [0, 0, 1]]}))
+    catalogue = tmp_path / "craters.csv"
+    catalogue.write_text("id,x,y,z,diameter,nx,ny,nz\n1,0,0,0,100,0,0,1\n")  # too few to index: never reached
+    assert main(["navigate", str(img), "--catalogue", str(catalogue), "--camera", str(camera), "--out",
+                 str(tmp_path / "pose.json")]) == 2
+    assert capsys.readouterr().err.strip() == (f"craternav: error: {camera}: key 'K': expected a finite, "
+                                               f"non-singular 3x3 matrix, got a singular one")
 
 
 def test_options_that_a_command_would_ignore_are_refused(tmp_path, capsys):

@@ -853,8 +853,8 @@ def test_cli_adapt_then_detect_with_the_adapted_verifier(tmp_path, capsys):
     assert main(["adapt", str(tmp_path / "f.png"), str(tmp_path / "elsewhere.csv"), *sun,
                  "--out", str(tmp_path / "n.npz")]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.endswith("f.png with " + str(tmp_path / "elsewhere.csv") + ": centres_xy: no labelled crater has a "
-                        "detection centred on it (do the labels use this image's pixel coordinates?)")
+    assert err.endswith("f.png with " + str(tmp_path / "elsewhere.csv") + ": centres_xy: expected labels in this "
+                        "image's pixels (256 x 256), got 1 of 1 outside it")
     assert len(err.splitlines()) == 1 and not (tmp_path / "n.npz").exists()
 
 
