@@ -134,7 +134,7 @@ def _npz_with(*keys: str):
         try:
             with np.load(path, allow_pickle=False) as z:
                 return all(k in z.files for k in keys)
-        except (OSError, ValueError, EOFError, AttributeError, zipfile.BadZipFile):
+        except (OSError, ValueError, EOFError, TypeError, zipfile.BadZipFile):  # TypeError: a .npy, one array
             return False
     return ours
 
