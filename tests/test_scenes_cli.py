@@ -172,12 +172,14 @@ def test_an_output_of_another_kind_is_not_overwritten(tmp_path, capsys):
     truth = run / "frames" / "000000.json"
     truth.write_text(json.dumps({"image": "000000.png", "depth": "000000.depth.npy", "craters": []}))
     (run / "results.csv").write_text("frame,status\n")
+    np.save(tmp_path / "one.npy", np.zeros(3))  # one array, no archive: np.load's result has no context
     for argv, out, kind in (
             (["detect", str(img)], catalogue, "detections CSV"),
             (["navigate", str(img), "--catalogue", str(catalogue), "--fov-deg", "45"], truth,
              "pose JSON of craternav navigate"),
             (["coco", str(run)], run / "results.csv", "COCO JSON"),
-            (["adapt", str(img), str(catalogue)], run / "results.csv", "verifier model")):
+            (["adapt", str(img), str(catalogue)], run / "results.csv", "verifier model"),
+            (["adapt", str(img), str(catalogue)], tmp_path / "one.npy", "verifier model")):
         before = out.read_bytes()
         assert main([*argv, "--out", str(out)]) == 2
         assert capsys.readouterr().err.strip() == (f"craternav: error: --out: {out} exists and is no {kind}, which "
