@@ -63,7 +63,7 @@ from .crlb import perturbed_poses
 from .detections import Detections
 from .invariants import DESCRIPTOR_SIZE, cyclic_descriptors, cyclic_rotations, ordered_triads, triad_descriptors
 from .pose import PoseEstimate, estimate_pose, solve_pnp_centres
-from .types import intrinsic_matrix, wrap_angle
+from .types import intrinsic_matrix, set_read_only_fields, wrap_angle
 
 __all__ = [
     "PosePrior",
@@ -270,9 +270,7 @@ class PosePrior:
             cov = np.diag([self.position_sigma_m**2] * 3 + [self.attitude_sigma_rad**2] * 3)
             object.__setattr__(self, "covariance", cov)
         R, t, cov = _prior_parts((self.R_cw, self.t_cw, self.covariance))
-        object.__setattr__(self, "R_cw", R)
-        object.__setattr__(self, "t_cw", t)
-        object.__setattr__(self, "covariance", cov)
+        set_read_only_fields(self, R_cw=R, t_cw=t, covariance=cov)  # copies: the caller's arrays stay theirs
 
 
 def tracking_prior(track, frame: int, step_covariance) -> PosePrior:
@@ -1140,7 +1138,11 @@ def prior_distance(pose: PoseEstimate, prior) -> float:
     w = Rotation.from_matrix(pose.R @ R_p.T).as_rotvec()
     delta = np.concatenate([pose.position + R_p.T @ t_p, w])
     S = P + (pose.covariance if pose.covariance is not None else 0.0)
-    return float(delta @ np.linalg.lstsq(S, delta, rcond=None)[0])
+    x = np.linalg.lstsq(S, delta, rcond=None)[0]
+    # A difference along a direction the covariances leave no variance in is infinitely far, not ignored.
+    if np.linalg.norm(S @ x - delta) > 1e-6 * np.linalg.norm(delta):
+        return math.inf
+    return float(delta @ x)
 
 
 def _verified_prior(det, sig, index, K, d_idx, c_idx, initial, params, evidence, prior) -> Identification:

@@ -140,6 +140,10 @@ def test_prior_distance_is_the_mahalanobis_distance_of_the_pose_increment():
     as_prior = PosePrior(R_cw=R, t_cw=-R @ p, covariance=P)
     assert prior_distance(PoseEstimate(R=R1, t=-R1 @ p1, covariance=C), as_prior) == d2
     assert prior_distance(PoseEstimate(R=R, t=-R @ p, covariance=C), (R, -R @ p, P)) < 1e-18
+    # A difference where the covariances leave no variance is infinitely far (the pseudo-inverse ignored it).
+    position_only = np.diag([40.0**2] * 3 + [0.0] * 3)
+    assert prior_distance(PoseEstimate(R=R1, t=-R1 @ p1), (R, -R @ p, position_only)) == np.inf
+    assert prior_distance(PoseEstimate(R=R, t=-R @ p1), (R, -R @ p, position_only)) < np.inf
 
 
 def test_a_pose_outside_its_prior_is_refused(index):
@@ -576,6 +580,10 @@ def test_pose_prior_from_sigmas(index):
     # A reflection is no attitude (it failed in scipy after the work), an asymmetric matrix no covariance.
     with pytest.raises(ValueError, match=r"R_cw to be a rotation matrix \(orthonormal, determinant \+1\)"):
         PosePrior(R_cw=R @ np.diag([1.0, 1.0, -1.0]), t_cw=t, covariance=np.eye(6))
+    kept = R.copy()
+    prior = PosePrior(R_cw=kept, t_cw=t, covariance=np.eye(6))
+    kept[0, 0] = 5.0  # the prior holds its own, read-only copy
+    assert prior.R_cw[0, 0] == R[0, 0] and not prior.R_cw.flags.writeable
     lopsided = np.eye(6) * 100.0
     lopsided[0, 1], lopsided[1, 0] = 50.0, -50.0
     with pytest.raises(ValueError, match="expected a symmetric 6x6 covariance"):
