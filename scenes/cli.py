@@ -352,6 +352,7 @@ def _cmd_detect(args) -> int:
     for (path, image), out in tqdm(zip(_read_images(args.image), outs), total=len(outs), desc="detect",
                                    unit="image", disable=len(outs) == 1):
         if image is None:
+            _drop_stale(out)
             continue
         detections = _detections(args, path, image, _image_sun(args))
         if args.rims == "wall":
@@ -394,6 +395,12 @@ def _colour_png(path: Path) -> bool:
     except OSError:
         return False
     return head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR" and head[24:26] == b"\x08\x02"
+
+
+def _drop_stale(out: Path) -> None:
+    """Remove an earlier run's output for an image that could not be read now: beside this run's outputs it would
+    read as its own (an existing output is of this command's kind: :func:`_not_others`)."""
+    out.unlink(missing_ok=True)
 
 
 def _outputs(images: list[Path], out: str, suffix: str) -> list[Path]:
@@ -596,6 +603,7 @@ def _cmd_navigate(args) -> int:
     for i, ((path, image), out) in enumerate(zip(itertools.chain([first], images), outs)):
         if image is None:
             unread += 1
+            _drop_stale(out)
             continue
         if args.track and track:
             prior = tracking_prior(track, i, step)

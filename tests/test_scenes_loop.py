@@ -681,6 +681,11 @@ def test_cli_navigate_tracks_a_sequence_of_images(tmp_path, capsys):
     assert std.out.splitlines()[-1] == f"2 of 3 images posed (1 could not be read) -> {out}/"
     assert sorted(p.name for p in out.iterdir()) == ["a.json", "b.json"]
     assert json.loads((out / "b.json").read_text())["mode"] == "prior"
+    # Run again into the same folder once the image was whole: its pose from then does not stay beside this run's.
+    (out / "cut.json").write_text((out / "a.json").read_text())
+    assert main([*cut, "--out", str(out), "--track"]) == 1
+    capsys.readouterr()
+    assert sorted(p.name for p in out.iterdir()) == ["a.json", "b.json"]
 
 
 def test_cli_sun_azimuth_is_the_contracts_turned_into_the_image():
