@@ -113,14 +113,13 @@ def _starts_with(header: str):
 
 def _json_with(*keys: str):
     """``ours`` for :func:`_not_others`: a JSON object with all of ``keys``."""
-    import json
+    from .io import read_json_object
 
     def ours(path: Path) -> bool:
         try:
-            obj = json.loads(path.read_text(encoding="utf-8"))
-        except (OSError, ValueError):
+            return all(k in read_json_object(path) for k in keys)
+        except ValueError:
             return False
-        return isinstance(obj, dict) and all(k in obj for k in keys)
     return ours
 
 
@@ -389,12 +388,12 @@ def _overlays_checked(args, outs: list[Path], *inputs) -> None:
 
 def _colour_png(path: Path) -> bool:
     """``ours`` for :func:`_not_others`: an 8-bit RGB PNG, as overlays are (a frame is 16-bit gray)."""
+    from .io import png_header
+
     try:
-        with path.open("rb") as fh:
-            head = fh.read(26)
-    except OSError:
+        return png_header(path)[2:] == (8, 2)
+    except (OSError, ValueError):
         return False
-    return head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR" and head[24:26] == b"\x08\x02"
 
 
 def _drop_stale(out: Path) -> None:

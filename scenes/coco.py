@@ -17,13 +17,12 @@ References
 from __future__ import annotations
 
 import os
-import struct
 from pathlib import Path
 
 import numpy as np
 
 from .frames import frame_jsons, read_drawn_rims, read_frame_json
-from .io import write_json
+from .io import png_header, write_json
 
 __all__ = ["write_coco", "ellipse_polygon", "clip_polygon", "RIMS"]
 
@@ -74,15 +73,6 @@ def clip_polygon(poly, width: float, height: float) -> np.ndarray:
     return poly
 
 
-def _png_size(path: Path) -> tuple[int, int]:
-    """(width, height) from a PNG's header, without decoding it."""
-    with open(path, "rb") as fh:
-        head = fh.read(24)
-    if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
-        raise ValueError(f"{path}: expected a PNG image")
-    return struct.unpack(">II", head[16:24])
-
-
 def _rims(frame_json: Path, meta: dict, rims: str) -> list[tuple[object, list[float], bool]]:
     """(crater id, ellipse, surviving) of a frame's rims (``meta`` from `read_frame_json`)."""
     if rims == "truth":
@@ -127,7 +117,7 @@ def write_coco(run_dir: str | Path, *, rims: str = "truth", min_diameter_px: flo
     for frame_json in frames:
         meta = read_frame_json(frame_json)
         image = frame_json.parent / meta["image"]
-        width, height = _png_size(image)
+        width, height = png_header(image)[:2]
         image_id = int(frame_json.stem)
         # relpath, not relative_to: an image named by an absolute or ../ path is relative to run_dir too.
         images.append({"id": image_id, "file_name": os.path.relpath(image, run_dir), "width": width,

@@ -7,6 +7,7 @@ import csv
 import io
 import json
 import math
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -79,6 +80,16 @@ def read_json_object(path: Path) -> dict:
     if not isinstance(obj, dict):
         raise ValueError(f"{path}: expected a JSON object, got {type(obj).__name__}")
     return obj
+
+
+def png_header(path: Path) -> tuple[int, int, int, int]:
+    """``(width, height, bit_depth, colour_type)`` from a PNG's header, without decoding it; a ValueError naming the
+    file where it holds no PNG (an OSError where it cannot be read)."""
+    with open(path, "rb") as fh:
+        head = fh.read(26)
+    if len(head) < 26 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
+        raise ValueError(f"{path}: expected a PNG image")
+    return (*struct.unpack(">II", head[16:24]), head[24], head[25])
 
 
 def write_npy(path: str | Path, array: np.ndarray) -> Path:
