@@ -133,8 +133,8 @@ def read_latlon_csv(path, columns=("id", "lat", "lon", "diameter_km")) -> tuple[
     Raises
     ------
     ValueError
-        Naming the file and a missing column, or the row and column of a value that is not a number, a
-        diameter that is not > 0 or a latitude outside [-90, 90].
+        Naming the file and a missing column, an id given twice, or the row and column of a value that is not a
+        number, a diameter that is not > 0 or a latitude outside [-90, 90].
     """
     path = os.fspath(path)
     if len(columns) != 4:
@@ -146,7 +146,13 @@ def read_latlon_csv(path, columns=("id", "lat", "lon", "diameter_km")) -> tuple[
         i = off_sphere[0]
         raise ValueError(f"{path}: row {i + 2}, column {columns[1]}: expected a latitude in [-90, 90] deg, "
                          f"got {rows[i][columns[1]]!r}")
-    return id_column(rows, columns[0]), values[:, 0], values[:, 1], 1000.0 * values[:, 2]
+    ids = id_column(rows, columns[0])
+    # Over the whole table, not only the craters a site keeps: they are found back by id.
+    unique, counts = np.unique(ids, return_counts=True)
+    if (counts > 1).any():
+        raise ValueError(f"{path}: {columns[0]}: expected unique identifiers, got {unique[counts > 1][0]} "
+                         f"{counts[counts > 1][0]} times")
+    return ids, values[:, 0], values[:, 1], 1000.0 * values[:, 2]
 
 
 def id_column(rows: list[dict], column: str) -> np.ndarray:

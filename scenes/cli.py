@@ -467,11 +467,6 @@ def _cmd_catalogue(args) -> int:
                          f"{' '.join(args.columns)}")
     _not_inputs([args.out], args.table)
     ids, lat, lon, diameter_m = read_latlon_csv(args.table, tuple(args.columns))
-    # Over the whole table: the craters kept are found back by id.
-    unique, counts = np.unique(ids, return_counts=True)
-    if (counts > 1).any():
-        raise ValueError(f"{args.table}: {args.columns[0]}: expected unique identifiers, got {unique[counts > 1][0]} "
-                         f"{counts[counts > 1][0]} times")
     try:
         cat = catalogue_from_latlon(lat, lon, diameter_m, *args.site, radius_m, ids=ids,
                                     max_distance_m=1000.0 * args.within_km)
